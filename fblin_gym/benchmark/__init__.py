@@ -1,0 +1,1 @@
+"""Evaluation protocol, result records and leaderboard rendering."""

@@ -1,0 +1,148 @@
+"""One evaluation loop for every agent, through the native vector environment."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from ..envs.registration import ENVS
+
+__all__ = ["Rollout", "make_vec", "rollout"]
+
+RECORD_KEYS = ("u", "v", "y_meas", "y_true", "y_ref")
+
+
+@dataclass
+class Rollout:
+    """Recorded signals of ``n_envs`` episodes of equal length T.
+
+    Attributes
+    ----------
+    u, v, y_meas, y_true, y_ref : ndarray, shape (n_envs, T)
+        Row ``t`` is agent sample ``t``: ``u[:, t]`` applied over ``[t, t+1)``;
+        ``v[:, t]`` the outer input held then; ``y_true[:, t]`` and ``y_ref[:, t]`` the
+        true and target outputs at ``t+1``; ``y_meas[:, t]`` the measurement at ``t+1``.
+    reward : ndarray, shape (n_envs, T)
+    agent_seconds : float
+        Wall time spent in ``agent.predict``.
+    wall_seconds : float
+        Total wall time of the loop.
+    extra : dict
+        Agent-recorded series (e.g. filtered output), each (n_envs, T).
+    """
+
+    u: np.ndarray
+    v: np.ndarray
+    y_meas: np.ndarray
+    y_true: np.ndarray
+    y_ref: np.ndarray
+    reward: np.ndarray
+    n_clipped: np.ndarray
+    terminated: np.ndarray
+    agent_seconds: float
+    wall_seconds: float
+    env_id: str
+    seed: int
+    options: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of agent samples T."""
+        return self.u.shape[1]
+
+
+def make_vec(env_id: str, n_envs: int, **env_kwargs):
+    """``gym.make_vec`` with the native vector implementation (clear error for unknown ids)."""
+    if env_id not in ENVS:
+        raise ValueError(f"unknown environment id {env_id!r}; registered: {sorted(ENVS)}")
+    return gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point",
+                        **env_kwargs)
+
+
+def rollout(agent, env_id: str, n_envs: int, seed: int, options: dict | None = None,
+            env_kwargs: dict | None = None, progress: bool = False, env=None) -> Rollout:
+    """Run one episode in each of ``n_envs`` sub-environments with ``agent``.
+
+    Parameters
+    ----------
+    agent : object
+        Has ``predict(obs, state, episode_start, deterministic)`` (SB3 protocol) working
+        on a batch ``(n_envs, obs_dim)`` and returning actions ``(n_envs, 1)``.  An
+        optional ``record()`` method returns a dict of per-env scalars to record each step
+        (e.g. the observer's filtered output).
+    env_id : str
+        Registered id.
+    n_envs : int
+        Number of sub-environments (one realisation each).
+    seed : int
+        Sub-environment ``j`` is seeded ``seed + j``.
+    options : dict, optional
+        ``reset`` options (task selection).
+    env_kwargs : dict, optional
+        ``gym.make_vec`` keyword arguments.
+    progress : bool
+        Show a tqdm progress bar.
+    env : gymnasium.vector.VectorEnv, optional
+        Reuse an existing vector environment instead of making one.
+
+    Returns
+    -------
+    Rollout
+    """
+    t_start = time.perf_counter()
+    venv = env if env is not None else make_vec(env_id, n_envs, **(env_kwargs or {}))
+    obs, _ = venv.reset(seed=seed, options=options)
+    sim = venv.unwrapped._sim
+    T = int(sim.IT[:, 1].max()) * sim.spec.np_max
+    if np.any(sim.IT[:, 1] * sim.spec.np_max != T):
+        raise ValueError("rollout needs tasks of equal length in every sub-environment")
+    # time-major while recording (contiguous row writes), transposed at the end
+    rec = {k: np.empty((T, n_envs)) for k in RECORD_KEYS}
+    reward = np.empty((T, n_envs))
+    extra: dict[str, np.ndarray] = {}
+    terminated = np.zeros(n_envs, dtype=bool)
+    episode_start = np.ones(n_envs, dtype=bool)
+    state = None
+    t_agent = 0.0
+    steps = range(T)
+    if progress:
+        from tqdm.auto import tqdm
+
+        steps = tqdm(steps, desc=f"rollout {env_id}", unit="step", mininterval=0.5,
+                     leave=False)
+    has_record = hasattr(agent, "record")
+    perf = time.perf_counter
+    for t in steps:
+        t0 = perf()
+        actions, state = agent.predict(obs, state=state, episode_start=episode_start,
+                                       deterministic=True)
+        t_agent += perf() - t0
+        episode_start = np.zeros(n_envs, dtype=bool) if t == 0 else episode_start
+        obs, r, term, _trunc, info = venv.step(actions)
+        reward[t] = r
+        for k in RECORD_KEYS:
+            rec[k][t] = info[k]
+        if has_record:
+            for k, val in agent.record().items():
+                if k not in extra:
+                    extra[k] = np.full((T, n_envs), np.nan)
+                extra[k][t] = val
+        if term.any():
+            terminated |= term
+            T = t + 1
+            break
+    n_clipped = sim.IT[:, 3].copy()
+    rec = {k: np.ascontiguousarray(a[:T].T) for k, a in rec.items()}
+    reward = np.ascontiguousarray(reward[:T].T)
+    extra = {k: np.ascontiguousarray(a[:T].T) for k, a in extra.items()}
+    if env is None:
+        venv.close()
+    return Rollout(u=rec["u"], v=rec["v"], y_meas=rec["y_meas"], y_true=rec["y_true"],
+                   y_ref=rec["y_ref"], reward=reward, n_clipped=n_clipped,
+                   terminated=terminated, agent_seconds=t_agent,
+                   wall_seconds=perf() - t_start, env_id=env_id, seed=int(seed),
+                   options=dict(options or {}), extra=extra)

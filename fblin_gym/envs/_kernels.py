@@ -1,0 +1,194 @@
+"""Compiled per-sample kernels that wire plant, reference, noise, reward and observation.
+
+The physics lives in :mod:`fblin_gym.systems`; these kernels only sequence one agent
+sample for a batch of independent environments so that the single and the vector
+environment run the very same code (and therefore agree bitwise).
+
+State arrays
+------------
+``XS`` float64 (n, B): plant states, structure-of-arrays (plant index innermost).
+``XR`` float64 (B, n): reference states.
+``ST`` float64 (B, 3): ``[u_prev, y_meas, y_fb]`` (``y_fb``: the last sensor sample fed
+back by a digital plant nonlinearity; unused by continuous plants).
+``IT`` int64 (B, 4): ``[t, K, noise_index, n_clipped]`` with ``t`` the agent-sample
+index and ``K`` the number of outer samples in the episode.
+``YR`` float64 (B, np_max): ``y_ref(1 … np_max | k)`` of the current outer period.
+``V`` float64 (K_max, B): outer-rate task samples.
+``NB`` float64 (chunk, B): pre-drawn standard normal noise.
+
+Time-major ``V`` and ``NB`` keep the plants of one sample on the same memory pages:
+row-major per plant put them 32 KB apart and TLB misses made the step 5x slower.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ..systems.simulate import rk4_hold_soa
+
+# Rows of the info array INFO (N_INFO, B) (see envs/core.py INFO_KEYS).
+I_YTRUE, I_YMEAS, I_YREF, I_V, I_U, I_CLIP = 0, 1, 2, 3, 4, 5
+N_INFO = 6
+
+
+@njit(cache=True)
+def _preview(Ad, Bd, Cr, XR, YR, v):
+    """Advance the reference state ``XR`` (n,) over one outer period with ``v`` held.
+
+    Writes ``YR[j] = y_ref(j+1 | k)`` for j = 0 … Np-1.
+    """
+    n = XR.shape[0]
+    tmp = np.empty(n)
+    for j in range(YR.shape[0]):
+        for a in range(n):
+            acc = Bd[a] * v
+            for c in range(n):
+                acc += Ad[a, c] * XR[c]
+            tmp[a] = acc
+        y = 0.0
+        for a in range(n):
+            XR[a] = tmp[a]
+            y += Cr[a] * tmp[a]
+        YR[j] = y
+
+
+@njit(cache=True, inline="always")
+def _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS):
+    t = IT[b, 0]
+    K = IT[b, 1]
+    k = t // np_max
+    i = t - k * np_max
+    OBS[b, 0] = ST[b, 1]
+    OBS[b, 1] = ST[b, 0]
+    OBS[b, 2] = V[k, b] if k < K else 0.0
+    OBS[b, 3] = i
+    last = YR[b, np_max - 1]
+    for j in range(np_max):
+        src = i + j
+        OBS[b, 4 + j] = YR[b, src] if src < np_max else last
+    if ideal:
+        for a in range(XS.shape[0]):
+            OBS[b, 4 + np_max + a] = XS[a, b]
+
+
+@njit(cache=True)
+def write_obs(XS, ST, IT, V, YR, np_max, ideal, OBS):
+    """Fill every observation row from the state arrays (layout: envs/core.py)."""
+    for b in range(OBS.shape[0]):
+        _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
+
+
+@njit(cache=True)
+def reset_rows(rows, XS, XR, ST, IT, V, YR, NB, Cp, Ad, Bd, Cr, noise_std):
+    """Initialise ``rows`` after their XS columns, V, NB and IT[:, 1] were set."""
+    for r in range(rows.shape[0]):
+        b = rows[r]
+        IT[b, 0] = 0
+        IT[b, 3] = 0
+        ST[b, 0] = 0.0
+        y = 0.0
+        for a in range(XS.shape[0]):
+            y += Cp[a] * XS[a, b]
+        ym = y + noise_std * NB[0, b]
+        IT[b, 2] = 1
+        ST[b, 1] = ym
+        ST[b, 2] = ym
+        for a in range(XR.shape[1]):
+            XR[b, a] = 0.0
+        v0 = V[0, b] if IT[b, 1] > 0 else 0.0
+        _preview(Ad, Bd, Cr, XR[b], YR[b], v0)
+
+
+@njit(cache=True)
+def _step_rows(lo, hi, A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max,
+               y_max, y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active,
+               OBS, REW, TERM, TRUNC, INFO, UE, XSAVE):
+    n = XS.shape[0]
+    for b in range(lo, hi):
+        u = U[b]
+        clipped = 0.0
+        if u > u_max:
+            u = u_max
+            clipped = 1.0
+        elif u < -u_max:
+            u = -u_max
+            clipped = 1.0
+        UE[b] = u
+        INFO[I_CLIP, b] = clipped
+        for a in range(n):
+            XSAVE[a, b] = XS[a, b]
+    rk4_hold_soa(A, Bp, Cp, Dp, E, exps, XS, UE, dt, n_sub, lo, hi)
+    for b in range(lo, hi):
+        if not active[b]:
+            for a in range(n):
+                XS[a, b] = XSAVE[a, b]
+            continue
+        u = UE[b]
+        if INFO[I_CLIP, b] > 0.0:
+            IT[b, 3] += 1
+        finite = True
+        for a in range(n):
+            if not np.isfinite(XS[a, b]):
+                finite = False
+        if not finite:  # keep the last finite state; the episode terminates
+            for a in range(n):
+                XS[a, b] = XSAVE[a, b]
+        y = Dp * u
+        for a in range(n):
+            y += Cp[a] * XS[a, b]
+        t = IT[b, 0]
+        k = t // np_max
+        i = t - k * np_max
+        v = V[k, b] if k < IT[b, 1] else 0.0
+        y_ref = YR[b, i]
+        e = (y - y_ref) / y_scale
+        t += 1
+        IT[b, 0] = t
+        if i == np_max - 1:
+            k_new = t // np_max
+            v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
+            _preview(Ad, Bd, Cr, XR[b], YR[b], v_new)
+        ym = y + noise_std * NB[IT[b, 2], b]
+        IT[b, 2] += 1
+        ST[b, 0] = u
+        ST[b, 1] = ym
+        ST[b, 2] = ym
+        unsafe = (not finite) or abs(y) > y_max
+        TERM[b] = unsafe
+        TRUNC[b] = t >= IT[b, 1] * np_max
+        # An unsafe sample is charged as an error of 2·y_max: finite and worse than
+        # any in-range sample.
+        REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
+        INFO[I_YTRUE, b] = y
+        INFO[I_YMEAS, b] = ym
+        INFO[I_YREF, b] = y_ref
+        INFO[I_V, b] = v
+        INFO[I_U, b] = u
+        _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
+
+
+@njit(cache=True)
+def step_lure(A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max, y_max,
+              y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active,
+              OBS, REW, TERM, TRUNC, INFO, UE, XSAVE):
+    """One agent sample of a batch of continuous Lur'e plants (RK4, ZOH input).
+
+    Rows with ``active[b] == False`` are left untouched.
+
+    Returns
+    -------
+    int
+        0 on success; -1 if an input was not finite (then nothing was changed);
+        1 if some row's noise buffer is used up (refill before the next step).
+    """
+    for b in range(U.shape[0]):
+        if not np.isfinite(U[b]):
+            return -1
+    _step_rows(0, XS.shape[1], A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max,
+               u_max, y_max, y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U,
+               active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE)
+    for b in range(IT.shape[0]):
+        if IT[b, 2] >= NB.shape[0]:
+            return 1
+    return 0

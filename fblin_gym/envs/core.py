@@ -1,0 +1,421 @@
+"""Gymnasium shells shared by every fblin_gym environment.
+
+The physics is in :mod:`fblin_gym.systems`; this module holds the per-episode
+state arrays of a batch of environments (:class:`BatchSim`) and wraps them as a
+single :class:`gymnasium.Env` (:class:`LureEnv`, a batch of one) and as a native
+:class:`gymnasium.vector.VectorEnv` (:class:`LureVectorEnv`).  Both run the same
+compiled kernel, so sub-environment ``j`` of a vector environment reset with
+``seed=s`` is bitwise identical to a single environment reset with ``seed=s+j``.
+
+Timing
+------
+The agent acts at the inner rate ``1/dt``; the outer input ``v(k)`` is held for
+``np_max`` agent samples.  At agent sample ``t = k·np_max + i`` the observation holds
+the measured output ``y_meas(t)`` (sampled just before the new input), and the
+agent's action ``u(t)`` is held over ``[t, t+1)``.  The reward of that step compares
+the true output ``y(t+1)`` with the target ``y_ref(t+1)``, the response of the
+plant's underlying linear part (without ``D``), ZOH-discretised at ``dt``, to ``v``
+(thesis eq. (1.6)).
+
+Observation layout (flat float64 Box; ``env.unwrapped.observation_layout``)
+--------------------------------------------------------------------------
+=====  =====================  ===============================================
+slot   name                   meaning
+=====  =====================  ===============================================
+0      ``y_meas``             measured output y(t) + noise [m]
+1      ``u_prev``             plant input applied over the previous sample
+2      ``v``                  current outer-loop input v(k)
+3      ``i``                  sub-sample index i = t mod np_max (0 … np_max-1)
+4…     ``y_ref_preview``      np_max slots: y_ref(i+1 … np_max | k) — the
+                              np_max-i remaining reference points of the current
+                              outer period — then padded with the last of them
+…      ``x_true`` (Ideal)     true plant state (n slots)
+=====  =====================  ===============================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+
+from ..systems import LureSystem, plant_arrays, rk4_substeps, zoh
+from . import _kernels as K
+from .tasks import TaskDefaults, make_task
+
+__all__ = ["INFO_KEYS", "BatchSim", "EnvSpec", "LureEnv", "LureVectorEnv"]
+
+INFO_KEYS = ("y_true", "y_meas", "y_ref", "v", "u", "clipped")
+_NOISE_CHUNK = 4096
+
+
+@dataclass(frozen=True, eq=False)
+class EnvSpec:
+    """Static description of an environment.
+
+    Attributes
+    ----------
+    plant : LureSystem
+        The continuous plant.
+    dt : float
+        Agent (inner) sample time [s].
+    np_max : int
+        Agent samples per outer sample (maximum prediction horizon).
+    noise_std : float
+        Standard deviation of the white Gaussian output noise [m] (0: noiseless).
+    ideal : bool
+        Whether the observation includes the true plant state.
+    u_max : float
+        Action bound (plant input clipped to ``[-u_max, u_max]``).
+    y_max : float
+        Safe range: the episode terminates if ``|y| > y_max`` or the state is not finite.
+    y_scale : float
+        Reward scale [m]: reward = -((y - y_ref)/y_scale)².
+    task : TaskDefaults
+        Default task.
+    n_sub : int
+        RK4 substeps per agent sample (0: use :func:`rk4_substeps`).
+    """
+
+    plant: LureSystem
+    dt: float
+    np_max: int
+    noise_std: float
+    ideal: bool
+    u_max: float
+    y_max: float
+    y_scale: float
+    task: TaskDefaults
+    n_sub: int = 0
+    name: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def obs_dim(self) -> int:
+        """Length of the observation vector."""
+        return 4 + self.np_max + (self.plant.order if self.ideal else 0)
+
+    @property
+    def observation_layout(self) -> dict[str, slice]:
+        """Slot names → slices of the observation vector."""
+        lay = {"y_meas": slice(0, 1), "u_prev": slice(1, 2), "v": slice(2, 3),
+               "i": slice(3, 4), "y_ref_preview": slice(4, 4 + self.np_max)}
+        if self.ideal:
+            lay["x_true"] = slice(4 + self.np_max, 4 + self.np_max + self.plant.order)
+        return lay
+
+    def target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Target linear dynamics ``(Ad, Bd, C)`` at the agent rate (no D)."""
+        Ad, Bd = zoh(self.plant.A, self.plant.B, self.dt)
+        return Ad, Bd, np.array(self.plant.C)
+
+    def substeps(self) -> int:
+        """RK4 substeps used per agent sample."""
+        return self.n_sub if self.n_sub > 0 else rk4_substeps(self.plant, self.dt)
+
+
+def _override(spec: EnvSpec, kwargs: dict) -> EnvSpec:
+    """Apply ``gym.make`` keyword overrides to a spec (task defaults and a few fields)."""
+    import dataclasses
+
+    task_fields = {f.name for f in dataclasses.fields(TaskDefaults)}
+    spec_fields = {"noise_std", "u_max", "y_max", "y_scale", "n_sub", "np_max", "dt", "plant"}
+    bad = set(kwargs) - task_fields - spec_fields
+    if bad:
+        raise TypeError(f"unknown environment argument(s) {sorted(bad)}; accepted: "
+                        f"{sorted(task_fields | spec_fields)}")
+    tk = {k: v for k, v in kwargs.items() if k in task_fields}
+    sk = {k: v for k, v in kwargs.items() if k in spec_fields}
+    task = dataclasses.replace(spec.task, **tk) if tk else spec.task
+    out = dataclasses.replace(spec, task=task, **sk)
+    for name in ("dt", "u_max", "y_max", "y_scale"):
+        val = getattr(out, name)
+        if not (np.isfinite(val) and val > 0):
+            raise ValueError(f"{name} must be finite and > 0, got {val}")
+    if not (np.isfinite(out.noise_std) and out.noise_std >= 0):
+        raise ValueError(f"noise_std must be finite and >= 0, got {out.noise_std}")
+    if int(out.np_max) < 1:
+        raise ValueError(f"np_max must be >= 1, got {out.np_max}")
+    return out
+
+
+class BatchSim:
+    """State arrays of ``n`` independent episodes and the compiled step.
+
+    Not a Gymnasium object; :class:`LureEnv` and :class:`LureVectorEnv` wrap it.
+    """
+
+    def __init__(self, spec: EnvSpec, n: int):
+        self.spec = spec
+        self.n = int(n)
+        p = spec.plant
+        self._plant = plant_arrays(p)
+        Ad, Bd, Cr = spec.target()
+        self._ref = (np.ascontiguousarray(Ad), np.ascontiguousarray(Bd),
+                     np.ascontiguousarray(Cr))
+        self._n_sub = spec.substeps()
+        self.XS = np.zeros((p.order, n))  # structure-of-arrays plant states
+        self.XR = np.zeros((n, p.order))
+        self.ST = np.zeros((n, 3))
+        self.IT = np.zeros((n, 4), dtype=np.int64)
+        self.V = np.zeros((1, n))  # time-major (K_max, n)
+        self.YR = np.zeros((n, spec.np_max))
+        self.NB = np.zeros((_NOISE_CHUNK, n))  # time-major
+        self.OBS = np.zeros((n, spec.obs_dim))
+        self.REW = np.zeros(n)
+        self.TERM = np.zeros(n, dtype=np.bool_)
+        self.TRUNC = np.zeros(n, dtype=np.bool_)
+        self.INFO = np.zeros((K.N_INFO, n))
+        self.active = np.ones(n, dtype=np.bool_)
+        self._refill = False
+        self._work = (np.zeros(n), np.zeros((p.order, n)))  # clipped inputs, saved states
+        self.rngs: list[np.random.Generator | None] = [None] * n
+        self.lines = [None] * n
+        self.task_info: list[dict] = [{}] * n
+
+    # -- episodes -----------------------------------------------------------------
+    def reset_rows(self, rows, options: dict | None):
+        """Start new episodes in ``rows`` drawing from ``self.rngs[row]``."""
+        rows = np.asarray(rows, dtype=np.int64)
+        tasks = []
+        for r in rows:
+            v, lines, info = make_task(self.spec.task, options, self.rngs[r], row=int(r))
+            tasks.append(v)
+            self.lines[r] = lines
+            self.task_info[r] = info
+        kmax = max(max(len(v) for v in tasks), self.V.shape[0])
+        if kmax > self.V.shape[0]:
+            V = np.zeros((kmax, self.n))
+            V[: self.V.shape[0]] = self.V
+            self.V = V
+        x0 = None if options is None else options.get("x0")
+        for r, v in zip(rows, tasks, strict=True):
+            self.V[: len(v), r] = v
+            self.V[len(v):, r] = 0.0
+            self.IT[r, 1] = len(v)
+            self.XS[:, r] = 0.0 if x0 is None else self._check_x0(x0)
+            self.NB[:, r] = self.rngs[r].standard_normal(_NOISE_CHUNK)
+        K.reset_rows(rows, self.XS, self.XR, self.ST, self.IT, self.V, self.YR, self.NB,
+                     self._plant[2], *self._ref, self.spec.noise_std)
+        K.write_obs(self.XS, self.ST, self.IT, self.V, self.YR, self.spec.np_max,
+                    self.spec.ideal, self.OBS)
+
+    def _check_x0(self, x0):
+        x0 = np.asarray(x0, dtype=np.float64)
+        if x0.shape != (self.spec.plant.order,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"options['x0'] must be a finite array of shape "
+                             f"({self.spec.plant.order},), got {x0!r}")
+        return x0
+
+    def _refill_noise(self):
+        need = np.flatnonzero(self.IT[:, 2] >= _NOISE_CHUNK)
+        for r in need:
+            self.NB[:, r] = self.rngs[r].standard_normal(_NOISE_CHUNK)
+            self.IT[r, 2] = 0
+        self._refill = False
+
+    def step(self, U: np.ndarray) -> None:
+        """Advance all active rows by one agent sample with inputs ``U`` (shape (n,)).
+
+        Raises
+        ------
+        ValueError
+            If an input is not finite (nothing is changed then).
+        """
+        if self._refill:
+            self._refill_noise()
+            self._refill = False
+        s = self.spec
+        A, Bp, Cp, Dp, E, exps = self._plant
+        # One serial compiled call for the whole batch.  A prange split over the two
+        # cores was measured slower here (thread hand-off > work at 1000 plants).
+        code = K.step_lure(A, Bp, Cp, Dp, E, exps, s.dt, self._n_sub, *self._ref, s.np_max,
+                           s.u_max, s.y_max, s.y_scale, s.noise_std, s.ideal, self.XS,
+                           self.XR, self.ST, self.IT, self.V, self.YR, self.NB, U,
+                           self.active, self.OBS, self.REW, self.TERM, self.TRUNC,
+                           self.INFO, *self._work)
+        if code < 0:
+            raise ValueError(f"action must be finite (plant input in [-{s.u_max}, {s.u_max}]; "
+                             f"larger values are clipped), got {U!r}")
+        self._refill = code == 1
+
+    def info_row(self, r: int) -> dict[str, Any]:
+        """Per-step info of row ``r`` as a dict of Python scalars."""
+        row = self.INFO[:, r].tolist()
+        return {"y_true": row[0], "y_meas": row[1], "y_ref": row[2], "v": row[3],
+                "u": row[4], "clipped": bool(row[5]), "n_clipped": int(self.IT[r, 3]),
+                "unsafe": bool(self.TERM[r]), "t": int(self.IT[r, 0])}
+
+
+def _validate_action(action, shape: tuple[int, ...], u_max: float) -> np.ndarray:
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != shape:
+        if a.size == int(np.prod(shape)) and a.ndim <= len(shape) + 1:
+            a = a.reshape(shape)
+        else:
+            raise ValueError(f"action must have shape {shape} (plant input, bound "
+                             f"±{u_max}), got shape {np.shape(action)}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be finite (plant input in [-{u_max}, {u_max}], larger "
+                         f"values are clipped), got {action!r}")
+    return a
+
+
+class LureEnv(gym.Env):
+    """Single environment: a batch of one :class:`BatchSim` row.
+
+    Subclasses set ``SPEC`` (an :class:`EnvSpec`); keyword arguments override the
+    task defaults (``n_periods``, ``rms``, …) and a few spec fields.
+    """
+
+    metadata = {"render_modes": []}
+    SPEC: EnvSpec
+
+    def __init__(self, render_mode: str | None = None, **kwargs):
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (use fblin_gym.viz), got {render_mode!r}")
+        self.spec_ = _override(self.SPEC, kwargs)
+        s = self.spec_
+        self._sim = BatchSim(s, 1)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (s.obs_dim,), np.float64)
+        self.action_space = spaces.Box(-s.u_max, s.u_max, (1,), np.float64)
+        self.observation_layout = s.observation_layout
+        self._u = np.zeros(1)
+        self._needs_reset = True
+
+    @property
+    def task_lines(self):
+        """Line sets (outer rate) of the current multisine task, or None."""
+        return self._sim.lines[0]
+
+    @property
+    def task_signal(self) -> np.ndarray:
+        """Outer-rate samples of the current task."""
+        return self._sim.V[: self._sim.IT[0, 1], 0].copy()
+
+    @property
+    def state(self) -> np.ndarray:
+        """True plant state (copy)."""
+        return self._sim.XS[:, 0].copy()
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode; ``options`` selects the task (see :mod:`fblin_gym.envs.tasks`)."""
+        super().reset(seed=seed)
+        self._sim.rngs[0] = self.np_random
+        self._sim.reset_rows(np.zeros(1, dtype=np.int64), options)
+        self._needs_reset = False
+        info = {"task": self._sim.task_info[0], "y_meas": self._sim.ST[0, 1]}
+        return self._sim.OBS[0].copy(), info
+
+    def step(self, action):
+        """Apply the plant input ``action`` (shape (1,)) for one agent sample."""
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step() (the episode has ended)")
+        if type(action) is np.ndarray and action.shape == (1,) and action.dtype == np.float64:
+            u = action  # finiteness is checked by the kernel
+        else:
+            u = _validate_action(action, (1,), self.spec_.u_max)
+        sim = self._sim
+        sim.step(u)
+        term = bool(sim.TERM[0])
+        trunc = bool(sim.TRUNC[0])
+        if term or trunc:
+            self._needs_reset = True
+        return sim.OBS[0].copy(), float(sim.REW[0]), term, trunc, sim.info_row(0)
+
+
+class LureVectorEnv(gym.vector.VectorEnv):
+    """Native vector environment: ``num_envs`` plants stepped in one compiled call.
+
+    Autoreset mode: ``NEXT_STEP`` (the step after an episode ends resets that
+    sub-environment and ignores its action).  ``reset(seed=s)`` seeds sub-environment
+    ``j`` with ``s + j``, as :class:`gymnasium.vector.SyncVectorEnv` does.
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    SPEC: EnvSpec
+
+    def __init__(self, num_envs: int = 1, render_mode: str | None = None, **kwargs):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None, got {render_mode!r}")
+        kwargs.pop("max_episode_steps", None)
+        self.spec_ = _override(self.SPEC, kwargs)
+        s = self.spec_
+        self.num_envs = int(num_envs)
+        self.render_mode = None
+        self._sim = BatchSim(s, self.num_envs)
+        self.single_observation_space = spaces.Box(-np.inf, np.inf, (s.obs_dim,), np.float64)
+        self.single_action_space = spaces.Box(-s.u_max, s.u_max, (1,), np.float64)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_layout = s.observation_layout
+        self._autoreset = np.zeros(self.num_envs, dtype=np.bool_)
+        self._any_autoreset = False
+        self._options: dict | None = None
+        self._ashape = (self.num_envs, 1)
+        ones = np.ones(self.num_envs, dtype=np.bool_)
+        ones.setflags(write=False)
+        self._masks = {"_" + k: ones for k in (*INFO_KEYS, "n_clipped", "unsafe")}
+
+    @property
+    def task_lines(self):
+        """Line sets of the sub-environments' current multisine tasks (list)."""
+        return list(self._sim.lines)
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+        """Reset every sub-environment (``seed`` int → ``seed + j``, or a list)."""
+        if seed is None:
+            seeds = [None] * self.num_envs
+        elif isinstance(seed, int | np.integer):
+            seeds = [int(seed) + j for j in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed list must have {self.num_envs} entries, got {len(seeds)}")
+        for j, sd in enumerate(seeds):
+            if sd is not None or self._sim.rngs[j] is None:
+                self._sim.rngs[j], _ = seeding.np_random(sd)
+        self._options = options
+        self._sim.reset_rows(np.arange(self.num_envs), options)
+        self._autoreset[:] = False
+        self._any_autoreset = False
+        info = {"y_meas": self._sim.ST[:, 1].copy()}
+        return self._sim.OBS.copy(), info
+
+    def step(self, actions):
+        """Step every sub-environment; ``actions`` has shape (num_envs, 1)."""
+        a = actions
+        if not (type(a) is np.ndarray and a.dtype == np.float64 and a.shape == self._ashape):
+            a = _validate_action(actions, self._ashape, self.spec_.u_max)
+        U = a.reshape(self.num_envs)
+        if not U.flags.c_contiguous:
+            U = np.ascontiguousarray(U)
+        sim = self._sim
+        if self._any_autoreset:
+            rows = np.flatnonzero(self._autoreset)
+            sim.active[:] = ~self._autoreset
+            sim.step(U)
+            sim.reset_rows(rows, self._options)
+            sim.active[:] = True
+            sim.REW[rows] = 0.0
+            sim.TERM[rows] = False
+            sim.TRUNC[rows] = False
+        else:
+            sim.step(U)
+        np.logical_or(sim.TERM, sim.TRUNC, out=self._autoreset)
+        self._any_autoreset = bool(self._autoreset.any())
+        info = sim.INFO.copy()
+        infos = dict(zip(INFO_KEYS, info, strict=True))
+        infos["clipped"] = info[K.I_CLIP] > 0
+        infos["n_clipped"] = sim.IT[:, 3].copy()
+        infos["unsafe"] = sim.TERM.copy()
+        infos.update(self._masks)
+        return (sim.OBS.copy(), sim.REW.copy(), sim.TERM.copy(), sim.TRUNC.copy(), infos)

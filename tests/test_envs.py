@@ -1,0 +1,255 @@
+"""Environment contract: registration, spaces, checkers, determinism, vector == single."""
+
+import pickle
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+
+import fblin_gym  # noqa: F401  (registers)
+from fblin_gym.envs import ENVS, env_spec
+from fblin_gym.systems import duffing, simulate, zoh
+
+ALL_IDS = sorted(ENVS)
+
+# Checker warnings that are deliberate design choices, each with its reason:
+JUSTIFIED = (
+    # the action is a force/voltage in physical units, bounded ±u_max (RL training
+    # rescales it with a wrapper, baselines/)
+    "symmetric and normalized",
+    # observations are physical signals; v is user-supplied, so no finite bound holds
+    "minimum value is -infinity",
+    "maximum value is infinity",
+    # float64 throughout: signals are ~1e-4 m with ~1e-6 m noise and errors ~1e-8 m
+    "dtype float64",
+)
+
+
+def _unexpected(caught):
+    return [str(w.message) for w in caught
+            if not any(j in str(w.message) for j in JUSTIFIED)]
+SHORT = {"n_points": 200}  # 2 s episodes at 100 Hz
+
+
+def _run(env, seed, n, actions, options=SHORT):
+    obs, _ = env.reset(seed=seed, options=options)
+    out = [obs]
+    for t in range(n):
+        obs, r, term, trunc, info = env.step(actions[t])
+        out.append(np.r_[obs, r, info["y_true"]])
+        if term or trunc:
+            break
+    return np.array(out[1:])
+
+
+@pytest.mark.parametrize("env_id", ALL_IDS)
+def test_gymnasium_check_env(env_id):
+    env = gym.make(env_id, n_points=100)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        gym_check_env(env.unwrapped, skip_render_check=True)
+    assert not _unexpected(caught)
+
+
+@pytest.mark.parametrize("env_id", ALL_IDS)
+def test_sb3_check_env(env_id):
+    sb3 = pytest.importorskip("stable_baselines3.common.env_checker")
+    env = gym.make(env_id, n_points=100)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sb3.check_env(env.unwrapped, warn=True)
+    assert not _unexpected(caught)
+
+
+@pytest.mark.parametrize("env_id", ALL_IDS)
+def test_layout_and_spaces(env_id):
+    env = gym.make(env_id)
+    spec = env_spec(env_id)
+    lay = env.unwrapped.observation_layout
+    assert env.observation_space.shape == (spec.obs_dim,)
+    assert env.observation_space.dtype == np.float64
+    assert env.action_space.shape == (1,)
+    assert env.action_space.high[0] == spec.u_max
+    assert lay["y_ref_preview"].stop - lay["y_ref_preview"].start == spec.np_max
+    assert ("x_true" in lay) == spec.ideal
+    covered = sorted(i for s in lay.values() for i in range(s.start, s.stop))
+    assert covered == list(range(spec.obs_dim))
+
+
+def test_unknown_id_and_bad_kwargs():
+    with pytest.raises(gym.error.Error):
+        gym.make("fblin_gym/Nope-v0")
+    with pytest.raises(ValueError, match="unknown environment id"):
+        env_spec("fblin_gym/Nope-v0")
+    with pytest.raises(TypeError, match="unknown environment argument"):
+        gym.make("fblin_gym/Duffing-v0", bogus=1)
+    with pytest.raises(ValueError, match="y_scale"):
+        gym.make("fblin_gym/Duffing-v0", y_scale=-1.0)
+
+
+@pytest.mark.parametrize("bad", [np.array([np.nan]), np.array([np.inf]), np.zeros(3),
+                                 np.zeros((2, 2))])
+def test_bad_actions_raise(bad):
+    env = gym.make("fblin_gym/Duffing-v0", n_points=100)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.unwrapped.step(bad)
+
+
+def test_bad_options_raise():
+    env = gym.make("fblin_gym/Duffing-v0")
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(seed=0, options={"periods": 3})
+    with pytest.raises(ValueError, match="task"):
+        env.reset(seed=0, options={"task": "square"})
+    with pytest.raises(ValueError, match="finite"):
+        env.reset(seed=0, options={"task": np.array([0.0, np.nan])})
+
+
+def test_step_before_reset_and_after_end():
+    env = gym.make("fblin_gym/Duffing-v0", n_points=10).unwrapped
+    with pytest.raises(RuntimeError):
+        env.step(np.zeros(1))
+    env.reset(seed=0)
+    for _ in range(100):
+        _, _, term, trunc, _ = env.step(np.zeros(1))
+    assert trunc and not term
+    with pytest.raises(RuntimeError):
+        env.step(np.zeros(1))
+
+
+def test_clipping_counted():
+    env = gym.make("fblin_gym/Duffing-v0", n_points=100)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([1e3]))
+    assert info["clipped"] and info["u"] == 20.0 and info["n_clipped"] == 1
+    _, _, _, _, info = env.step(np.array([0.1]))
+    assert not info["clipped"] and info["n_clipped"] == 1
+
+
+def test_unsafe_terminates_without_nan():
+    env = gym.make("fblin_gym/DuffingIdeal-v0", n_points=1000, y_max=1e-4)
+    env.reset(seed=0)
+    for _ in range(2000):
+        obs, r, term, _trunc, info = env.step(np.array([20.0]))
+        assert np.all(np.isfinite(obs)) and np.isfinite(r)
+        if term:
+            break
+    assert term and info["unsafe"]
+
+
+@pytest.mark.parametrize("env_id", ALL_IDS)
+def test_same_seed_bitwise_identical(env_id):
+    rng = np.random.default_rng(1)
+    acts = rng.normal(0, 0.2, (500, 1))
+    a = _run(gym.make(env_id), 7, 500, acts)
+    b = _run(gym.make(env_id), 7, 500, acts)
+    c = _run(gym.make(env_id), 8, 500, acts)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)  # different task phases (and noise)
+
+
+@pytest.mark.parametrize("env_id", ALL_IDS)
+def test_vector_equals_single(env_id):
+    n_envs, T = 4, 700
+    rng = np.random.default_rng(2)
+    acts = rng.normal(0, 0.2, (T, n_envs, 1))
+    venv = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point")
+    obs_v, _ = venv.reset(seed=11, options=SHORT)
+    vrec = []
+    for t in range(T):
+        obs_v, r, _term, trunc, info = venv.step(acts[t])
+        vrec.append(np.c_[obs_v, r, info["y_true"]])
+        if trunc.any():
+            break
+    vrec = np.array(vrec)
+    for j in range(n_envs):
+        single = _run(gym.make(env_id), 11 + j, T, acts[:, j])
+        assert np.array_equal(single, vrec[: len(single), j])
+
+
+def test_vector_autoreset_next_step():
+    venv = gym.make_vec("fblin_gym/Duffing-v0", num_envs=2,
+                        vectorization_mode="vector_entry_point", n_points=10)
+    assert venv.metadata["autoreset_mode"] == gym.vector.AutoresetMode.NEXT_STEP
+    venv.reset(seed=0)
+    for _ in range(100):
+        _, _, _, trunc, _ = venv.step(np.zeros((2, 1)))
+    assert trunc.all()
+    obs, r, _term, trunc, _ = venv.step(np.zeros((2, 1)))
+    assert np.all(r == 0) and not trunc.any() and np.all(obs[:, 3] == 0)
+
+
+def test_pickle_roundtrip_continues_identically():
+    env = gym.make("fblin_gym/Duffing-v0", n_points=100)
+    env.reset(seed=3)
+    for _ in range(50):
+        env.step(np.array([0.05]))
+    clone = pickle.loads(pickle.dumps(env))
+    for _ in range(50):
+        a = env.step(np.array([0.05]))
+        b = clone.step(np.array([0.05]))
+        assert np.array_equal(a[0], b[0]) and a[1] == b[1]
+
+
+def test_reference_is_linear_part_response():
+    """y_ref is the ZOH response of the linear part (no D) to v held for np_max samples."""
+    env = gym.make("fblin_gym/DuffingFeedthrough-v0", n_points=100).unwrapped
+    env.reset(seed=5)
+    v = env.task_signal
+    yref = []
+    for _ in range(1000):
+        _, _, _, _trunc, info = env.step(np.zeros(1))
+        yref.append(info["y_ref"])
+    Ad, Bd = zoh(env.spec_.plant.A, env.spec_.plant.B, 1e-3)
+    x = np.zeros(2)
+    expect = []
+    for t in range(1000):
+        x = Ad @ x + Bd * v[t // 10]
+        expect.append(x[0])
+    scale = np.std(expect)
+    np.testing.assert_allclose(yref, expect, rtol=0, atol=1e-12 * scale)
+
+
+def test_open_loop_matches_simulate_and_noise_level():
+    """With u = v the true output is the plant simulation; y_meas - y_true has σ of the spec."""
+    env = gym.make("fblin_gym/Duffing-v0", n_points=400).unwrapped
+    env.reset(seed=9)
+    v = env.task_signal
+    u = np.repeat(v, 10)
+    ys, ym = [], []
+    for t in range(u.size):
+        _, _, _, _trunc, info = env.step(np.array([u[t]]))
+        ys.append(info["y_true"])
+        ym.append(info["y_meas"])
+    y_sim = simulate(duffing(), u, 1e-3, n_sub=env.spec_.substeps())
+    # info y_true at step t is y(t+1)
+    np.testing.assert_allclose(ys[:-1], y_sim[1:], rtol=0, atol=1e-13 * np.std(y_sim))
+    noise = np.asarray(ym) - np.asarray(ys)
+    assert abs(np.std(noise) / 3.8e-6 - 1) < 0.03
+
+
+def test_ideal_observes_true_state():
+    env = gym.make("fblin_gym/DuffingIdeal-v0", n_points=100).unwrapped
+    obs, _ = env.reset(seed=0)
+    lay = env.observation_layout
+    for _ in range(30):
+        obs, _, _, _, _info = env.step(np.array([0.3]))
+    np.testing.assert_array_equal(obs[lay["x_true"]], env.state)
+    assert obs[lay["y_meas"]][0] == env.state[0]  # noiseless, D = 0
+
+
+def test_preview_layout_dynamic_horizon():
+    env = gym.make("fblin_gym/DuffingIdeal-v0", n_points=100).unwrapped
+    obs, _ = env.reset(seed=0)
+    lay = env.observation_layout
+    prev0 = obs[lay["y_ref_preview"]].copy()
+    for i in range(1, 10):
+        obs, _, _, _, info = env.step(np.zeros(1))
+        assert obs[lay["i"]][0] == i
+        p = obs[lay["y_ref_preview"]]
+        np.testing.assert_array_equal(p[: 10 - i], prev0[i:])
+        assert np.all(p[10 - i:] == prev0[-1])
+        assert info["y_ref"] == prev0[i - 1]
