@@ -192,3 +192,45 @@ def step_lure(A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max, y_ma
         if IT[b, 2] >= NB.shape[0]:
             return 1
     return 0
+
+
+def lure_kernel(spec):
+    """Kernel and plant arguments for a continuous :class:`~fblin_gym.systems.LureSystem`.
+
+    Returns ``(kernel, plant_args, noise_per_step)``; the kernel is called as
+    ``kernel(*plant_args, Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal,
+    XS, XR, ST, IT, V, YR, NB, U, active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE)`` and
+    returns 0 (ok), -1 (non-finite input, nothing changed) or 1 (some row has fewer
+    than ``noise_per_step`` pre-drawn noise samples left: refill before the next step).
+    """
+    from ..systems import plant_arrays
+
+    return step_lure, (*plant_arrays(spec.plant), float(spec.dt), int(spec.substeps())), 1
+
+
+# Plant type → function(spec) returning (kernel, plant_args, noise_per_step).  A new plant kind adds
+# its entry with :func:`register_plant_kernel` (see envs/beam.py).
+PLANT_KERNELS: dict = {}
+
+
+def register_plant_kernel(plant_type, factory) -> None:
+    """Declare how environments step plants of ``plant_type``."""
+    PLANT_KERNELS[plant_type] = factory
+
+
+def kernel_for(spec):
+    """``(kernel, plant_args, noise_per_step)`` for ``spec.plant`` (clear error for an unknown plant type)."""
+    for typ, factory in PLANT_KERNELS.items():
+        if isinstance(spec.plant, typ):
+            return factory(spec)
+    raise TypeError(f"no environment kernel for plant type {type(spec.plant).__name__}; "
+                    f"known: {[t.__name__ for t in PLANT_KERNELS]}")
+
+
+def _register_lure():
+    from ..systems import LureSystem
+
+    register_plant_kernel(LureSystem, lure_kernel)
+
+
+_register_lure()

@@ -45,7 +45,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from ..systems import LureSystem, plant_arrays, rk4_substeps, zoh
+from ..systems import LureSystem, rk4_substeps, zoh
 from . import _kernels as K
 from .tasks import TaskDefaults, make_task
 
@@ -155,11 +155,11 @@ class BatchSim:
         self.spec = spec
         self.n = int(n)
         p = spec.plant
-        self._plant = plant_arrays(p)
+        self._kernel, self._plant_args, self._noise_per_step = K.kernel_for(spec)
+        self._cp = np.ascontiguousarray(p.C)
         Ad, Bd, Cr = spec.target()
         self._ref = (np.ascontiguousarray(Ad), np.ascontiguousarray(Bd),
                      np.ascontiguousarray(Cr))
-        self._n_sub = spec.substeps()
         self.XS = np.zeros((p.order, n))  # structure-of-arrays plant states
         self.XR = np.zeros((n, p.order))
         self.ST = np.zeros((n, 3))
@@ -202,7 +202,7 @@ class BatchSim:
             self.XS[:, r] = 0.0 if x0 is None else self._check_x0(x0)
             self.NB[:, r] = self.rngs[r].standard_normal(_NOISE_CHUNK)
         K.reset_rows(rows, self.XS, self.XR, self.ST, self.IT, self.V, self.YR, self.NB,
-                     self._plant[2], *self._ref, self.spec.noise_std)
+                     self._cp, *self._ref, self.spec.noise_std)
         K.write_obs(self.XS, self.ST, self.IT, self.V, self.YR, self.spec.np_max,
                     self.spec.ideal, self.OBS)
 
@@ -214,7 +214,7 @@ class BatchSim:
         return x0
 
     def _refill_noise(self):
-        need = np.flatnonzero(self.IT[:, 2] >= _NOISE_CHUNK)
+        need = np.flatnonzero(self.IT[:, 2] > _NOISE_CHUNK - self._noise_per_step)
         for r in need:
             self.NB[:, r] = self.rngs[r].standard_normal(_NOISE_CHUNK)
             self.IT[r, 2] = 0
@@ -232,14 +232,12 @@ class BatchSim:
             self._refill_noise()
             self._refill = False
         s = self.spec
-        A, Bp, Cp, Dp, E, exps = self._plant
         # One serial compiled call for the whole batch.  A prange split over the two
         # cores was measured slower here (thread hand-off > work at 1000 plants).
-        code = K.step_lure(A, Bp, Cp, Dp, E, exps, s.dt, self._n_sub, *self._ref, s.np_max,
-                           s.u_max, s.y_max, s.y_scale, s.noise_std, s.ideal, self.XS,
-                           self.XR, self.ST, self.IT, self.V, self.YR, self.NB, U,
-                           self.active, self.OBS, self.REW, self.TERM, self.TRUNC,
-                           self.INFO, *self._work)
+        code = self._kernel(*self._plant_args, *self._ref, s.np_max, s.u_max, s.y_max,
+                            s.y_scale, s.noise_std, s.ideal, self.XS, self.XR, self.ST,
+                            self.IT, self.V, self.YR, self.NB, U, self.active, self.OBS,
+                            self.REW, self.TERM, self.TRUNC, self.INFO, *self._work)
         if code < 0:
             raise ValueError(f"action must be finite (plant input in [-{s.u_max}, {s.u_max}]; "
                              f"larger values are clipped), got {U!r}")
