@@ -219,7 +219,10 @@ def register_plant_kernel(plant_type, factory) -> None:
 
 
 def kernel_for(spec):
-    """``(kernel, plant_args, noise_per_step)`` for ``spec.plant`` (clear error for an unknown plant type)."""
+    """``(kernel, plant_args, noise_per_step)`` for ``spec.plant``.
+
+    Raises a clear ``TypeError`` for a plant type without a registered kernel.
+    """
     for typ, factory in PLANT_KERNELS.items():
         if isinstance(spec.plant, typ):
             return factory(spec)

@@ -10,12 +10,13 @@ Conventions (used by every caller in the package)
   With ``D = 0`` this is the ordinary ``y[k] = C x(t_k)``.
 
 Integration is classical fixed-step RK4 with ``n_sub`` substeps per sample.  The
-rule for ``n_sub`` (:func:`rk4_substeps`) keeps ``ω·h`` at or below 0.008, where
+rule for ``n_sub`` (:func:`rk4_substeps`) keeps ``ω·h`` at or below 0.006, where
 ``ω`` is the spectral radius of the Jacobian of the right-hand side at a given
 output amplitude and ``h = dt / n_sub``.  RK4's global error scales as ``(ω h)^4``.
-Measured on the Duffing plant of Table 3.1 at 1 kHz under a 0.22 N RMS multisine,
-against DOP853 at rtol 1e-12 (max error / output RMS): 2 substeps 1.0e-8,
-3 substeps 2.1e-9, 4 substeps 6.5e-10.  The rule gives 3 there.
+Measured on the Duffing plant of Table 3.1 at 1 kHz against DOP853 at rtol 1e-12
+(max error / output RMS, 10 s multisines, 4 seeds): at 0.12 N RMS 3 substeps give
+1.6–2.4e-9 and 4 give 5–8e-10; at 0.22 N RMS 3 substeps reach 1.3e-8 (over the 1e-8
+requirement) and 4 stay within 1.1–4.2e-9.  The rule gives 4 there.
 
 Two layouts of the same arithmetic: :func:`rk4_hold` advances one state vector
 (used by :func:`simulate`); :func:`rk4_hold_soa` advances a batch stored
@@ -42,7 +43,7 @@ __all__ = [
     "simulate",
 ]
 
-OMEGA_H_MAX = 0.008
+OMEGA_H_MAX = 0.006
 
 
 def plant_arrays(sys: LureSystem):

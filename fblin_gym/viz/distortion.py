@@ -1,0 +1,181 @@
+"""Plots of nonlinear distortion analyses (thesis Figures 2.3, 3.3, 3.13).
+
+Levels are ``10 log10`` of the powers of :class:`~fblin_gym.analysis.DistortionAnalysis`
+(``20 log10 |Y(q)|``, dB re 1 output unit): the output at the excited lines (black), the
+output at the odd (red) and even (blue) detection lines, and the noise estimate at every
+line (grey).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from ..analysis.distortion import DistortionAnalysis, power_db
+from .style import COLORS, MARKERS, SAVE_DPI, new_figure, style_context
+
+__all__ = ["plot_distortion", "plot_distortion_comparison", "save_figure"]
+
+# Plotted range below the highest output line: exact zeros (floored at -3000 dB) and
+# round-off (~-300 dBc) would otherwise squash the interesting part of the plot.
+_DB_RANGE = 350.0
+
+
+def _default_band(analysis: DistortionAnalysis) -> tuple[float, float]:
+    return 0.0, float(analysis.freqs[analysis.lines.excited].max())
+
+
+def _draw(ax, analysis: DistortionAnalysis, band, title, legend: bool):
+    q_e, f_e, lev_e, noi_e = analysis.line_data("excited", band)
+    _, f_o, lev_o, noi_o = analysis.line_data("odd", band)
+    _, f_v, lev_v, noi_v = analysis.line_data("even", band)
+    if q_e.size == 0:
+        raise ValueError(f"band {band} contains no excited line")
+    f_n = np.concatenate([f_e, f_o, f_v])
+    noi = np.concatenate([noi_e, noi_o, noi_v])
+    order = np.argsort(f_n)
+    ms = MARKERS
+    ax.plot(f_n[order], power_db(noi[order]), ms["noise"], color=COLORS["noise"],
+            label="noise", zorder=1)
+    ax.plot(f_v, np.atleast_1d(power_db(lev_v)), ms["even"], color=COLORS["even"],
+            label="even detection", zorder=2)
+    ax.plot(f_o, np.atleast_1d(power_db(lev_o)), ms["odd"], color=COLORS["odd"],
+            label="odd detection", zorder=3)
+    ax.plot(f_e, np.atleast_1d(power_db(lev_e)), ms["output"], color=COLORS["output"],
+            label="output (excited)", zorder=4)
+    all_db = np.atleast_1d(power_db(np.concatenate([lev_e, lev_o, lev_v, noi])))
+    top = float(np.max(all_db))
+    bottom = max(float(np.min(all_db)), top - _DB_RANGE)
+    ax.set_ylim(bottom - 0.05 * (top - bottom) - 1.0, top + 0.05 * (top - bottom) + 1.0)
+    ax.set_xlim(band[0], band[1])
+    ax.set_xlabel("Frequency [Hz]")
+    ax.set_ylabel("Level [dB]")
+    if title is not None:
+        ax.set_title(title)
+    if legend:
+        handles, labels = ax.get_legend_handles_labels()
+        order = [labels.index(k) for k in ("output (excited)", "odd detection",
+                                           "even detection", "noise")]
+        ax.legend([handles[i] for i in order], [labels[i] for i in order], loc="best",
+                  markerscale=2.0)
+
+
+def plot_distortion(analysis: DistortionAnalysis, band=None, title: str | None = None,
+                    ax=None) -> Figure:
+    """Plot one distortion analysis: level [dB] versus frequency [Hz].
+
+    Parameters
+    ----------
+    analysis : DistortionAnalysis
+    band : tuple of float, optional
+        ``(f_lo, f_hi)`` [Hz]; default ``(0, highest excited line]``.
+    title : str, optional
+    ax : matplotlib.axes.Axes, optional
+        Draw into this axes; otherwise a new figure is made.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure holding the axes.
+
+    Notes
+    -----
+    The y axis spans at most 350 dB below the highest plotted level; lower points
+    (round-off, exact zeros floored at -3000 dB) fall outside the view.
+    """
+    if not isinstance(analysis, DistortionAnalysis):
+        raise TypeError(f"analysis must be a DistortionAnalysis, got {type(analysis).__name__}")
+    band = _default_band(analysis) if band is None else tuple(float(b) for b in band)
+    with style_context():
+        if ax is None:
+            fig, ax = new_figure()
+        else:
+            fig = ax.figure
+        _draw(ax, analysis, band, title, legend=True)
+    return fig
+
+
+def plot_distortion_comparison(before: DistortionAnalysis, after: DistortionAnalysis, band,
+                               path=None, titles=("before linearisation",
+                                                  "after linearisation"),
+                               suptitle: str | None = None) -> Figure:
+    """Two panels, before and after (thesis Figures 3.3a/b, 3.7 vs 3.13), shared y axis.
+
+    Parameters
+    ----------
+    before, after : DistortionAnalysis
+    band : tuple of float or None
+        ``(f_lo, f_hi)`` [Hz]; ``None`` uses the excited band of ``before``.
+    path : str or os.PathLike, optional
+        If given, the figure is also written there with :func:`save_figure`.
+    titles : tuple of str
+        Panel titles.
+    suptitle : str, optional
+        Figure title.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    for name, a in (("before", before), ("after", after)):
+        if not isinstance(a, DistortionAnalysis):
+            raise TypeError(f"{name} must be a DistortionAnalysis, got {type(a).__name__}")
+    if len(titles) != 2:
+        raise ValueError(f"titles must hold two strings, got {titles!r}")
+    band = _default_band(before) if band is None else tuple(float(b) for b in band)
+    with style_context():
+        fig, axes = new_figure(ncols=2, size="double", sharey=True)
+        _draw(axes[0], before, band, titles[0], legend=True)
+        lim0 = axes[0].get_ylim()
+        _draw(axes[1], after, band, titles[1], legend=False)
+        lim1 = axes[1].get_ylim()
+        axes[0].set_ylim(min(lim0[0], lim1[0]), max(lim0[1], lim1[1]))
+        axes[1].set_ylabel("")
+        if suptitle is not None:
+            fig.suptitle(suptitle)
+    if path is not None:
+        save_figure(fig, path)
+    return fig
+
+
+def save_figure(fig: Figure, path, dpi: float = SAVE_DPI) -> Path:
+    """Write a figure atomically: to a temporary file in the target directory, then rename.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+    path : str or os.PathLike
+        Target file; the format follows the suffix (``.png``, ``.pdf``, ``.svg``, …).
+        Missing parent directories are created.
+    dpi : float
+        Resolution for raster formats.
+
+    Returns
+    -------
+    pathlib.Path
+        The written path.
+    """
+    if not isinstance(fig, Figure):
+        raise TypeError(f"fig must be a matplotlib Figure, got {type(fig).__name__}")
+    path = Path(path)
+    fmt = path.suffix.lstrip(".").lower()
+    supported = fig.canvas.get_supported_filetypes()
+    if fmt not in supported:
+        raise ValueError(f"path suffix must be one of {sorted(supported)}, got {path.name!r}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fig.savefig(fh, format=fmt, dpi=dpi)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; give the usual file permissions
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path
