@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import importlib
 
-__all__ = ["plot_distortion", "plot_distortion_comparison", "save_figure"]
+__all__ = ["plot_distortion", "plot_distortion_comparison", "plot_sine_test", "save_figure"]
 
 _LAZY = {
     "plot_distortion": ".distortion",
     "plot_distortion_comparison": ".distortion",
     "save_figure": ".distortion",
+    "plot_sine_test": ".timeseries",
 }
 
 

@@ -1,0 +1,33 @@
+"""Agent names → factories, for ``fblin-gym evaluate --agent NAME``.
+
+A factory is ``make(env_id, n_envs, model=None, **config) -> agent``.  Entries are
+import strings so that optional dependencies (torch for RL agents) load only when used.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__all__ = ["AGENTS", "make_agent", "agent_names"]
+
+# name: (import string of the factory, one-line description, needs a model file)
+AGENTS: dict[str, tuple[str, str, bool]] = {
+    "open-loop": ("baselines.simple:make_open_loop", "u = v (no control)", False),
+}
+
+
+def agent_names() -> list[str]:
+    """Registered agent names."""
+    return sorted(AGENTS)
+
+
+def make_agent(name: str, env_id: str, n_envs: int, model=None, **config):
+    """Build agent ``name`` for ``n_envs`` sub-environments of ``env_id``."""
+    if name not in AGENTS:
+        raise ValueError(f"unknown agent {name!r}; available: {agent_names()}")
+    target, _, needs_model = AGENTS[name]
+    if needs_model and model is None:
+        raise ValueError(f"agent {name!r} needs a model (--model FILE)")
+    mod, fn = target.split(":")
+    factory = getattr(importlib.import_module(mod), fn)
+    return factory(env_id, n_envs, model=model, **config)

@@ -1,0 +1,111 @@
+"""Result records: provenance, JSON-safe conversion and atomic writes.
+
+A result record is a JSON object (schema ``fblin_gym.result``, version 1; documented in
+the README, section "Result records").  Records are written atomically (temporary
+file in the target folder, then :func:`os.replace`) so a crash never leaves a
+half-written file.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["provenance", "to_jsonable", "write_json_atomic", "read_json", "RESULT_FORMAT"]
+
+RESULT_FORMAT = {"format": "fblin_gym.result", "version": 1}
+_PACKAGES = ("fblin-gym", "numpy", "scipy", "gymnasium", "numba", "filterpy",
+             "stable-baselines3", "torch", "rerun-sdk")
+
+
+def _git(*args: str) -> str | None:
+    try:
+        out = subprocess.run(["git", *args], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def provenance(command: list[str] | None = None) -> dict:
+    """What produced a result: command, git commit, package versions, machine, time."""
+    versions = {}
+    for name in _PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    commit = _git("rev-parse", "HEAD")
+    dirty = _git("status", "--porcelain", "--untracked-files=no")
+    return {
+        "command": list(sys.argv if command is None else command),
+        "git_commit": commit,
+        "git_dirty": bool(dirty) if dirty is not None else None,
+        "versions": versions,
+        "python": platform.python_version(),
+        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
+        "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+    }
+
+
+def to_jsonable(obj):
+    """Convert numpy scalars/arrays, tuples and non-finite floats (→ None) for JSON."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, np.bool_ | bool):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating | float):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    return obj
+
+
+def write_json_atomic(obj, path) -> Path:
+    """Write ``obj`` as JSON to ``path`` atomically; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(to_jsonable(obj), fh, indent=1, allow_nan=False)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def read_json(path, expect_format: str | None = None) -> dict:
+    """Read a JSON file; raise ``ValueError`` naming the file if it is corrupt or foreign."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+    if expect_format is not None and (not isinstance(data, dict)
+                                      or data.get("format") != expect_format):
+        raise ValueError(f"{path}: expected a {expect_format!r} file, found format "
+                         f"{data.get('format') if isinstance(data, dict) else type(data)!r}")
+    return data
