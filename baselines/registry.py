@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 
-__all__ = ["AGENTS", "make_agent", "agent_names"]
+__all__ = ["AGENTS", "agent_names", "make_agent"]
 
 # name: (import string of the factory, one-line description, needs a model file)
 AGENTS: dict[str, tuple[str, str, bool]] = {

@@ -7,7 +7,7 @@ from fblin_gym.envs import env_spec
 
 
 def make_open_loop(env_id: str, n_envs: int, model=None, **config) -> OpenLoopAgent:
-    """u = v."""
+    """U = v."""
     if config:
         raise ValueError(f"open-loop takes no configuration, got {sorted(config)}")
     return OpenLoopAgent(env_spec(env_id).observation_layout)

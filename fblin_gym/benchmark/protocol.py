@@ -31,7 +31,7 @@ from .agents import OpenLoopAgent
 from .results import RESULT_FORMAT, provenance
 from .rollout import Rollout, make_vec, rollout
 
-__all__ = ["Protocol", "get_protocol", "evaluate", "Evaluation", "PROTOCOL_NAMES"]
+__all__ = ["PROTOCOL_NAMES", "Evaluation", "Protocol", "evaluate", "get_protocol"]
 
 PROTOCOL_NAMES = ("thesis", "quick")
 
@@ -154,7 +154,7 @@ def _spectra(analysis, f_max: float) -> dict:
     """Per-line levels (dB, 4 decimals) up to ``f_max`` for the record."""
     out = {}
     for kind in ("excited", "odd", "even"):
-        bins, freq, level, noise = analysis.line_data(kind, band=(0.0, f_max))
+        _bins, freq, level, noise = analysis.line_data(kind, band=(0.0, f_max))
         out[kind] = {"freq": np.round(freq, 6).tolist(),
                      "level_db": np.round(10 * np.log10(np.maximum(level, 1e-300)), 4).tolist(),
                      "noise_db": np.round(10 * np.log10(np.maximum(noise, 1e-300)), 4).tolist()}
@@ -293,9 +293,9 @@ def evaluate(agent_factory, env_id: str, protocol: Protocol | str = "thesis",
         record["open_loop_metrics"] = _signal_metrics(ro_ol, P, proto.n_transient)
     ro_s = ro_s_ol = None
     if sine:
-        n_out = int(round(proto.sine_seconds * spec.task.fs_outer))
+        n_out = round(proto.sine_seconds * spec.task.fs_outer)
         s_opts = {"task": "sine", "n_samples": n_out}
-        tr = int(round(proto.sine_transient_seconds / spec.dt))
+        tr = round(proto.sine_transient_seconds / spec.dt)
         ro_s = run(agent_factory(1), s_opts, n_envs=1)
         record["sine"] = {"amplitude": spec.task.sine_amplitude,
                           "frequency": spec.task.sine_frequency,

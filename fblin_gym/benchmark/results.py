@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["provenance", "to_jsonable", "write_json_atomic", "read_json", "RESULT_FORMAT"]
+__all__ = ["RESULT_FORMAT", "provenance", "read_json", "to_jsonable", "write_json_atomic"]
 
 RESULT_FORMAT = {"format": "fblin_gym.result", "version": 1}
 _PACKAGES = ("fblin-gym", "numpy", "scipy", "gymnasium", "numba", "filterpy",

@@ -34,7 +34,7 @@ def plot_sine_test(agent, open_loop=None, dt: float = 1e-3, seconds: float | Non
     axes = np.asarray(axes).reshape(2, ncol)
     for c, (name, ro) in enumerate(cols):
         T = ro.n_steps
-        n = T if seconds is None else min(T, int(round(seconds / dt)))
+        n = T if seconds is None else min(T, round(seconds / dt))
         t = np.arange(T - n, T) * dt
         ax_u, ax_y = axes[0, c], axes[1, c]
         ax_u.plot(t, ro.v[0, -n:], color="0.5", lw=1.0, label="v (outer input)")
