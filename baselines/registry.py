@@ -13,6 +13,11 @@ __all__ = ["AGENTS", "agent_names", "make_agent"]
 # name: (import string of the factory, one-line description, needs a model file)
 AGENTS: dict[str, tuple[str, str, bool]] = {
     "open-loop": ("baselines.simple:make_open_loop", "u = v (no control)", False),
+    "mpc-ukf": ("baselines.mpc_ukf:make_mpc_ukf",
+                "linearising MPC + UKF on an identified PNLSS model (thesis baseline)", False),
+    "mpc-oracle": ("baselines.mpc_ukf:make_oracle",
+                   "MPC on the exact ZOH model with the true state (Ideal envs, thesis 3.1)",
+                   False),
 }
 
 

@@ -135,9 +135,10 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
         fig = plot_distortion(ev.agent_analysis, band=(0, 1.5 * band[1]), title=title)
         save_figure(fig, plot_dir / "distortion.png")
     else:
-        for name, b in rec["summary"].items():
+        for name, blk in rec["summary"].items():
+            hi = blk["band"][1]
             fig = plot_distortion_comparison(ev.open_loop_analysis, ev.agent_analysis,
-                                             band=(0, max(b[1] * 1.5, b[1] + 1)),
+                                             band=(0, 1.5 * hi),
                                              suptitle=f"{title} ({name} band)")
             save_figure(fig, plot_dir / f"distortion_{name}.png")
         spec = env_spec(args.env_id)

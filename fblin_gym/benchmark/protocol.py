@@ -26,7 +26,7 @@ from ..analysis import (
     summarise,
     suppression,
 )
-from ..envs.registration import ENVS, env_spec
+from ..envs.registration import ENVS
 from .agents import OpenLoopAgent
 from .results import RESULT_FORMAT, provenance
 from .rollout import Rollout, make_vec, rollout
@@ -69,8 +69,10 @@ class Protocol:
     extended_band: tuple[float, float] | None = None
     n_points: int | None = None
     rms: float | None = None
-    sine_seconds: float = 5.0
-    sine_transient_seconds: float = 1.0
+    # The target's rigid mode has 2.24 % damping (time constant ≈ 2 s): the first 5 s
+    # of the sine test are a transient, measured to add ≈ 4 % to the steady-state error.
+    sine_seconds: float = 10.0
+    sine_transient_seconds: float = 5.0
 
     def __post_init__(self):
         if self.n_realisations < 1:
@@ -103,10 +105,10 @@ _THESIS = {
     "beam": dict(n_realisations=5, n_periods=4, band=(0.0, 15.0), extended_band=(0.0, 50.0)),
 }
 _QUICK = {
-    "duffing": dict(n_realisations=3, n_periods=3, n_points=1000, sine_seconds=2.0,
-                    sine_transient_seconds=0.5),
-    "beam": dict(n_realisations=3, n_periods=3, n_points=820, sine_seconds=2.0,
-                 sine_transient_seconds=0.5),
+    "duffing": dict(n_realisations=3, n_periods=3, n_points=1000, sine_seconds=4.0,
+                    sine_transient_seconds=2.0),
+    "beam": dict(n_realisations=3, n_periods=3, n_points=820, sine_seconds=4.0,
+                 sine_transient_seconds=2.0),
 }
 
 
@@ -191,17 +193,23 @@ def _signal_metrics(ro: Rollout, P: int, n_transient: int) -> dict:
          "terminated": bool(ro.terminated.any())}
     yf = ro.extra.get("y_filt")
     if yf is not None:
-        yf = yf[:, sl]
+        # extra[:, t] is at sample t while y_true/y_ref[:, t] are at t+1: shift by one
+        yf_, yr_, yt_ = _align_filtered(yf, ro.y_ref, ro.y_true, n_transient * N)
         # thesis Table 3.3: RMS values and ratios to the measured output RMS
         rms_meas = np.sqrt(np.mean(ym**2))
-        mpc = np.sqrt(np.mean((yf - yr) ** 2))
-        obs = np.sqrt(np.mean((yf - yt) ** 2))
+        mpc = np.sqrt(np.mean((yf_ - yr_) ** 2))
+        obs = np.sqrt(np.mean((yf_ - yt_) ** 2))
         m["table_3_3"] = {"measured_output_rms_m": float(rms_meas),
                           "mpc_error_rms_m": float(mpc),
                           "mpc_error_pct": float(100 * mpc / rms_meas),
                           "ukf_error_rms_m": float(obs),
                           "ukf_error_pct": float(100 * obs / rms_meas)}
     return m
+
+
+def _align_filtered(yf, y_ref, y_true, start: int):
+    """Filtered output at samples t+1 beside y_ref, y_true recorded at t+1 (from ``start``)."""
+    return yf[:, start + 1:], y_ref[:, start:-1], y_true[:, start:-1]
 
 
 def _sine_metrics(ro: Rollout, transient_steps: int) -> dict:
@@ -212,14 +220,16 @@ def _sine_metrics(ro: Rollout, transient_steps: int) -> dict:
            "output_rms_m": float(np.sqrt(np.mean(yt**2)))}
     yf = ro.extra.get("y_filt")
     if yf is not None:
-        out["filtered_tracking_error_pct"] = _std_ratio_pct(yf[:, sl] - yr, yt)
-        out["observer_error_pct"] = _std_ratio_pct(yf[:, sl] - yt, yt)
+        yf_, yr_, yt_ = _align_filtered(yf, ro.y_ref, ro.y_true, transient_steps)
+        out["filtered_tracking_error_pct"] = _std_ratio_pct(yf_ - yr_, yt_)
+        out["observer_error_pct"] = _std_ratio_pct(yf_ - yt_, yt_)
     return out
 
 
 def evaluate(agent_factory, env_id: str, protocol: Protocol | str = "thesis",
              agent_info: dict | None = None, open_loop: bool = True, sine: bool = True,
-             progress: bool = False, command: list[str] | None = None) -> Evaluation:
+             progress: bool = False, command: list[str] | None = None,
+             env_kwargs: dict | None = None) -> Evaluation:
     """Score an agent on ``env_id`` with the distortion protocol and the sine test.
 
     Parameters
@@ -241,6 +251,8 @@ def evaluate(agent_factory, env_id: str, protocol: Protocol | str = "thesis",
         Show progress bars.
     command : list of str, optional
         The command line to store in the provenance.
+    env_kwargs : dict, optional
+        ``gym.make_vec`` overrides (e.g. another ``plant``); stored in the record.
 
     Returns
     -------
@@ -248,13 +260,14 @@ def evaluate(agent_factory, env_id: str, protocol: Protocol | str = "thesis",
     """
     t0 = time.perf_counter()
     proto = get_protocol(env_id, protocol) if isinstance(protocol, str) else protocol
-    spec = env_spec(env_id)
+    env_kwargs = dict(env_kwargs or {})
     R, P = proto.n_realisations, proto.n_periods
     opts = proto.reset_options()
-    venv = make_vec(env_id, R)
+    venv = make_vec(env_id, R, **env_kwargs)
+    spec = venv.unwrapped.spec_
 
     def run(agent, options, n_envs=R):
-        env = venv if n_envs == R else make_vec(env_id, n_envs)
+        env = venv if n_envs == R else make_vec(env_id, n_envs, **env_kwargs)
         return rollout(agent, env_id, n_envs, proto.seed, options=options, env=env,
                        progress=progress)
 
@@ -284,6 +297,7 @@ def evaluate(agent_factory, env_id: str, protocol: Protocol | str = "thesis",
         "env_id": env_id,
         "agent": dict(agent_info or {"name": getattr(agent_factory, "__name__", "agent")}),
         "protocol": proto.to_dict(),
+        "env_kwargs": {k: repr(v) for k, v in env_kwargs.items()},
         "summary": summary,
         "metrics": metrics,
         "spectra": {"agent": _spectra(an, f_max),

@@ -95,7 +95,7 @@ class PNLSSModel:
         return dataclasses.replace(self, **changes)
 
     def linear_part(self) -> PNLSSModel:
-        """The model with E = 0 (same exponents)."""
+        """Return the model with E = 0 (same exponents)."""
         return self.replace(E=np.zeros_like(self.E))
 
     def is_stable(self) -> bool:

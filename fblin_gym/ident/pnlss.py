@@ -1,0 +1,725 @@
+"""Simulation, forward sensitivity and weighted least-squares fit of the PNLSS model (1.3).
+
+Model (thesis (1.3), :class:`~fblin_gym.ident.model.PNLSSModel`)::
+
+    x(k+1) = A x(k) + B u(k) + E ζ(y(k)),    y(k) = C x(k) + D u(k),    ζ(y) = [y**p]
+
+Parameter vector (2.27): ``θ = [vec(A); B; C; D; vec(E)]`` with column-major ``vec`` —
+``n² + 2n + 1 + n·s`` entries (:func:`pack`, :func:`unpack`).
+
+Simulation kernels are compiled with numba and batched over realisations (``u`` of shape
+``(R, N)`` → ``y`` of shape ``(R, N)``), parallel over realisations.  For periodic data
+(:func:`simulate_periodic`) the kernel first runs ``n_lead`` samples of the periodically
+extended input (by default one full period) and returns only the last period, which is then
+in steady state whenever the model forgets its initial state within ``n_lead`` samples.
+
+The forward sensitivity propagates ``S(k) = ∂x(k)/∂θ`` (``n × n_θ``) alongside the state,
+exactly (no finite differences)::
+
+    ∂y(k)/∂θ   = C S(k) + [∂C/∂θ] x(k) + [∂D/∂θ] u(k)
+    S(k+1)     = A S(k) + g(k) ∂y(k)/∂θ + [∂A/∂θ] x(k) + [∂B/∂θ] u(k) + [∂E/∂θ] ζ(y(k))
+    g(k)       = E ζ'(y(k)),   ζ'(y) = [p y**(p−1)]
+
+Fit (2.27)–(2.29), :func:`fit_pnlss`: Levenberg–Marquardt (:func:`scipy.optimize.least_squares`,
+``method="lm"``, Jacobian from the forward sensitivity) of the weighted output-spectrum error
+at the excited lines, ``ε_r(q) = (Y_m,r(q, θ) − Ŷ_r(q)) / σ_r(q)``, where ``Y_m,r`` is the DFT
+of the steady-state period simulated for the input period of realisation ``r`` and ``Ŷ_r`` the
+DFT of the period-averaged measured output.  Choices (documented deviations / specifics):
+
+* **All estimation realisations** are fitted jointly (the thesis uses one); this averages the
+  distortions and noise over ``R`` times more data and costs ``R`` simulations per iteration.
+* **Weights**: ``σ_r(q) = |Û_r(q)| · σ_G(q)`` with ``σ_G`` a per-line FRF standard deviation
+  (the BLA's ``√(R σ²_BLA)``).  That is the output-domain equivalent of the thesis' ``1/σ_BLA``
+  weighting; for a flat-amplitude multisine ``|Û_r(q)|`` is constant and the minimiser is the
+  same.  Only excited lines enter the cost (``σ_BLA`` exists only there).
+* **Normalisation**: ``u`` and ``y`` are divided by their standard deviations ``s_u`` and
+  ``s_y`` before fitting (``y ~ 1e-3`` m and ``E ~ 1e5 … 1e8`` otherwise make the problem
+  badly scaled); the model is mapped back exactly afterwards
+  (``B·s_u``, ``C/s_y``, ``D·s_u/s_y``, ``E[:, m]·s_y^{p_m}`` in the normalised model).
+* **Guards**: a simulation whose output leaves ``|y| <= blowup·max|y_data|`` or becomes
+  non-finite returns a large residual, so the LM step is rejected; the result is re-checked
+  and the start model is returned if the fit did not lower the cost.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from numba import njit, prange
+from scipy.optimize import least_squares
+
+from .bla import bla, check_excited
+from .model import PNLSSModel
+from .subspace import frf, parametric_bla
+
+__all__ = [
+    "fit_pnlss",
+    "identify",
+    "n_params",
+    "pack",
+    "simulate",
+    "simulate_periodic",
+    "steady_state_jacobian",
+    "unpack",
+]
+
+
+# ---------------------------------------------------------------------------------------------
+# parameter vector
+# ---------------------------------------------------------------------------------------------
+def n_params(n: int, s: int) -> int:
+    """Length of ``θ`` for order ``n`` and ``s`` monomials: ``n² + 2n + 1 + n s``."""
+    return n * n + 2 * n + 1 + n * s
+
+
+def pack(model: PNLSSModel) -> np.ndarray:
+    """``θ = [vec(A); B; C; D; vec(E)]`` (column-major vec), shape (n_params,)."""
+    return np.concatenate([model.A.reshape(-1, order="F"), model.B, model.C, [model.D],
+                           model.E.reshape(-1, order="F")])
+
+
+def unpack(theta, like: PNLSSModel) -> PNLSSModel:
+    """Inverse of :func:`pack`: a copy of ``like`` with the parameters ``theta``."""
+    n, s = like.order, like.n_monomials
+    theta = np.asarray(theta, dtype=np.float64)
+    if theta.shape != (n_params(n, s),):
+        raise ValueError(f"theta must have shape ({n_params(n, s)},), got {theta.shape}")
+    A, B, C, D, E = _split(theta, n, s)
+    return like.replace(A=A, B=B, C=C, D=D, E=E)
+
+
+def _split(theta, n, s):
+    i = 0
+    A = theta[i:i + n * n].reshape((n, n), order="F")
+    i += n * n
+    B = theta[i:i + n]
+    i += n
+    C = theta[i:i + n]
+    i += n
+    D = float(theta[i])
+    i += 1
+    E = theta[i:i + n * s].reshape((n, s), order="F")
+    return A, B, C, D, E
+
+
+def _arrays(model: PNLSSModel):
+    return (np.ascontiguousarray(model.A), np.ascontiguousarray(model.B),
+            np.ascontiguousarray(model.C), float(model.D),
+            np.ascontiguousarray(model.E.reshape(model.order, model.n_monomials)),
+            np.asarray(model.exponents, dtype=np.int64))
+
+
+# ---------------------------------------------------------------------------------------------
+# compiled kernels
+# ---------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _step(A, B, C, D, E, exps, x, u, xn):
+    """One step; writes x(k+1) into ``xn`` and returns y(k)."""
+    n = x.shape[0]
+    y = D * u
+    for i in range(n):
+        y += C[i] * x[i]
+    for i in range(n):
+        acc = B[i] * u
+        for j in range(n):
+            acc += A[i, j] * x[j]
+        xn[i] = acc
+    for m in range(exps.shape[0]):
+        z = y ** exps[m]
+        for i in range(n):
+            xn[i] += E[i, m] * z
+    return y
+
+
+@njit(cache=True, parallel=True)
+def _sim_batch(A, B, C, D, E, exps, X0, U, n_lead, ylim, Y, Xend):
+    """Simulate each row of ``U`` (shape (R, N)) from ``X0`` (R, n).
+
+    The first ``n_lead`` samples are the periodic extension ``U[r, (k − n_lead) mod N]``
+    and are not stored; ``Y`` (R, N) receives the next N outputs.  Returns a flag per
+    realisation: 0 = ok, 1 = |y| exceeded ``ylim`` or became non-finite.
+    """
+    R, N = U.shape
+    n = A.shape[0]
+    flags = np.zeros(R, dtype=np.int64)
+    for r in prange(R):
+        x = X0[r].copy()
+        xn = np.empty(n)
+        for k in range(n_lead + N):
+            idx = (k - n_lead) % N
+            y = _step(A, B, C, D, E, exps, x, U[r, idx], xn)
+            if not (abs(y) <= ylim and math.isfinite(y)):
+                flags[r] = 1
+                break
+            if k >= n_lead:
+                Y[r, k - n_lead] = y
+            for i in range(n):
+                x[i] = xn[i]
+        if flags[r] == 0:
+            for i in range(n):
+                Xend[r, i] = x[i]
+    return flags
+
+
+@njit(cache=True, parallel=True)
+def _sens_batch(A, B, C, D, E, exps, U, n_lead, ylim, Y, J):
+    """Simulate with forward sensitivity over periodic input, from zero state.
+
+    ``J`` has shape (R, n_θ, N) and receives ∂y(k)/∂θ of the last N samples.
+    """
+    R, N = U.shape
+    n = A.shape[0]
+    s = exps.shape[0]
+    npar = J.shape[1]
+    iA = 0
+    iB = n * n
+    iC = iB + n
+    iD = iC + n
+    iE = iD + 1
+    flags = np.zeros(R, dtype=np.int64)
+    for r in prange(R):
+        x = np.zeros(n)
+        xn = np.empty(n)
+        S = np.zeros((n, npar))
+        Sn = np.empty((n, npar))
+        dy = np.empty(npar)
+        g = np.empty(n)
+        zeta = np.empty(s)
+        for k in range(n_lead + N):
+            u = U[r, (k - n_lead) % N]
+            y = _step(A, B, C, D, E, exps, x, u, xn)
+            if not (abs(y) <= ylim and math.isfinite(y)):
+                flags[r] = 1
+                break
+            # dy/dθ = C S + [dC/dθ] x + [dD/dθ] u
+            for j in range(npar):
+                acc = 0.0
+                for i in range(n):
+                    acc += C[i] * S[i, j]
+                dy[j] = acc
+            for i in range(n):
+                dy[iC + i] += x[i]
+            dy[iD] += u
+            # g = E ζ'(y), ζ(y)
+            for i in range(n):
+                g[i] = 0.0
+            for m in range(s):
+                p = exps[m]
+                zeta[m] = y ** p
+                dz = p * y ** (p - 1)
+                for i in range(n):
+                    g[i] += E[i, m] * dz
+            # S(k+1) = A S + g dyᵀ + direct terms
+            for i in range(n):
+                for j in range(npar):
+                    acc = g[i] * dy[j]
+                    for c in range(n):
+                        acc += A[i, c] * S[c, j]
+                    Sn[i, j] = acc
+            for i in range(n):
+                for c in range(n):
+                    Sn[i, iA + i + c * n] += x[c]
+                Sn[i, iB + i] += u
+                for m in range(s):
+                    Sn[i, iE + i + m * n] += zeta[m]
+            if k >= n_lead:
+                kk = k - n_lead
+                Y[r, kk] = y
+                for j in range(npar):
+                    J[r, j, kk] = dy[j]
+            for i in range(n):
+                x[i] = xn[i]
+                for j in range(npar):
+                    S[i, j] = Sn[i, j]
+    return flags
+
+
+# ---------------------------------------------------------------------------------------------
+# public simulation API
+# ---------------------------------------------------------------------------------------------
+def _as_batch(u, name="u"):
+    u = np.asarray(u, dtype=np.float64)
+    if u.ndim not in (1, 2) or u.shape[-1] == 0:
+        raise ValueError(f"{name} must have shape (R, N) or (N,), got {u.shape}")
+    if not np.all(np.isfinite(u)):
+        raise ValueError(f"{name} must be finite")
+    return np.ascontiguousarray(np.atleast_2d(u)), u.ndim == 1
+
+
+def simulate(model: PNLSSModel, u, x0=None, return_state: bool = False, ylim: float = np.inf):
+    """Simulate the PNLSS model (1.3) for a batch of input records.
+
+    Parameters
+    ----------
+    model : PNLSSModel
+    u : ndarray, shape (R, N) or (N,)
+        Input records.
+    x0 : ndarray, shape (R, n) or (n,), optional
+        Initial states (zero by default).
+    return_state : bool
+        Also return the state after the last sample.
+    ylim : float
+        Raise ``FloatingPointError`` if ``|y|`` exceeds this (default: only on non-finite y).
+
+    Returns
+    -------
+    y : ndarray, same shape as ``u``
+    x_end : ndarray, shape (R, n) or (n,)
+        Only if ``return_state``.
+
+    Raises
+    ------
+    FloatingPointError
+        If the simulation blows up (non-finite output or ``|y| > ylim``).
+    """
+    U, squeeze = _as_batch(u)
+    R, N = U.shape
+    n = model.order
+    X0 = np.zeros((R, n)) if x0 is None else np.array(
+        np.broadcast_to(np.asarray(x0, dtype=np.float64), (R, n)))
+    Y = np.empty((R, N))
+    Xend = np.empty((R, n))
+    flags = _sim_batch(*_arrays(model), X0, U, 0, float(ylim), Y, Xend)
+    if np.any(flags):
+        raise FloatingPointError(f"simulation blew up for realisation(s) "
+                                 f"{np.flatnonzero(flags).tolist()}")
+    y = Y[0] if squeeze else Y
+    if return_state:
+        return y, (Xend[0] if squeeze else Xend)
+    return y
+
+
+def simulate_periodic(model: PNLSSModel, u_period, n_lead: int | None = None,
+                      ylim: float = np.inf):
+    """Steady-state response to a periodic input, one period per realisation.
+
+    The model starts from zero, runs ``n_lead`` samples of the periodically extended input
+    (the last ``n_lead`` samples before the period, wrapping over as many periods as needed)
+    and records the following period.
+
+    Parameters
+    ----------
+    model : PNLSSModel
+    u_period : ndarray, shape (R, N) or (N,)
+        One period of input per realisation.
+    n_lead : int, optional
+        Leading (discarded) samples; one period ``N`` by default.
+    ylim : float
+        Blow-up threshold on ``|y|`` (see :func:`simulate`).
+
+    Returns
+    -------
+    ndarray, same shape as ``u_period``
+    """
+    U, squeeze = _as_batch(u_period, "u_period")
+    R, N = U.shape
+    n_lead = N if n_lead is None else int(n_lead)
+    if n_lead < 0:
+        raise ValueError(f"n_lead must be >= 0, got {n_lead}")
+    Y = np.empty((R, N))
+    Xend = np.empty((R, model.order))
+    flags = _sim_batch(*_arrays(model), np.zeros((R, model.order)), U, n_lead, float(ylim),
+                       Y, Xend)
+    if np.any(flags):
+        raise FloatingPointError(f"simulation blew up for realisation(s) "
+                                 f"{np.flatnonzero(flags).tolist()}")
+    return Y[0] if squeeze else Y
+
+
+def steady_state_jacobian(model: PNLSSModel, u_period, n_lead: int | None = None,
+                          ylim: float = np.inf):
+    """Steady-state output and its exact Jacobian ``∂y/∂θ`` for periodic input.
+
+    Parameters
+    ----------
+    model : PNLSSModel
+    u_period : ndarray, shape (R, N)
+        One input period per realisation.
+    n_lead : int, optional
+        Leading samples (sensitivities are propagated through them too); ``N`` by default.
+    ylim : float
+        Blow-up threshold on ``|y|``.
+
+    Returns
+    -------
+    y : ndarray, shape (R, N)
+    J : ndarray, shape (R, n_params, N)
+        ``J[r, j, k] = ∂y_r(k)/∂θ_j`` with ``θ`` as in :func:`pack`.
+    """
+    U, _ = _as_batch(u_period, "u_period")
+    R, N = U.shape
+    n_lead = N if n_lead is None else int(n_lead)
+    if n_lead < 0:
+        raise ValueError(f"n_lead must be >= 0, got {n_lead}")
+    p = n_params(model.order, model.n_monomials)
+    Y = np.empty((R, N))
+    J = np.empty((R, p, N))
+    flags = _sens_batch(*_arrays(model), U, n_lead, float(ylim), Y, J)
+    if np.any(flags):
+        raise FloatingPointError(f"simulation blew up for realisation(s) "
+                                 f"{np.flatnonzero(flags).tolist()}")
+    return Y, J
+
+
+# ---------------------------------------------------------------------------------------------
+# normalisation
+# ---------------------------------------------------------------------------------------------
+def _scale_model(model: PNLSSModel, su: float, sy: float) -> PNLSSModel:
+    """Express the model in normalised signals ``ũ = u/su``, ``ỹ = y/sy`` (same state)."""
+    E = model.E * np.array([sy**p for p in model.exponents])[None, :]
+    return model.replace(B=model.B * su, C=model.C / sy, D=model.D * su / sy, E=E)
+
+
+def _unscale_model(model: PNLSSModel, su: float, sy: float) -> PNLSSModel:
+    E = model.E / np.array([sy**p for p in model.exponents])[None, :]
+    return model.replace(B=model.B / su, C=model.C * sy, D=model.D * sy / su, E=E)
+
+
+# ---------------------------------------------------------------------------------------------
+# fit
+# ---------------------------------------------------------------------------------------------
+def _progress_hook(progress, desc):
+    if progress is None:
+        return lambda info: None
+    if hasattr(progress, "update"):
+        if hasattr(progress, "set_description") and not getattr(progress, "desc", ""):
+            progress.set_description(desc)
+
+        def hook(info):
+            if hasattr(progress, "set_postfix"):
+                progress.set_postfix(cost=f"{info['cost']:.4g}")
+            progress.update(1)
+        return hook
+    if callable(progress):
+        return lambda info: progress(desc, info)
+    raise TypeError("progress must be None, a callable or a tqdm-like object with .update()")
+
+
+def fit_pnlss(model0: PNLSSModel, u_period, y_period, excited, sigma_G=None,
+              n_lead: int | None = None, normalise: bool = True, max_nfev: int = 200,
+              ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-10,
+              blowup: float = 1e3, progress=None):
+    """Weighted least-squares fit (2.27)–(2.29) of all PNLSS parameters.
+
+    Parameters
+    ----------
+    model0 : PNLSSModel
+        Start model, typically the parametric BLA with ``E = 0`` (then the result is never
+        worse than the linear model on the fit cost).
+    u_period : ndarray, shape (R, N)
+        One period of the (noiseless, periodic) input per estimation realisation.
+    y_period : ndarray, shape (R, N)
+        Measured output per realisation, averaged over its steady-state periods.
+    excited : array_like of int, shape (F,)
+        Excited DFT bins; the cost uses these lines only.
+    sigma_G : ndarray, shape (F,), optional
+        Per-line FRF standard deviation for the weights ``1/(|Û_r(q)| σ_G(q))``
+        (e.g. ``√(R·σ²_BLA)``); unit FRF weights if omitted.
+    n_lead : int, optional
+        Leading samples of each steady-state simulation (one period by default).
+    normalise : bool
+        Fit in signals normalised by their standard deviations (recommended).
+    max_nfev : int
+        Residual evaluations allowed to the LM.
+    ftol, xtol, gtol : float
+        Termination tolerances of :func:`scipy.optimize.least_squares`.
+    blowup : float
+        Simulations with ``|y| > blowup·max|y_period|`` count as diverged.
+    progress : callable or tqdm-like, optional
+        Called once per Jacobian evaluation (LM iteration): ``progress("pnlss", info)`` for a
+        callable, ``progress.update(1)`` for a tqdm-like object; ``info`` has ``cost``,
+        ``iteration``, ``elapsed``.
+
+    Returns
+    -------
+    model : PNLSSModel
+        Fitted model (original units), ``meta`` of ``model0`` kept.
+    info : dict
+        ``cost0`` and ``cost`` (mean of ``|ε|²`` over lines and realisations),
+        ``nfev``, ``njev``, ``status``, ``message``, ``time`` [s], ``accepted`` (False if the
+        start model was returned), ``su``, ``sy``.
+    """
+    if not isinstance(model0, PNLSSModel):
+        raise TypeError(f"model0 must be a PNLSSModel, got {type(model0).__name__}")
+    U, _ = _as_batch(u_period, "u_period")
+    Yd, _ = _as_batch(y_period, "y_period")
+    if Yd.shape != U.shape:
+        raise ValueError(f"y_period must have the shape of u_period {U.shape}, got {Yd.shape}")
+    R, N = U.shape
+    q = check_excited(excited, N)
+    F = q.size
+    if sigma_G is None:
+        sG = np.ones(F)
+    else:
+        sG = np.asarray(sigma_G, dtype=np.float64)
+        if sG.shape != (F,) or not (np.all(np.isfinite(sG)) and np.all(sG > 0)):
+            raise ValueError(f"sigma_G must be finite, > 0 and of shape ({F},)")
+    if not (np.isfinite(blowup) and blowup > 1):
+        raise ValueError(f"blowup must be > 1, got {blowup}")
+    su = float(np.std(U)) if normalise else 1.0
+    sy = float(np.std(Yd)) if normalise else 1.0
+    if su == 0 or sy == 0:
+        raise ValueError("u_period and y_period must not be constant")
+    Un = U / su
+    Yn = Yd / sy
+    m0 = _scale_model(model0, su, sy)
+    Ud = np.fft.rfft(Un, axis=-1)[:, q] / N
+    Ydat = np.fft.rfft(Yn, axis=-1)[:, q] / N
+    W = 1.0 / (np.abs(Ud) * (sG[None, :] * su / sy))  # (R, F), in normalised units
+    if sigma_G is None:
+        W = W / np.sqrt(np.mean(W**2))  # unit-RMS weights; the scale leaves the minimiser
+    ylim = blowup * float(np.max(np.abs(Yn)))
+    n_lead = N if n_lead is None else int(n_lead)
+    nres = 2 * R * F
+
+    def residual_from(Ysim):
+        e = (np.fft.rfft(Ysim, axis=-1)[:, q] / N - Ydat) * W
+        return np.concatenate([e.real.ravel(), e.imag.ravel()])
+
+    theta0 = pack(m0)
+    r0 = residual_from(simulate_periodic(m0, Un, n_lead, ylim))
+    if not np.all(np.isfinite(r0)):
+        raise ValueError("the start model does not simulate on the data")
+    big = np.full(nres, 1e3 * np.sqrt(np.mean(r0**2)) + 1.0)
+    cache = {}
+
+    def fun(theta):
+        if not np.all(np.isfinite(theta)):
+            return big
+        mdl = unpack(theta, m0)
+        Y = np.empty((R, N))
+        Xe = np.empty((R, mdl.order))
+        flags = _sim_batch(*_arrays(mdl), np.zeros((R, mdl.order)), Un, n_lead, ylim, Y, Xe)
+        if np.any(flags):
+            return big
+        r = residual_from(Y)
+        return r if np.all(np.isfinite(r)) else big
+
+    t0 = time.perf_counter()
+    hook = _progress_hook(progress, "pnlss")
+    it = [0]
+
+    def jac(theta):
+        key = theta.tobytes()
+        if key in cache:
+            return cache[key]
+        mdl = unpack(theta, m0)
+        try:
+            Y, J = steady_state_jacobian(mdl, Un, n_lead, ylim)
+        except FloatingPointError:  # cannot happen at an accepted iterate; be safe
+            return np.zeros((nres, theta.size))
+        Jf = np.fft.rfft(J, axis=-1)[:, :, q] / N  # (R, p, F)
+        Jf = Jf * W[:, None, :]
+        Jr = np.concatenate([Jf.real.transpose(0, 2, 1).reshape(R * F, -1),
+                             Jf.imag.transpose(0, 2, 1).reshape(R * F, -1)])
+        cache.clear()
+        cache[key] = Jr
+        it[0] += 1
+        e = residual_from(Y)
+        hook({"cost": float(np.mean(e**2) * 2), "iteration": it[0],
+              "elapsed": time.perf_counter() - t0})
+        return Jr
+
+    res = least_squares(fun, theta0, jac=jac, method="lm", max_nfev=max_nfev, ftol=ftol,
+                        xtol=xtol, gtol=gtol)
+    cost0 = float(np.mean(r0**2) * 2)
+    r_end = fun(res.x)
+    cost = float(np.mean(r_end**2) * 2)
+    accepted = bool(np.isfinite(cost) and cost <= cost0 and r_end is not big)
+    m_fit = unpack(res.x, m0) if accepted else m0
+    info = {"cost0": cost0, "cost": cost if accepted else cost0, "nfev": int(res.nfev),
+            "njev": None if res.njev is None else int(res.njev), "status": int(res.status),
+            "message": str(res.message), "time": time.perf_counter() - t0,
+            "accepted": accepted, "su": su, "sy": sy, "n_realisations": R,
+            "n_lines": F}
+    return _unscale_model(m_fit, su, sy), info
+
+
+# ---------------------------------------------------------------------------------------------
+# the whole chain
+# ---------------------------------------------------------------------------------------------
+def _validation_arrays(u_val, y_val):
+    u = np.asarray(u_val, dtype=np.float64)
+    y = np.asarray(y_val, dtype=np.float64)
+    if u.ndim == 3:
+        if u.shape[0] != 1:
+            raise ValueError(f"u_val must hold one realisation, shape (P, N) or (1, P, N), "
+                             f"got {u.shape}")
+        u = u[0]
+        y = y[0] if y.ndim == 3 else y
+    if u.ndim != 2:
+        raise ValueError(f"u_val must have shape (P, N) or (1, P, N), got {np.shape(u_val)}")
+    if y.shape != u.shape:
+        raise ValueError(f"y_val must have the shape of u_val {u.shape}, got {np.shape(y_val)}")
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+        raise ValueError("u_val and y_val must be finite")
+    return u, y
+
+
+def _val_error(y, yhat):
+    return float(100.0 * np.std(y - yhat) / np.std(y))
+
+
+def _mode_frequencies(A, dt):
+    lam = np.linalg.eigvals(A)
+    lam = lam[np.imag(lam) >= 0]
+    s = np.log(lam.astype(np.complex128)) / dt
+    return np.sort(np.abs(s) / (2 * np.pi))
+
+
+def identify(u_est, y_est, u_val, y_val, fs: float, excited, order, exponents,
+             r_range=None, n_transient: int = 1, progress=None, max_nfev: int = 200,
+             meta: dict | None = None):
+    """Identify a PNLSS model (1.3) from periodic multisine data: the chain of thesis 2.2.3.
+
+    BLA (:func:`~fblin_gym.ident.bla.bla`) → subspace scan + LM refinement
+    (:func:`~fblin_gym.ident.subspace.parametric_bla`) → nonlinear fit (:func:`fit_pnlss`,
+    started from the parametric BLA with ``E = 0``, fitted on all estimation realisations) →
+    validation.  Pure: no files, no global state.
+
+    Parameters
+    ----------
+    u_est, y_est : ndarray, shape (R, P, N)
+        Estimation data (noiseless periodic input, measured output), ``R >= 2``.
+    u_val, y_val : ndarray, shape (P_v, N_v) or (1, P_v, N_v)
+        One validation realisation of ``P_v`` periods (the model is simulated from rest over
+        all of them; the errors use the last period).
+    fs : float
+        Sample rate [Hz]; the model's ``dt`` is ``1/fs``.
+    excited : array_like of int, shape (F,)
+        Excited DFT bins of the estimation multisine.
+    order : int or iterable of int
+        Model order(s) scanned for the parametric BLA.
+    exponents : tuple of int
+        Monomials ``ζ(y) = [y**p]``.
+    r_range : iterable of int, optional
+        Subspace dimension parameters (default ``n+1 … n+10``).
+    n_transient : int
+        Leading periods dropped from the estimation data.
+    progress : None, True, callable or tqdm-like
+        ``True`` shows a tqdm bar over the LM iterations of the nonlinear fit; a callable is
+        called as ``progress(stage, info)`` after each stage and each LM iteration; a
+        tqdm-like object is updated once per LM iteration.
+    max_nfev : int
+        Residual evaluations allowed to the nonlinear LM.
+    meta : dict, optional
+        Extra provenance stored in ``model.meta["data"]`` (e.g. seeds, environment id).
+
+    Returns
+    -------
+    model : PNLSSModel
+        The nonlinear model; ``meta["fit"]`` holds the fit statistics, ``meta["data"]``
+        the data provenance, ``meta["linear"]`` the parametric BLA (A, B, C, D).
+    report : dict
+        * ``timing``: seconds per stage (``bla``, ``subspace``, ``lm_linear``, ``pnlss``,
+          ``validation``, ``total``);
+        * ``freqs`` (F,), ``G_bla`` (F,), ``sigma_total`` (F,), ``sigma_noise`` (F,),
+          ``sigma_nl`` (F,), ``G_param`` (F,), ``G_nl_linear`` (F,) — FRFs at the excited
+          lines (standard deviations of ``Ĝ_BLA``; ``G_nl_linear`` is the FRF of the
+          nonlinear model's linear part);
+        * ``err_bla_pct``, ``err_nl_pct``: validation errors ``100·std(y − ŷ)/std(y)``;
+        * ``validation``: ``t`` (N_v,), ``y``, ``y_lin``, ``y_nl`` (N_v,) — last period;
+        * ``linear``: order, r, cost and the (n, r) scan; ``pnlss``: LM statistics;
+        * ``resonance``: ``f_bla_peak`` (peak line of ``|Ĝ_BLA|``), ``f_bla_peak_smooth``
+          (peak of ``|Ĝ_BLA|`` averaged over 9 adjacent lines, less sensitive to the
+          distortion scatter near a resonance), ``f_param_peak``
+          (peak of the parametric BLA on a 20× finer grid), ``f_modes`` (natural
+          frequencies of the parametric BLA's poles) [Hz];
+        * ``linear_model``: the parametric BLA as a PNLSSModel with ``E = 0``.
+
+    Raises
+    ------
+    ValueError
+        Bad data (see :func:`~fblin_gym.ident.bla.bla`).
+    RuntimeError
+        If no stable parametric BLA exists in the scan.
+    """
+    t_start = time.perf_counter()
+    exps = tuple(int(p) for p in exponents)
+    uv, yv = _validation_arrays(u_val, y_val)
+    own_bar = None
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        own_bar = tqdm(desc="pnlss LM", unit="it", leave=False)
+        progress = own_bar
+    stage_hook = progress if (callable(progress) and not hasattr(progress, "update")) else None
+
+    def stage(name, **info):
+        if stage_hook is not None:
+            stage_hook(name, info)
+
+    timing = {}
+    t0 = time.perf_counter()
+    b = bla(u_est, y_est, excited, n_transient=n_transient, fs=fs)
+    timing["bla"] = time.perf_counter() - t0
+    stage("bla", time=timing["bla"])
+
+    (A, B, C, D), lin = parametric_bla(b.G, b.freqs, fs, b.var_total, order, r_range)
+    timing["subspace"] = lin["time_subspace"]
+    timing["lm_linear"] = lin["time_lm"]
+    stage("parametric_bla", time=timing["subspace"] + timing["lm_linear"], cost=lin["cost"],
+          order=lin["order"], r=lin["r"])
+    n = A.shape[0]
+    dt = 1.0 / fs
+    m_lin = PNLSSModel(A=A, B=B, C=C, D=D, E=np.zeros((n, len(exps))), exponents=exps, dt=dt)
+
+    t0 = time.perf_counter()
+    R = b.n_realisations
+    try:
+        m_nl, fit = fit_pnlss(m_lin, b.u_period, b.y_mean, b.bins,
+                              np.sqrt(R * b.var_total), max_nfev=max_nfev, progress=progress)
+    finally:
+        if own_bar is not None:
+            own_bar.close()
+    timing["pnlss"] = time.perf_counter() - t0
+    stage("pnlss", time=timing["pnlss"], cost=fit["cost"], cost0=fit["cost0"])
+
+    t0 = time.perf_counter()
+    Pv, Nv = uv.shape
+    y_last = yv[-1]
+    y_lin = simulate(m_lin, uv.reshape(-1))[-Nv:]
+    try:
+        y_nl = simulate(m_nl, uv.reshape(-1), ylim=1e3 * float(np.max(np.abs(yv))))[-Nv:]
+        err_nl = _val_error(y_last, y_nl)
+    except FloatingPointError:
+        y_nl = np.full(Nv, np.nan)
+        err_nl = float("inf")
+    err_lin = _val_error(y_last, y_lin)
+    timing["validation"] = time.perf_counter() - t0
+    stage("validation", time=timing["validation"], err_bla_pct=err_lin, err_nl_pct=err_nl)
+    timing["total"] = time.perf_counter() - t_start
+
+    G_param = frf(A, B, C, D, b.freqs, fs)
+    f_fine = np.linspace(b.freqs[0], b.freqs[-1], 20 * b.freqs.size)
+    w = min(9, b.freqs.size)
+    smooth = np.convolve(np.abs(b.G), np.ones(w) / w, mode="same")
+    resonance = {"f_bla_peak": float(b.freqs[np.argmax(np.abs(b.G))]),
+                 "f_bla_peak_smooth": float(b.freqs[np.argmax(smooth)]),
+                 "f_param_peak": float(f_fine[np.argmax(np.abs(frf(A, B, C, D, f_fine, fs)))]),
+                 "f_modes": _mode_frequencies(A, dt).tolist()}
+    fit_stats = {"err_bla_pct": err_lin, "err_nl_pct": err_nl, "cost_linear": lin["cost"],
+                 "cost_nl0": fit["cost0"], "cost_nl": fit["cost"], "order": n, "r": lin["r"],
+                 "nfev": fit["nfev"], "njev": fit["njev"], "lm_message": fit["message"],
+                 "accepted": fit["accepted"], "linear_stable": m_nl.is_stable(),
+                 "time_total_s": timing["total"]}
+    data = {"fs": float(fs), "n_realisations_est": R, "n_periods_total": int(np.shape(u_est)[1]),
+            "n_transient": int(n_transient), "n_points": b.n_points,
+            "n_excited": int(b.bins.size), "excited_range": [int(b.bins[0]), int(b.bins[-1])],
+            "u_rms": float(np.sqrt(np.mean(b.u_period**2))), "y_std": float(np.std(b.y_mean)),
+            "fitted_on": "all estimation realisations, period-averaged output, excited lines"}
+    if meta:
+        data.update(meta)
+    model = m_nl.replace(meta={"fit": fit_stats, "data": data,
+                               "linear": {"A": A.tolist(), "B": B.tolist(), "C": C.tolist(),
+                                          "D": float(D)},
+                               "source": "fblin_gym.ident.identify"})
+    report = {"timing": timing, "freqs": b.freqs, "G_bla": b.G, "sigma_total": b.sigma_total,
+              "sigma_noise": b.sigma_noise, "sigma_nl": np.sqrt(b.var_nl), "G_param": G_param,
+              "G_nl_linear": m_nl.frf(b.freqs), "err_bla_pct": err_lin, "err_nl_pct": err_nl,
+              "validation": {"t": (Pv - 1) * Nv * dt + np.arange(Nv) * dt, "y": y_last,
+                             "y_lin": y_lin, "y_nl": y_nl},
+              "linear": lin, "pnlss": fit, "resonance": resonance, "linear_model": m_lin}
+    return model, report
