@@ -26,6 +26,8 @@ class Rollout:
         ``v[:, t]`` the outer input held then; ``y_true[:, t]`` and ``y_ref[:, t]`` the
         true and target outputs at ``t+1``; ``y_meas[:, t]`` the measurement at ``t+1``.
     reward : ndarray, shape (n_envs, T)
+    y_meas_initial : ndarray, shape (n_envs,)
+        The measurement at sample 0 (from the reset observation).
     agent_seconds : float
         Wall time spent in ``agent.predict``.
     wall_seconds : float
@@ -46,6 +48,7 @@ class Rollout:
     wall_seconds: float
     env_id: str
     seed: int
+    y_meas_initial: np.ndarray | None = None
     options: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
 
@@ -53,6 +56,17 @@ class Rollout:
     def n_steps(self) -> int:
         """Number of agent samples T."""
         return self.u.shape[1]
+
+    def y_meas_aligned(self) -> np.ndarray:
+        """Measurements ``y_meas(t)`` at the sample of ``u[:, t]`` (shape (n_envs, T)).
+
+        The recorded ``y_meas[:, t]`` is the measurement at ``t+1``; identification pairs
+        ``u(t)`` with ``y(t)``, so this shifts by one and puts the reset measurement first.
+        """
+        y = np.empty_like(self.y_meas)
+        y[:, 1:] = self.y_meas[:, :-1]
+        y[:, 0] = self.y_meas_initial if self.y_meas_initial is not None else np.nan
+        return y
 
 
 def make_vec(env_id: str, n_envs: int, **env_kwargs):
@@ -97,6 +111,7 @@ def rollout(agent, env_id: str, n_envs: int, seed: int, options: dict | None = N
     venv = env if env is not None else make_vec(env_id, n_envs, **(env_kwargs or {}))
     obs, _ = venv.reset(seed=seed, options=options)
     sim = venv.unwrapped._sim
+    y0 = obs[:, sim.spec.observation_layout["y_meas"].start].copy()
     T = int(sim.IT[:, 1].max()) * sim.spec.np_max
     if np.any(sim.IT[:, 1] * sim.spec.np_max != T):
         raise ValueError("rollout needs tasks of equal length in every sub-environment")
@@ -145,4 +160,5 @@ def rollout(agent, env_id: str, n_envs: int, seed: int, options: dict | None = N
                    y_ref=rec["y_ref"], reward=reward, n_clipped=n_clipped,
                    terminated=terminated, agent_seconds=t_agent,
                    wall_seconds=perf() - t_start, env_id=env_id, seed=int(seed),
+                   y_meas_initial=y0,
                    options=dict(options or {}), extra=extra)

@@ -712,7 +712,11 @@ def identify(u_est, y_est, u_val, y_val, fs: float, excited, order, exponents,
             "fitted_on": "all estimation realisations, period-averaged output, excited lines"}
     if meta:
         data.update(meta)
-    model = m_nl.replace(meta={"fit": fit_stats, "data": data,
+    # Store the model in the balanced realisation of its linear part: a canonical basis
+    # for quantities given in state units (UKF process noise), see PNLSSModel.balanced.
+    if m_nl.is_stable():
+        m_nl = m_nl.balanced()
+    model = m_nl.replace(meta={"fit": fit_stats, "data": data, "basis": "balanced",
                                "linear": {"A": A.tolist(), "B": B.tolist(), "C": C.tolist(),
                                           "D": float(D)},
                                "source": "fblin_gym.ident.identify"})

@@ -1,0 +1,48 @@
+"""The fblin-gym command line on quick protocols."""
+
+import json
+
+import pytest
+
+from fblin_gym.cli import main
+from fblin_gym.ident.io import load_model
+
+
+def test_identify_quick_writes_valid_model(tmp_path, capsys):
+    out = tmp_path / "m.json"
+    assert main(["identify", "fblin_gym/Duffing-v0", "--quick", "--out", str(out),
+                 "--no-progress"]) == 0
+    m = load_model(out)
+    assert m.is_stable() and m.exponents == (2, 3) and m.dt == pytest.approx(1e-3)
+    rep = m.meta["report"]
+    assert rep["validation_error_pct"]["table_b1"] is not None
+    assert m.meta["data"]["env_id"] == "fblin_gym/Duffing-v0"
+    assert m.meta["basis"] == "balanced"
+    assert (tmp_path / "m_bla.png").stat().st_size > 10_000
+    assert "Table B.1" in capsys.readouterr().out
+
+
+def test_analyse_open_loop_quick(tmp_path):
+    assert main(["analyse", "fblin_gym/Duffing-v0", "--quick", "--out", str(tmp_path),
+                 "--no-progress"]) == 0
+    rec = json.loads((tmp_path / "record.json").read_text())
+    assert rec["format"] == "fblin_gym.result"
+    assert {"excited", "odd", "even"} <= set(rec["analysis"])
+    assert (tmp_path / "distortion.png").stat().st_size > 10_000
+
+
+def test_evaluate_committed_model_quick(tmp_path):
+    assert main(["evaluate", "fblin_gym/Duffing-v0", "--agent", "mpc-ukf", "--quick",
+                 "--out", str(tmp_path / "r.json"), "--no-progress"]) == 0
+    rec = json.loads((tmp_path / "r.json").read_text())
+    s = rec["summary"]["scoring"]
+    assert s["suppression_odd"] > 20
+    assert rec["metrics"]["table_3_3"]["mpc_error_pct"] < 0.058
+    assert rec["metrics"]["table_3_3"]["ukf_error_pct"] < 2.98
+
+
+@pytest.mark.parametrize("argv", [["analyse", "fblin_gym/Nope-v0", "--quick"],
+                                  ["evaluate", "fblin_gym/Duffing-v0", "--agent", "nope"]])
+def test_bad_input_exits_2(argv, capsys):
+    assert main(argv) == 2
+    assert "error" in capsys.readouterr().err
