@@ -4,6 +4,7 @@ import os
 import numpy as np
 import pytest
 
+import fblin_gym._atomic as fblin_atomic
 from fblin_gym.ident import (
     PNLSSModel,
     load_model,
@@ -12,7 +13,6 @@ from fblin_gym.ident import (
     table_b1_model,
     table_b2_model,
 )
-from fblin_gym.ident import io as ident_io
 
 
 def model():
@@ -55,7 +55,7 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path, monkeypatch):
     def boom(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(ident_io.os, "replace", boom)
+    monkeypatch.setattr(fblin_atomic.os, "replace", boom)
     with pytest.raises(OSError, match="disk full"):
         save_model(table_b1_model(), p)
     monkeypatch.undo()

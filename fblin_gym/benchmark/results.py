@@ -15,11 +15,12 @@ import os
 import platform
 import subprocess
 import sys
-import tempfile
 from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+
+from .._atomic import atomic_output
 
 __all__ = ["RESULT_FORMAT", "provenance", "read_json", "to_jsonable", "write_json_atomic"]
 
@@ -79,21 +80,9 @@ def to_jsonable(obj):
 def write_json_atomic(obj, path) -> Path:
     """Write ``obj`` as JSON to ``path`` atomically; returns the path."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(to_jsonable(obj), fh, indent=1, allow_nan=False)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    text = json.dumps(to_jsonable(obj), indent=1, allow_nan=False)
+    with atomic_output(path, "w") as fh:
+        fh.write(text + "\n")
     return path
 
 

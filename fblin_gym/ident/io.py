@@ -31,12 +31,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .._atomic import atomic_output
 from .model import PNLSSModel
 
 __all__ = ["FORMAT", "VERSION", "load_model", "model_from_dict", "model_to_dict", "save_model"]
@@ -163,20 +162,8 @@ def save_model(model: PNLSSModel, path) -> Path:
         text = json.dumps(model_to_dict(model), indent=1, allow_nan=False)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"model cannot be written as JSON: {exc}") from None
-    directory = path.parent if str(path.parent) else Path(".")
-    if not directory.is_dir():
-        raise ValueError(f"directory {directory} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_output(path, "w", make_parents=False) as fh:
+        fh.write(text + "\n")
     return path
 
 

@@ -8,14 +8,12 @@ line (grey).
 
 from __future__ import annotations
 
-import contextlib
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
 
+from .._atomic import atomic_output
 from ..analysis.distortion import DistortionAnalysis, power_db
 from .style import COLORS, MARKERS, SAVE_DPI, new_figure, style_context
 
@@ -167,15 +165,6 @@ def save_figure(fig: Figure, path, dpi: float = SAVE_DPI) -> Path:
     supported = fig.canvas.get_supported_filetypes()
     if fmt not in supported:
         raise ValueError(f"path suffix must be one of {sorted(supported)}, got {path.name!r}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format=fmt, dpi=dpi)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; give the usual file permissions
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    with atomic_output(path, "wb") as fh:
+        fig.savefig(fh, format=fmt, dpi=dpi)
     return path
