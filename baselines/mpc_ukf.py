@@ -29,7 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-from fblin_gym.control import BEAM_TUNING, DUFFING_TUNING, UKF, LinearisingMPC, ukf_noise
+from fblin_gym.control import (
+    BEAM_TUNING,
+    DUFFING_TUNING,
+    UKF,
+    LinearisingMPC,
+    observe_and_control,
+    ukf_noise,
+)
 from fblin_gym.envs import env_spec
 from fblin_gym.ident import PNLSSModel
 from fblin_gym.systems import zoh, zoh_input_matrix
@@ -165,20 +172,17 @@ class MPCUKFAgent:
         if episode_start is not None and np.any(episode_start):
             self._reset_rows(np.flatnonzero(episode_start))
         lay = self.lay
-        y_meas = obs[:, lay["y_meas"].start]
+        y_meas = np.ascontiguousarray(obs[:, lay["y_meas"].start])
         u_prev = np.ascontiguousarray(obs[:, lay["u_prev"].start])
         i = obs[:, lay["i"].start].astype(np.int64)
         if self.reference == "env":
             preview = np.ascontiguousarray(obs[:, lay["y_ref_preview"]])
         else:
             preview = self._model_preview(obs[:, lay["v"].start], i)
-        if self.ukf is not None:
-            x_hat, y_hat = self.ukf.step(u_prev, np.ascontiguousarray(y_meas))
-        else:
-            x_hat = np.ascontiguousarray(obs[:, lay["x_true"]])
-            y_hat = x_hat @ self.model.C + self.model.D * u_prev
-        self._y_filt = y_hat
-        u = self.mpc.step(x_hat, y_hat, preview, i, u_prev)
+        x_true = None if self.ukf is not None else np.ascontiguousarray(obs[:, lay["x_true"]])
+        # observer + MPC in one compiled call (fblin_gym.control.closed_loop)
+        u, self._y_filt = observe_and_control(self.mpc, self.ukf, y_meas, u_prev, i, preview,
+                                              x_true)
         return u[:, None], state
 
     def record(self) -> dict:

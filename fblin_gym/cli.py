@@ -90,11 +90,38 @@ def _default_out(env_id: str, agent: str, quick: bool) -> Path:
     return Path("runs") / f"{env_id.split('/')[-1]}_{agent}{'_quick' if quick else ''}"
 
 
+def env_table_markdown() -> str:
+    """Markdown table of the registered environments, generated from their specs."""
+    from .envs import ENVS, env_spec
+
+    rows = ["| id | plant | observes | agent / outer rate | noise σ | action bound | "
+            "reward scale | default task |",
+            "|---|---|---|---|---|---|---|---|"]
+    for env_id in sorted(ENVS):
+        s = env_spec(env_id)
+        t = s.task
+        unit = s.plant.input_unit if hasattr(s.plant, "input_unit") else "V"
+        obs = "y + noise" if s.noise_std > 0 else "y (noiseless)"
+        if s.ideal:
+            obs += f", true state ({s.plant.order})"
+        d = getattr(s.plant, "D", 0.0)
+        plant = f"{s.plant.name}" + (f", D = {d:g} m/{unit}" if d else "")
+        rows.append(
+            f"| `{env_id}` | {plant} | {obs} | {1 / s.dt:g} Hz / {t.fs_outer:g} Hz "
+            f"(Np_max = {s.np_max}) | {s.noise_std:g} m | ±{s.u_max:g} {unit} | "
+            f"{s.y_scale:g} m | odd multisine {t.rms:g} {unit} RMS, {t.n_points} points/period "
+            f"({t.n_points / t.fs_outer:g} s), {t.n_periods} period(s) |")
+    return "\n".join(rows)
+
+
 def cmd_list(args) -> int:
     from baselines.registry import AGENTS
 
     from .envs import ENVS, env_spec
 
+    if args.markdown:
+        print(env_table_markdown())
+        return 0
     print("environments:")
     for env_id in sorted(ENVS):
         s = env_spec(env_id)
@@ -170,8 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fblin-gym``."""
     p = argparse.ArgumentParser(prog="fblin-gym", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
-    sub.add_parser("list", help="registered environments and agents").set_defaults(
-        func=cmd_list)
+    sl0 = sub.add_parser("list", help="registered environments and agents")
+    sl0.add_argument("--markdown", action="store_true",
+                     help="print the environment table of the README")
+    sl0.set_defaults(func=cmd_list)
 
     def agent_args(sp, default_agent):
         sp.add_argument("env_id", help="registered environment id, e.g. fblin_gym/Duffing-v0")

@@ -1,0 +1,103 @@
+"""One compiled call per agent sample: observer (UKF or true state) then linearising MPC.
+
+:meth:`UKF.step` followed by :meth:`LinearisingMPC.step` costs about 5 µs per plant-step
+through the Python glue (argument checks, copies, two dispatches) against ≈ 1.5 µs in
+their kernels (measured at 10 plants); the thesis-size evaluation is 2·10⁶ plant-steps.
+:func:`observe_and_control` runs both kernels in one numba call on the same state
+arrays the two objects hold, so the two paths give identical results
+(``tests/test_closed_loop.py``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .mpc import LinearisingMPC, _mpc_kernel
+from .ukf import UKF, _ukf_step_batch
+
+__all__ = ["observe_and_control"]
+
+
+@njit(cache=True)
+def _kernel(use_ukf, y_meas, u_prev, i_sub, y_ref, x_true,
+            X, P, fresh_u, A, B, C, D, E, exps, lam_n, W, c0, Q, R, y_hat,
+            K, Sx, Sg, Dm, x_prev, y_prev, fresh_m, u_out):
+    n_pl, n = X.shape
+    ok = True
+    if use_ukf:
+        ok = _ukf_step_batch(X, P, fresh_u, u_prev, y_meas, A, B, C, D, E, exps, lam_n, W,
+                             c0, Q, R, y_hat)
+    else:
+        for p in range(n_pl):
+            yy = 0.0
+            for j in range(n):
+                X[p, j] = x_true[p, j]
+                yy += C[j] * x_true[p, j]
+            y_hat[p] = yy + D * u_prev[p]  # same order as x @ C + D * u
+    if not ok:
+        return False
+    ok = _mpc_kernel(K, Sx, Sg, Dm, exps, X, x_prev, y_hat, y_prev, fresh_m, u_prev, y_ref,
+                     i_sub, u_out)
+    for p in range(n_pl):
+        for j in range(n):
+            x_prev[p, j] = X[p, j]
+        y_prev[p] = y_hat[p]
+        fresh_m[p] = False
+    return ok
+
+
+def observe_and_control(mpc: LinearisingMPC, ukf: UKF | None, y_meas, u_prev, i_sub, y_ref,
+                        x_true=None, state_model=None):
+    """Observer step and MPC law for a batch, in one compiled call.
+
+    Parameters
+    ----------
+    mpc : LinearisingMPC
+        Reset controller (its per-plant memory is updated in place).
+    ukf : UKF or None
+        Reset filter; ``None`` uses ``x_true`` as the state.
+    y_meas, u_prev : ndarray, shape (n_plants,)
+        Measurement ``y(i)`` and the input ``u(i−1)`` applied before it (contiguous float64).
+    i_sub : ndarray of int64, shape (n_plants,)
+        Sub-sample index ``0 … Np_max − 1`` (the caller guarantees the range).
+    y_ref : ndarray, shape (n_plants, Np_max)
+        ``y_ref(i+1 … i+Np | k)`` in the first ``Np_max − i`` columns.
+    x_true : ndarray, shape (n_plants, n), optional
+        True state when ``ukf`` is None.
+    state_model : PNLSSModel, optional
+        Model giving ``C, D`` of the true-state output (default: the MPC's model).
+
+    Returns
+    -------
+    u : ndarray, shape (n_plants,)
+    y_hat : ndarray, shape (n_plants,)
+        The output estimate used (filtered output, or ``C x + D u(i−1)``).
+
+    Raises
+    ------
+    ValueError
+        If the filter or the control law produced a non-finite value.
+    """
+    n_pl = y_meas.shape[0]
+    u = np.empty(n_pl)
+    g = mpc.gains
+    if ukf is not None:
+        consts = ukf._consts
+        X, P, fresh_u, y_hat = ukf._X, ukf._P, ukf._fresh, ukf._y
+        xt = np.zeros((1, 1))
+    else:
+        m = state_model if state_model is not None else mpc.model
+        consts = (m.A, m.B, m.C, m.D, m.E, np.asarray(m.exponents, dtype=np.int64), 0.0,
+                  0.0, 0.0, np.zeros((m.order, m.order)), 1.0)  # filter constants unused
+        X = np.empty((n_pl, m.order))
+        P = np.zeros((1, 1, 1))
+        fresh_u = np.zeros(1, dtype=np.bool_)
+        y_hat = np.empty(n_pl)
+        xt = x_true
+    ok = _kernel(ukf is not None, y_meas, u_prev, i_sub, y_ref, xt, X, P, fresh_u, *consts,
+                 y_hat, g.K, g.Sx, g.Sg, g.D, mpc._x_prev, mpc._y_prev, mpc._fresh, u)
+    if not ok:
+        raise ValueError("observer or MPC produced a non-finite value; check the inputs "
+                         "(restart the affected plants with reset_plants)")
+    return u, y_hat.copy()
