@@ -57,14 +57,15 @@ def _family(env_id: str) -> str:
     return "beam" if "Beam" in env_id else "duffing"
 
 
-def exact_zoh_model(env_id: str) -> PNLSSModel:
+def exact_zoh_model(env_id: str, spec=None) -> PNLSSModel:
     """The true plant of ``env_id`` in the model class (1.3): exact ZOH of (3.2).
 
     ``A, B`` and the nonlinearity's input matrix ``E`` are ZOH-discretised at the
     agent rate (ζ(y) held over a sample); ``C``, ``D`` unchanged; the state is the
-    plant's physical state.  Only for continuous Lur'e plants (Duffing).
+    plant's physical state.  Only for continuous Lur'e plants (Duffing).  ``spec``
+    overrides the registered :class:`~fblin_gym.envs.core.EnvSpec` (e.g. another rate).
     """
-    spec = env_spec(env_id)
+    spec = env_spec(env_id) if spec is None else spec
     p = spec.plant
     if not hasattr(p, "exponents") or not p.exponents:
         raise ValueError(f"{env_id}: the oracle needs a continuous Lur'e plant with "
@@ -92,13 +93,17 @@ class MPCUKFAgent:
     observer : {"ukf", "true-state"}
     feedthrough : {"thesis", "sampled"}
         Output convention of the MPC predictions (fblin_gym.control.mpc).
+    name : str
+        Name stored in the configuration.
+    spec : EnvSpec, optional
+        The environment's spec when ``gym.make`` overrides changed it (rate, noise).
     """
 
     def __init__(self, model: PNLSSModel, env_id: str, n_envs: int, Q: float | None = None,
                  R_delta: float | None = None, q_ratio: float | None = None,
                  reference: str = "env", observer: str = "ukf", feedthrough: str = "thesis",
-                 name: str = "mpc-ukf"):
-        spec = env_spec(env_id)
+                 name: str = "mpc-ukf", spec=None):
+        spec = env_spec(env_id) if spec is None else spec
         if abs(model.dt - spec.dt) > 1e-12 * spec.dt:
             raise ValueError(f"model sample time {model.dt} s does not match the agent rate "
                              f"of {env_id} ({spec.dt} s)")
@@ -218,9 +223,17 @@ def make_mpc_ukf(env_id: str, n_envs: int, model=None, **config) -> MPCUKFAgent:
     return MPCUKFAgent(m, env_id, n_envs, **config)
 
 
-def make_oracle(env_id: str, n_envs: int, model=None, **config) -> MPCUKFAgent:
-    """Oracle: exact ZOH model of the true plant and the true state (Ideal envs)."""
+def make_oracle(env_id: str, n_envs: int, model=None, ignore_D: bool = False,
+                spec=None, **config) -> MPCUKFAgent:
+    """Oracle: exact ZOH model of the true plant and the true state (Ideal envs).
+
+    ``ignore_D=True`` drops the plant's direct feedthrough from the model (thesis 3.1.2,
+    "D disregarded in the calculation of the MPC input").
+    """
     if model is not None:
         raise ValueError("the oracle builds its own model; do not pass --model")
     config.setdefault("observer", "true-state")
-    return MPCUKFAgent(exact_zoh_model(env_id), env_id, n_envs, name="mpc-oracle", **config)
+    m = exact_zoh_model(env_id, spec)
+    if ignore_D:
+        m = m.replace(D=0.0, meta={**m.meta, "variant": "D ignored"})
+    return MPCUKFAgent(m, env_id, n_envs, name="mpc-oracle", spec=spec, **config)
