@@ -18,6 +18,21 @@ AGENTS: dict[str, tuple[str, str, bool]] = {
     "mpc-oracle": ("baselines.mpc_ukf:make_oracle",
                    "MPC on the exact ZOH model with the true state (Ideal envs, thesis 3.1)",
                    False),
+    "sb3": ("baselines.rl.common:make_sb3",
+            "stable-baselines3 policy (PPO/SAC/TD3) trained by baselines/rl (docs/rl.md)", True),
+    "fl-physics": ("baselines.fl_agents:make_fl_physics",
+                   "physics-based cancellation u = v + kq y² + kc y³ on the measured output "
+                   "(no integral action; --config observer=ukf|true-state, kq_scale, kc_scale)",
+                   False),
+    "fl-physics-ukf": ("baselines.fl_agents:make_fl_physics_ukf",
+                       "physics-based cancellation on the UKF's filtered output (exact-ZOH "
+                       "observer model, or --model FILE)", False),
+    "fl-io": ("baselines.fl_agents:make_fl_io",
+              "textbook input-output linearisation, rho = 2, outer law = target poles (true "
+              "state on Ideal envs, UKF otherwise)", False),
+    "fl-inverse": ("baselines.fl_agents:make_fl_inverse",
+                   "data-driven one-step inverse of the identified PNLSS model (relative "
+                   "degree 1, deadbeat; exact-ZOH model + true state on Ideal envs)", False),
 }
 
 
