@@ -46,3 +46,27 @@ def test_evaluate_committed_model_quick(tmp_path):
 def test_bad_input_exits_2(argv, capsys):
     assert main(argv) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_readme_env_table_is_generated_from_specs():
+    """The README's environment table is exactly `fblin-gym list --markdown`."""
+    from pathlib import Path
+
+    from fblin_gym.cli import env_table_markdown
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = text.split("<!-- env-table:start -->\n")[1].split("\n<!-- env-table:end -->")[0]
+    assert block == env_table_markdown()
+
+
+def test_readme_commands_match_ci():
+    """The README's test command is the one .ci/run executes."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    ci = (root / ".ci" / "run").read_text()
+    cmd = 'python -m pytest -m "not slow"'
+    assert cmd in readme and cmd in ci
+    assert 'pip install -e ".[rl,viz,test]"' in readme
+    assert 'pip install --quiet -e ".[rl,viz,test]"' in ci

@@ -61,8 +61,8 @@ class EnvSpec:
 
     Attributes
     ----------
-    plant : LureSystem
-        The continuous plant.
+    plant : LureSystem or BeamPlant
+        The plant; its type selects the compiled kernel (``envs/_kernels.py``).
     dt : float
         Agent (inner) sample time [s].
     np_max : int

@@ -13,6 +13,8 @@ ENVS = {
     "fblin_gym/DuffingIdeal-v0": ("duffing:DuffingIdealEnv", "duffing:DuffingIdealVectorEnv"),
     "fblin_gym/DuffingFeedthrough-v0": ("duffing:DuffingFeedthroughEnv",
                                         "duffing:DuffingFeedthroughVectorEnv"),
+    "fblin_gym/Beam-v0": ("beam:BeamEnv", "beam:BeamVectorEnv"),
+    "fblin_gym/BeamIdeal-v0": ("beam:BeamIdealEnv", "beam:BeamIdealVectorEnv"),
 }
 BENCHMARK_ENVS = ("fblin_gym/Duffing-v0", "fblin_gym/DuffingIdeal-v0")
 

@@ -1,19 +1,26 @@
 """Plant definitions, discretisation and simulation kernels (pure numerics)."""
 
+from .beam import BEAM_MODES, BeamPlant, beam, beam_fast_soa, modal_state_space, simulate_beam
 from .discretise import zoh, zoh_input_matrix
 from .lure import LureSystem, duffing, linear_natural_frequency
 from .simulate import plant_arrays, rk4_hold, rk4_hold_batch, rk4_hold_soa, rk4_substeps, simulate
 
 __all__ = [
+    "BEAM_MODES",
+    "BeamPlant",
     "LureSystem",
+    "beam",
+    "beam_fast_soa",
     "duffing",
     "linear_natural_frequency",
+    "modal_state_space",
     "plant_arrays",
     "rk4_hold",
     "rk4_hold_batch",
     "rk4_hold_soa",
     "rk4_substeps",
     "simulate",
+    "simulate_beam",
     "zoh",
     "zoh_input_matrix",
 ]

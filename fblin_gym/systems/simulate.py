@@ -47,9 +47,14 @@ OMEGA_H_MAX = 0.006
 
 
 def plant_arrays(sys: LureSystem):
-    """Contiguous float64/int64 arrays ``(A, B, C, D, E, exps)`` for the kernels."""
-    return (np.ascontiguousarray(sys.A), np.ascontiguousarray(sys.B),
-            np.ascontiguousarray(sys.C), float(sys.D), np.ascontiguousarray(sys.E),
+    """Contiguous, writeable float64/int64 copies ``(A, B, C, D, E, exps)`` for the kernels.
+
+    Writeable copies on purpose: numba types read-only arrays differently, so passing
+    the dataclass' frozen arrays would compile a second specialisation after a pickle
+    round trip (which restores writeable arrays).
+    """
+    return (np.array(sys.A, order="C"), np.array(sys.B, order="C"),
+            np.array(sys.C, order="C"), float(sys.D), np.array(sys.E, order="C"),
             np.asarray(sys.exponents, dtype=np.int64))
 
 

@@ -1,0 +1,239 @@
+"""Flexible-beam environments with an artificial hardening spring (thesis chapter 4).
+
+Plant (:func:`fblin_gym.systems.beam`, SPEC.md 1.2): two-mode collocated modal model of the
+middle voice-coil / fibre-optic pair, rigid-body mode 3.565 Hz (ζ = 16.06 %), first flexible
+mode 38.68 Hz (ζ = 1.554 %), DC gain 0.0207 m/V; the hardening spring is a digital feedback
+in the 4096 Hz sensor–actuator loop, ``u_act(j) = u(j) − kc·y_meas(j−1)³`` with
+kc = 2e9 V/m³ and the noisy sensor reading (Figure 4.3).  Input: actuator voltage [V];
+output: displacement [m].  Between sensor samples the plant is linear and is stepped exactly
+(ZOH at 1/4096 s, 8 sensor samples per agent sample).
+
+=========================  ===========================================================
+``fblin_gym/Beam-v0``       realistic: only the noisy displacement is measured, white
+                            Gaussian sensor noise σ = 1e-6 m (also in the feedback loop)
+``fblin_gym/BeamIdeal-v0``  no sensor noise (neither in the observation nor in the
+                            feedback); the true modal state [q₁, q̇₁, q₂, q̇₂] of the
+                            linear part is observed (y = q₁ + q₂)
+=========================  ===========================================================
+
+Rates: agent 512 Hz, outer input held for 5 samples (102.4 Hz).  The observation at agent
+sample t holds the sensor sample at t; the reward compares the true output at t+1 with the
+target, the linear part without the feedback, ZOH-discretised at 1/512 s and driven by the
+held v (layout and timing: :mod:`fblin_gym.envs.core`).
+
+Action: the commanded voltage u [V] in [-2, 2] (clipped beyond, counted in ``info``); the
+actuator receives ``u − kc·y_meas³``, which is not clipped.  A linearising controller needs
+≈ 0.35 V peak on the default task (the cubic term at the target's 0.64 mm peak is 0.51 V) and
+≈ 0.4 V on the sine test (thesis: "more than a factor 10" above the 0.02 V sine); ±2 V leaves
+margin for transients.  Reward ``-((y - y_ref)/2e-4 m)²``: the open loop (u = v) scores
+≈ −0.85 per step on the default task (tracking-error RMS ≈ 1.9e-4 m against an output RMS of
+1.2e-4 m).  Safe range |y| ≤ 5e-3 m, about 8× the target's peak on the default task.  Note:
+linearised about a displacement y the digital spring has stiffness 3·kc·y²; above 1591 V/m
+(|y| ≈ 0.5 mm held, ≈ 1 mm sine amplitude) the one-sample delay destabilises the flexible
+mode (≈ 44 Hz): the bare loop self-excites at large amplitudes, and an agent tracking the
+linear target must keep cancelling the spring.
+
+Default task: odd random-phase multisine, 3280 points per period at 102.4 Hz (T ≈ 32 s,
+f_res ≈ 0.031 Hz), RMS 0.015 V, all odd lines up to 51.2 Hz, one of every 4 rejected; one
+period per episode (``n_periods=`` to change).  Sine test: 0.02 V, 2 Hz.
+
+Version history: v0 — initial release.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from numba import njit
+
+from ..systems.beam import BeamPlant, beam, beam_fast_soa
+from ._kernels import (
+    I_CLIP,
+    I_U,
+    I_V,
+    I_YMEAS,
+    I_YREF,
+    I_YTRUE,
+    _obs_row,
+    _preview,
+    register_plant_kernel,
+)
+from .core import EnvSpec, LureEnv, LureVectorEnv
+from .tasks import TaskDefaults
+
+__all__ = [
+    "BEAM",
+    "BEAM_IDEAL",
+    "BEAM_TASK",
+    "BeamEnv",
+    "BeamIdealEnv",
+    "BeamIdealVectorEnv",
+    "BeamVectorEnv",
+    "beam_kernel",
+    "step_beam",
+]
+
+
+@njit(cache=True)
+def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y_scale,
+              noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active, OBS, REW, TERM, TRUNC,
+              INFO, UE, XSAVE):
+    """One agent sample of a batch of beams: ``n_fast`` exact sensor-rate steps per row.
+
+    Same calling convention and state arrays as :func:`fblin_gym.envs._kernels.step_lure`
+    after the plant arguments ``(Af, Bf, Cp, kc, delay, n_fast)``.  ``ST[b] = [u_prev,
+    y_meas(t), y_meas(t·n_fast − 1)]`` (the last column is the sensor sample the delayed
+    feedback uses next).  With ``noise_std > 0`` each active row consumes ``n_fast`` noise
+    draws (row ``IT[b, 2] + s`` of ``NB`` is the noise of sensor sample ``t·n_fast + s + 1``);
+    a noiseless environment consumes none.
+
+    Returns
+    -------
+    int
+        0 on success; -1 if an input was not finite (nothing changed); 1 if some row has
+        fewer than ``n_fast`` noise draws left (refill before the next step).
+    """
+    nb = XS.shape[1]
+    n = XS.shape[0]
+    for b in range(nb):
+        if not np.isfinite(U[b]):
+            return -1
+    W = np.zeros((n_fast, nb))
+    YFB = np.empty(nb)
+    YM = np.empty(nb)
+    for b in range(nb):
+        u = U[b]
+        clipped = 0.0
+        if u > u_max:
+            u = u_max
+            clipped = 1.0
+        elif u < -u_max:
+            u = -u_max
+            clipped = 1.0
+        UE[b] = u
+        INFO[I_CLIP, b] = clipped
+        YFB[b] = ST[b, 2]
+        YM[b] = ST[b, 1]
+        for a in range(n):
+            XSAVE[a, b] = XS[a, b]
+    noisy = noise_std != 0.0  # a noiseless environment consumes no draws
+    if noisy:
+        for s in range(n_fast):
+            for b in range(nb):
+                if active[b]:
+                    W[s, b] = NB[IT[b, 2] + s, b]
+    beam_fast_soa(Af, Bf, Cp, kc, delay, noise_std, XS, YFB, YM, UE, W, 0, nb)
+    for b in range(nb):
+        if not active[b]:
+            for a in range(n):
+                XS[a, b] = XSAVE[a, b]
+            continue
+        u = UE[b]
+        if INFO[I_CLIP, b] > 0.0:
+            IT[b, 3] += 1
+        finite = np.isfinite(YM[b]) and np.isfinite(YFB[b])
+        for a in range(n):
+            if not np.isfinite(XS[a, b]):
+                finite = False
+        if not finite:  # keep the last finite state; the episode terminates
+            for a in range(n):
+                XS[a, b] = XSAVE[a, b]
+        y = 0.0
+        for a in range(n):
+            y += Cp[a] * XS[a, b]
+        ym = YM[b] if finite else y
+        yfb = YFB[b] if finite else y
+        t = IT[b, 0]
+        k = t // np_max
+        i = t - k * np_max
+        v = V[k, b] if k < IT[b, 1] else 0.0
+        y_ref = YR[b, i]
+        e = (y - y_ref) / y_scale
+        t += 1
+        IT[b, 0] = t
+        if i == np_max - 1:
+            k_new = t // np_max
+            v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
+            _preview(Ad, Bd, Cr, XR[b], YR[b], v_new)
+        if noisy:
+            IT[b, 2] += n_fast
+        ST[b, 0] = u
+        ST[b, 1] = ym
+        ST[b, 2] = yfb
+        unsafe = (not finite) or abs(y) > y_max
+        TERM[b] = unsafe
+        TRUNC[b] = t >= IT[b, 1] * np_max
+        # An unsafe sample is charged as an error of 2·y_max, as for the Duffing plants.
+        REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
+        INFO[I_YTRUE, b] = y
+        INFO[I_YMEAS, b] = ym
+        INFO[I_YREF, b] = y_ref
+        INFO[I_V, b] = v
+        INFO[I_U, b] = u
+        _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
+    for b in range(nb):
+        if IT[b, 2] > NB.shape[0] - n_fast:
+            return 1
+    return 0
+
+
+def beam_kernel(spec: EnvSpec):
+    """Kernel, plant arguments and noise draws per step for a :class:`BeamPlant` spec.
+
+    Returns
+    -------
+    tuple
+        ``(step_beam, (Af, Bf, C, kc, delay, n_fast), n_fast)``; ``spec.noise_std`` (not
+        ``plant.sensor_noise``) is the sensor noise of the environment, in the observation
+        and in the feedback.
+
+    Raises
+    ------
+    ValueError
+        If the agent rate ``1/spec.dt`` does not divide ``plant.fs_sensor``.
+    """
+    p = spec.plant
+    n_fast = p.n_fast(1.0 / spec.dt)
+    Af, Bf = p.fast_matrices()
+    # Writeable copies: the plant's arrays are read-only, a different numba type from the
+    # writeable arrays an unpickled environment holds (that would compile a second kernel).
+    args = (np.array(Af, order="C"), np.array(Bf, order="C"), np.array(p.C, order="C"),
+            float(p.kc), int(p.delay), int(n_fast))
+    return step_beam, args, n_fast
+
+
+register_plant_kernel(BeamPlant, beam_kernel)
+
+BEAM_TASK = TaskDefaults(fs_outer=102.4, n_points=3280, rms=0.015, f_max=None, n_f=4,
+                         n_periods=1, lines_seed=0, sine_amplitude=0.02, sine_frequency=2.0)
+
+_PLANT = beam()
+BEAM = EnvSpec(plant=_PLANT, dt=1.0 / 512.0, np_max=5, noise_std=_PLANT.sensor_noise,
+               ideal=False, u_max=2.0, y_max=5e-3, y_scale=2e-4, task=BEAM_TASK,
+               name="Beam-v0")
+BEAM_IDEAL = dataclasses.replace(BEAM, noise_std=0.0, ideal=True, name="BeamIdeal-v0")
+
+
+class BeamEnv(LureEnv):
+    """``fblin_gym/Beam-v0``: noisy displacement measurement only (σ = 1e-6 m)."""
+
+    SPEC = BEAM
+
+
+class BeamVectorEnv(LureVectorEnv):
+    """Native vector version of :class:`BeamEnv`."""
+
+    SPEC = BEAM
+
+
+class BeamIdealEnv(LureEnv):
+    """``fblin_gym/BeamIdeal-v0``: no sensor noise, true modal state observed."""
+
+    SPEC = BEAM_IDEAL
+
+
+class BeamIdealVectorEnv(LureVectorEnv):
+    """Native vector version of :class:`BeamIdealEnv`."""
+
+    SPEC = BEAM_IDEAL
