@@ -70,3 +70,14 @@ def test_readme_commands_match_ci():
     assert cmd in readme and cmd in ci
     assert 'pip install -e ".[rl,viz,test]"' in readme
     assert 'pip install --quiet -e ".[rl,viz,test]"' in ci
+
+
+def test_evaluate_beam_committed_model_quick(tmp_path):
+    """Thesis 4.3 on the quick protocol: the beam's odd distortions drop by > 30 dB
+    around the rigid-body mode and the sine test tracks within the thesis' 1.05 %."""
+    assert main(["evaluate", "fblin_gym/Beam-v0", "--agent", "mpc-ukf", "--quick",
+                 "--out", str(tmp_path / "r.json"), "--no-progress"]) == 0
+    rec = json.loads((tmp_path / "r.json").read_text())
+    assert rec["summary"]["resonance"]["suppression_odd"] > 30
+    assert rec["summary"]["scoring"]["dnr_odd"] < 10
+    assert rec["sine"]["filtered_tracking_error_pct"] < 1.05

@@ -76,8 +76,9 @@ def collect(env_id: str, proto: IdentProtocol, progress: bool = False):
     spec = venv.unwrapped.spec_
     fs = 1.0 / spec.dt
     N = proto.n_points
-    if N % spec.np_max:
-        raise ValueError(f"n_points must be a multiple of {spec.np_max} for {env_id}")
+    if (proto.n_periods * N) % spec.np_max:
+        raise ValueError(f"n_periods × n_points must be a multiple of {spec.np_max} for "
+                         f"{env_id} (the episode is a whole number of outer samples)")
     lines = full_lines(N, fs, f_max=proto.f_max)
     rng = np.random.default_rng(proto.seed)
     u_period = multisine(lines, proto.rms, rng, n_realisations=proto.n_realisations)

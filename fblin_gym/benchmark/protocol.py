@@ -52,6 +52,8 @@ class Protocol:
         Scoring band (f_lo, f_hi] [Hz].
     extended_band : tuple of float or None
         A second band reported beside the scoring band.
+    resonance_band : tuple of float or None
+        A band around the (stiffened) first resonance, reported as ``resonance``.
     n_points : int or None
         Outer samples per period (None: the environment default).
     rms : float or None
@@ -67,6 +69,7 @@ class Protocol:
     n_transient: int = 1
     seed: int = 0
     extended_band: tuple[float, float] | None = None
+    resonance_band: tuple[float, float] | None = None
     n_points: int | None = None
     rms: float | None = None
     # The target's rigid mode has 2.24 % damping (time constant ≈ 2 s): the first 5 s
@@ -102,7 +105,9 @@ class Protocol:
 # Benchmark task per environment: the thesis protocol and its scoring bands.
 _THESIS = {
     "duffing": dict(n_realisations=10, n_periods=5, band=(0.0, 14.0)),
-    "beam": dict(n_realisations=5, n_periods=4, band=(0.0, 15.0), extended_band=(0.0, 50.0)),
+    # beam: the rigid-body mode sits at 3.6 Hz (linear) / ≈ 5.4 Hz (stiffened, open loop)
+    "beam": dict(n_realisations=5, n_periods=4, band=(0.0, 15.0), extended_band=(0.0, 50.0),
+                 resonance_band=(3.0, 8.0)),
 }
 _QUICK = {
     "duffing": dict(n_realisations=3, n_periods=3, n_points=1000, sine_seconds=4.0,
@@ -285,6 +290,8 @@ def evaluate(agent_factory, env_id: str, protocol: Protocol | str = "thesis",
     bands = {"scoring": proto.band}
     if proto.extended_band is not None:
         bands["extended"] = proto.extended_band
+    if proto.resonance_band is not None:
+        bands["resonance"] = proto.resonance_band
     summary = {k: _summary_block(an, b, an_ol, target) for k, b in bands.items()}
     metrics = _signal_metrics(ro, P, proto.n_transient)
     n_steps = ro.n_steps * R
