@@ -79,5 +79,17 @@ def test_evaluate_beam_committed_model_quick(tmp_path):
                  "--out", str(tmp_path / "r.json"), "--no-progress"]) == 0
     rec = json.loads((tmp_path / "r.json").read_text())
     assert rec["summary"]["resonance"]["suppression_odd"] > 30
-    assert rec["summary"]["scoring"]["dnr_odd"] < 10
+    # quick periods are 8 s: the leftover transient keeps distortion/noise near 10 dB
+    assert rec["summary"]["scoring"]["dnr_odd"] < 15
     assert rec["sine"]["filtered_tracking_error_pct"] < 1.05
+
+
+@pytest.mark.slow
+def test_evaluate_beam_thesis_protocol(tmp_path):
+    """Thesis 4.3 targets on the thesis protocol (Figures 4.10, 4.11)."""
+    assert main(["evaluate", "fblin_gym/Beam-v0", "--agent", "mpc-ukf",
+                 "--out", str(tmp_path / "r.json"), "--no-progress"]) == 0
+    rec = json.loads((tmp_path / "r.json").read_text())
+    assert rec["summary"]["resonance"]["suppression_odd"] >= 30
+    assert rec["summary"]["scoring"]["dnr_odd"] <= 10
+    assert rec["sine"]["filtered_tracking_error_pct"] <= 1.05
