@@ -175,7 +175,7 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
     if getattr(args, "rerun", None):
         from .viz.rerun_log import log_evaluation
 
-        log_evaluation(ev, args.rerun, spawn=args.spawn)
+        log_evaluation(ev, args.rerun, spawn=args.spawn, stride=args.rerun_stride)
         print(f"rerun recording: {args.rerun}")
     print(f"record: {json_path}\nplots:  {plot_dir}/")
     return 0
@@ -221,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     agent_args(se, "mpc-ukf")
     se.add_argument("--rerun", metavar="FILE.rrd", help="also log the run to a rerun file")
     se.add_argument("--spawn", action="store_true", help="open the rerun viewer")
+    se.add_argument("--rerun-stride", type=int, default=10, metavar="K",
+                    help="log every K-th sample of the time series (default 10: the "
+                         "thesis protocol is ~32 MB instead of ~340 MB; 1 logs all)")
     se.set_defaults(func=cmd_evaluate)
     si = sub.add_parser("identify", help="identify a PNLSS model from open-loop data")
     si.add_argument("env_id")

@@ -16,7 +16,7 @@ ENVS = {
     "fblin_gym/Beam-v0": ("beam:BeamEnv", "beam:BeamVectorEnv"),
     "fblin_gym/BeamIdeal-v0": ("beam:BeamIdealEnv", "beam:BeamIdealVectorEnv"),
 }
-BENCHMARK_ENVS = ("fblin_gym/Duffing-v0", "fblin_gym/DuffingIdeal-v0")
+BENCHMARK_ENVS = ("fblin_gym/Duffing-v0", "fblin_gym/DuffingIdeal-v0", "fblin_gym/Beam-v0")
 
 
 def register_all() -> None:

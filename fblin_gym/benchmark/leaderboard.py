@@ -1,0 +1,729 @@
+"""Leaderboards rendered from result records (``fblin-gym leaderboard``).
+
+Every number on the leaderboard pages comes from a result record in
+``leaderboards/results/`` (written by ``baselines/run_all.py``); nothing is typed by hand.
+:func:`render` turns the records into ``README.md`` (overview, submission guide) and one
+page per environment (full table and per-entry provenance).  Rendering is deterministic:
+the same records give byte-identical pages (records are ordered by file name, rows by
+rank then label, and no clock is read).
+
+Rows and ranking
+----------------
+* Records of the same environment, protocol and ``agent["group"]`` (the training seeds of
+  one RL configuration) form one row showing mean ± sample standard deviation (ddof=1)
+  over the seeds.  A record without a group is a row of its own.
+* Rows are ranked by the mean ``D_tot`` of the scoring band (lower is better).  A row whose
+  (mean) linear-dynamics deviation exceeds :data:`LINEAR_DYNAMICS_TOLERANCE_DB` does not
+  preserve the target dynamics — an agent could lower ``D_tot`` merely by suppressing the
+  output — so it is flagged and ranked after every row that does.
+* Protocols are never mixed in one table (``thesis`` first, then ``quick``).
+
+Reproduction check
+------------------
+Leaderboard records use the thesis protocol (minutes per agent), so each record also
+holds a ``quick_check`` block: the protocol dict and the :func:`quick_check_values` of a
+quick-protocol evaluation of the same agent, configuration and seed, made by
+``run_all`` at the same time.  The evaluation is deterministic (seeded noise and phases,
+deterministic agents), so re-running the quick protocol must reproduce those values up to
+floating-point round-off; :func:`compare_quick_check` reports any difference beyond that.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+from .results import RESULT_FORMAT, read_json
+
+__all__ = ["LINEAR_DYNAMICS_TOLERANCE_DB", "QUICK_CHECK_FIELDS", "REQUIRED_FIELDS", "Row",
+           "compare_quick_check", "env_short", "get_field", "group_rows", "load_records",
+           "quick_check_values", "render", "run_leaderboard", "validate_record",
+           "write_pages"]
+
+LINEAR_DYNAMICS_TOLERANCE_DB = 3.0
+"""Largest linear-dynamics deviation [dB] of an entry that preserves the target dynamics."""
+
+REQUIRED_FIELDS = (
+    "format", "version", "env_id", "agent.name", "agent.config", "protocol.name",
+    "protocol.n_realisations", "protocol.n_periods", "protocol.seed", "protocol.band",
+    "summary.scoring.d_tot", "summary.scoring.d_odd", "summary.scoring.d_even",
+    "summary.scoring.dnr_tot", "summary.scoring.suppression_tot",
+    "summary.scoring.linear_dynamics_deviation_db", "metrics.linear_tracking_error_pct",
+    "metrics.effort_rms_ratio", "metrics.agent_us_per_step", "provenance.git_commit",
+    "provenance.date", "provenance.versions", "provenance.command", "quick_check.protocol",
+    "quick_check.values",
+)
+"""Dotted paths every leaderboard record must hold."""
+
+_NULLABLE = frozenset({"provenance.git_commit", "summary.scoring.d_odd",
+                       "summary.scoring.d_even"})
+# may be None: no git checkout; a detection set with no line in the band
+
+QUICK_CHECK_FIELDS = (
+    "summary.scoring.d_tot", "summary.scoring.d_odd", "summary.scoring.d_even",
+    "summary.scoring.dnr_tot", "summary.scoring.suppression_tot",
+    "summary.scoring.linear_dynamics_deviation_db", "metrics.linear_tracking_error_pct",
+    "metrics.effort_rms_ratio", "metrics.u_max_abs", "metrics.output_rms_m",
+    "sine.tracking_error_pct",
+)
+"""Deterministic quantities compared by the reproduction check (no timings)."""
+
+# (header, dotted path, format) of the numeric columns, in table order
+_COLUMNS = (
+    ("D_tot [dBc]", "summary.scoring.d_tot", ".2f"),
+    ("D_odd [dBc]", "summary.scoring.d_odd", ".2f"),
+    ("D_even [dBc]", "summary.scoring.d_even", ".2f"),
+    ("suppression [dB]", "summary.scoring.suppression_tot", ".2f"),
+    ("dist./noise [dB]", "summary.scoring.dnr_tot", ".2f"),
+    ("lin. tracking error [%]", "metrics.linear_tracking_error_pct", ".4g"),
+    ("lin.-dyn. deviation [dB]", "summary.scoring.linear_dynamics_deviation_db", ".2f"),
+    ("effort", "metrics.effort_rms_ratio", ".3f"),
+    ("µs/step", "metrics.agent_us_per_step", ".3g"),
+)
+_LDD = "summary.scoring.linear_dynamics_deviation_db"
+_DTOT = "summary.scoring.d_tot"
+_OVERVIEW_COLUMNS = ("D_tot [dBc]", "suppression [dB]", "lin. tracking error [%]",
+                     "lin.-dyn. deviation [dB]")
+_N_TOP = 5
+_PROTOCOL_ORDER = ("thesis", "quick")
+_FLAG = "⚠"
+_MISSING = object()
+
+
+def env_short(env_id: str) -> str:
+    """``fblin_gym/Duffing-v0`` → ``Duffing-v0`` (file names of records and pages)."""
+    return env_id.split("/")[-1]
+
+
+def get_field(record: Mapping, path: str, default=_MISSING):
+    """Value at a dotted ``path`` of a record (``KeyError`` naming the path if absent)."""
+    node = record
+    for part in path.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            if default is _MISSING:
+                raise KeyError(path)
+            return default
+        node = node[part]
+    return node
+
+
+def validate_record(record, where: str = "record") -> None:
+    """Raise ``ValueError`` naming ``where`` if ``record`` lacks a :data:`REQUIRED_FIELDS` entry.
+
+    Parameters
+    ----------
+    record : dict
+    where : str
+        Name used in the message (the file).
+    """
+    if not isinstance(record, Mapping):
+        raise ValueError(f"{where}: a result record must be a JSON object, got "
+                         f"{type(record).__name__}")
+    if record.get("format") != RESULT_FORMAT["format"]:
+        raise ValueError(f"{where}: expected format {RESULT_FORMAT['format']!r}, found "
+                         f"{record.get('format')!r}")
+    if record.get("version") != RESULT_FORMAT["version"]:
+        raise ValueError(f"{where}: unsupported record version {record.get('version')!r} "
+                         f"(this fblin_gym reads version {RESULT_FORMAT['version']})")
+    missing, absent = [], object()
+    for p in REQUIRED_FIELDS:
+        v = get_field(record, p, absent)
+        if v is absent or (v is None and p not in _NULLABLE):
+            missing.append(p)
+    if missing:
+        raise ValueError(f"{where}: missing required field(s) {missing} (see the "
+                         "'What a record must contain' section of leaderboards/README.md)")
+    for p in (_DTOT, _LDD):
+        v = get_field(record, p)
+        if not isinstance(v, int | float) or not math.isfinite(v):
+            raise ValueError(f"{where}: {p} must be a finite number, got {v!r}")
+
+
+def load_records(folder) -> dict[str, dict]:
+    """Read and validate every ``*.json`` result record in ``folder``.
+
+    Parameters
+    ----------
+    folder : str or Path
+
+    Returns
+    -------
+    dict
+        File name → record, ordered by file name.
+
+    Raises
+    ------
+    ValueError
+        If the folder does not exist or a file is corrupt, foreign or incomplete (the
+        message names the file).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"results folder {folder} does not exist")
+    out = {}
+    for path in sorted(folder.glob("*.json")):
+        rec = read_json(path, expect_format=RESULT_FORMAT["format"])
+        validate_record(rec, str(path))
+        out[path.name] = rec
+    return out
+
+
+def quick_check_values(record: Mapping) -> dict:
+    """The :data:`QUICK_CHECK_FIELDS` of a record (``None`` where absent or undefined)."""
+    return {p: get_field(record, p, None) for p in QUICK_CHECK_FIELDS}
+
+
+def compare_quick_check(expected: Mapping, record: Mapping, rtol: float = 1e-6,
+                        atol: float = 1e-6) -> list[str]:
+    """Differences between stored ``quick_check`` values and a fresh evaluation.
+
+    Parameters
+    ----------
+    expected : dict
+        ``record["quick_check"]["values"]`` of a committed record.
+    record : dict
+        Record of the re-evaluation (same agent, configuration and quick protocol).
+    rtol, atol : float
+        A value matches if ``|new − old| <= atol + rtol·|old|`` (dB, %, ratios).
+
+    Returns
+    -------
+    list of str
+        One message per mismatching field; empty if reproduced.
+    """
+    if rtol < 0 or atol < 0:
+        raise ValueError(f"rtol and atol must be >= 0, got {rtol}, {atol}")
+    new = quick_check_values(record)
+    bad = []
+    for p in QUICK_CHECK_FIELDS:
+        a, b = expected.get(p), new[p]
+        if a is None or b is None:
+            if (a is None) != (b is None):
+                bad.append(f"{p}: stored {a!r}, reproduced {b!r}")
+            continue
+        if not abs(b - a) <= atol + rtol * abs(a):
+            bad.append(f"{p}: stored {a!r}, reproduced {b!r} (diff {b - a:.3g})")
+    return bad
+
+
+# -- rows -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Row:
+    """One leaderboard row: a record, or the seeds of one grouped RL configuration.
+
+    Attributes
+    ----------
+    env_id, protocol : str
+    label : str
+        Entry label (group name for grouped seeds).
+    agent : str
+    configuration : str
+        Human-readable configuration (``key=value``, model file).
+    files : tuple of str
+        Record file names, ordered by training seed then name.
+    stats : dict
+        Column path → ``(mean, std, n)``; ``std`` is ``None`` for ``n == 1``; ``mean`` is
+        ``None`` when no record defines the quantity.
+    flagged : bool
+        Mean linear-dynamics deviation above :data:`LINEAR_DYNAMICS_TOLERANCE_DB`.
+    records : tuple of dict
+    """
+
+    env_id: str
+    protocol: str
+    label: str
+    agent: str
+    configuration: str
+    files: tuple
+    stats: dict
+    flagged: bool
+    records: tuple
+
+    @property
+    def anchor(self) -> str:
+        """HTML anchor of the row's provenance section."""
+        return _slug(f"{self.label}-{self.protocol}")
+
+    def sort_key(self):
+        """Flagged rows last, then mean D_tot, then label."""
+        d = self.stats[_DTOT][0]
+        return (self.flagged, math.inf if d is None else d, self.label)
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")
+
+
+def _label(record: Mapping, fname: str) -> str:
+    return str(record["agent"].get("label") or Path(fname).stem.split("__")[-1])
+
+
+def _config_without_seed(cfg: Mapping) -> dict:
+    return {k: v for k, v in (cfg or {}).items() if k != "seed"}
+
+
+def _model_name(model) -> str:
+    p = Path(str(model))
+    return p.parent.name if p.name == "model.zip" else p.name
+
+
+def _format_config(records: tuple) -> str:
+    """Agent name; ``key=value`` (seed excluded); model (common prefix for seed groups)."""
+    ag = records[0]["agent"]
+    parts = [f"`{_agent_name(records[0])}`"]
+    parts += [f"{k}={v if isinstance(v, str) else json.dumps(v)}"
+              for k, v in sorted(_config_without_seed(ag.get("config")).items())]
+    models = sorted({_model_name(r["agent"]["model"]) for r in records
+                     if r["agent"].get("model")})
+    if len(models) == 1:
+        parts.append(f"model {models[0]}")
+    elif models:
+        lo, hi = models[0], models[-1]  # sorted: their common prefix is everyone's
+        n = next((i for i, (a, b) in enumerate(zip(lo, hi, strict=False)) if a != b),
+                 min(len(lo), len(hi)))
+        parts.append(f"models {lo[:n]}* ({len(models)})")
+    return "; ".join(parts)
+
+
+def _agent_name(record: Mapping) -> str:
+    """The agent's own name (e.g. ``sb3-ppo``) if it reports one, else the registry name."""
+    own = get_field(record, "agent.resolved_config.agent", None)
+    return str(own) if own else str(record["agent"]["name"])
+
+
+def _training_seed(record: Mapping):
+    return get_field(record, "training.seed", None)
+
+
+def _mean_std(values: list) -> tuple:
+    vals = [float(v) for v in values if v is not None]
+    if not vals:
+        return (None, None, 0)
+    n = len(vals)
+    mean = math.fsum(vals) / n
+    if n == 1:
+        return (mean, None, 1)
+    var = math.fsum((v - mean) ** 2 for v in vals) / (n - 1)
+    return (mean, math.sqrt(var), n)
+
+
+def group_rows(records: Mapping[str, Mapping]) -> list[Row]:
+    """Group records into leaderboard rows (seeds of one RL configuration share a row).
+
+    Parameters
+    ----------
+    records : dict
+        File name → validated record (as from :func:`load_records`).
+
+    Returns
+    -------
+    list of Row
+        Ordered by environment, protocol, then rank.
+    """
+    groups: dict[tuple, list] = {}
+    for fname in sorted(records):
+        rec = records[fname]
+        grp = rec["agent"].get("group")
+        key = (rec["env_id"], rec["protocol"]["name"],
+               ("group", str(grp)) if grp else ("file", fname))
+        groups.setdefault(key, []).append((fname, rec))
+    rows = []
+    for (env_id, proto, (kind, name)), members in groups.items():
+        members.sort(key=lambda m: (_training_seed(m[1]) is None,
+                                    _training_seed(m[1]) or 0, m[0]))
+        recs = tuple(m[1] for m in members)
+        first = recs[0]
+        if kind == "group":
+            agents = {r["agent"]["name"] for r in recs}
+            configs = {json.dumps(_config_without_seed(r["agent"].get("config")),
+                                  sort_keys=True) for r in recs}
+            if len(agents) > 1 or len(configs) > 1:
+                files = [m[0] for m in members]
+                raise ValueError(f"records {files} share group {name!r} but differ in agent "
+                                 f"or configuration ({sorted(agents)}, {sorted(configs)})")
+        stats = {path: _mean_std([get_field(r, path, None) for r in recs])
+                 for _, path, _ in _COLUMNS}
+        ldd = stats[_LDD][0]
+        rows.append(Row(env_id=env_id, protocol=proto,
+                        label=name if kind == "group" else _label(first, name),
+                        agent=_agent_name(first), configuration=_format_config(recs),
+                        files=tuple(m[0] for m in members), stats=stats,
+                        flagged=ldd is not None and ldd > LINEAR_DYNAMICS_TOLERANCE_DB,
+                        records=recs))
+    return sorted(rows, key=lambda r: (_env_order(r.env_id), _protocol_order(r.protocol),
+                                       r.sort_key()))
+
+
+def _env_order(env_id: str):
+    from ..envs.registration import BENCHMARK_ENVS
+
+    return (0, BENCHMARK_ENVS.index(env_id), env_id) if env_id in BENCHMARK_ENVS \
+        else (1, 0, env_id)
+
+
+def _protocol_order(name: str):
+    return (_PROTOCOL_ORDER.index(name), name) if name in _PROTOCOL_ORDER \
+        else (len(_PROTOCOL_ORDER), name)
+
+
+# -- formatting -------------------------------------------------------------------------
+
+
+def _num(mean, std, fmt: str) -> str:
+    if mean is None:
+        return "n/a"
+    s = format(mean, fmt)
+    return s if std is None else f"{s} ± {format(std, fmt)}"
+
+
+def _cell(text: str) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def _steps(n) -> str:
+    n = float(n)
+    for div, unit in ((1e6, "M"), (1e3, "k")):
+        if n >= div:
+            return f"{n / div:.4g}{unit}"
+    return f"{n:.4g}"
+
+
+def _budget(row: Row) -> str:
+    steps = sorted({get_field(r, "training.total_timesteps", None) for r in row.records}
+                   - {None})
+    if not steps:
+        return "—"
+    return " / ".join(f"{_steps(s)} steps" for s in steps)
+
+
+def _seeds(row: Row) -> str:
+    seeds = [_training_seed(r) for r in row.records]
+    if all(s is None for s in seeds):
+        return "—"
+    shown = ", ".join("?" if s is None else str(s) for s in seeds)
+    return f"{len(seeds)} ({shown})"
+
+
+def _commit(row: Row) -> str:
+    out = []
+    for r in row.records:
+        p = r["provenance"]
+        c = p.get("git_commit")
+        text = "unknown" if not c else str(c)[:7] + ("+dirty" if p.get("git_dirty") else "")
+        if text not in out:
+            out.append(text)
+    return ", ".join(out)
+
+
+def _date(row: Row) -> str:
+    dates = sorted({str(r["provenance"]["date"])[:10] for r in row.records})
+    return dates[0] if len(dates) == 1 else f"{dates[0]} … {dates[-1]}"
+
+
+def _rank_cells(rows: list[Row]) -> list[str]:
+    out, n = [], 0
+    for r in rows:
+        if r.flagged:
+            out.append("—")
+        else:
+            n += 1
+            out.append(str(n))
+    return out
+
+
+def _value_cells(row: Row, columns) -> list[str]:
+    fmts = {h: (p, f) for h, p, f in _COLUMNS}
+    cells = []
+    for h in columns:
+        path, fmt = fmts[h]
+        text = _num(row.stats[path][0], row.stats[path][1], fmt)
+        if path == _LDD and row.flagged:
+            text += f" {_FLAG}"
+        cells.append(text)
+    return cells
+
+
+def _table(header: list[str], body: list[list[str]]) -> list[str]:
+    numeric = {h for h, _, _ in _COLUMNS}
+    lines = ["| " + " | ".join(header) + " |",
+             "|" + "|".join("---:" if h in numeric else "---" for h in header) + "|"]
+    lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in body]
+    return lines
+
+
+def _protocol_heading(row: Row) -> str:
+    p = row.records[0]["protocol"]
+    lo, hi = p["band"]
+    return (f"{p['name']} protocol: R = {p['n_realisations']} realisations × "
+            f"P = {p['n_periods']} periods, scoring band ({lo:g}, {hi:g}] Hz")
+
+
+def _flag_note() -> str:
+    return (f"{_FLAG} linear-dynamics deviation above {LINEAR_DYNAMICS_TOLERANCE_DB:g} dB: "
+            "the closed loop does not preserve the target dynamics (the distortion metric "
+            "alone could be gamed by suppressing the output), so the entry is not ranked and "
+            "is listed after the entries that do.")
+
+
+_FULL_HEADER = ["rank", "agent", "configuration", *[h for h, _, _ in _COLUMNS],
+                "training budget", "seeds", "commit", "date"]
+
+
+def _env_page(env_id: str, rows: list[Row]) -> str:
+    out = [f"# {env_id} — leaderboard", "",
+           "_Generated by `fblin-gym leaderboard` from the result records in "
+           "[`results/`](results/); do not edit by hand._", "",
+           "Columns are defined in the [overview](README.md#columns). Mean ± sample standard "
+           "deviation over training seeds for RL entries.", ""]
+    for proto in sorted({r.protocol for r in rows}, key=_protocol_order):
+        prow = [r for r in rows if r.protocol == proto]
+        out += [f"## {_protocol_heading(prow[0])}", ""]
+        body = [[rank, f"[{r.label}](#{r.anchor})", r.configuration,
+                 *_value_cells(r, [h for h, _, _ in _COLUMNS]), _budget(r), _seeds(r),
+                 _commit(r), _date(r)] for rank, r in zip(_rank_cells(prow), prow, strict=True)]
+        out += _table(_FULL_HEADER, body)
+        if any(r.flagged for r in prow):
+            out += ["", _flag_note()]
+        out.append("")
+    out += ["## Provenance", ""]
+    for r in rows:
+        out += _provenance(r)
+    return "\n".join(out).rstrip() + "\n"
+
+
+def _n_points(env_id: str, protocol: Mapping) -> str:
+    if protocol.get("n_points"):
+        return str(protocol["n_points"])
+    from ..envs.registration import ENVS, env_spec
+
+    if env_id in ENVS:
+        return f"{env_spec(env_id).task.n_points} (env default)"
+    return "env default"
+
+
+def _provenance(row: Row) -> list[str]:
+    first = row.records[0]
+    p = first["protocol"]
+    out = [f'<a id="{row.anchor}"></a>', "",
+           f"### {row.label} ({row.protocol} protocol)", "",
+           f"- configuration: {row.configuration}",
+           f"- protocol: {p['name']}, R = {p['n_realisations']}, P = {p['n_periods']} "
+           f"(first {p.get('n_transient', 1)} dropped), seed {p['seed']}, "
+           f"outer samples per period {_n_points(row.env_id, p)}, "
+           f"scoring band ({p['band'][0]:g}, {p['band'][1]:g}] Hz"]
+    for fname, r in zip(row.files, row.records, strict=True):
+        prov = r["provenance"]
+        seed = _training_seed(r)
+        head = f"- record [`{fname}`](results/{fname})"
+        if seed is not None:
+            head += f" (training seed {seed})"
+        out.append(head)
+        cmd = get_field(r, "reproduce.command", None)
+        if cmd:
+            out.append(f"  - reproduce: `{cmd}`")
+        out.append(f"  - produced by: `{' '.join(map(str, prov.get('command') or []))}`")
+        commit = prov.get("git_commit") or "unknown"
+        dirty = " (uncommitted changes)" if prov.get("git_dirty") else ""
+        out.append(f"  - commit {commit}{dirty}, {prov.get('date')}")
+        versions = ", ".join(f"{k} {v}" for k, v in sorted(prov.get("versions", {}).items()))
+        out.append(f"  - versions: {versions}; python {prov.get('python', '?')}")
+        mach = prov.get("machine") or {}
+        out.append(f"  - machine: {mach.get('platform', '?')}, {mach.get('cpu_count', '?')} "
+                   f"CPUs; evaluation wall time {_num(r.get('wall_seconds'), None, '.1f')} s")
+        model = r["agent"].get("model")
+        if model:
+            sha = r["agent"].get("model_sha256")
+            out.append(f"  - model `{model}`" + (f" (sha256 {sha[:12]}…)" if sha else ""))
+        tr = r.get("training") or {}
+        if tr:
+            tr_items = ", ".join(f"{k} {tr[k]}" for k in sorted(tr) if k != "seed")
+            out.append(f"  - training: {tr_items}")
+    out.append("")
+    return out
+
+
+def _overview(rows: list[Row]) -> str:
+    envs = sorted({r.env_id for r in rows}, key=_env_order)
+    out = ["# fblin_gym leaderboards", "",
+           "_Generated by `fblin-gym leaderboard` from the result records in "
+           "[`results/`](results/); do not edit by hand._", "",
+           "Agents are scored by the nonlinear distortion that remains in the closed loop "
+           "(nonparametric distortion analysis with odd random-phase multisines; record "
+           "schema in the [main README](../README.md#result-records-schema-fblin_gymresult-"
+           "version-1)) over the scoring band, and ranked by D_tot (lower is better). "
+           "Entries whose closed loop deviates from the target linear dynamics by more than "
+           f"{LINEAR_DYNAMICS_TOLERANCE_DB:g} dB are flagged {_FLAG} and not ranked.", ""]
+    for env_id in envs:
+        erows = [r for r in rows if r.env_id == env_id]
+        proto = min({r.protocol for r in erows}, key=_protocol_order)
+        prow = [r for r in erows if r.protocol == proto]
+        page = f"{env_short(env_id)}.md"
+        out += [f"## {env_id}", "",
+                f"Top entries, {_protocol_heading(prow[0])}. Full table, all protocols and "
+                f"provenance: [{page}]({page}).", ""]
+        body = [[rank, f"[{r.label}]({page}#{r.anchor})", r.configuration,
+                 *_value_cells(r, _OVERVIEW_COLUMNS), _seeds(r)]
+                for rank, r in list(zip(_rank_cells(prow), prow, strict=True))[:_N_TOP]]
+        out += _table(["rank", "agent", "configuration", *_OVERVIEW_COLUMNS, "seeds"], body)
+        if any(r.flagged for r in prow[:_N_TOP]):
+            out += ["", _flag_note()]
+        out.append("")
+    out += _COLUMNS_DOC + _PRODUCED_DOC + _submission_doc()
+    return "\n".join(out).rstrip() + "\n"
+
+
+_COLUMNS_DOC = [
+    "## Columns", "",
+    "- **D_tot / D_odd / D_even** [dBc]: mean output power at all / odd / even detection "
+    "lines relative to the mean power at the excited lines, over the scoring band.",
+    "- **suppression** [dB]: D_tot of open loop on the same seeds minus the agent's D_tot.",
+    "- **dist./noise** [dB]: detection-line power over the noise estimate at those lines "
+    "(≈ 0 dB: the remaining distortion is buried in noise).",
+    "- **lin. tracking error** [%]: std(y_true − y_ref) / std(y_ref) after the transient "
+    "period, y_ref the target linear dynamics driven by the outer input.",
+    "- **lin.-dyn. deviation** [dB]: largest |20 log10 |Ĝ/G_target|| over the excited lines "
+    "of the scoring band (Ĝ the closed-loop FRF).",
+    "- **effort**: RMS(u) / RMS(v), plant input over outer input.",
+    "- **µs/step**: agent wall time per plant step (machine in the provenance).",
+    "- **training budget**, **seeds**: environment steps and training seeds of learned "
+    "agents; RL rows show mean ± sample std (ddof = 1) over the seeds.",
+    "- **commit**, **date**: code version and time of the evaluation (`+dirty`: "
+    "uncommitted changes).", ""]
+
+_PRODUCED_DOC = [
+    "## How the records are produced", "",
+    "`baselines/run_all.py` holds the list of leaderboard entries (environment, agent, "
+    "configuration, model, label) and evaluates each with the thesis protocol "
+    "(`fblin_gym.benchmark.protocol.evaluate`), writing "
+    "`results/<env>__<label>.json` atomically. Regenerate everything with",
+    "", "```sh", "fblin-gym leaderboard --rerun        # or: python baselines/run_all.py; "
+    "fblin-gym leaderboard", "```", "",
+    "(`--quick` writes `<env>__<label>__quick.json` with the quick protocol instead, shown "
+    "in separate tables; `python baselines/run_all.py --only SUBSTRING` re-runs a subset.) "
+    "Entries whose agent is not registered or whose model file is missing are skipped with "
+    "a note. Each record also stores a `quick_check`: the quick-protocol result of the "
+    "same agent and seed, which the test suite re-evaluates to check that committed "
+    "records are reproduced.", ""]
+
+
+def _submission_doc() -> list[str]:
+    by_parent: dict[str, list[str]] = {}
+    for p in REQUIRED_FIELDS:
+        parent, _, leaf = p.rpartition(".")
+        by_parent.setdefault(parent, []).append(leaf)
+    fields = "\n".join(f"- `{parent}`: " + ", ".join(f"`{x}`" for x in leaves) if parent
+                       else "- top level: " + ", ".join(f"`{x}`" for x in leaves)
+                       for parent, leaves in by_parent.items())
+    return [
+        "## How to submit your agent", "",
+        "1. **Agent interface.** Implement stable-baselines3's `predict` protocol on a batch "
+        "of sub-environments:", "",
+        "   ```python",
+        "   actions, state = agent.predict(obs, state=None, episode_start=None,",
+        "                                  deterministic=True)",
+        "   # obs: (n_envs, obs_dim) → actions: (n_envs, 1) plant input u [N]",
+        "   ```", "",
+        "   Reset internal state (observers) for the rows flagged in `episode_start`. "
+        "Optionally expose `config` (a dict, stored in the record; learned agents: "
+        "`total_timesteps`, `seed`) and `record()` (per-step values to log). The "
+        "observation layout is `env.unwrapped.spec_.observation_layout` "
+        "(`fblin_gym/envs/core.py`).",
+        "2. **Register** a factory `make(env_id, n_envs, model=None, **config)` under a name "
+        "in `baselines/registry.py` (`fblin-gym list` shows the registered agents).",
+        "3. **Evaluate** with the thesis protocol:", "",
+        "   ```sh",
+        "   fblin-gym evaluate fblin_gym/Duffing-v0 --agent NAME [--model FILE] "
+        "[--config KEY=VALUE ...] --out runs/NAME",
+        "   ```", "",
+        "4. **Add an entry** to `ENTRIES` in `baselines/run_all.py`, run "
+        "`python baselines/run_all.py --only LABEL` and `fblin-gym leaderboard`, and open a "
+        "pull request with the record in `leaderboards/results/` and the re-rendered pages "
+        "(the tests check both).", "",
+        "**What a record must contain** (JSON, format `fblin_gym.result` version 1, written "
+        "by `evaluate`; `run_all.py` adds `agent.label`, `agent.group`, `training`, "
+        "`reproduce` and `quick_check`):", "", fields, ""]
+
+
+def render(records: Mapping[str, Mapping]) -> dict[str, str]:
+    """Render the leaderboard pages from result records.
+
+    Parameters
+    ----------
+    records : dict
+        File name → validated result record (:func:`load_records`).
+
+    Returns
+    -------
+    dict
+        Page file name (relative to the leaderboard folder) → Markdown text:
+        ``README.md`` and one ``<env-short>.md`` per environment.
+
+    Raises
+    ------
+    ValueError
+        If there is no record, or records that share a group disagree on agent or
+        configuration.
+    """
+    if not records:
+        raise ValueError("no result records to render (run baselines/run_all.py first)")
+    for fname, rec in records.items():
+        validate_record(rec, fname)
+    rows = group_rows(records)
+    pages = {"README.md": _overview(rows)}
+    for env_id in sorted({r.env_id for r in rows}, key=_env_order):
+        pages[f"{env_short(env_id)}.md"] = _env_page(
+            env_id, [r for r in rows if r.env_id == env_id])
+    return pages
+
+
+def _write_text_atomic(text: str, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_pages(pages: Mapping[str, str], out_dir) -> list[Path]:
+    """Write rendered pages into ``out_dir`` (each atomically); returns the paths."""
+    out_dir = Path(out_dir)
+    paths = []
+    for name in sorted(pages):
+        path = out_dir / name
+        _write_text_atomic(pages[name], path)
+        paths.append(path)
+    return paths
+
+
+def run_leaderboard(args) -> int:
+    """``fblin-gym leaderboard``: optionally re-evaluate every entry, then render.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``results`` (records folder), ``out`` (pages folder), ``rerun`` (run
+        ``baselines/run_all.py`` first), ``quick`` (with ``rerun``: quick protocol).
+    """
+    if getattr(args, "rerun", False):
+        from baselines.run_all import run_all
+
+        quick = bool(getattr(args, "quick", False))
+        run_all(results=args.results, quick=quick,
+                command=["fblin-gym", "leaderboard", "--rerun", "--results", str(args.results),
+                         *(["--quick"] if quick else [])])
+    records = load_records(args.results)
+    for path in write_pages(render(records), args.out):
+        print(f"wrote {path}")
+    print(f"{len(records)} record(s) from {args.results}")
+    return 0
