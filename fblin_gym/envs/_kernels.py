@@ -10,8 +10,8 @@ State arrays
 ``XR`` float64 (B, n): reference states.
 ``ST`` float64 (B, 3): ``[u_prev, y_meas, y_fb]`` (``y_fb``: the last sensor sample fed
 back by a digital plant nonlinearity; unused by continuous plants).
-``IT`` int64 (B, 4): ``[t, K, noise_index, n_clipped]`` with ``t`` the agent-sample
-index and ``K`` the number of outer samples in the episode.
+``IT`` int64 (B, 6): ``[t, K, noise_index, n_clipped, i, k]`` with ``t`` the agent-sample
+index, ``K`` the number of outer samples in the episode, and ``t = k·np_max + i``.
 ``YR`` float64 (B, np_max): ``y_ref(1 … np_max | k)`` of the current outer period.
 ``V`` float64 (K_max, B): outer-rate task samples.
 ``NB`` float64 (chunk, B): pre-drawn standard normal noise.
@@ -33,13 +33,16 @@ N_INFO = 6
 
 
 @njit(cache=True)
-def _preview(Ad, Bd, Cr, XR, YR, v):
+def _preview(Ad, Bd, Cr, XR, YR, v, tmp=None):
     """Advance the reference state ``XR`` (n,) over one outer period with ``v`` held.
 
-    Writes ``YR[j] = y_ref(j+1 | k)`` for j = 0 … Np-1.
+    Writes ``YR[j] = y_ref(j+1 | k)`` for j = 0 … Np-1.  ``tmp`` (n,) is scratch space;
+    the step kernels pass one in (an allocation per call cost ≈ 5 % of a 1000-env step,
+    since all rows refresh on the same sample).
     """
     n = XR.shape[0]
-    tmp = np.empty(n)
+    if tmp is None:
+        tmp = np.empty(n)
     for j in range(YR.shape[0]):
         for a in range(n):
             acc = Bd[a] * v
@@ -54,11 +57,25 @@ def _preview(Ad, Bd, Cr, XR, YR, v):
 
 
 @njit(cache=True, inline="always")
+def _tick(IT, b, i, k, np_max):
+    """Advance the sub-sample counter of row ``b``; returns the new ``i`` (0: new period).
+
+    Counters instead of ``t // np_max``: numba's signed floor division (sign fix-up and
+    zero check) cost ≈ 25 ns per row and step, a quarter of the 1000-env step.
+    """
+    i += 1
+    if i == np_max:
+        i = 0
+        IT[b, 5] = k + 1
+    IT[b, 4] = i
+    return i
+
+
+@njit(cache=True, inline="always")
 def _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS):
-    t = IT[b, 0]
     K = IT[b, 1]
-    k = t // np_max
-    i = t - k * np_max
+    i = IT[b, 4]
+    k = IT[b, 5]
     OBS[b, 0] = ST[b, 1]
     OBS[b, 1] = ST[b, 0]
     OBS[b, 2] = V[k, b] if k < K else 0.0
@@ -86,6 +103,8 @@ def reset_rows(rows, XS, XR, ST, IT, V, YR, NB, Cp, Ad, Bd, Cr, noise_std):
         b = rows[r]
         IT[b, 0] = 0
         IT[b, 3] = 0
+        IT[b, 4] = 0
+        IT[b, 5] = 0
         ST[b, 0] = 0.0
         y = 0.0
         for a in range(XS.shape[0]):
@@ -103,8 +122,10 @@ def reset_rows(rows, XS, XR, ST, IT, V, YR, NB, Cp, Ad, Bd, Cr, noise_std):
 @njit(cache=True)
 def _step_rows(lo, hi, A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max,
                y_max, y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active,
-               OBS, REW, TERM, TRUNC, INFO, UE, XSAVE):
+               OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN):
     n = XS.shape[0]
+    tmp = np.empty(n)
+    inv_scale = 1.0 / y_scale
     for b in range(lo, hi):
         u = U[b]
         clipped = 0.0
@@ -116,39 +137,32 @@ def _step_rows(lo, hi, A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_
             clipped = 1.0
         UE[b] = u
         INFO[I_CLIP, b] = clipped
-        for a in range(n):
-            XSAVE[a, b] = XS[a, b]
-    rk4_hold_soa(A, Bp, Cp, Dp, E, exps, XS, UE, dt, n_sub, lo, hi)
+    # inactive rows keep their state; a row whose new state is not finite keeps its
+    # last finite state and terminates (FIN[b] is False)
+    rk4_hold_soa(A, Bp, Cp, Dp, E, exps, XS, UE, dt, n_sub, lo, hi, active, FIN)
     for b in range(lo, hi):
         if not active[b]:
-            for a in range(n):
-                XS[a, b] = XSAVE[a, b]
             continue
         u = UE[b]
         if INFO[I_CLIP, b] > 0.0:
             IT[b, 3] += 1
-        finite = True
-        for a in range(n):
-            if not np.isfinite(XS[a, b]):
-                finite = False
-        if not finite:  # keep the last finite state; the episode terminates
-            for a in range(n):
-                XS[a, b] = XSAVE[a, b]
+        finite = FIN[b]
         y = Dp * u
         for a in range(n):
             y += Cp[a] * XS[a, b]
         t = IT[b, 0]
-        k = t // np_max
-        i = t - k * np_max
+        i = IT[b, 4]
+        k = IT[b, 5]
         v = V[k, b] if k < IT[b, 1] else 0.0
         y_ref = YR[b, i]
-        e = (y - y_ref) / y_scale
+        e = (y - y_ref) * inv_scale
         t += 1
         IT[b, 0] = t
-        if i == np_max - 1:
-            k_new = t // np_max
+        i = _tick(IT, b, i, k, np_max)
+        if i == 0:
+            k_new = k + 1
             v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
-            _preview(Ad, Bd, Cr, XR[b], YR[b], v_new)
+            _preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
         ym = y + noise_std * NB[IT[b, 2], b]
         IT[b, 2] += 1
         ST[b, 0] = u
@@ -171,7 +185,7 @@ def _step_rows(lo, hi, A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_
 @njit(cache=True)
 def step_lure(A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max, y_max,
               y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active,
-              OBS, REW, TERM, TRUNC, INFO, UE, XSAVE):
+              OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN):
     """One agent sample of a batch of continuous Lur'e plants (RK4, ZOH input).
 
     Rows with ``active[b] == False`` are left untouched.
@@ -187,7 +201,7 @@ def step_lure(A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max, y_ma
             return -1
     _step_rows(0, XS.shape[1], A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max,
                u_max, y_max, y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U,
-               active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE)
+               active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN)
     for b in range(IT.shape[0]):
         if IT[b, 2] >= NB.shape[0]:
             return 1
@@ -199,7 +213,7 @@ def lure_kernel(spec):
 
     Returns ``(kernel, plant_args, noise_per_step)``; the kernel is called as
     ``kernel(*plant_args, Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal,
-    XS, XR, ST, IT, V, YR, NB, U, active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE)`` and
+    XS, XR, ST, IT, V, YR, NB, U, active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN)`` and
     returns 0 (ok), -1 (non-finite input, nothing changed) or 1 (some row has fewer
     than ``noise_per_step`` pre-drawn noise samples left: refill before the next step).
     """

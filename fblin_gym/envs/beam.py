@@ -57,6 +57,7 @@ from ._kernels import (
     I_YTRUE,
     _obs_row,
     _preview,
+    _tick,
     register_plant_kernel,
 )
 from .core import EnvSpec, LureEnv, LureVectorEnv
@@ -78,7 +79,7 @@ __all__ = [
 @njit(cache=True)
 def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y_scale,
               noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active, OBS, REW, TERM, TRUNC,
-              INFO, UE, XSAVE):
+              INFO, UE, XSAVE, FIN):
     """One agent sample of a batch of beams: ``n_fast`` exact sensor-rate steps per row.
 
     Same calling convention and state arrays as :func:`fblin_gym.envs._kernels.step_lure`
@@ -145,15 +146,16 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
         ym = YM[b] if finite else y
         yfb = YFB[b] if finite else y
         t = IT[b, 0]
-        k = t // np_max
-        i = t - k * np_max
+        i = IT[b, 4]
+        k = IT[b, 5]
         v = V[k, b] if k < IT[b, 1] else 0.0
         y_ref = YR[b, i]
         e = (y - y_ref) / y_scale
         t += 1
         IT[b, 0] = t
-        if i == np_max - 1:
-            k_new = t // np_max
+        i = _tick(IT, b, i, k, np_max)
+        if i == 0:
+            k_new = k + 1
             v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
             _preview(Ad, Bd, Cr, XR[b], YR[b], v_new)
         if noisy:

@@ -163,7 +163,7 @@ class BatchSim:
         self.XS = np.zeros((p.order, n))  # structure-of-arrays plant states
         self.XR = np.zeros((n, p.order))
         self.ST = np.zeros((n, 3))
-        self.IT = np.zeros((n, 4), dtype=np.int64)
+        self.IT = np.zeros((n, 6), dtype=np.int64)
         self.V = np.zeros((1, n))  # time-major (K_max, n)
         self.YR = np.zeros((n, spec.np_max))
         self.NB = np.zeros((_NOISE_CHUNK, n))  # time-major
@@ -174,7 +174,8 @@ class BatchSim:
         self.INFO = np.zeros((K.N_INFO, n))
         self.active = np.ones(n, dtype=np.bool_)
         self._refill = False
-        self._work = (np.zeros(n), np.zeros((p.order, n)))  # clipped inputs, saved states
+        # kernel work arrays: clipped inputs, saved states, finiteness flags
+        self._work = (np.zeros(n), np.zeros((p.order, n)), np.ones(n, dtype=np.bool_))
         self.rngs: list[np.random.Generator | None] = [None] * n
         self.lines = [None] * n
         self.task_info: list[dict] = [{}] * n

@@ -151,7 +151,7 @@ def rk4_hold_batch(A, B, C, D, E, exps, X, U, dt, n_sub):
 
 
 @njit(cache=True)
-def rk4_hold_soa(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi):
+def rk4_hold_soa(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi, update, finite):
     """Advance columns ``lo:hi`` of a structure-of-arrays batch over one held sample.
 
     Parameters
@@ -166,6 +166,12 @@ def rk4_hold_soa(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi):
         RK4 substeps.
     lo, hi : int
         Column range.
+    update : ndarray of bool, shape (n_plants,)
+        Plants to advance; the others keep their state.
+    finite : ndarray of bool, shape (n_plants,)
+        Output: whether the advanced state is finite.  A plant whose new state is not
+        finite keeps its previous state (the caller decides what that means, e.g. the
+        environment terminates the episode), so no state is ever overwritten by NaN.
 
     Notes
     -----
@@ -228,8 +234,14 @@ def rk4_hold_soa(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi):
                 x[i, b] += h6 * (K[0, i, b] + 2.0 * K[1, i, b] + 2.0 * K[2, i, b]
                                  + K[3, i, b])
     for b in range(m):
+        ok = True
         for i in range(n):
-            X[i, lo + b] = x[i, b]
+            if not np.isfinite(x[i, b]):
+                ok = False
+        finite[lo + b] = ok
+        if ok and update[lo + b]:
+            for i in range(n):
+                X[i, lo + b] = x[i, b]
 
 
 @njit(cache=True)
