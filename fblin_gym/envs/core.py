@@ -176,9 +176,22 @@ class BatchSim:
         self._refill = False
         # kernel work arrays: clipped inputs, saved states, finiteness flags
         self._work = (np.zeros(n), np.zeros((p.order, n)), np.ones(n, dtype=np.bool_))
+        self._U = np.zeros(n)  # the kernel's input buffer
+        self._build_args()
         self.rngs: list[np.random.Generator | None] = [None] * n
         self.lines = [None] * n
         self.task_info: list[dict] = [{}] * n
+
+    def _build_args(self) -> None:
+        """The kernel's argument tuple, built once (rebuilt when ``V`` is reallocated).
+
+        Building it per step (attribute look-ups, tuple packing) cost ≈ 2 µs of a step.
+        """
+        s = self.spec
+        self._args = (*self._plant_args, *self._ref, s.np_max, s.u_max, s.y_max, s.y_scale,
+                      s.noise_std, s.ideal, self.XS, self.XR, self.ST, self.IT, self.V,
+                      self.YR, self.NB, self._U, self.active, self.OBS, self.REW, self.TERM,
+                      self.TRUNC, self.INFO, *self._work)
 
     # -- episodes -----------------------------------------------------------------
     def reset_rows(self, rows, options: dict | None):
@@ -195,6 +208,7 @@ class BatchSim:
             V = np.zeros((kmax, self.n))
             V[: self.V.shape[0]] = self.V
             self.V = V
+            self._build_args()
         x0 = None if options is None else options.get("x0")
         for r, v in zip(rows, tasks, strict=True):
             self.V[: len(v), r] = v
@@ -232,14 +246,12 @@ class BatchSim:
         if self._refill:
             self._refill_noise()
             self._refill = False
-        s = self.spec
         # One serial compiled call for the whole batch.  A prange split over the two
         # cores was measured slower here (thread hand-off > work at 1000 plants).
-        code = self._kernel(*self._plant_args, *self._ref, s.np_max, s.u_max, s.y_max,
-                            s.y_scale, s.noise_std, s.ideal, self.XS, self.XR, self.ST,
-                            self.IT, self.V, self.YR, self.NB, U, self.active, self.OBS,
-                            self.REW, self.TERM, self.TRUNC, self.INFO, *self._work)
+        np.copyto(self._U, U)
+        code = self._kernel(*self._args)
         if code < 0:
+            s = self.spec
             raise ValueError(f"action must be finite (plant input in [-{s.u_max}, {s.u_max}]; "
                              f"larger values are clipped), got {U!r}")
         self._refill = code == 1
