@@ -83,12 +83,15 @@ _COLUMNS = (
     ("lin. tracking error [%]", "metrics.linear_tracking_error_pct", ".4g"),
     ("lin.-dyn. deviation [dB]", "summary.scoring.linear_dynamics_deviation_db", ".2f"),
     ("effort", "metrics.effort_rms_ratio", ".3f"),
+    ("clipped [%]", "metrics.clipped_pct", ".3g"),
     ("µs/step", "metrics.agent_us_per_step", ".3g"),
 )
 _LDD = "summary.scoring.linear_dynamics_deviation_db"
 _DTOT = "summary.scoring.d_tot"
+# effort and clipping beside the score: a law that chatters at the input bound can still
+# score well on the sampled output (the one-step inverse does)
 _OVERVIEW_COLUMNS = ("D_tot [dBc]", "suppression [dB]", "lin. tracking error [%]",
-                     "lin.-dyn. deviation [dB]")
+                     "lin.-dyn. deviation [dB]", "effort", "clipped [%]")
 _N_TOP = 5
 _PROTOCOL_ORDER = ("thesis", "quick")
 _FLAG = "⚠"
@@ -591,6 +594,9 @@ _COLUMNS_DOC = [
     "- **lin.-dyn. deviation** [dB]: largest |20 log10 |Ĝ/G_target|| over the excited lines "
     "of the scoring band (Ĝ the closed-loop FRF).",
     "- **effort**: RMS(u) / RMS(v), plant input over outer input.",
+    "- **clipped** [%]: share of agent samples whose input was clipped at the action "
+    "bound (a high effort with clipping means the law chatters at the bound; the sampled "
+    "output can still look linear).",
     "- **µs/step**: agent wall time per plant step (machine in the provenance).",
     "- **training budget**, **seeds**: environment steps and training seeds of learned "
     "agents; RL rows show mean ± sample std (ddof = 1) over the seeds.",

@@ -195,6 +195,7 @@ def _signal_metrics(ro: Rollout, P: int, n_transient: int) -> dict:
          "effort_rms_ratio": float(np.sqrt(np.mean(u**2)) / np.sqrt(np.mean(v**2))),
          "u_max_abs": float(np.max(np.abs(u))),
          "n_clipped": int(ro.n_clipped.sum()),
+         "clipped_pct": float(100 * ro.n_clipped.sum() / ro.u.size),
          "terminated": bool(ro.terminated.any())}
     yf = ro.extra.get("y_filt")
     if yf is not None:
