@@ -89,41 +89,6 @@ def _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS):
             OBS[b, 4 + np_max + a] = XS[a, b]
 
 
-@njit(cache=True, inline="always")
-def _finish_row(b, y, u, finite, Ad, Bd, Cr, np_max, y_max, inv_scale, ideal, XS, XR, ST,
-                IT, V, YR, OBS, REW, TERM, TRUNC, INFO, tmp):
-    """Bookkeeping shared by every plant kernel, after the plant has advanced row ``b``.
-
-    The caller has set the plant state, ``ST[b]`` (input, measurement, fed-back sample)
-    and ``INFO[I_YMEAS, b]``; this advances the clock, refreshes the reference preview
-    at a new outer sample, and writes reward, flags, info and the observation row.
-    """
-    t = IT[b, 0]
-    i = IT[b, 4]
-    k = IT[b, 5]
-    v = V[k, b] if k < IT[b, 1] else 0.0
-    y_ref = YR[b, i]
-    e = (y - y_ref) * inv_scale
-    t += 1
-    IT[b, 0] = t
-    i = _tick(IT, b, i, k, np_max)
-    if i == 0:
-        k_new = k + 1
-        v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
-        _preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
-    unsafe = (not finite) or abs(y) > y_max
-    TERM[b] = unsafe
-    TRUNC[b] = t >= IT[b, 1] * np_max
-    # An unsafe sample is charged as an error of 2·y_max: finite and worse than any
-    # in-range sample.
-    REW[b] = -e * e if not unsafe else -(2.0 * y_max * inv_scale) ** 2
-    INFO[I_YTRUE, b] = y
-    INFO[I_YREF, b] = y_ref
-    INFO[I_V, b] = v
-    INFO[I_U, b] = u
-    _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
-
-
 @njit(cache=True)
 def write_obs(XS, ST, IT, V, YR, np_max, ideal, OBS):
     """Fill every observation row from the state arrays (layout: envs/core.py)."""
@@ -175,6 +140,10 @@ def _step_rows(lo, hi, A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_
     # inactive rows keep their state; a row whose new state is not finite keeps its
     # last finite state and terminates (FIN[b] is False)
     rk4_hold_soa(A, Bp, Cp, Dp, E, exps, XS, UE, dt, n_sub, lo, hi, active, FIN)
+    # The per-row bookkeeping below is repeated in envs/beam.py::step_beam on purpose:
+    # moving it into a shared njit function (inline="always" or a plain call) made this
+    # kernel 3x slower at 1000 envs (75 -> 235 us per step, measured).  Keep the copies
+    # in step.
     for b in range(lo, hi):
         if not active[b]:
             continue
@@ -185,14 +154,36 @@ def _step_rows(lo, hi, A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_
         y = Dp * u
         for a in range(n):
             y += Cp[a] * XS[a, b]
+        t = IT[b, 0]
+        i = IT[b, 4]
+        k = IT[b, 5]
+        v = V[k, b] if k < IT[b, 1] else 0.0
+        y_ref = YR[b, i]
+        e = (y - y_ref) * inv_scale
+        t += 1
+        IT[b, 0] = t
+        i = _tick(IT, b, i, k, np_max)
+        if i == 0:
+            k_new = k + 1
+            v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
+            _preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
         ym = y + noise_std * NB[IT[b, 2], b]
         IT[b, 2] += 1
         ST[b, 0] = u
         ST[b, 1] = ym
         ST[b, 2] = ym
+        unsafe = (not finite) or abs(y) > y_max
+        TERM[b] = unsafe
+        TRUNC[b] = t >= IT[b, 1] * np_max
+        # An unsafe sample is charged as an error of 2·y_max: finite and worse than
+        # any in-range sample.
+        REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
+        INFO[I_YTRUE, b] = y
         INFO[I_YMEAS, b] = ym
-        _finish_row(b, y, u, finite, Ad, Bd, Cr, np_max, y_max, inv_scale, ideal, XS, XR, ST,
-                    IT, V, YR, OBS, REW, TERM, TRUNC, INFO, tmp)
+        INFO[I_YREF, b] = y_ref
+        INFO[I_V, b] = v
+        INFO[I_U, b] = u
+        _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
 
 
 @njit(cache=True)

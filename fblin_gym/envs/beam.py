@@ -50,8 +50,14 @@ from numba import njit
 from ..systems.beam import BeamPlant, beam, beam_fast_soa
 from ._kernels import (
     I_CLIP,
+    I_U,
+    I_V,
     I_YMEAS,
-    _finish_row,
+    I_YREF,
+    I_YTRUE,
+    _obs_row,
+    _preview,
+    _tick,
     register_plant_kernel,
 )
 from .core import EnvSpec, LureEnv, LureVectorEnv
@@ -95,8 +101,6 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
         if not np.isfinite(U[b]):
             return -1
     W = np.zeros((n_fast, nb))
-    tmp = np.empty(n)
-    inv_scale = 1.0 / y_scale
     YFB = np.empty(nb)
     YM = np.empty(nb)
     for b in range(nb):
@@ -121,6 +125,8 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
                 if active[b]:
                     W[s, b] = NB[IT[b, 2] + s, b]
     beam_fast_soa(Af, Bf, Cp, kc, delay, noise_std, XS, YFB, YM, UE, W, 0, nb)
+    # Same per-row bookkeeping as envs/_kernels.py::_step_rows, deliberately repeated (a
+    # shared njit function was measured 3x slower); change both together.
     for b in range(nb):
         if not active[b]:
             for a in range(n):
@@ -141,14 +147,35 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
             y += Cp[a] * XS[a, b]
         ym = YM[b] if finite else y
         yfb = YFB[b] if finite else y
+        t = IT[b, 0]
+        i = IT[b, 4]
+        k = IT[b, 5]
+        v = V[k, b] if k < IT[b, 1] else 0.0
+        y_ref = YR[b, i]
+        e = (y - y_ref) / y_scale
+        t += 1
+        IT[b, 0] = t
+        i = _tick(IT, b, i, k, np_max)
+        if i == 0:
+            k_new = k + 1
+            v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
+            _preview(Ad, Bd, Cr, XR[b], YR[b], v_new)
         if noisy:
             IT[b, 2] += n_fast
         ST[b, 0] = u
         ST[b, 1] = ym
         ST[b, 2] = yfb
+        unsafe = (not finite) or abs(y) > y_max
+        TERM[b] = unsafe
+        TRUNC[b] = t >= IT[b, 1] * np_max
+        # An unsafe sample is charged as an error of 2·y_max, as for the Duffing plants.
+        REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
+        INFO[I_YTRUE, b] = y
         INFO[I_YMEAS, b] = ym
-        _finish_row(b, y, u, finite, Ad, Bd, Cr, np_max, y_max, inv_scale, ideal, XS, XR, ST,
-                    IT, V, YR, OBS, REW, TERM, TRUNC, INFO, tmp)
+        INFO[I_YREF, b] = y_ref
+        INFO[I_V, b] = v
+        INFO[I_U, b] = u
+        _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
     for b in range(nb):
         if IT[b, 2] > NB.shape[0] - n_fast:
             return 1
