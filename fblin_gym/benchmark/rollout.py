@@ -146,7 +146,7 @@ def rollout(agent, env_id: str, n_envs: int, seed: int, options: dict | None = N
                 if k not in extra:
                     extra[k] = np.full((T, n_envs), np.nan)
                 extra[k][t] = val
-        if term.any():
+        if sim.any_done and term.any():  # the kernel flags any ended episode
             terminated |= term
             T = t + 1
             break

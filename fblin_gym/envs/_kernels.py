@@ -30,6 +30,8 @@ from ..systems.simulate import rk4_hold_soa
 # Rows of the info array INFO (N_INFO, B) (see envs/core.py INFO_KEYS).
 I_YTRUE, I_YMEAS, I_YREF, I_V, I_U, I_CLIP = 0, 1, 2, 3, 4, 5
 N_INFO = 6
+# Bits of a step kernel's return code (-1: non-finite input, nothing changed).
+CODE_REFILL, CODE_DONE = 1, 2
 
 
 @njit(cache=True)
@@ -197,8 +199,9 @@ def step_lure(A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max, y_ma
     Returns
     -------
     int
-        0 on success; -1 if an input was not finite (then nothing was changed);
-        1 if some row's noise buffer is used up (refill before the next step).
+        -1 if an input was not finite (then nothing was changed); otherwise the sum of
+        :data:`CODE_REFILL` (some row's noise buffer is used up: refill before the next
+        step) and :data:`CODE_DONE` (some row terminated or truncated).
     """
     for b in range(U.shape[0]):
         if not np.isfinite(U[b]):
@@ -206,10 +209,25 @@ def step_lure(A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max, y_ma
     _step_rows(0, XS.shape[1], A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max,
                u_max, y_max, y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U,
                active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN)
+    return status_code(IT, NB, 1, TERM, TRUNC)
+
+
+@njit(cache=True)
+def status_code(IT, NB, noise_per_step, TERM, TRUNC):
+    """Return code of a step kernel: refill flag + done flag (see :func:`step_lure`).
+
+    Computed in the kernel so that the Python shell needs no ``.any()`` reductions
+    (two of them cost ≈ 3 µs of a 10-env step, measured).
+    """
+    code = 0
     for b in range(IT.shape[0]):
-        if IT[b, 2] >= NB.shape[0]:
-            return 1
-    return 0
+        if IT[b, 2] > NB.shape[0] - noise_per_step:
+            code = CODE_REFILL
+            break
+    for b in range(TERM.shape[0]):
+        if TERM[b] or TRUNC[b]:
+            return code + CODE_DONE
+    return code
 
 
 def lure_kernel(spec):

@@ -59,6 +59,7 @@ from ._kernels import (
     _preview,
     _tick,
     register_plant_kernel,
+    status_code,
 )
 from .core import EnvSpec, LureEnv, LureVectorEnv
 from .tasks import TaskDefaults
@@ -176,10 +177,7 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
         INFO[I_V, b] = v
         INFO[I_U, b] = u
         _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
-    for b in range(nb):
-        if IT[b, 2] > NB.shape[0] - n_fast:
-            return 1
-    return 0
+    return status_code(IT, NB, n_fast if noisy else 0, TERM, TRUNC)
 
 
 def beam_kernel(spec: EnvSpec):

@@ -174,6 +174,7 @@ class BatchSim:
         self.INFO = np.zeros((K.N_INFO, n))
         self.active = np.ones(n, dtype=np.bool_)
         self._refill = False
+        self.any_done = False  # whether the last step ended an episode in some row
         # kernel work arrays: clipped inputs, saved states, finiteness flags
         self._work = (np.zeros(n), np.zeros((p.order, n)), np.ones(n, dtype=np.bool_))
         self._U = np.zeros(n)  # the kernel's input buffer
@@ -197,6 +198,8 @@ class BatchSim:
     def reset_rows(self, rows, options: dict | None):
         """Start new episodes in ``rows`` drawing from ``self.rngs[row]``."""
         rows = np.asarray(rows, dtype=np.int64)
+        if rows.size == 0:
+            return
         tasks = []
         for r in rows:
             v, lines, info = make_task(self.spec.task, options, self.rngs[r], row=int(r))
@@ -254,7 +257,8 @@ class BatchSim:
             s = self.spec
             raise ValueError(f"action must be finite (plant input in [-{s.u_max}, {s.u_max}]; "
                              f"larger values are clipped), got {U!r}")
-        self._refill = code == 1
+        self._refill = bool(code & K.CODE_REFILL)
+        self.any_done = bool(code & K.CODE_DONE)
 
     def info_row(self, r: int) -> dict[str, Any]:
         """Per-step info of row ``r`` as a dict of Python scalars."""
@@ -419,10 +423,15 @@ class LureVectorEnv(gym.vector.VectorEnv):
             sim.REW[rows] = 0.0
             sim.TERM[rows] = False
             sim.TRUNC[rows] = False
+            # the kernel saw the reset rows' stale flags: recompute on this rare path
+            sim.any_done = bool(sim.TERM.any() or sim.TRUNC.any())
         else:
             sim.step(U)
-        np.logical_or(sim.TERM, sim.TRUNC, out=self._autoreset)
-        self._any_autoreset = bool(self._autoreset.any())
+        self._any_autoreset = sim.any_done
+        if sim.any_done:
+            np.logical_or(sim.TERM, sim.TRUNC, out=self._autoreset)
+        else:
+            self._autoreset[:] = False
         info = sim.INFO.copy()
         infos = dict(zip(INFO_KEYS, info, strict=True))
         infos["clipped"] = info[K.I_CLIP] > 0
