@@ -1,0 +1,60 @@
+"""PPO (stable-baselines3) on an fblin_gym Duffing environment, cleanrl-style.
+
+Usage::
+
+    python -m baselines.rl.train_ppo --config baselines/configs/rl_ppo.json --seed 0
+
+Every field of :class:`Args` is a command-line option (``--help`` lists them with their
+defaults); ``--config`` loads a JSON file of field values first.  Artefacts go to
+``baselines/trained/ppo_{env}_s{seed}/`` (see :mod:`baselines.rl.common`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from baselines.rl.common import CommonArgs, _help, parse_args, train
+
+
+@dataclass
+class Args(CommonArgs):
+    """PPO on fblin_gym (shared fields: baselines.rl.common.CommonArgs)."""
+
+    total_timesteps: int = _help("environment steps (agent samples) to train", 1_000_000)
+    n_envs: int = _help("parallel training environments (DummyVecEnv)", 8)
+    n_steps: int = _help("steps per environment per rollout (rollout = n_steps·n_envs)", 512)
+    batch_size: int = _help("minibatch size", 256)
+    n_epochs: int = _help("passes over each rollout", 10)
+    gae_lambda: float = _help("GAE λ", 0.95)
+    clip_range: float = _help("PPO clipping parameter", 0.2)
+    ent_coef: float = _help("entropy bonus coefficient", 0.0)
+    vf_coef: float = _help("value-loss coefficient", 0.5)
+    max_grad_norm: float = _help("gradient clipping norm", 0.5)
+    log_std_init: float = _help("initial log standard deviation of the Gaussian policy", -1.0)
+
+
+def build(args: Args):
+    """The SB3 PPO model for ``args`` (returns a function of the training VecEnv)."""
+    from stable_baselines3 import PPO
+
+    def build_model(venv):
+        return PPO("MlpPolicy", venv, learning_rate=args.learning_rate, n_steps=args.n_steps,
+                   batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
+                   gae_lambda=args.gae_lambda, clip_range=args.clip_range,
+                   ent_coef=args.ent_coef, vf_coef=args.vf_coef,
+                   max_grad_norm=args.max_grad_norm,
+                   policy_kwargs={"net_arch": list(args.net_arch),
+                                  "log_std_init": args.log_std_init},
+                   seed=args.seed, device="cpu", verbose=args.verbose)
+
+    return build_model
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Train PPO as configured on the command line; returns the saved config."""
+    args = parse_args(Args, argv)
+    return train("ppo", args, build(args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,61 @@
+"""SAC (stable-baselines3) on an fblin_gym Duffing environment, cleanrl-style.
+
+Usage::
+
+    python -m baselines.rl.train_sac --config baselines/configs/rl_sac.json --seed 0
+
+Every field of :class:`Args` is a command-line option (``--help``).  Off-policy updates
+dominate the cost on CPU: ``train_freq`` environment steps are collected between
+``gradient_steps`` updates (default 1 update per 4 steps, see docs/rl.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from baselines.rl.common import CommonArgs, _help, parse_args, train
+
+
+@dataclass
+class Args(CommonArgs):
+    """SAC on fblin_gym (shared fields: baselines.rl.common.CommonArgs)."""
+
+    total_timesteps: int = _help("environment steps (agent samples) to train", 200_000)
+    buffer_size: int = _help("replay buffer size (transitions)", 200_000)
+    learning_starts: int = _help("random-action steps before the first update", 5_000)
+    batch_size: int = _help("minibatch size", 256)
+    tau: float = _help("target network soft-update rate", 0.005)
+    train_freq: int = _help("environment steps between updates", 4)
+    gradient_steps: int = _help("gradient steps per update", 1)
+    ent_coef: str = _help("entropy coefficient ('auto' or 'auto_0.1' learns it, or a number)",
+                          "auto")
+    target_entropy: str = _help("target entropy ('auto' → -dim(action), or a number)", "auto")
+
+
+def build(args: Args):
+    """The SB3 SAC model for ``args`` (returns a function of the training VecEnv)."""
+    from stable_baselines3 import SAC
+
+    ent = args.ent_coef if args.ent_coef.startswith("auto") else float(args.ent_coef)
+    tgt = args.target_entropy if args.target_entropy == "auto" else float(args.target_entropy)
+
+    def build_model(venv):
+        return SAC("MlpPolicy", venv, learning_rate=args.learning_rate,
+                   buffer_size=args.buffer_size, learning_starts=args.learning_starts,
+                   batch_size=args.batch_size, tau=args.tau, gamma=args.gamma,
+                   train_freq=args.train_freq, gradient_steps=args.gradient_steps,
+                   ent_coef=ent, target_entropy=tgt,
+                   policy_kwargs={"net_arch": list(args.net_arch)},
+                   seed=args.seed, device="cpu", verbose=args.verbose)
+
+    return build_model
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Train SAC as configured on the command line; returns the saved config."""
+    args = parse_args(Args, argv)
+    return train("sac", args, build(args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,68 @@
+"""TD3 (stable-baselines3) on an fblin_gym Duffing environment, cleanrl-style.
+
+Usage::
+
+    python -m baselines.rl.train_td3 --config baselines/configs/rl_td3.json --seed 0
+
+Every field of :class:`Args` is a command-line option (``--help``).  Exploration:
+Gaussian action noise of standard deviation ``action_noise`` (in units of the
+normalised action).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from baselines.rl.common import CommonArgs, _help, parse_args, train
+
+
+@dataclass
+class Args(CommonArgs):
+    """TD3 on fblin_gym (shared fields: baselines.rl.common.CommonArgs)."""
+
+    total_timesteps: int = _help("environment steps (agent samples) to train", 200_000)
+    learning_rate: float = _help("Adam learning rate", 1e-3)
+    buffer_size: int = _help("replay buffer size (transitions)", 200_000)
+    learning_starts: int = _help("random-action steps before the first update", 5_000)
+    batch_size: int = _help("minibatch size", 256)
+    tau: float = _help("target network soft-update rate", 0.005)
+    train_freq: int = _help("environment steps between updates", 4)
+    gradient_steps: int = _help("gradient steps per update", 1)
+    policy_delay: int = _help("critic updates per actor update", 2)
+    action_noise: float = _help("std of the Gaussian exploration noise (normalised action)",
+                                0.1)
+    target_policy_noise: float = _help("std of the target policy smoothing noise", 0.2)
+    target_noise_clip: float = _help("clip of the target policy smoothing noise", 0.5)
+
+
+def build(args: Args):
+    """The SB3 TD3 model for ``args`` (returns a function of the training VecEnv)."""
+    import numpy as np
+    from stable_baselines3 import TD3
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    def build_model(venv):
+        noise = None
+        if args.action_noise > 0:
+            noise = NormalActionNoise(np.zeros(1), args.action_noise * np.ones(1))
+        return TD3("MlpPolicy", venv, learning_rate=args.learning_rate,
+                   buffer_size=args.buffer_size, learning_starts=args.learning_starts,
+                   batch_size=args.batch_size, tau=args.tau, gamma=args.gamma,
+                   train_freq=args.train_freq, gradient_steps=args.gradient_steps,
+                   action_noise=noise, policy_delay=args.policy_delay,
+                   target_policy_noise=args.target_policy_noise,
+                   target_noise_clip=args.target_noise_clip,
+                   policy_kwargs={"net_arch": list(args.net_arch)},
+                   seed=args.seed, device="cpu", verbose=args.verbose)
+
+    return build_model
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Train TD3 as configured on the command line; returns the saved config."""
+    args = parse_args(Args, argv)
+    return train("td3", args, build(args))
+
+
+if __name__ == "__main__":
+    main()

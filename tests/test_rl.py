@@ -1,0 +1,252 @@
+"""RL wrappers, the SB3 agent adapter and tiny training smoke runs (docs/rl.md)."""
+
+import json
+import zipfile
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+import fblin_gym.envs  # noqa: F401
+from baselines.registry import make_agent
+from baselines.rl import common, train_ppo, train_sac, train_td3
+from fblin_gym.benchmark.rollout import rollout
+from fblin_gym.envs import env_spec
+from fblin_gym.envs.wrappers import LimitAction, ResidualAction, absolute_action, wrap_action
+
+IDEAL = "fblin_gym/DuffingIdeal-v0"
+REAL = "fblin_gym/Duffing-v0"
+SHORT = {"n_points": 20}  # 200-step episodes
+TRAINED = sorted(p.parent for p in common.TRAINED_DIR.glob("*/model.zip"))
+
+
+# -- wrappers -----------------------------------------------------------------------
+
+
+def _inputs_match(env_id, wrapped_action, raw_action, steps=300, seed=3):
+    """Step a wrapped and a raw env on the same seed; compare every observation."""
+    mode, scale, a = wrapped_action
+    env_w = wrap_action(gym.make(env_id, **SHORT), mode, scale)
+    env_r = gym.make(env_id, **SHORT)
+    ow, _ = env_w.reset(seed=seed)
+    orw, _ = env_r.reset(seed=seed)
+    us = []
+    for _ in range(steps):
+        u = raw_action(orw)
+        ow, rw, tw, trw, iw = env_w.step(np.array([a]))
+        orw, rr, tr, trr, ir = env_r.step(u)
+        np.testing.assert_array_equal(ow, orw)
+        assert rw == rr and tw == tr and trw == trr
+        assert iw["u"] == ir["u"]
+        us.append(iw["u"])
+        if tw or trw:
+            ow, _ = env_w.reset()
+            orw, _ = env_r.reset()
+    return np.array(us)
+
+
+@pytest.mark.parametrize("env_id", [REAL, IDEAL])
+def test_residual_zero_action_is_open_loop_exactly(env_id):
+    v = env_spec(env_id).observation_layout["v"]
+    us = _inputs_match(env_id, ("residual", 0.2, 0.0), lambda o: o[v].copy())
+    assert np.any(us != 0)  # the task actually drives the plant
+
+
+def test_residual_adds_scaled_correction_to_current_v_and_clips():
+    v = env_spec(IDEAL).observation_layout["v"]
+    _inputs_match(IDEAL, ("residual", 0.2, 0.5), lambda o: o[v] + 0.1)
+    # beyond ±1 the action is clipped: same as a = 1
+    _inputs_match(IDEAL, ("residual", 0.2, 7.0), lambda o: o[v] + 0.2, steps=50)
+    env = ResidualAction(gym.make(IDEAL, **SHORT), 0.05)
+    obs, _ = env.reset(seed=0)
+    assert env.plant_input(np.array([-1.0]))[0] == obs[v][0] - 0.05
+    assert env.action_space.low[0] == -1.0 and env.action_space.high[0] == 1.0
+
+
+def test_absolute_rescaling_bounds():
+    env = absolute_action(gym.make(IDEAL, **SHORT), 0.5)
+    assert isinstance(env, gym.wrappers.RescaleAction)
+    np.testing.assert_array_equal(env.action_space.low, [-1.0])
+    np.testing.assert_array_equal(env.action_space.high, [1.0])
+    for a, u in [(1.0, 0.5), (-1.0, -0.5), (0.0, 0.0), (0.25, 0.125)]:
+        assert env.action(np.array([a]))[0] == pytest.approx(u, rel=1e-15, abs=1e-17)
+    # the plant really receives scale·a
+    _inputs_match(IDEAL, ("absolute", 0.5, -0.5), lambda o: np.array([-0.25]), steps=50)
+    lim = LimitAction(gym.make(IDEAL), 0.3)
+    assert lim.action(np.array([5.0]))[0] == 0.3 and lim.action(np.array([-5.0]))[0] == -0.3
+
+
+@pytest.mark.parametrize("mode", ["absolute", "residual"])
+def test_wrappers_are_deterministic(mode):
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (250, 1))
+
+    def run():
+        env = wrap_action(gym.make(REAL, n_points=30), mode, 0.3)  # 300-step episode
+        obs, _ = env.reset(seed=11)
+        out = [obs]
+        for a in acts:
+            obs, *_ = env.step(a)
+            out.append(obs)
+        return np.array(out)
+
+    np.testing.assert_array_equal(run(), run())
+
+
+@pytest.mark.parametrize("scale", [0.0, -1.0, np.nan, 21.0])
+def test_wrappers_reject_bad_scale(scale):
+    with pytest.raises(ValueError, match="scale"):
+        wrap_action(gym.make(IDEAL), "residual", scale)
+    with pytest.raises(ValueError, match="scale"):
+        wrap_action(gym.make(IDEAL), "absolute", scale)
+
+
+def test_wrap_action_rejects_unknown_mode():
+    with pytest.raises(ValueError, match="mode"):
+        wrap_action(gym.make(IDEAL), "relative", 0.2)
+
+
+# -- configuration ------------------------------------------------------------------
+
+
+def test_parse_args_reads_config_and_cli_overrides(tmp_path):
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"args": {"seed": 4, "n_steps": 64, "net_arch": [8, 8]}}))
+    args = common.parse_args(train_ppo.Args, ["--config", str(cfg), "--seed", "7",
+                                              "--norm-reward", "false", "--net-arch", "16,4"])
+    assert (args.seed, args.n_steps, args.norm_reward, args.net_arch) == (7, 64, False, [16, 4])
+    assert args.total_timesteps == 1_000_000  # PPO's own default
+    with pytest.raises(ValueError, match="action_mode"):
+        common.parse_args(train_ppo.Args, ["--action-mode", "relative"])
+    cfg.write_text(json.dumps({"bogus": 1}))
+    with pytest.raises(ValueError, match="bogus"):
+        common.parse_args(train_sac.Args, ["--config", str(cfg)])
+
+
+def test_committed_configs_parse():
+    cfgs = sorted((common.TRAINED_DIR.parent / "configs").glob("rl_*.json"))
+    scripts = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}
+    for path in cfgs:
+        algo = path.stem.split("_")[1]
+        args = common.parse_args(scripts[algo].Args, ["--config", str(path)])
+        assert args.torch_threads == 1
+
+
+# -- smoke training -----------------------------------------------------------------
+
+TINY = ["--n-points", "20", "--eval-freq", "128", "--eval-points", "20", "--progress", "false",
+        "--final-eval", "false", "--net-arch", "16,16", "--total-timesteps", "256"]
+ALGO_TINY = {
+    "ppo": (train_ppo, ["--n-envs", "2", "--n-steps", "64", "--batch-size", "32",
+                        "--n-epochs", "2"]),
+    "sac": (train_sac, ["--learning-starts", "64", "--batch-size", "32", "--train-freq", "8"]),
+    "td3": (train_td3, ["--learning-starts", "64", "--batch-size", "32", "--train-freq", "8"]),
+}
+
+
+@pytest.mark.parametrize("algo", sorted(ALGO_TINY))
+def test_tiny_learn_saves_loadable_agent(algo, tmp_path):
+    mod, extra = ALGO_TINY[algo]
+    cfg = mod.main([*TINY, *extra, "--env-id", IDEAL, "--out-dir", str(tmp_path / "run"),
+                    "--log-dir", str(tmp_path / "log"), "--action-mode", "residual"])
+    assert cfg["status"] == "done" and cfg["algo"] == algo
+    steps = [e["step"] for e in cfg["evaluations"]]
+    assert steps[0] == 128 and steps[-1] == 256 and steps == sorted(steps)
+    assert all(np.isfinite(e["d_tot"]) for e in cfg["evaluations"])
+    run = tmp_path / "run"
+    assert {p.name for p in run.iterdir()} == {"config.json", "model.zip", "vecnormalize.json"}
+    agent = make_agent("sb3", IDEAL, 2, model=str(run / "model.zip"))
+    ro = rollout(agent, IDEAL, 2, seed=0, options={"task": "sine", "n_samples": 3})
+    assert ro.u.shape == (2, 30) and np.all(np.isfinite(ro.u))
+
+
+# -- the SB3 agent adapter ----------------------------------------------------------
+
+
+def _tiny_model(tmp_path, mode="residual", env_id=REAL, algo="ppo"):
+    """An untrained model whose VecNormalize saw a few hundred steps, saved as a run."""
+    mod = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}[algo]
+    args = common.parse_args(mod.Args, ["--env-id", env_id, "--n-points", "20",
+                                        "--net-arch", "8,8", "--action-mode", mode,
+                                        "--action-scale", "0.3", "--n-envs", "2"])
+    venv = common.make_train_env(args)
+    model = mod.build(args)(venv)
+    venv.reset()
+    for _ in range(300):
+        venv.step(np.random.default_rng(0).uniform(-1, 1, (2, 1)))
+    norm = common.ObsNormaliser.from_vecnormalize(venv)
+    common.save_artifacts(tmp_path / "run", model, norm, args, algo)
+    return model, venv, tmp_path / "run" / "model.zip"
+
+
+@pytest.mark.parametrize(("mode", "algo"), [("residual", "ppo"), ("absolute", "sac")])
+def test_sb3_agent_round_trip_matches_policy_on_normalised_obs(tmp_path, mode, algo):
+    model, venv, path = _tiny_model(tmp_path, mode, algo=algo)
+    agent = make_agent("sb3", REAL, 4, model=str(path))
+    rng = np.random.default_rng(1)
+    env = gym.make(REAL, **SHORT)
+    obs = np.stack([env.reset(seed=s)[0] for s in range(4)])
+    obs[:, 0] += rng.normal(0, 4e-4, 4)  # spread y_meas over its working range
+    obs[:, 2] = rng.normal(0, 0.12, 4)   # and v
+    u, state = agent.predict(obs, state=None, episode_start=np.ones(4, bool))
+    assert u.shape == (4, 1) and u.dtype == np.float64 and state is None
+    # the normaliser reproduces VecNormalize bit for bit
+    np.testing.assert_array_equal(agent.normaliser(obs), venv.normalize_obs(obs))
+    a_ref, _ = model.predict(venv.normalize_obs(obs), deterministic=True)
+    v = obs[:, 2:3] if mode == "residual" else 0.0
+    np.testing.assert_allclose(u, v + 0.3 * np.asarray(a_ref, np.float64), rtol=0, atol=0)
+    assert agent.config["action_mode"] == mode
+
+
+def test_sb3_agent_rejects_missing_and_corrupt_files(tmp_path):
+    _model, _venv, path = _tiny_model(tmp_path)
+    with pytest.raises(ValueError, match="needs"):
+        make_agent("sb3", REAL, 1)
+    with pytest.raises(ValueError, match="not found"):
+        make_agent("sb3", REAL, 1, model=str(tmp_path / "nope.zip"))
+    with pytest.raises(ValueError, match="observations of length"):
+        make_agent("sb3", IDEAL, 1, model=str(path))
+    # truncated zip
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for name in ("config.json", "vecnormalize.json"):
+        (bad / name).write_bytes((path.parent / name).read_bytes())
+    (bad / "model.zip").write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(ValueError, match="model"):
+        make_agent("sb3", REAL, 1, model=str(bad / "model.zip"))
+    # a valid zip that is not an SB3 model
+    with zipfile.ZipFile(bad / "model.zip", "w") as zf:
+        zf.writestr("data", "{not json")
+    with pytest.raises(ValueError, match="could not load"):
+        make_agent("sb3", REAL, 1, model=str(bad / "model.zip"))
+    # missing / corrupt statistics
+    (bad / "model.zip").write_bytes(path.read_bytes())
+    (bad / "vecnormalize.json").write_text("{")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        make_agent("sb3", REAL, 1, model=str(bad))
+    (bad / "vecnormalize.json").unlink()
+    with pytest.raises(ValueError, match="observation statistics not found"):
+        make_agent("sb3", REAL, 1, model=str(bad))
+
+
+def test_obs_normaliser_validates():
+    with pytest.raises(ValueError, match="var"):
+        common.ObsNormaliser(np.zeros(3), -np.ones(3), 10.0, 1e-8)
+    with pytest.raises(ValueError, match="shape"):
+        common.ObsNormaliser(np.zeros(3), np.ones(2), 10.0, 1e-8)
+    n = common.ObsNormaliser(np.arange(3.0), np.ones(3) * 4, 1.0, 1e-8)
+    np.testing.assert_allclose(n(np.array([-1.0, 1.0, 10.0])), [-0.5, 0.0, 1.0], rtol=1e-6)
+    assert common.ObsNormaliser.from_dict(n.to_dict()).to_dict() == n.to_dict()
+
+
+@pytest.mark.parametrize("run", TRAINED, ids=[p.name for p in TRAINED])
+def test_committed_models_load_and_act(run: Path):
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["status"] == "done"
+    assert (run / "model.zip").stat().st_size < 1_000_000
+    agent = make_agent("sb3", cfg["env_id"], 3, model=str(run / "model.zip"))
+    ro = rollout(agent, cfg["env_id"], 3, seed=0, options={"task": "sine", "n_samples": 5})
+    assert np.all(np.isfinite(ro.u)) and np.all(np.abs(ro.u) <= 20.0)
