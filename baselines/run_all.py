@@ -108,12 +108,12 @@ def _robust(env_id: str, agent: str) -> tuple[Entry, ...]:
         for cfg in ROBUSTNESS_CONFIGS)
 
 
-def _rl(env_id: str) -> tuple[Entry, ...]:
+def _rl(env_id: str, algos=("ppo", "sac", "td3")) -> tuple[Entry, ...]:
     # run folders of baselines/rl/common.py: baselines/trained/{algo}_{env}_s{seed}/
     env = env_short(env_id).split("-")[0].lower()
     return tuple(Entry(env_id, "sb3", {}, f"baselines/trained/{algo}_{env}_s{seed}/model.zip",
                        label=f"{algo}-s{seed}", group=algo)
-                 for algo in ("ppo", "sac", "td3") for seed in _RL_SEEDS)
+                 for algo in algos for seed in _RL_SEEDS)
 
 
 ENTRIES: tuple[Entry, ...] = (
@@ -146,6 +146,7 @@ ENTRIES: tuple[Entry, ...] = (
     Entry(_B, "fl-inverse", {}, _BEAM_PNLSS, label="fl-inverse"),
     Entry(_B, "mpc-ukf", {}, _BEAM_PNLSS, label="mpc-ukf"),
     Entry(_B, "mpc-ukf", {"reference": "model"}, _BEAM_PNLSS, label="mpc-ukf-model-ref"),
+    *_rl(_B, algos=("ppo",)),  # baselines/configs/rl_ppo_beam.json
 )
 """Every leaderboard entry (the FL robustness configurations are
 :data:`baselines.fl_agents.ROBUSTNESS_CONFIGS`)."""
