@@ -47,7 +47,10 @@ def provenance(command: list[str] | None = None) -> dict:
         except metadata.PackageNotFoundError:
             continue
     commit = _git("rev-parse", "HEAD")
-    dirty = _git("status", "--porcelain", "--untracked-files=no")
+    # generated outputs (records, rendered pages, run folders) do not make the code dirty:
+    # regenerating the leaderboard rewrites tracked records while it runs
+    dirty = _git("status", "--porcelain", "--untracked-files=no", "--", ".",
+                 ":(exclude)leaderboards", ":(exclude)runs")
     return {
         "command": list(sys.argv if command is None else command),
         "git_commit": commit,
