@@ -116,7 +116,10 @@ def rollout(agent, env_id: str, n_envs: int, seed: int, options: dict | None = N
     if np.any(sim.IT[:, 1] * sim.spec.np_max != T):
         raise ValueError("rollout needs tasks of equal length in every sub-environment")
     # time-major while recording (contiguous row writes), transposed at the end
-    rec = {k: np.empty((T, n_envs)) for k in RECORD_KEYS}
+    # the kernel's info block (INFO_KEYS × n_envs) is copied once per step
+    from ..envs.core import INFO_KEYS
+
+    block = np.empty((T, len(INFO_KEYS), n_envs))
     reward = np.empty((T, n_envs))
     extra: dict[str, np.ndarray] = {}
     terminated = np.zeros(n_envs, dtype=bool)
@@ -137,10 +140,9 @@ def rollout(agent, env_id: str, n_envs: int, seed: int, options: dict | None = N
                                        deterministic=True)
         t_agent += perf() - t0
         episode_start = np.zeros(n_envs, dtype=bool) if t == 0 else episode_start
-        obs, r, term, _trunc, info = venv.step(actions)
+        obs, r, term, _trunc, _info = venv.step(actions)
         reward[t] = r
-        for k in RECORD_KEYS:
-            rec[k][t] = info[k]
+        block[t] = sim.INFO
         if has_record:
             for k, val in agent.record().items():
                 if k not in extra:
@@ -151,7 +153,7 @@ def rollout(agent, env_id: str, n_envs: int, seed: int, options: dict | None = N
             T = t + 1
             break
     n_clipped = sim.IT[:, 3].copy()
-    rec = {k: np.ascontiguousarray(a[:T].T) for k, a in rec.items()}
+    rec = {k: np.ascontiguousarray(block[:T, INFO_KEYS.index(k)].T) for k in RECORD_KEYS}
     reward = np.ascontiguousarray(reward[:T].T)
     extra = {k: np.ascontiguousarray(a[:T].T) for k, a in extra.items()}
     if env is None:

@@ -433,9 +433,8 @@ class LureVectorEnv(gym.vector.VectorEnv):
         else:
             self._autoreset[:] = False
         info = sim.INFO.copy()
-        infos = dict(zip(INFO_KEYS, info, strict=True))
-        infos["clipped"] = info[K.I_CLIP] > 0
-        infos["n_clipped"] = sim.IT[:, 3].copy()
-        infos["unsafe"] = sim.TERM.copy()
-        infos.update(self._masks)
+        # one dict literal (rows of INFO in INFO_KEYS order): cheaper than zip + updates
+        infos = {"y_true": info[K.I_YTRUE], "y_meas": info[K.I_YMEAS], "y_ref": info[K.I_YREF],
+                 "v": info[K.I_V], "u": info[K.I_U], "clipped": info[K.I_CLIP] > 0,
+                 "n_clipped": sim.IT[:, 3].copy(), "unsafe": sim.TERM.copy(), **self._masks}
         return (sim.OBS.copy(), sim.REW.copy(), sim.TERM.copy(), sim.TRUNC.copy(), infos)
