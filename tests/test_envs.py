@@ -170,6 +170,35 @@ def test_vector_equals_single(env_id):
         assert np.array_equal(single, vrec[: len(single), j])
 
 
+@pytest.mark.parametrize("env_id", ["fblin_gym/Duffing-v0", "fblin_gym/DuffingIdeal-v0",
+                                    "fblin_gym/DuffingFeedthrough-v0"])
+def test_fused_second_order_kernel_equals_generic(env_id):
+    """The Duffing envs step with the fused n = 2 kernel; the generic one agrees bitwise."""
+    from fblin_gym.envs import _kernels as K
+
+    n_envs, T = 5, 450
+    acts = np.random.default_rng(3).normal(0, 8.0, (T, n_envs, 1))  # some clip at ±20 N
+    recs = []
+    for generic in (False, True):
+        venv = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point",
+                            n_points=40, y_max=2e-3)
+        sim = venv.unwrapped._sim
+        assert sim._kernel is K.step_lure_kernel((2, 3))
+        if generic:
+            sim._kernel = K.step_lure
+        obs, _ = venv.reset(seed=5)
+        rec = [obs]
+        n_term = n_clip = 0
+        for t in range(T):
+            obs, r, term, trunc, info = venv.step(acts[t])
+            rec.append(np.c_[obs, r, term, trunc, info["y_true"], info["u"]])
+            n_term += term.sum()
+            n_clip += info["clipped"].sum()
+        recs.append(np.concatenate([np.ravel(a) for a in rec]))
+        assert n_term > 0 and n_clip > 0  # the unsafe and clipping paths ran too
+    assert np.array_equal(recs[0], recs[1])
+
+
 def test_vector_autoreset_next_step():
     venv = gym.make_vec("fblin_gym/Duffing-v0", num_envs=2,
                         vectorization_mode="vector_entry_point", n_points=10)
@@ -226,7 +255,8 @@ def test_open_loop_matches_simulate_and_noise_level():
         ym.append(info["y_meas"])
     y_sim = simulate(duffing(), u, 1e-3, n_sub=env.spec_.substeps())
     # info y_true at step t is y(t+1)
-    np.testing.assert_allclose(ys[:-1], y_sim[1:], rtol=0, atol=1e-13 * np.std(y_sim))
+    # bitwise: the env kernel does simulate()'s floating-point operations in its order
+    assert np.array_equal(ys[:-1], y_sim[1:])
     noise = np.asarray(ym) - np.asarray(ys)
     assert abs(np.std(noise) / 3.8e-6 - 1) < 0.03
 

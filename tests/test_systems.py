@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from numba import njit
 from scipy import signal
 from scipy.integrate import solve_ivp
 
@@ -10,6 +11,10 @@ from fblin_gym.systems import (
     LureSystem,
     duffing,
     linear_natural_frequency,
+    plant_arrays,
+    rk4_hold_batch,
+    rk4_hold_soa,
+    rk4_hold_soa_n2,
     rk4_substeps,
     simulate,
     zoh,
@@ -203,6 +208,66 @@ def test_split_run_continues_bitwise():
     y1, x1 = simulate(sys_, u[:150], DT, return_state=True)
     y2 = simulate(sys_, u[150:], DT, x0=x1, u_prev=u[149])
     assert np.array_equal(np.concatenate([y1, y2]), y_all)
+
+
+def _n2_const(exps):
+    """``rk4_hold_soa_n2`` inlined with ``exps`` as a compile-time constant (as the envs do)."""
+    EXPS = tuple(exps)
+
+    @njit
+    def step(A, B, C, D, E, X, U, dt, n_sub, lo, hi, update, finite):
+        rk4_hold_soa_n2(A, B, C, D, E, EXPS, X, U, dt, n_sub, lo, hi, update, finite)
+
+    return step
+
+
+@pytest.mark.parametrize("exps", [(), (3,), (2, 3), (3, 2, 5)])
+def test_soa_kernels_equal_scalar_rk4_bitwise(exps):
+    # (the fused kernel needs at least one monomial; envs use the generic one otherwise)
+    # the three layouts of RK4 do the same floating-point operations per plant
+    rng = np.random.default_rng(len(exps))
+    # monomial p weighs ≈ 10 % of the linear spring at |y| = 1e-3 m
+    # (row 0, the position equation, ≈ 1 % of that, since its linear term is ẋ = v)
+    E = rng.normal(0, 1, (2, len(exps))) * np.array([0.05 / 1e-3**p for p in exps])
+    E[0] *= 0.01
+    sys_ = LureSystem(A=[[0.0, 1.0], [-500.0, -1.0]], B=[0.0, 1.0], C=[1.0, 0.0], D=3e-4,
+                      E=E, exponents=exps)
+    arrs = plant_arrays(sys_)
+    n_pl, T = 37, 60
+    U = 0.1 * rng.standard_normal((T, n_pl))
+    Xr = 1e-4 * rng.standard_normal((n_pl, 2))  # (plants, n): scalar rk4_hold per plant
+    Xs, Xf, Xc = (np.ascontiguousarray(Xr.T) for _ in range(3))  # (n, plants)
+    upd = rng.random(n_pl) < 0.8
+    fin = np.zeros(n_pl, dtype=bool)
+    const = _n2_const(exps) if exps else None
+    for t in range(T):
+        Xr_new = Xr.copy()
+        rk4_hold_batch(*arrs, Xr_new, U[t], DT, 4)
+        Xr[upd] = Xr_new[upd]
+        rk4_hold_soa(*arrs, Xs, U[t], DT, 4, 0, n_pl, upd, fin)
+        assert fin.all()
+        if exps:
+            rk4_hold_soa_n2(*arrs[:5], exps, Xf, U[t], DT, 4, 0, n_pl, upd, fin)
+            const(*arrs[:5], Xc, U[t], DT, 4, 0, n_pl, upd, fin)
+        else:
+            Xf, Xc = Xs.copy(), Xs.copy()
+        assert np.array_equal(Xs, Xr.T) and np.array_equal(Xf, Xs) and np.array_equal(Xc, Xs)
+    assert np.abs(Xs).max() > 1e-5 and fin.all()  # a real, finite trajectory
+
+
+def test_soa_kernels_keep_last_finite_state():
+    sys_ = duffing()
+    arrs = plant_arrays(sys_)
+    X = np.array([[1e-4, 1e30, 2e-4], [0.0, 0.0, 0.0]])
+    U = np.array([0.1, 0.1, 0.1])
+    upd = np.ones(3, dtype=bool)
+    for kernel in (lambda X, f: rk4_hold_soa(*arrs, X, U, DT, 4, 0, 3, upd, f),
+                   lambda X, f: rk4_hold_soa_n2(*arrs[:5], (2, 3), X, U, DT, 4, 0, 3, upd, f)):
+        Xk, fin = X.copy(), np.ones(3, dtype=bool)
+        kernel(Xk, fin)
+        assert fin.tolist() == [True, False, True]
+        assert np.array_equal(Xk[:, 1], X[:, 1])  # kept, not overwritten by inf/NaN
+        assert np.all(np.isfinite(Xk)) and not np.array_equal(Xk[:, 0], X[:, 0])
 
 
 def test_rk4_substeps_rule():

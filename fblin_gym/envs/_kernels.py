@@ -22,10 +22,17 @@ row-major per plant put them 32 KB apart and TLB misses made the step 5x slower.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numba import njit
 
-from ..systems.simulate import rk4_hold_soa
+from ..systems.simulate import (
+    N2_MAX_EXPONENT,
+    N2_MAX_MONOMIALS,
+    rk4_hold_soa,
+    rk4_hold_soa_n2,
+)
 
 # Rows of the info array INFO (N_INFO, B) (see envs/core.py INFO_KEYS).
 I_YTRUE, I_YMEAS, I_YREF, I_V, I_U, I_CLIP = 0, 1, 2, 3, 4, 5
@@ -121,95 +128,116 @@ def reset_rows(rows, XS, XR, ST, IT, V, YR, NB, Cp, Ad, Bd, Cr, noise_std):
         _preview(Ad, Bd, Cr, XR[b], YR[b], v0)
 
 
-@njit(cache=True)
-def _step_rows(lo, hi, A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max,
-               y_max, y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active,
-               OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN):
-    n = XS.shape[0]
-    tmp = np.empty(n)
-    inv_scale = 1.0 / y_scale
-    for b in range(lo, hi):
-        u = U[b]
-        clipped = 0.0
-        if u > u_max:
-            u = u_max
-            clipped = 1.0
-        elif u < -u_max:
-            u = -u_max
-            clipped = 1.0
-        UE[b] = u
-        INFO[I_CLIP, b] = clipped
-    # inactive rows keep their state; a row whose new state is not finite keeps its
-    # last finite state and terminates (FIN[b] is False)
-    rk4_hold_soa(A, Bp, Cp, Dp, E, exps, XS, UE, dt, n_sub, lo, hi, active, FIN)
-    # The per-row bookkeeping below is repeated in envs/beam.py::step_beam on purpose:
-    # moving it into a shared njit function (inline="always" or a plain call) made this
-    # kernel 3x slower at 1000 envs (75 -> 235 us per step, measured).  Keep the copies
-    # in step.
-    for b in range(lo, hi):
-        if not active[b]:
-            continue
-        u = UE[b]
-        if INFO[I_CLIP, b] > 0.0:
-            IT[b, 3] += 1
-        finite = FIN[b]
-        y = Dp * u
-        for a in range(n):
-            y += Cp[a] * XS[a, b]
-        t = IT[b, 0]
-        i = IT[b, 4]
-        k = IT[b, 5]
-        v = V[k, b] if k < IT[b, 1] else 0.0
-        y_ref = YR[b, i]
-        e = (y - y_ref) * inv_scale
-        t += 1
-        IT[b, 0] = t
-        i = _tick(IT, b, i, k, np_max)
-        if i == 0:
-            k_new = k + 1
-            v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
-            _preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
-        ym = y + noise_std * NB[IT[b, 2], b]
-        IT[b, 2] += 1
-        ST[b, 0] = u
-        ST[b, 1] = ym
-        ST[b, 2] = ym
-        unsafe = (not finite) or abs(y) > y_max
-        TERM[b] = unsafe
-        TRUNC[b] = t >= IT[b, 1] * np_max
-        # An unsafe sample is charged as an error of 2·y_max: finite and worse than
-        # any in-range sample.
-        REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
-        INFO[I_YTRUE, b] = y
-        INFO[I_YMEAS, b] = ym
-        INFO[I_YREF, b] = y_ref
-        INFO[I_V, b] = v
-        INFO[I_U, b] = u
-        _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
+@functools.cache
+def step_lure_kernel(exps2=None):
+    """The step kernel for continuous Lur'e plants, optionally fused for order 2.
 
+    Parameters
+    ----------
+    exps2 : tuple of int, optional
+        ``None``: the generic kernel (any order, exponents at run time).  A tuple: the
+        kernel for second-order plants with exactly these monomial exponents, which
+        integrates with :func:`~fblin_gym.systems.simulate.rk4_hold_soa_n2` with the
+        exponents as compile-time constants (2.4x faster RK4 at 1000 plants, measured;
+        bitwise the same results).
 
-@njit(cache=True)
-def step_lure(A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max, y_max,
-              y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active,
-              OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN):
-    """One agent sample of a batch of continuous Lur'e plants (RK4, ZOH input).
-
-    Rows with ``active[b] == False`` are left untouched.
-
-    Returns
-    -------
-    int
-        -1 if an input was not finite (then nothing was changed); otherwise the sum of
-        :data:`CODE_REFILL` (some row's noise buffer is used up: refill before the next
-        step) and :data:`CODE_DONE` (some row terminated or truncated).
+    Notes
+    -----
+    The kernel is a closure so that ``exps2`` is a constant for LLVM.  It closes over
+    plain ints and tuples only, which numba's on-disk cache keys by value; a closure
+    over another compiled function would not be cached across processes (the
+    dispatcher pickles with a per-process id), which is why the bookkeeping is not
+    split into a second closure.
     """
-    for b in range(U.shape[0]):
-        if not np.isfinite(U[b]):
-            return -1
-    _step_rows(0, XS.shape[1], A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max,
-               u_max, y_max, y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U,
-               active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN)
-    return status_code(IT, NB, 1, TERM, TRUNC)
+    FUSED = exps2 is not None
+    EXPS = tuple(int(p) for p in exps2) if FUSED else (2,)
+
+    @njit(cache=True)
+    def step_lure(A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max, y_max,
+                  y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active,
+                  OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN):
+        """One agent sample of a batch of continuous Lur'e plants (RK4, ZOH input).
+
+        Rows with ``active[b] == False`` are left untouched.
+
+        Returns
+        -------
+        int
+            -1 if an input was not finite (then nothing was changed); otherwise the sum
+            of :data:`CODE_REFILL` (some row's noise buffer is used up: refill before
+            the next step) and :data:`CODE_DONE` (some row terminated or truncated).
+        """
+        B = XS.shape[1]
+        for b in range(B):
+            if not np.isfinite(U[b]):
+                return -1
+        n = XS.shape[0]
+        tmp = np.empty(n)
+        inv_scale = 1.0 / y_scale
+        for b in range(B):
+            u = U[b]
+            clipped = 0.0
+            if u > u_max:
+                u = u_max
+                clipped = 1.0
+            elif u < -u_max:
+                u = -u_max
+                clipped = 1.0
+            UE[b] = u
+            INFO[I_CLIP, b] = clipped
+        # inactive rows keep their state; a row whose new state is not finite keeps its
+        # last finite state and terminates (FIN[b] is False)
+        if FUSED:
+            rk4_hold_soa_n2(A, Bp, Cp, Dp, E, EXPS, XS, UE, dt, n_sub, 0, B, active, FIN)
+        else:
+            rk4_hold_soa(A, Bp, Cp, Dp, E, exps, XS, UE, dt, n_sub, 0, B, active, FIN)
+        # The per-row bookkeeping below is repeated in envs/beam.py::step_beam on purpose:
+        # moving it into a shared njit function (inline="always" or a plain call) made this
+        # kernel 3x slower at 1000 envs (75 -> 235 us per step, measured).  Keep the copies
+        # in step.
+        for b in range(B):
+            if not active[b]:
+                continue
+            u = UE[b]
+            if INFO[I_CLIP, b] > 0.0:
+                IT[b, 3] += 1
+            finite = FIN[b]
+            y = Dp * u
+            for a in range(n):
+                y += Cp[a] * XS[a, b]
+            t = IT[b, 0]
+            i = IT[b, 4]
+            k = IT[b, 5]
+            v = V[k, b] if k < IT[b, 1] else 0.0
+            y_ref = YR[b, i]
+            e = (y - y_ref) * inv_scale
+            t += 1
+            IT[b, 0] = t
+            i = _tick(IT, b, i, k, np_max)
+            if i == 0:
+                k_new = k + 1
+                v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
+                _preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
+            ym = y + noise_std * NB[IT[b, 2], b]
+            IT[b, 2] += 1
+            ST[b, 0] = u
+            ST[b, 1] = ym
+            ST[b, 2] = ym
+            unsafe = (not finite) or abs(y) > y_max
+            TERM[b] = unsafe
+            TRUNC[b] = t >= IT[b, 1] * np_max
+            # An unsafe sample is charged as an error of 2·y_max: finite and worse than
+            # any in-range sample.
+            REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
+            INFO[I_YTRUE, b] = y
+            INFO[I_YMEAS, b] = ym
+            INFO[I_YREF, b] = y_ref
+            INFO[I_V, b] = v
+            INFO[I_U, b] = u
+            _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
+        return status_code(IT, NB, 1, TERM, TRUNC)
+
+    return step_lure
 
 
 @njit(cache=True)
@@ -230,6 +258,10 @@ def status_code(IT, NB, noise_per_step, TERM, TRUNC):
     return code
 
 
+# The generic kernel (any plant order).
+step_lure = step_lure_kernel(None)
+
+
 def lure_kernel(spec):
     """Kernel and plant arguments for a continuous :class:`~fblin_gym.systems.LureSystem`.
 
@@ -241,7 +273,12 @@ def lure_kernel(spec):
     """
     from ..systems import plant_arrays
 
-    return step_lure, (*plant_arrays(spec.plant), float(spec.dt), int(spec.substeps())), 1
+    plant = spec.plant
+    exps = plant.exponents
+    fused = (plant.order == 2 and len(exps) <= N2_MAX_MONOMIALS
+             and all(p <= N2_MAX_EXPONENT for p in exps))
+    kernel = step_lure_kernel(tuple(exps) if fused else None)
+    return kernel, (*plant_arrays(plant), float(spec.dt), int(spec.substeps())), 1
 
 
 # Plant type → function(spec) returning (kernel, plant_args, noise_per_step).  A new plant kind adds

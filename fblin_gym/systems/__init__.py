@@ -3,7 +3,15 @@
 from .beam import BEAM_MODES, BeamPlant, beam, beam_fast_soa, modal_state_space, simulate_beam
 from .discretise import zoh, zoh_input_matrix
 from .lure import LureSystem, duffing, linear_natural_frequency
-from .simulate import plant_arrays, rk4_hold, rk4_hold_batch, rk4_hold_soa, rk4_substeps, simulate
+from .simulate import (
+    plant_arrays,
+    rk4_hold,
+    rk4_hold_batch,
+    rk4_hold_soa,
+    rk4_hold_soa_n2,
+    rk4_substeps,
+    simulate,
+)
 
 __all__ = [
     "BEAM_MODES",
@@ -18,6 +26,7 @@ __all__ = [
     "rk4_hold",
     "rk4_hold_batch",
     "rk4_hold_soa",
+    "rk4_hold_soa_n2",
     "rk4_substeps",
     "simulate",
     "simulate_beam",

@@ -21,8 +21,10 @@ requirement) and 4 stay within 1.1–4.2e-9.  The rule gives 4 there.
 Two layouts of the same arithmetic: :func:`rk4_hold` advances one state vector
 (used by :func:`simulate`); :func:`rk4_hold_soa` advances a batch stored
 structure-of-arrays, ``X`` of shape (n, n_plants), with the plant index innermost so
-that LLVM vectorises across plants (measured 8x faster at 1000 plants).  Both do
-the floating-point operations in the same order and agree bitwise.
+that LLVM vectorises across plants (measured 8x faster at 1000 plants), and
+:func:`rk4_hold_soa_n2` is its fused form for second-order plants (2.4x faster again
+when inlined with constant exponents).  All do the floating-point operations in the
+same order and agree bitwise.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ __all__ = [
     "rk4_hold",
     "rk4_hold_batch",
     "rk4_hold_soa",
+    "rk4_hold_soa_n2",
     "rk4_substeps",
     "simulate",
 ]
@@ -242,6 +245,83 @@ def rk4_hold_soa(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi, update, finite):
         if ok and update[lo + b]:
             for i in range(n):
                 X[i, lo + b] = x[i, b]
+
+
+# Largest exponent and number of monomials for which the fused second-order kernel is
+# used; beyond them the unrolled code would grow without measured benefit.
+N2_MAX_EXPONENT = 9
+N2_MAX_MONOMIALS = 8
+
+
+@njit(cache=True, inline="always")
+def _rhs_n2(A, B, C, D, E, exps, x0, x1, u):
+    """Right-hand side of a second-order plant in scalars, in :func:`_rhs`'s order."""
+    y = D * u
+    y += C[0] * x0
+    y += C[1] * x1
+    k0 = B[0] * u
+    k0 += A[0, 0] * x0
+    k0 += A[0, 1] * x1
+    k1 = B[1] * u
+    k1 += A[1, 0] * x0
+    k1 += A[1, 1] * x1
+    for q in range(len(exps)):
+        z = y  # == ipow(y, p): 1.0 * y is y exactly, then p - 1 products
+        for _ in range(exps[q] - 1):
+            z *= y
+        k0 += E[0, q] * z
+        k1 += E[1, q] * z
+    return k0, k1
+
+
+@njit(cache=True, inline="always")
+def rk4_hold_soa_n2(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi, update, finite):
+    """:func:`rk4_hold_soa` for second-order plants, fused into one pass per substep.
+
+    Same arguments and results as :func:`rk4_hold_soa` (bitwise: per plant the
+    floating-point operations are in :func:`_rhs`'s order), except that ``exps`` is a
+    tuple of ints and ``X`` has exactly two rows.
+
+    Notes
+    -----
+    Meant to be inlined into a kernel in which ``exps`` is a compile-time constant (a
+    closure variable, see ``fblin_gym/envs/_kernels.py``).  LLVM then unrolls the
+    monomial loops, the derivative of a plant stays in registers and the plant loop
+    vectorises.  Measured at 1000 Duffing plants, 4 substeps: 20 µs per sample against
+    49 µs for :func:`rk4_hold_soa`, whose separate loops per stage pay for loads and
+    stores of every intermediate.  With a run-time ``exps`` tuple the same code takes
+    75 µs, so do not call it that way on a hot path.
+    """
+    h = dt / n_sub
+    c = 0.5 * h
+    h6 = h / 6.0
+    m = hi - lo
+    xa = np.empty(m)
+    xb = np.empty(m)
+    uu = np.empty(m)
+    for b in range(m):
+        xa[b] = X[0, lo + b]
+        xb[b] = X[1, lo + b]
+        uu[b] = U[lo + b]
+    for _ in range(n_sub):
+        for b in range(m):
+            u = uu[b]
+            x0 = xa[b]
+            x1 = xb[b]
+            a0, a1 = _rhs_n2(A, B, C, D, E, exps, x0, x1, u)
+            b0, b1 = _rhs_n2(A, B, C, D, E, exps, x0 + c * a0, x1 + c * a1, u)
+            c0, c1 = _rhs_n2(A, B, C, D, E, exps, x0 + c * b0, x1 + c * b1, u)
+            d0, d1 = _rhs_n2(A, B, C, D, E, exps, x0 + h * c0, x1 + h * c1, u)
+            xa[b] = x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+            xb[b] = x1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+    for b in range(m):
+        x0 = xa[b]
+        x1 = xb[b]
+        ok = np.isfinite(x0) and np.isfinite(x1)
+        finite[lo + b] = ok
+        if ok and update[lo + b]:
+            X[0, lo + b] = x0
+            X[1, lo + b] = x1
 
 
 @njit(cache=True)
