@@ -126,8 +126,8 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
                 if active[b]:
                     W[s, b] = NB[IT[b, 2] + s, b]
     beam_fast_soa(Af, Bf, Cp, kc, delay, noise_std, XS, YFB, YM, UE, W, 0, nb)
-    # Same per-row bookkeeping as envs/_kernels.py::_step_rows, deliberately repeated (a
-    # shared njit function was measured 3x slower); change both together.
+    # Same per-row bookkeeping as envs/_kernels.py::step_lure_kernel, deliberately
+    # repeated (a shared njit function was measured 3x slower); change both together.
     for b in range(nb):
         if not active[b]:
             for a in range(n):
