@@ -199,6 +199,24 @@ def test_fused_second_order_kernel_equals_generic(env_id):
     assert np.array_equal(recs[0], recs[1])
 
 
+def test_kernel_choice_by_plant_structure():
+    """Second-order plants with monomials get the fused kernel; others the generic one."""
+    from fblin_gym.envs import _kernels as K
+    from fblin_gym.systems import LureSystem
+
+    def plant(exps):
+        return LureSystem(A=[[0.0, 1.0], [-500.0, -1.0]], B=[0.0, 1.0], C=[1.0, 0.0], D=0.0,
+                          E=np.full((2, len(exps)), -1.0), exponents=exps)
+
+    for exps, kernel in [((), K.step_lure), ((3,), K.step_lure_kernel((3,))),
+                         ((2, 11), K.step_lure)]:
+        env = gym.make("fblin_gym/Duffing-v0", plant=plant(exps), n_points=20)
+        assert env.unwrapped._sim._kernel is kernel
+        env.reset(seed=0)
+        _, r, _, _, info = env.step(np.array([0.1]))
+        assert np.isfinite(r) and info["y_true"] != 0.0
+
+
 def test_vector_autoreset_next_step():
     venv = gym.make_vec("fblin_gym/Duffing-v0", num_envs=2,
                         vectorization_mode="vector_entry_point", n_points=10)

@@ -150,6 +150,7 @@ def step_lure_kernel(exps2=None):
     split into a second closure.
     """
     FUSED = exps2 is not None
+    # (a placeholder in the generic kernel, whose fused branch is never taken)
     EXPS = tuple(int(p) for p in exps2) if FUSED else (2,)
 
     @njit(cache=True)
@@ -275,7 +276,8 @@ def lure_kernel(spec):
 
     plant = spec.plant
     exps = plant.exponents
-    fused = (plant.order == 2 and len(exps) <= N2_MAX_MONOMIALS
+    # the fused kernel indexes the exponent tuple, so it needs at least one monomial
+    fused = (plant.order == 2 and 1 <= len(exps) <= N2_MAX_MONOMIALS
              and all(p <= N2_MAX_EXPONENT for p in exps))
     kernel = step_lure_kernel(tuple(exps) if fused else None)
     return kernel, (*plant_arrays(plant), float(spec.dt), int(spec.substeps())), 1
