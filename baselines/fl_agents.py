@@ -40,7 +40,7 @@ Configurations (``fblin-gym evaluate --agent NAME --config KEY=VALUE …``)
     The agent's belief of the plant's quadratic and cubic stiffness, relative to the true
     ones.  The belief is used everywhere the agent uses physics: in the law *and* in the
     UKF's model (exact ZOH of the believed plant).  The leaderboard's robustness entries
-    are :data:`ROBUSTNESS_CONFIGS` — both parameters +20 % and both −20 % — for
+    (``leaderboards/entries.json``) scale both parameters by 1.2 and by 0.8 for
     ``fl-physics`` and ``fl-physics-ukf``.
 ``observer``
     ``"measured"`` (fl-physics only), ``"ukf"`` or ``"true-state"`` (Ideal envs).
@@ -54,9 +54,9 @@ Configurations (``fblin-gym evaluate --agent NAME --config KEY=VALUE …``)
     :class:`~fblin_gym.ident.PNLSSModel`, a model file, or ``"exact-zoh"`` (the exact ZOH
     discretisation of the believed continuous plant at the agent rate;
     :func:`baselines.mpc_ukf.exact_zoh_model` for an unscaled Duffing).  Defaults:
-    ``fl-physics-ukf`` → ``"exact-zoh"``; ``fl-inverse`` → the committed identified model
-    (:data:`baselines.mpc_ukf.DEFAULT_MODELS`) on noisy envs, ``"exact-zoh"`` with the true
-    state on Ideal envs.  ``fl-io`` needs the plant's physical state and always uses
+    ``fl-physics-ukf`` → ``"exact-zoh"``; ``fl-inverse`` → the task's committed identified
+    model (``TaskSpec.default_model``) on noisy envs, ``"exact-zoh"`` with the true state
+    on Ideal envs.  ``fl-io`` needs the plant's physical state and always uses
     ``"exact-zoh"``.
 
 Beam (``fblin_gym/Beam-v0``, ``BeamIdeal-v0``): the physics law cancels the artificial
@@ -76,20 +76,20 @@ from fblin_gym.control import (
     INVERSE_FEEDTHROUGH,
     UKF,
     io_law,
+    matched_cancellation,
     matched_gains,
     one_step_inverse,
     physics_cancellation,
     ukf_noise,
 )
-from fblin_gym.envs import env_spec
+from fblin_gym.envs import TaskSpec
 from fblin_gym.ident import PNLSSModel
 from fblin_gym.systems import LureSystem, zoh, zoh_input_matrix
 
-from .mpc_ukf import DEFAULT_MODELS, Q_RATIO
+from .mpc_ukf import load_model_arg, observer_noise
 
 __all__ = [
     "OBSERVERS",
-    "ROBUSTNESS_CONFIGS",
     "FLAgent",
     "IOLinearisationAgent",
     "OneStepInverseAgent",
@@ -99,21 +99,15 @@ __all__ = [
     "make_fl_io",
     "make_fl_physics",
     "make_fl_physics_ukf",
-    "physics_parameters",
+    "physics_gains",
     "zoh_model",
 ]
 
 OBSERVERS = ("measured", "ukf", "true-state")
-ROBUSTNESS_CONFIGS = ({"kq_scale": 1.2, "kc_scale": 1.2}, {"kq_scale": 0.8, "kc_scale": 0.8})
-"""Leaderboard robustness entries for ``fl-physics`` and ``fl-physics-ukf`` (±20 % on both)."""
 
 # Outputs beyond this multiple of the action bound are capped before the environment clips
 # them to u_max (the clipping is still counted there); it only keeps a diverging law finite.
 _U_CAP = 1e3
-
-
-def _family(env_id: str) -> str:
-    return "beam" if "Beam" in env_id else "duffing"
 
 
 def _continuous_lure(plant) -> LureSystem:
@@ -125,51 +119,46 @@ def _continuous_lure(plant) -> LureSystem:
     raise ValueError(f"no continuous Lur'e description for plant {type(plant).__name__}")
 
 
-def physics_parameters(env_id: str) -> dict[str, float]:
-    """First-principles ``kq``, ``kc`` of ``env_id``'s plant (input-referred).
+def physics_gains(spec: TaskSpec):
+    """First-principles input-referred gains ``g`` (``E = −B gᵀ``) and the basis of the plant.
 
     Read from the plant definition through :func:`fblin_gym.control.matched_gains`
-    (``E = −B [kq, kc]ᵀ``).  Duffing: kq = 5e4 N/m², kc = 1e8 N/m³ (Table 3.1); beam:
-    kq = 0, kc = 2e9 V/m³.
+    (Duffing: ``g = [kq, kc]`` on ``[y², y³]``; beam: ``g = [kc]`` on ``[y³]``).
 
     Returns
     -------
-    dict
-        ``{"kq": float, "kc": float}``.
+    basis : Basis
+    g : ndarray, shape (s,)
     """
-    plant = env_spec(env_id).plant
-    if not isinstance(plant, LureSystem) and hasattr(plant, "kc"):  # the beam's spring
-        return {"kq": 0.0, "kc": float(plant.kc)}
-    p = _continuous_lure(plant)
-    g = matched_gains(p.B, p.E)
-    out = {"kq": 0.0, "kc": 0.0}
-    for gj, exp in zip(g, p.exponents, strict=True):
-        if exp not in (2, 3):
-            raise ValueError(f"{env_id}: monomial y^{exp} is not covered by the physics "
-                             "law (y² and y³ only)")
-        out["kq" if exp == 2 else "kc"] = float(gj)
-    return out
+    p = _continuous_lure(spec.plant)
+    if not len(p.basis):
+        return p.basis, np.zeros(0)
+    try:
+        g = matched_gains(p.B, p.E)
+    except ValueError as e:
+        raise ValueError(f"{spec.env_id}: {e}") from None
+    return p.basis, g
 
 
 def _check_scale(name: str, value) -> float:
-    try:
-        s = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number >= 0, got {value!r}") from None
-    if not (np.isfinite(s) and s >= 0):
-        raise ValueError(f"{name} must be finite and >= 0 (1 = true value, 1.2 = +20 %), "
-                         f"got {value!r}")
-    return s
+    from fblin_gym._validate import as_float
+
+    return as_float(name, value, ge=0)
 
 
-def assumed_plant(env_id: str, kq_scale: float = 1.0, kc_scale: float = 1.0) -> LureSystem:
+def _scales(basis, kq_scale: float, kc_scale: float) -> np.ndarray:
+    return np.array([{2: kq_scale, 3: kc_scale}.get(t.p, 1.0) if t.kind == "pow" else 1.0
+                     for t in basis])
+
+
+def assumed_plant(spec: TaskSpec, kq_scale: float = 1.0, kc_scale: float = 1.0) -> LureSystem:
     """The continuous plant the agent believes in: the true one with ``kq``, ``kc`` scaled.
 
     Parameters
     ----------
-    env_id : str
+    spec : TaskSpec
     kq_scale, kc_scale : float
-        Factors (>= 0) on the quadratic and cubic columns of ``E``.
+        Factors (>= 0) on the y² and y³ columns of ``E``.
 
     Returns
     -------
@@ -177,11 +166,8 @@ def assumed_plant(env_id: str, kq_scale: float = 1.0, kc_scale: float = 1.0) -> 
     """
     kq_scale = _check_scale("kq_scale", kq_scale)
     kc_scale = _check_scale("kc_scale", kc_scale)
-    p = _continuous_lure(env_spec(env_id).plant)
-    E = np.array(p.E)
-    for j, exp in enumerate(p.exponents):
-        E[:, j] *= {2: kq_scale, 3: kc_scale}.get(exp, 1.0)
-    return p.replace(E=E)
+    p = _continuous_lure(spec.plant)
+    return p.replace(E=np.array(p.E) * _scales(p.basis, kq_scale, kc_scale)[None, :])
 
 
 def zoh_model(plant: LureSystem, dt: float, meta: dict | None = None) -> PNLSSModel:
@@ -201,29 +187,29 @@ def zoh_model(plant: LureSystem, dt: float, meta: dict | None = None) -> PNLSSMo
     -------
     PNLSSModel
     """
+    if plant.basis.has_user:
+        raise ValueError("the plant has a user basis term, which a model cannot carry; pass "
+                         "an identified model (--model)")
     Ad, Bd = zoh(plant.A, plant.B, dt)
     Ed = zoh_input_matrix(plant.A, plant.E, dt)
-    return PNLSSModel(Ad, Bd, plant.C, plant.D, Ed, plant.exponents, dt,
+    return PNLSSModel(Ad, Bd, plant.C, plant.D, Ed, plant.basis, dt,
                       meta=dict(meta or {"source": "exact ZOH of the assumed plant"}))
 
 
-def _resolve_model(env_id: str, model, plant: LureSystem) -> PNLSSModel:
-    spec = env_spec(env_id)
+def _resolve_model(spec: TaskSpec, model, plant: LureSystem) -> PNLSSModel:
     if isinstance(model, str) and model == "exact-zoh":
         m = zoh_model(plant, spec.dt, {"source": "exact ZOH of the assumed plant",
-                                       "env_id": env_id})
+                                       "env_id": spec.env_id})
     elif isinstance(model, PNLSSModel):
         m = model
     elif isinstance(model, str | Path):
-        from fblin_gym.ident.io import load_model
-
-        m = load_model(model)
+        m = load_model_arg(model, spec)
     else:
         raise TypeError(f"model must be a PNLSSModel, a model file or 'exact-zoh', got "
                         f"{type(model).__name__}")
     if abs(m.dt - spec.dt) > 1e-12 * spec.dt:
         raise ValueError(f"model sample time {m.dt} s does not match the agent rate of "
-                         f"{env_id} ({spec.dt} s)")
+                         f"{spec.env_id} ({spec.dt} s)")
     return m
 
 
@@ -232,8 +218,8 @@ class FLAgent:
 
     Parameters
     ----------
-    env_id : str
-        Registered environment id.
+    spec : TaskSpec
+        The spec of the environment the agent acts on.
     n_envs : int
         Batch size of ``predict``.
     observer : {"measured", "ukf", "true-state"}
@@ -241,16 +227,17 @@ class FLAgent:
     model : PNLSSModel or None
         Observer model (required for ``"ukf"``).
     q_ratio : float, optional
-        ``Q_UKF = q_ratio·σ²·I`` (default: the thesis ratio of the env family).
+        ``Q_UKF = q_ratio·σ²·I`` (default: the task's tuning).
     allowed_observers : tuple of str
         Observers this law accepts.
     name : str
         Agent name for the result record.
     """
 
-    def __init__(self, env_id: str, n_envs: int, observer: str, model: PNLSSModel | None,
+    def __init__(self, spec: TaskSpec, n_envs: int, observer: str, model: PNLSSModel | None,
                  q_ratio: float | None, allowed_observers: tuple[str, ...], name: str):
-        spec = env_spec(env_id)
+        if not isinstance(spec, TaskSpec):
+            raise TypeError(f"spec must be a TaskSpec, got {type(spec).__name__}")
         if isinstance(n_envs, bool) or not isinstance(n_envs, int | np.integer) or n_envs < 1:
             raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
         if observer not in allowed_observers:
@@ -259,8 +246,8 @@ class FLAgent:
         lay = spec.observation_layout
         if observer == "true-state" and "x_true" not in lay:
             raise ValueError(f"{name}: observer='true-state' needs an Ideal environment; "
-                             f"{env_id} does not observe the state")
-        self.env_id = env_id
+                             f"{spec.env_id} does not observe the state")
+        self.env_id = spec.env_id
         self.spec = spec
         self.n_envs = int(n_envs)
         self.lay = lay
@@ -272,11 +259,17 @@ class FLAgent:
         if observer == "ukf":
             if not isinstance(model, PNLSSModel):
                 raise TypeError(f"{name}: observer='ukf' needs a PNLSSModel observer model")
-            if spec.noise_std <= 0:
-                raise ValueError(f"{name}: {env_id} is noiseless (the UKF needs σ > 0); use "
-                                 "observer='true-state'")
-            self.q_ratio = Q_RATIO[_family(env_id)] if q_ratio is None else float(q_ratio)
-            Qu, Ru = ukf_noise(model.order, spec.noise_std, self.q_ratio)
+            sigma = observer_noise(spec)
+            if sigma <= 0:
+                raise ValueError(f"{name}: {spec.env_id} is noiseless (the UKF needs σ > 0); "
+                                 "use observer='true-state'")
+            if q_ratio is not None:
+                self.q_ratio = _check_scale("q_ratio", q_ratio)
+            elif spec.tuning is not None:
+                self.q_ratio = spec.tuning.q_ratio
+            else:
+                raise ValueError(f"{name}: {spec.env_id} has no baseline tuning; pass q_ratio")
+            Qu, Ru = ukf_noise(model.order, sigma, self.q_ratio)
             self.ukf = UKF(model, Qu, Ru)
             self.ukf.reset(np.zeros((self.n_envs, model.order)))
         elif q_ratio is not None:
@@ -285,7 +278,6 @@ class FLAgent:
         self._y_filt = np.zeros(self.n_envs)
         self.config = {"agent": name, "observer": observer, "q_ratio": self.q_ratio,
                        "model": dict(model.meta) if model is not None else None}
-
     def _observe(self, obs: np.ndarray, u_prev: np.ndarray):
         """State estimate (or None) and output for the law, from the configured observer."""
         lay = self.lay
@@ -344,37 +336,47 @@ class FLAgent:
 
 
 class PhysicsAgent(FLAgent):
-    """Law 1: ``u = v + kq·y² + kc·y³`` (:func:`fblin_gym.control.physics_cancellation`).
+    """Law 1: ``u = v + Σ_j g_j ζ_j(y)`` with the believed gains (Duffing ``kq y² + kc y³``).
 
     Parameters
     ----------
-    env_id : str
+    spec : TaskSpec
     n_envs : int
     observer : {"measured", "ukf", "true-state"}
     kq_scale, kc_scale : float
-        Believed / true ``kq`` and ``kc`` (1: the first-principles values).
+        Believed / true gains of the y² and y³ terms (1: the first-principles values).
     model : PNLSSModel, str or None
         UKF model (``observer="ukf"`` only; default ``"exact-zoh"`` of the believed plant).
     q_ratio : float, optional
     """
 
-    def __init__(self, env_id: str, n_envs: int, observer: str = "measured",
+    def __init__(self, spec: TaskSpec, n_envs: int, observer: str = "measured",
                  kq_scale: float = 1.0, kc_scale: float = 1.0, model=None,
                  q_ratio: float | None = None, name: str = "fl-physics"):
-        plant = assumed_plant(env_id, kq_scale, kc_scale)
+        plant = assumed_plant(spec, kq_scale, kc_scale)
         if observer == "ukf":
-            model = _resolve_model(env_id, "exact-zoh" if model is None else model, plant)
+            model = _resolve_model(spec, "exact-zoh" if model is None else model, plant)
         elif model is not None:
             raise ValueError(f"{name}: a model is used only with observer='ukf'")
-        super().__init__(env_id, n_envs, observer, model, q_ratio, OBSERVERS, name)
-        true = physics_parameters(env_id)
-        self.kq = true["kq"] * float(kq_scale)
-        self.kc = true["kc"] * float(kc_scale)
-        self.config.update(kq=self.kq, kc=self.kc, kq_scale=float(kq_scale),
-                           kc_scale=float(kc_scale))
+        super().__init__(spec, n_envs, observer, model, q_ratio, OBSERVERS, name)
+        basis, g = physics_gains(spec)
+        self.basis = basis
+        self.gains = g * _scales(basis, float(kq_scale), float(kc_scale))
+        # the thesis plants (y², y³ or y³ alone) keep the closed form kq y² + kc y³
+        self._kq_kc = None
+        if basis.is_monomial and set(basis.exponents) <= {2, 3}:
+            d = dict(zip(basis.exponents, self.gains, strict=True))
+            self._kq_kc = (float(d.get(2, 0.0)), float(d.get(3, 0.0)))
+        cfg = {"gains": dict(zip(basis.labels, self.gains.tolist(), strict=True)),
+               "kq_scale": float(kq_scale), "kc_scale": float(kc_scale)}
+        if self._kq_kc is not None:
+            cfg.update(kq=self._kq_kc[0], kc=self._kq_kc[1])
+        self.config.update(cfg)
 
     def _law(self, x, y, v, preview):
-        return physics_cancellation(v, y, self.kq, self.kc)
+        if self._kq_kc is not None:
+            return physics_cancellation(v, y, *self._kq_kc)
+        return matched_cancellation(v, y, self.gains, self.basis)
 
 
 class IOLinearisationAgent(FLAgent):
@@ -385,7 +387,7 @@ class IOLinearisationAgent(FLAgent):
 
     Parameters
     ----------
-    env_id : str
+    spec : TaskSpec
     n_envs : int
     observer : {"true-state", "ukf"}, optional
         Default: the true state on Ideal envs, the UKF (exact ZOH model of the believed
@@ -394,22 +396,21 @@ class IOLinearisationAgent(FLAgent):
     q_ratio : float, optional
     """
 
-    def __init__(self, env_id: str, n_envs: int, observer: str | None = None,
+    def __init__(self, spec: TaskSpec, n_envs: int, observer: str | None = None,
                  kq_scale: float = 1.0, kc_scale: float = 1.0, q_ratio: float | None = None,
                  name: str = "fl-io"):
-        spec = env_spec(env_id)
         if observer is None:
             observer = "true-state" if spec.ideal else "ukf"
-        plant = assumed_plant(env_id, kq_scale, kc_scale)
+        plant = assumed_plant(spec, kq_scale, kc_scale)
         if plant.D != 0.0:
-            raise ValueError(f"{name}: {env_id} has direct feedthrough D = {plant.D}; the "
+            raise ValueError(f"{name}: {spec.env_id} has direct feedthrough D = {plant.D}; the "
                              "Lie-derivative law assumes y = h(x) (no D)")
-        model = _resolve_model(env_id, "exact-zoh", plant) if observer == "ukf" else None
-        super().__init__(env_id, n_envs, observer, model, q_ratio, ("ukf", "true-state"),
+        model = _resolve_model(spec, "exact-zoh", plant) if observer == "ukf" else None
+        super().__init__(spec, n_envs, observer, model, q_ratio, ("ukf", "true-state"),
                          name)
         self.plant = plant
         target = _continuous_lure(spec.plant)
-        self.law = io_law(plant.A, plant.B, plant.C, plant.E, plant.exponents, target.A,
+        self.law = io_law(plant.A, plant.B, plant.C, plant.E, plant.basis, target.A,
                           target.B)
         self.config.update(kq_scale=float(kq_scale), kc_scale=float(kc_scale),
                            relative_degree=2)
@@ -428,7 +429,7 @@ class OneStepInverseAgent(FLAgent):
     ----------
     model : PNLSSModel
         Model at the agent rate.
-    env_id : str
+    spec : TaskSpec
     n_envs : int
     observer : {"ukf", "true-state"}
         ``"true-state"`` needs the model in the plant's state coordinates (the exact ZOH
@@ -437,18 +438,17 @@ class OneStepInverseAgent(FLAgent):
     q_ratio : float, optional
     """
 
-    def __init__(self, model: PNLSSModel, env_id: str, n_envs: int, observer: str = "ukf",
+    def __init__(self, model: PNLSSModel, spec: TaskSpec, n_envs: int, observer: str = "ukf",
                  feedthrough: str = "exclude", q_ratio: float | None = None,
                  name: str = "fl-inverse"):
         if feedthrough not in INVERSE_FEEDTHROUGH:
             raise ValueError(f"{name}: feedthrough must be one of {INVERSE_FEEDTHROUGH}, "
                              f"got {feedthrough!r}")
-        spec = env_spec(env_id)
         if observer == "true-state" and model.order != spec.plant.order:
             raise ValueError(f"{name}: observer='true-state' needs the model in the plant's "
                              f"state coordinates (order {spec.plant.order}), got order "
                              f"{model.order}; use model='exact-zoh'")
-        super().__init__(env_id, n_envs, observer, model, q_ratio, ("ukf", "true-state"),
+        super().__init__(spec, n_envs, observer, model, q_ratio, ("ukf", "true-state"),
                          name)
         self.feedthrough = feedthrough
         one_step_inverse(model, np.zeros((1, model.order)), np.zeros(1), np.zeros(1),
@@ -459,58 +459,49 @@ class OneStepInverseAgent(FLAgent):
         return one_step_inverse(self.model, x, y, preview[:, 0], self.feedthrough)
 
 
-def _reject(name: str, config: dict, allowed: tuple[str, ...]) -> None:
-    bad = sorted(set(config) - set(allowed))
-    if bad:
-        raise ValueError(f"{name}: unknown configuration {bad}; accepted: {sorted(allowed)}")
-
-
-def make_fl_physics(env_id: str, n_envs: int, model=None, **config) -> PhysicsAgent:
+def make_fl_physics(spec: TaskSpec, n_envs: int, model=None, *, observer: str = "measured",
+                    kq_scale: float = 1.0, kc_scale: float = 1.0,
+                    q_ratio: float | None = None) -> PhysicsAgent:
     """``fl-physics``: physics-based cancellation (default: on the measured output)."""
-    _reject("fl-physics", config, ("observer", "kq_scale", "kc_scale", "q_ratio"))
-    return PhysicsAgent(env_id, n_envs, model=model, **config)
+    return PhysicsAgent(spec, n_envs, observer=observer, kq_scale=kq_scale, kc_scale=kc_scale,
+                        model=model, q_ratio=q_ratio)
 
 
-def make_fl_physics_ukf(env_id: str, n_envs: int, model=None, **config) -> PhysicsAgent:
+def make_fl_physics_ukf(spec: TaskSpec, n_envs: int, model=None, *, kq_scale: float = 1.0,
+                        kc_scale: float = 1.0, q_ratio: float | None = None) -> PhysicsAgent:
     """``fl-physics-ukf``: physics-based cancellation on the UKF's filtered output."""
-    _reject("fl-physics-ukf", config, ("kq_scale", "kc_scale", "q_ratio"))
-    return PhysicsAgent(env_id, n_envs, observer="ukf", model=model, name="fl-physics-ukf",
-                        **config)
+    return PhysicsAgent(spec, n_envs, observer="ukf", model=model, name="fl-physics-ukf",
+                        kq_scale=kq_scale, kc_scale=kc_scale, q_ratio=q_ratio)
 
 
-def make_fl_io(env_id: str, n_envs: int, model=None, **config) -> IOLinearisationAgent:
+def make_fl_io(spec: TaskSpec, n_envs: int, model=None, *, observer: str | None = None,
+               kq_scale: float = 1.0, kc_scale: float = 1.0,
+               q_ratio: float | None = None) -> IOLinearisationAgent:
     """``fl-io``: textbook ρ = 2 input–output linearisation (true state or UKF)."""
     if model is not None:
         raise ValueError("fl-io needs the plant's physical state and builds its own observer "
                          "model (exact ZOH of the believed plant); do not pass --model")
-    _reject("fl-io", config, ("observer", "kq_scale", "kc_scale", "q_ratio"))
-    return IOLinearisationAgent(env_id, n_envs, **config)
+    return IOLinearisationAgent(spec, n_envs, observer=observer, kq_scale=kq_scale,
+                                kc_scale=kc_scale, q_ratio=q_ratio)
 
 
-def make_fl_inverse(env_id: str, n_envs: int, model=None, **config) -> OneStepInverseAgent:
-    """``fl-inverse``: one-step inverse of the identified model (default: committed model).
+def make_fl_inverse(spec: TaskSpec, n_envs: int, model=None, *, observer: str | None = None,
+                    feedthrough: str = "exclude",
+                    q_ratio: float | None = None) -> OneStepInverseAgent:
+    """``fl-inverse``: one-step inverse of the identified model (default: the task's model).
 
     On noiseless (Ideal) envs without ``model`` it uses the exact ZOH model with the true
     state — the thesis' question whether a perfect model linearises exactly (1.2).
     """
-    _reject("fl-inverse", config, ("observer", "feedthrough", "q_ratio"))
-    spec = env_spec(env_id)
-    plant = assumed_plant(env_id)
-    config = dict(config)
+    plant = assumed_plant(spec)
     if model is None:
-        if spec.noise_std <= 0:
-            model = "exact-zoh"
-        else:
-            base = env_id.replace("Ideal", "")
-            path = DEFAULT_MODELS.get(base)
-            if path is None or not path.exists():
-                raise ValueError(f"fl-inverse: no committed model for {env_id}; pass --model "
-                                 "FILE (fblin-gym identify ENV_ID --out FILE) or "
-                                 "--model exact-zoh")
-            model = path
-    if config.get("observer") is None:
-        config["observer"] = "true-state" if spec.noise_std <= 0 else "ukf"
-    if config["observer"] == "true-state" and model != "exact-zoh":
+        model = "exact-zoh" if spec.noise_std <= 0 else None
+    if observer is None:
+        observer = "true-state" if spec.noise_std <= 0 else "ukf"
+    if observer == "true-state" and model != "exact-zoh":
         raise ValueError("fl-inverse: observer='true-state' needs the model in the plant's "
                          "state coordinates: use model='exact-zoh' (or the UKF)")
-    return OneStepInverseAgent(_resolve_model(env_id, model, plant), env_id, n_envs, **config)
+    m = (_resolve_model(spec, model, plant) if model is not None
+         else _resolve_model(spec, load_model_arg(None, spec), plant))
+    return OneStepInverseAgent(m, spec, n_envs, observer=observer, feedthrough=feedthrough,
+                               q_ratio=q_ratio)

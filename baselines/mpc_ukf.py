@@ -19,61 +19,62 @@ Configurations
     :func:`make_oracle`: the exact ZOH discretisation of the true plant (3.2) as model
     and the true state (thesis 3.1, Ideal environments).
 
-Tuning (thesis Tables 3.2, 4.1): Duffing Q = 1e12, R_Δ = 1, Q_UKF = 0.05 R_UKF I;
-beam Q = 3e8, R_Δ = 1, Q_UKF = 10 R_UKF I; R_UKF = σ² of the environment's noise.
+Tuning: the task's :attr:`~fblin_gym.envs.spec.TaskSpec.tuning` (thesis Tables 3.2, 4.1:
+Duffing Q = 1e12, R_Δ = 1, Q_UKF = 0.05 R_UKF I; beam Q = 3e8, R_Δ = 1, Q_UKF = 10 R_UKF I);
+R_UKF = σ² of the environment's noise (after any ``noise_std`` override).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
+from fblin_gym._validate import as_float
 from fblin_gym.control import (
-    BEAM_TUNING,
-    DUFFING_TUNING,
     UKF,
     LinearisingMPC,
     observe_and_control,
     ukf_noise,
 )
-from fblin_gym.envs import env_spec
+from fblin_gym.envs import TaskSpec
 from fblin_gym.ident import PNLSSModel
-from fblin_gym.systems import zoh, zoh_input_matrix
+from fblin_gym.systems import LureSystem, zoh, zoh_input_matrix
 
-__all__ = ["DEFAULT_MODELS", "MPCUKFAgent", "exact_zoh_model", "make_mpc_ukf", "make_oracle"]
-
-MODELS_DIR = Path(__file__).resolve().parent / "models"
-# Committed models produced by `fblin-gym identify` (provenance inside each file).
-DEFAULT_MODELS = {
-    "fblin_gym/Duffing-v0": MODELS_DIR / "duffing_pnlss.json",
-    "fblin_gym/Beam-v0": MODELS_DIR / "beam_pnlss.json",
-}
-# Q_UKF / R_UKF ratios of the thesis
-Q_RATIO = {"duffing": 0.05, "beam": 10.0}
+__all__ = ["MPCUKFAgent", "exact_zoh_model", "load_model_arg", "make_mpc_ukf", "make_oracle",
+           "observer_noise"]
 
 
-def _family(env_id: str) -> str:
-    return "beam" if "Beam" in env_id else "duffing"
+def exact_zoh_model(spec: TaskSpec, plant: LureSystem | None = None) -> PNLSSModel:
+    """The true plant of a task in the model class (1.3): exact ZOH of (3.2).
 
+    ``A, B`` and the nonlinearity's input matrix ``E`` are ZOH-discretised at the agent
+    rate ``spec.dt`` (ζ(y) held over a sample); ``C``, ``D`` unchanged; the state is the
+    plant's physical state.  Only for continuous Lur'e plants with built-in basis terms.
 
-def exact_zoh_model(env_id: str, spec=None) -> PNLSSModel:
-    """The true plant of ``env_id`` in the model class (1.3): exact ZOH of (3.2).
-
-    ``A, B`` and the nonlinearity's input matrix ``E`` are ZOH-discretised at the
-    agent rate (ζ(y) held over a sample); ``C``, ``D`` unchanged; the state is the
-    plant's physical state.  Only for continuous Lur'e plants (Duffing).  ``spec``
-    overrides the registered :class:`~fblin_gym.envs.core.EnvSpec` (e.g. another rate).
+    Parameters
+    ----------
+    spec : TaskSpec
+        The task the agent acts on (its plant and rate, overrides applied).
+    plant : LureSystem, optional
+        Another continuous plant to discretise (default ``spec.plant``).
     """
-    spec = env_spec(env_id) if spec is None else spec
-    p = spec.plant
-    if not hasattr(p, "exponents") or not p.exponents:
-        raise ValueError(f"{env_id}: the oracle needs a continuous Lur'e plant with "
-                         "output monomials")
+    p = spec.plant if plant is None else plant
+    if not isinstance(p, LureSystem) or not len(p.basis):
+        raise ValueError(f"{spec.env_id}: the exact-ZOH model needs a continuous Lur'e plant "
+                         "with a nonlinearity")
+    if p.basis.has_user:
+        raise ValueError(f"{spec.env_id}: the plant has a user basis term, which a model "
+                         "cannot carry; pass --model")
     Ad, Bd = zoh(p.A, p.B, spec.dt)
     Ed = zoh_input_matrix(p.A, p.E, spec.dt)
-    return PNLSSModel(Ad, Bd, p.C, p.D, Ed, p.exponents, spec.dt,
-                      meta={"source": "exact ZOH of the true plant", "env_id": env_id})
+    return PNLSSModel(Ad, Bd, p.C, p.D, Ed, p.basis, spec.dt,
+                      meta={"source": "exact ZOH of the true plant", "env_id": spec.env_id,
+                            "env_overrides": spec.overrides_json()})
+
+
+def observer_noise(spec: TaskSpec) -> float:
+    """Measurement-noise σ the UKF assumes: the tuning's, else the environment's."""
+    t = spec.tuning
+    return t.observer_noise if t is not None and t.observer_noise is not None else spec.noise_std
 
 
 class MPCUKFAgent:
@@ -83,44 +84,49 @@ class MPCUKFAgent:
     ----------
     model : PNLSSModel
         Prediction (and observer) model at the environment's agent rate.
-    env_id : str
+    spec : TaskSpec
+        The spec of the environment the agent acts on (rates, noise, layout, tuning).
     n_envs : int
     Q, R_delta : float, optional
-        MPC weights (default: the thesis tuning of the env family).
+        MPC weights (default: the task's tuning).
     q_ratio : float, optional
-        Q_UKF = q_ratio·σ²·I (default: the thesis ratio).
+        Q_UKF = q_ratio·σ²·I (default: the task's tuning).
     reference : {"env", "model"}
     observer : {"ukf", "true-state"}
     feedthrough : {"thesis", "sampled"}
         Output convention of the MPC predictions (fblin_gym.control.mpc).
     name : str
         Name stored in the configuration.
-    spec : EnvSpec, optional
-        The environment's spec when ``gym.make`` overrides changed it (rate, noise).
     """
 
-    def __init__(self, model: PNLSSModel, env_id: str, n_envs: int, Q: float | None = None,
+    def __init__(self, model: PNLSSModel, spec: TaskSpec, n_envs: int, Q: float | None = None,
                  R_delta: float | None = None, q_ratio: float | None = None,
                  reference: str = "env", observer: str = "ukf", feedthrough: str = "thesis",
-                 name: str = "mpc-ukf", spec=None):
-        spec = env_spec(env_id) if spec is None else spec
+                 name: str = "mpc-ukf"):
+        if not isinstance(spec, TaskSpec):
+            raise TypeError(f"spec must be a TaskSpec, got {type(spec).__name__}")
         if abs(model.dt - spec.dt) > 1e-12 * spec.dt:
             raise ValueError(f"model sample time {model.dt} s does not match the agent rate "
-                             f"of {env_id} ({spec.dt} s)")
+                             f"of {spec.env_id} ({spec.dt} s)")
         if reference not in ("env", "model"):
             raise ValueError(f"reference must be 'env' or 'model', got {reference!r}")
         if observer not in ("ukf", "true-state"):
             raise ValueError(f"observer must be 'ukf' or 'true-state', got {observer!r}")
         lay = spec.observation_layout
         if observer == "true-state" and "x_true" not in lay:
-            raise ValueError(f"observer='true-state' needs an Ideal environment; {env_id} "
+            raise ValueError(f"observer='true-state' needs an Ideal environment; {spec.env_id} "
                              "does not observe the state")
-        fam = _family(env_id)
-        tuning = BEAM_TUNING if fam == "beam" else DUFFING_TUNING
-        self.Q = tuning.Q if Q is None else float(Q)
-        self.R_delta = tuning.R_delta if R_delta is None else float(R_delta)
-        self.q_ratio = Q_RATIO[fam] if q_ratio is None else float(q_ratio)
+        if observer == "true-state" and model.order != spec.plant.order:
+            raise ValueError(f"observer='true-state' needs the model in the plant's state "
+                             f"coordinates (order {spec.plant.order}), got order {model.order}")
+        tuning = spec.tuning
+        if tuning is None and (Q is None or R_delta is None or q_ratio is None):
+            raise ValueError(f"{spec.env_id} has no baseline tuning: pass Q, R_delta and q_ratio")
+        self.Q = tuning.Q if Q is None else as_float("Q", Q, gt=0)
+        self.R_delta = tuning.R_delta if R_delta is None else as_float("R_delta", R_delta, gt=0)
+        self.q_ratio = tuning.q_ratio if q_ratio is None else as_float("q_ratio", q_ratio, gt=0)
         self.model = model
+        self.spec = spec
         self.n_envs = int(n_envs)
         self.np_max = spec.np_max
         self.lay = lay
@@ -129,10 +135,12 @@ class MPCUKFAgent:
         self.mpc = LinearisingMPC(model, self.Q, self.R_delta, spec.np_max, feedthrough)
         self.mpc.reset(self.n_envs)
         self.ukf = None
+        sigma = None
         if observer == "ukf":
-            if spec.noise_std <= 0:
-                raise ValueError(f"{env_id} is noiseless: use observer='true-state'")
-            Qu, Ru = ukf_noise(model.order, spec.noise_std, self.q_ratio)
+            sigma = observer_noise(spec)
+            if sigma <= 0:
+                raise ValueError(f"{spec.env_id} is noiseless: use observer='true-state'")
+            Qu, Ru = ukf_noise(model.order, sigma, self.q_ratio)
             self.ukf = UKF(model, Qu, Ru)
             self.ukf.reset(np.zeros((self.n_envs, model.order)))
         self._xref = np.zeros((self.n_envs, model.order))
@@ -140,9 +148,8 @@ class MPCUKFAgent:
         self._y_filt = np.zeros(self.n_envs)
         self.config = {"agent": name, "Q": self.Q, "R_delta": self.R_delta,
                        "q_ratio": self.q_ratio if observer == "ukf" else None,
-                       "reference": reference, "observer": observer,
+                       "observer_noise": sigma, "reference": reference, "observer": observer,
                        "feedthrough": feedthrough, "model": dict(model.meta)}
-
     def _reset_rows(self, rows: np.ndarray) -> None:
         if rows.size == self.n_envs:
             self.mpc.reset(self.n_envs)
@@ -195,45 +202,55 @@ class MPCUKFAgent:
         return {"y_filt": self._y_filt}
 
 
-def _load(model) -> PNLSSModel:
+def load_model_arg(model, spec: TaskSpec) -> PNLSSModel:
+    """A model argument as a PNLSSModel: an object, a file, or None (the task's default)."""
     if isinstance(model, PNLSSModel):
         return model
+    if model is None:
+        path = spec.default_model_path()
+        if path is None or not path.is_file():
+            raise ValueError(f"{spec.env_id} has no default model; pass --model FILE "
+                             "(fblin-gym identify ENV_ID)")
+        model = path
     from fblin_gym.ident.io import load_model
 
     return load_model(model)
 
 
-def make_mpc_ukf(env_id: str, n_envs: int, model=None, **config) -> MPCUKFAgent:
-    """MPC+UKF with an identified model (default: the committed model of ``env_id``)."""
-    if model is None:
-        base = env_id.replace("Ideal", "")
-        if base not in DEFAULT_MODELS or not DEFAULT_MODELS[base].exists():
-            raise ValueError(f"no committed model for {env_id}; pass --model FILE "
-                             "(fblin-gym identify ENV_ID --out FILE)")
-        model = DEFAULT_MODELS[base]
-    m = _load(model)
-    if config.get("cubic_only"):
-        # thesis 3.3.1: the first column of E (the quadratic term) zeroed
-        config = dict(config)
-        config.pop("cubic_only")
+def make_mpc_ukf(spec: TaskSpec, n_envs: int, model=None, *, Q: float | None = None,
+                 R_delta: float | None = None, q_ratio: float | None = None,
+                 reference: str = "env", observer: str = "ukf", feedthrough: str = "thesis",
+                 cubic_only: bool = False) -> MPCUKFAgent:
+    """MPC+UKF with an identified model (default: the task's committed model).
+
+    ``cubic_only=True`` zeroes the y² column of ``E`` (thesis 3.3.1).
+    """
+    m = load_model_arg(model, spec)
+    if not isinstance(cubic_only, bool):
+        raise TypeError(f"cubic_only must be true or false, got {cubic_only!r}")
+    if cubic_only:
         E = np.array(m.E)
-        sq = [j for j, p in enumerate(m.exponents) if p == 2]
+        sq = [j for j, t in enumerate(m.basis) if t.kind == "pow" and t.p == 2]
         E[:, sq] = 0.0
         m = m.replace(E=E, meta={**m.meta, "variant": "cubic-only"})
-    return MPCUKFAgent(m, env_id, n_envs, **config)
+    return MPCUKFAgent(m, spec, n_envs, Q=Q, R_delta=R_delta, q_ratio=q_ratio,
+                       reference=reference, observer=observer, feedthrough=feedthrough)
 
 
-def make_oracle(env_id: str, n_envs: int, model=None, ignore_D: bool = False,
-                spec=None, **config) -> MPCUKFAgent:
+def make_oracle(spec: TaskSpec, n_envs: int, model=None, *, ignore_D: bool = False,
+                Q: float | None = None, R_delta: float | None = None,
+                reference: str = "env", feedthrough: str = "thesis") -> MPCUKFAgent:
     """Oracle: exact ZOH model of the true plant and the true state (Ideal envs).
 
-    ``ignore_D=True`` drops the plant's direct feedthrough from the model (thesis 3.1.2,
-    "D disregarded in the calculation of the MPC input").
+    Built from the spec of the environment it acts on, so a ``dt``/``np_max`` or plant
+    override changes the oracle's model too.  ``ignore_D=True`` drops the plant's direct
+    feedthrough from the model (thesis 3.1.2, "D disregarded in the calculation of the MPC
+    input").
     """
     if model is not None:
         raise ValueError("the oracle builds its own model; do not pass --model")
-    config.setdefault("observer", "true-state")
-    m = exact_zoh_model(env_id, spec)
+    m = exact_zoh_model(spec)
     if ignore_D:
         m = m.replace(D=0.0, meta={**m.meta, "variant": "D ignored"})
-    return MPCUKFAgent(m, env_id, n_envs, name="mpc-oracle", spec=spec, **config)
+    return MPCUKFAgent(m, spec, n_envs, Q=Q, R_delta=R_delta, reference=reference,
+                       observer="true-state", feedthrough=feedthrough, name="mpc-oracle")

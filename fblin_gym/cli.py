@@ -1,106 +1,103 @@
-"""The ``fblin-gym`` command line.
+"""The fblin-gym command line: list tasks and agents, analyse, evaluate, identify, render.
 
-Subcommands
------------
-``list``        registered environments and agents
-``analyse``     distortion analysis of one agent (default open loop) — thesis Fig. 3.3a
-``evaluate``    score an agent against open loop: record, plots, optional rerun log
-``identify``    data-driven identification (BLA → subspace → PNLSS) through an env
-``leaderboard`` render the leaderboards from the committed result records
+Every command takes environment ids as registered with Gymnasium, including your own
+(``fblin_gym.register_env``) and the ``module:id`` form, which imports ``module`` first.
+User errors (an unknown id, agent or option, a bad value, a missing or corrupt file) print
+one line on stderr and exit with status 2 (set ``FBLIN_GYM_DEBUG=1`` for the traceback);
+nothing is computed before the inputs and the output location have been checked.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import textwrap
+import time
 from pathlib import Path
 
-__all__ = ["main"]
+import numpy as np
+
+__all__ = ["build_parser", "env_table_markdown", "main"]
+
+_EPILOG = """\
+examples:
+  fblin-gym list                                             # tasks and agents
+  fblin-gym evaluate fblin_gym/Duffing-v0                    # MPC + UKF, thesis protocol
+  fblin-gym evaluate fblin_gym/Duffing-v0 --env kc=1.2e8 --quick
+  fblin-gym analyse fblin_gym/Beam-v0                        # distortions of the open loop
+  fblin-gym identify fblin_gym/Duffing-v0 --quick            # BLA -> subspace -> PNLSS
+  fblin-gym identify --data measured.npz --order 2 --basis "y^2,y^3"
+  fblin-gym leaderboard                                      # render leaderboards/ pages
+
+'fblin-gym COMMAND --help' describes each command and its options.
+"""
 
 
-def _agent_factory(name: str, env_id: str, model: str | None, config: dict):
-    from baselines.registry import make_agent
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``prog: error: …``) and exit status 2."""
 
-    # validate once (clear errors before any rollout)
-    make_agent(name, env_id, 1, model=model, **config)
-    return lambda n: make_agent(name, env_id, n, model=model, **config)
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _parse_config(items: list[str] | None) -> dict:
-    out = {}
+class UserError(ValueError):
+    """A problem with what the user asked for (reported in one line, exit status 2)."""
+
+
+# -- parsing helpers -------------------------------------------------------------------
+
+
+def _parse_kv(items: list[str] | None, option: str) -> dict:
+    """``KEY=VALUE`` pairs; values are JSON (``1e-5``, ``true``, ``"text"``) or plain text."""
+    out: dict = {}
     for item in items or []:
-        if "=" not in item:
-            raise SystemExit(f"--config takes KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise UserError(f"{option} takes KEY=VALUE, got {item!r}")
+        if key in out:
+            raise UserError(f"{option} {key} given twice")
         try:
-            out[k] = json.loads(v)
+            out[key] = json.loads(text)
         except json.JSONDecodeError:
-            out[k] = v
+            out[key] = text  # plain text, e.g. reference=model
     return out
 
 
-def _fmt(x, spec="8.2f"):
-    return "     n/a" if x is None else format(x, spec)
+def _spec(env_id: str):
+    from .envs import env_spec
+
+    try:
+        return env_spec(env_id)
+    except ValueError as e:
+        raise UserError(f"environment id: {e}") from None
+    except ModuleNotFoundError as e:
+        raise UserError(f"environment id {env_id!r}: {e}") from None
 
 
-def format_record(rec: dict) -> str:
-    """Human-readable summary table of a result record."""
-    lines = [f"{rec['env_id']}  agent={rec['agent'].get('name')}  "
-             f"protocol={rec['protocol']['name']} (R={rec['protocol']['n_realisations']}, "
-             f"P={rec['protocol']['n_periods']})"]
-    for bname, s in rec["summary"].items():
-        lo, hi = s["band"]
-        lines.append(f"  band {bname} ({lo:g}, {hi:g}] Hz")
-        lines.append("                      D_odd   D_even    D_tot  dist/noise")
-        lines.append("                       dBc      dBc      dBc       dB")
-        ol = s.get("open_loop")
-        if ol is not None:
-            lines.append(f"    open loop       {_fmt(ol['d_odd'])} {_fmt(ol['d_even'])} "
-                         f"{_fmt(ol['d_tot'])} {_fmt(ol['dnr_tot'])}")
-        lines.append(f"    agent           {_fmt(s['d_odd'])} {_fmt(s['d_even'])} "
-                     f"{_fmt(s['d_tot'])} {_fmt(s['dnr_tot'])}")
-        if "suppression_tot" in s:
-            lines.append(f"    suppression     {_fmt(s['suppression_odd'])} "
-                         f"{_fmt(s['suppression_even'])} {_fmt(s['suppression_tot'])}")
-        lines.append(f"    linear-dynamics deviation {s['linear_dynamics_deviation_db']:.2f} dB")
-    m = rec["metrics"]
-    lines.append(f"  linear tracking error {m['linear_tracking_error_pct']:.4g} %   "
-                 f"output RMS {m['output_rms_m']:.3e} m   effort RMS(u)/RMS(v) "
-                 f"{m['effort_rms_ratio']:.3f}   max|u| {m['u_max_abs']:.3g}")
-    if "table_3_3" in m:
-        t = m["table_3_3"]
-        lines.append(f"  Table 3.3 row: measured output {t['measured_output_rms_m']:.3e} m, "
-                     f"MPC error {t['mpc_error_rms_m']:.3e} m ({t['mpc_error_pct']:.4f} %), "
-                     f"UKF error {t['ukf_error_rms_m']:.3e} m ({t['ukf_error_pct']:.2f} %)")
-    lines.append(f"  agent {m['agent_us_per_step']:.2f} µs per plant-step; "
-                 f"wall {rec['wall_seconds']:.1f} s")
-    if "sine" in rec:
-        s = rec["sine"]
-        extra = ""
-        if "filtered_tracking_error_pct" in s:
-            extra = f", filtered − ref {s['filtered_tracking_error_pct']:.4g} %"
-        lines.append(f"  sine test {s['amplitude']:g} @ {s['frequency']:g} Hz: tracking error "
-                     f"{s['tracking_error_pct']:.4g} %{extra} (open loop "
-                     f"{s.get('open_loop', {}).get('tracking_error_pct', float('nan')):.4g} %)")
-    return "\n".join(lines)
+def _overridden(spec, env_kw: dict):
+    try:
+        return spec.with_overrides(**env_kw)
+    except (TypeError, ValueError) as e:
+        raise UserError(f"--env: {e}") from None
 
 
-def _default_out(env_id: str, agent: str, quick: bool) -> Path:
-    return Path("runs") / f"{env_id.split('/')[-1]}_{agent}{'_quick' if quick else ''}"
+# -- list --------------------------------------------------------------------------------
 
 
 def env_table_markdown() -> str:
-    """Markdown table of the registered environments, generated from their specs."""
-    from .envs import ENVS, env_spec
+    """Markdown table of the registered fblin_gym tasks, generated from their specs."""
+    from .envs import env_spec, registered_ids
 
     rows = ["| id | plant | observes | agent / outer rate | noise σ | action bound | "
             "reward scale | default task |",
             "|---|---|---|---|---|---|---|---|"]
-    for env_id in sorted(ENVS):
+    for env_id in sorted(i for i in registered_ids() if i.startswith("fblin_gym/")):
         s = env_spec(env_id)
         t = s.task
-        unit = s.plant.input_unit if hasattr(s.plant, "input_unit") else "V"
+        unit = s.input_unit
         obs = "y + noise" if s.noise_std > 0 else "y (noiseless)"
         if s.ideal:
             obs += f", true state ({s.plant.order})"
@@ -115,131 +112,471 @@ def env_table_markdown() -> str:
 
 
 def cmd_list(args) -> int:
-    from baselines.registry import AGENTS
-
-    from .envs import ENVS, env_spec
+    """``fblin-gym list``."""
+    from .agents import agent_names, get_agent
+    from .envs import env_spec, registered_ids
 
     if args.markdown:
         print(env_table_markdown())
         return 0
-    print("environments:")
-    for env_id in sorted(ENVS):
+    print("environments (plant parameters are --env keywords):")
+    for env_id in registered_ids(args.tag):
         s = env_spec(env_id)
-        print(f"  {env_id:34s} agent {1 / s.dt:g} Hz, outer {s.task.fs_outer:g} Hz, "
-              f"noise σ={s.noise_std:g} m, obs {s.obs_dim}, |u| ≤ {s.u_max:g}")
-    print("agents:")
-    for name, (_, desc, needs_model) in sorted(AGENTS.items()):
-        print(f"  {name:30s} {desc}{'  (needs --model)' if needs_model else ''}")
+        tags = ",".join(sorted(s.tags))
+        print(f"  {env_id:34s} {s.description or s.plant.name}  [{tags}]")
+        fam = f"; plant {s.family.describe()}" if s.family is not None else ""
+        print(f"  {'':34s} agent {1 / s.dt:g} Hz, outer {s.task.fs_outer:g} Hz, noise "
+              f"σ={s.noise_std:g} m, |u| ≤ {s.u_max:g} {s.input_unit}{fam}")
+    print("agents (--agent NAME; --config KEY=VALUE keys in brackets):")
+    for name in agent_names():
+        e = get_agent(name)
+        try:
+            keys = e.config_keys()
+        except ImportError as exc:  # an optional dependency is missing
+            keys = None
+            note = f" (unavailable: {exc})"
+        else:
+            note = ""
+        k = "" if keys is None else f" [{', '.join(keys)}]" if keys else ""
+        print(f"  {name:16s} {e.description}{'  (needs --model)' if e.needs_model else ''}"
+              f"{k}{note}")
     return 0
+
+
+# -- analyse / evaluate --------------------------------------------------------------------
+
+
+def _load_model_arg(model: str | None, allow_unstable: bool):
+    """A ``--model`` value: PNLSS model files are loaded (validated) here, others passed on."""
+    if model is None:
+        return None, None
+    p = Path(model)
+    if not p.exists():
+        raise UserError(f"--model {model}: the model file does not exist (the environment id "
+                        "is fine)")
+    if p.suffix.lower() == ".json":
+        from .ident.io import load_model
+
+        try:
+            return load_model(p, allow_unstable=allow_unstable), p
+        except ValueError as e:
+            raise UserError(f"--model: {e}") from None
+    return str(p), p
+
+
+def _settings(spec, agent, config, model_path, proto) -> dict:
+    from .benchmark.outputs import file_sha256
+
+    return {"env_id": spec.env_id, "env_overrides": spec.overrides_json(), "agent": agent,
+            "config": config, "protocol": proto.to_dict(),
+            "model_sha256": file_sha256(model_path) if model_path else None}
+
+
+def _check_rerun_path(path: str | None):
+    if path is None:
+        return None
+    p = Path(path)
+    if p.suffix != ".rrd":
+        raise UserError(f"--rerun must end in .rrd, got {path!r}")
+    from .benchmark.outputs import prepare_output
+
+    prepare_output(p.with_suffix(".json"), force=True, what="--rerun")
+    return p
 
 
 def cmd_evaluate(args, analyse_only: bool = False) -> int:
-    from .benchmark.protocol import evaluate, get_protocol
-    from .benchmark.results import write_json_atomic
-    from .envs import env_spec
+    """``fblin-gym evaluate`` and ``fblin-gym analyse``."""
+    from .agents import check_config, get_agent, make_agent
+    from .benchmark.outputs import RunOutput, default_run_dir, prepare_output
+    from .benchmark.protocol import evaluate
+    from .benchmark.results import format_record, to_jsonable
 
-    config = _parse_config(args.config)
-    factory = _agent_factory(args.agent, args.env_id, args.model, config)
-    proto = get_protocol(args.env_id, "quick" if args.quick else "thesis",
-                         **({"seed": args.seed} if args.seed is not None else {}))
-    info = {"name": args.agent, "model": args.model, "config": config}
-    ev = evaluate(factory, args.env_id, proto, agent_info=info,
-                  open_loop=not analyse_only, sine=not analyse_only,
-                  progress=not args.no_progress, command=["fblin-gym", *sys.argv[1:]])
+    spec = _spec(args.env_id)
+    env_kw = _parse_kv(args.env, "--env")
+    spec_o = _overridden(spec, env_kw)
+    config = _parse_kv(args.config, "--config")
+    entry = get_agent(args.agent)
+    check_config(args.agent, config)
+    model, model_path = _load_model_arg(args.model, args.allow_unstable)
+    if entry.needs_model and model is None:
+        raise UserError(f"agent {args.agent!r} needs --model FILE")
+    try:  # validate the agent once on the env it will act on (clear errors before any work)
+        make_agent(args.agent, spec_o, 1, model=model, **config)
+    except (TypeError, ValueError) as e:
+        raise UserError(f"agent {args.agent!r}: {e}") from None
+    proto = spec_o.protocol("quick" if args.quick else "thesis",
+                            **({"seed": args.seed} if args.seed is not None else {}))
+    out = args.out or default_run_dir("evaluate", spec.env_id, args.agent,
+                                      _settings(spec_o, args.agent, config, model_path, proto))
+    out_path, is_file = prepare_output(out, force=args.force)
+    rerun = _check_rerun_path(getattr(args, "rerun", None))
+    info = {"name": args.agent, "model": str(model_path) if model_path else None,
+            "config": config}
+
+    def factory(spec_, n):
+        return make_agent(args.agent, spec_, n, model=model, **config)
+
+    print(f"{'analysing' if analyse_only else 'evaluating'} {args.agent} on {spec.env_id} "
+          f"({proto.name} protocol: {proto.n_realisations} realisations × {proto.n_periods} "
+          f"periods) …", flush=True)
+    ev = evaluate(factory, spec, proto, agent_info=info, open_loop=not analyse_only,
+                  sine=not analyse_only, progress=not args.no_progress,
+                  command=["fblin-gym", *sys.argv[1:]], env_kwargs=env_kw)
     rec = ev.record
-    if analyse_only:
+    if analyse_only and ev.agent_analysis is not None:
         rec["analysis"] = ev.agent_analysis.to_dict()
-    out = Path(args.out) if args.out else _default_out(args.env_id, args.agent, args.quick)
-    json_path = out if out.suffix == ".json" else out / "record.json"
-    plot_dir = json_path.parent
-    write_json_atomic(rec, json_path)
-    print(format_record(rec))
-    from .viz import plot_distortion, plot_distortion_comparison, plot_sine_test, save_figure
+    run = RunOutput(out_path, is_file, force=args.force)
+    try:
+        if not args.no_plots:
+            from .viz.report import save_evaluation_plots
 
-    band = rec["summary"]["scoring"]["band"]
-    title = f"{args.env_id} — {args.agent}"
-    if analyse_only:
-        fig = plot_distortion(ev.agent_analysis, band=(0, 1.5 * band[1]), title=title)
-        save_figure(fig, plot_dir / "distortion.png")
-    else:
-        for name, blk in rec["summary"].items():
-            hi = blk["band"][1]
-            fig = plot_distortion_comparison(ev.open_loop_analysis, ev.agent_analysis,
-                                             band=(0, 1.5 * hi),
-                                             suptitle=f"{title} ({name} band)")
-            save_figure(fig, plot_dir / f"distortion_{name}.png")
-        spec = env_spec(args.env_id)
-        fig = plot_sine_test(ev.sine_rollout, ev.sine_open_loop, dt=spec.dt,
-                             seconds=2.0 / spec.task.sine_frequency, title=title + " — sine test")
-        save_figure(fig, plot_dir / "sine.png")
-    if getattr(args, "rerun", None):
+            save_evaluation_plots(ev, run, title=f"{spec.env_id} — {args.agent}",
+                                  analyse_only=analyse_only)
+        rec["artefacts"] = run.manifest()
+        text = json.dumps(to_jsonable(rec), indent=1, allow_nan=False) + "\n"
+        record_path = run.commit(text)
+    except BaseException:
+        run.abort()
+        raise
+    print(format_record(rec))
+    if rerun is not None:
         from .viz.rerun_log import log_evaluation
 
-        log_evaluation(ev, args.rerun, spawn=args.spawn, stride=args.rerun_stride)
-        print(f"rerun recording: {args.rerun}")
-    print(f"record: {json_path}\nplots:  {plot_dir}/")
+        log_evaluation(ev, rerun, spawn=args.spawn, stride=args.rerun_stride)
+        print(f"rerun recording: {rerun}")
+    print(f"record: {record_path}")
+    for a in rec["artefacts"].values():
+        print(f"plot:   {record_path.parent / a['file']}")
     return 0
 
 
-def cmd_identify(args) -> int:
-    from .benchmark.identification import run_identify
+# -- identify ------------------------------------------------------------------------------
 
-    return run_identify(args)
+
+def _basis_arg(args):
+    from .systems.basis import Basis
+
+    if args.basis and args.exponents:
+        raise UserError("give --basis or --exponents, not both")
+    try:
+        if args.basis:
+            return Basis.parse(args.basis)
+        if args.exponents:
+            return Basis.parse(args.exponents)
+    except (TypeError, ValueError) as e:
+        raise UserError(f"--basis: {e}") from None
+    return None
+
+
+def _print_identification(stats: dict, rep: dict, validation: str) -> None:
+    ve = stats["validation_error_pct"]
+    th = stats.get("thesis_validation_error_pct") or {}
+    print(f"\nvalidation error std(y − ŷ)/std(y), last period of {validation}:")
+    print(f"  {'model':38s} {'ours':>9s} {'thesis':>9s}")
+    rows = [("parametric BLA", ve["bla"], th.get("bla")),
+            ("PNLSS (this fit)", ve["pnlss"], th.get("pnlss"))]
+    if ve.get("reference_model") is not None:
+        rows.append((f"thesis model ({stats['reference_model']}), same data",
+                     ve["reference_model"], None))
+    for name, ours, ref in rows:
+        print(f"  {name:38s} {ours:8.2f}% {'' if ref is None else f'{ref:8.2f}%':>9s}")
+    ch = rep["choices"]
+    lead = ch.get("lead", {})
+    print(f"choices: {ch['n_excited']} excited lines ({ch['excited_from']}), "
+          f"{ch['n_transient']} transient period(s) dropped ({ch['n_transient_from']}), "
+          f"simulation lead {lead.get('lead_periods', '?')} period(s) ({lead.get('from')})")
+    res = rep["resonance"]
+    print(f"resonance: BLA peak {res['f_bla_peak']:.4f} Hz (9-line smoothed "
+          f"{res['f_bla_peak_smooth']:.4f} Hz), parametric BLA modes "
+          f"{', '.join(f'{f:.4f}' for f in np.atleast_1d(res['f_modes']))} Hz")
+    t = rep["timing"]
+    stages = [k for k in ("collect", "bla", "subspace", "lm_linear", "pnlss", "validation")
+              if k in t]
+    print("time: " + ", ".join(f"{k} {t[k]:.2f} s" for k in stages) +
+          f"; total {t['total']:.2f} s")
+
+
+def _identify_from_data(args, basis):
+    from .ident import identify, load_data
+
+    spec = _spec(args.env_id) if args.env_id else None
+    try:
+        data = load_data(args.data, fs=args.fs, period=args.period)
+    except FileNotFoundError as e:
+        raise UserError(f"--data: {e}") from None
+    except (TypeError, ValueError) as e:
+        raise UserError(f"--data: {e}") from None
+    order = args.order if args.order is not None else (spec.plant.order if spec else None)
+    if basis is None and spec is not None:
+        basis = spec.model_basis()
+    if order is None or basis is None:
+        raise UserError("identify --data needs --order N and --basis (e.g. --basis "
+                        "'y^2,y^3'), or an environment id whose plant gives them")
+    u, y = np.asarray(data.u), np.asarray(data.y)
+    R = u.shape[0]
+    if data.u_val is not None:
+        if args.validation is not None:
+            raise UserError("--validation: the data file carries its own validation data "
+                            "(u_val, y_val)")
+        u_val, y_val, vdesc = data.u_val, data.y_val, "the file's validation data"
+    else:
+        r = R - 1 if args.validation is None else args.validation
+        if not -R <= r < R:
+            raise UserError(f"--validation must be a realisation index in [0, {R - 1}], "
+                            f"got {args.validation}")
+        r %= R
+        if R < 3:
+            raise UserError(f"--data holds {R} realisations: holding one out for validation "
+                            "needs R >= 3 (or put u_val, y_val in the file)")
+        keep = [i for i in range(R) if i != r]
+        u_val, y_val, vdesc = u[r], y[r], f"realisation {r}"
+        u, y = u[keep], y[keep]
+    from .benchmark.results import provenance
+
+    meta = {"data_file": str(Path(args.data).name), "source": data.source,
+            "validation": vdesc, "provenance": provenance(["fblin-gym", *sys.argv[1:]])}
+    t0 = time.perf_counter()
+    try:
+        model, rep = identify(u, y, data.fs, basis, args.order or order, u_val=u_val,
+                              y_val=y_val, progress=None if args.no_progress else True,
+                              meta=meta)
+    except ValueError as e:
+        raise UserError(f"--data {args.data}: {e}") from None
+    rep["timing"]["total"] = time.perf_counter() - t0
+    stats = {"validation_error_pct": {"bla": rep["err_bla_pct"], "pnlss": rep["err_nl_pct"],
+                                      "reference_model": None},
+             "resonance_hz": rep["resonance"], "timing_s": dict(rep["timing"]),
+             "choices": rep["choices"]}
+    return model.replace(meta={**model.meta, "report": stats}), rep, stats, vdesc, data.fs, \
+        f"{Path(args.data).name}"
+
+
+def cmd_identify(args) -> int:
+    """``fblin-gym identify``: from an environment or from a data file."""
+    from .benchmark.outputs import default_run_dir, prepare_output
+    from .ident.io import save_model
+
+    if args.env_id is None and args.data is None:
+        raise UserError("give an environment id or --data FILE")
+    basis = _basis_arg(args)
+    env_kw = _parse_kv(args.env, "--env")
+    if args.data is not None:
+        if env_kw:
+            raise UserError("--env applies to identification through an environment, not to "
+                            "--data")
+        from .benchmark.outputs import file_sha256
+
+        if not Path(args.data).exists():
+            raise UserError(f"--data {args.data}: the file does not exist")
+        settings = {"data_sha256": file_sha256(args.data), "order": args.order,
+                    "basis": None if basis is None else list(basis.labels),
+                    "validation": args.validation, "env_id": args.env_id}
+        name = Path(args.data).stem
+    else:
+        spec = _spec(args.env_id)
+        spec_o = _overridden(spec, env_kw)
+        changes = {}
+        if args.order is not None:
+            changes["order"] = args.order
+        if basis is not None:
+            changes["basis"] = basis
+        try:
+            proto = spec_o.ident_protocol(quick=args.quick, seed=args.seed, **changes)
+        except (TypeError, ValueError) as e:
+            raise UserError(str(e)) from None
+        settings = {"env_id": spec.env_id, "env_overrides": spec_o.overrides_json(),
+                    "protocol": proto.to_dict()}
+        name = spec.env_id
+    out = args.out or (default_run_dir("identify", name, None, settings) / "model.json")
+    out_path, _ = prepare_output(out, force=args.force)
+    if out_path.suffix.lower() != ".json":
+        raise UserError(f"--out must be a .json model file, got {out}")
+    plot_dir = Path(args.plots) if args.plots else out_path.parent
+    if args.plots:
+        prepare_output(plot_dir / f"{out_path.stem}_bla.json", force=True, what="--plots")
+
+    if args.data is not None:
+        print(f"identifying from {args.data} …", flush=True)
+        model, rep, stats, vdesc, fs, title = _identify_from_data(args, basis)
+    else:
+        from .benchmark.identification import identify_task
+
+        print(f"collecting {proto.n_realisations} × {proto.n_periods} periods × "
+              f"{proto.n_points} samples through {spec.env_id} …", flush=True)
+        model, rep, spec_used = identify_task(
+            spec, quick=args.quick, seed=args.seed, env_kwargs=env_kw,
+            progress=not args.no_progress, command=["fblin-gym", *sys.argv[1:]], **changes)
+        stats = model.meta["report"]
+        vdesc = f"realisation {proto.n_realisations - 1}"
+        fs, title = 1.0 / spec_used.dt, spec.env_id
+    save_model(model, out_path)
+    _print_identification(stats, rep, vdesc)
+    print(f"model: {out_path}")
+    if not args.no_plots:
+        from .viz.report import save_identification_plots
+
+        for p in save_identification_plots(rep, fs, plot_dir, out_path.stem, title):
+            print(f"plot:  {p}")
+    return 0
+
+
+# -- leaderboard -----------------------------------------------------------------------------
 
 
 def cmd_leaderboard(args) -> int:
-    from .benchmark.leaderboard import run_leaderboard
+    """``fblin-gym leaderboard``: optionally re-evaluate every entry, then render the pages."""
+    from .benchmark.leaderboard import load_records, render, write_pages
 
-    return run_leaderboard(args)
+    if args.rerun:
+        from .benchmark.entries import load_entries, run_entries
+
+        entries = load_entries(args.entries)
+        run_entries(entries, results=args.results, quick=args.quick, only=args.only,
+                    command=["fblin-gym", *sys.argv[1:]], progress=not args.no_progress)
+    records = load_records(args.results)
+    for path in write_pages(render(records), args.out):
+        print(f"wrote {path}")
+    print(f"{len(records)} record(s) from {args.results}")
+    return 0
+
+
+# -- parser ----------------------------------------------------------------------------------
+
+
+def _fmt_class(prog):
+    return argparse.RawDescriptionHelpFormatter(prog, max_help_position=32, width=100)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fblin-gym``."""
-    p = argparse.ArgumentParser(prog="fblin-gym", description=__doc__.split("\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
-    sl0 = sub.add_parser("list", help="registered environments and agents")
+    p = _Parser(prog="fblin-gym", description=__doc__.split("\n")[0], epilog=_EPILOG,
+                formatter_class=_fmt_class)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                           parser_class=_Parser)
+
+    sl0 = sub.add_parser("list", help="registered tasks and agents", formatter_class=_fmt_class,
+                         description="List the registered fblin_gym tasks (with their plant "
+                                     "parameters) and the registered agents.")
     sl0.add_argument("--markdown", action="store_true",
-                     help="print the environment table of the README")
+                     help="print the task table of the README (Markdown) instead")
+    sl0.add_argument("--tag", help="only tasks with this tag (e.g. benchmark, ideal, beam)")
     sl0.set_defaults(func=cmd_list)
 
-    def agent_args(sp, default_agent):
-        sp.add_argument("env_id", help="registered environment id, e.g. fblin_gym/Duffing-v0")
-        sp.add_argument("--agent", default=default_agent, help="agent name (fblin-gym list)")
-        sp.add_argument("--model", help="model file of a model-based agent")
-        sp.add_argument("--config", nargs="*", metavar="KEY=VALUE",
-                        help="agent configuration overrides (JSON values)")
+    def common(sp, default_agent, what):
+        sp.add_argument("env_id", help="environment id, e.g. fblin_gym/Duffing-v0, a user id "
+                                       "registered with fblin_gym.register_env, or "
+                                       "module:ns/Name-v0")
+        sp.add_argument("--agent", default=default_agent,
+                        help=f"agent name, see 'fblin-gym list' (default: {default_agent})")
+        sp.add_argument("--model", help="model file of a model-based agent (PNLSS .json or a "
+                                        "trained policy's model.zip; default: the task's)")
+        sp.add_argument("--config", action="extend", nargs="+", metavar="KEY=VALUE",
+                        help="agent configuration, JSON values (e.g. q_ratio=20 "
+                             "reference=model); keys: 'fblin-gym list'")
+        sp.add_argument("--env", action="extend", nargs="+", metavar="KEY=VALUE",
+                        help="environment overrides, JSON values: plant parameters (kc=1.2e8), "
+                             "noise_std, dt, np_max, u_max, n_points, rms, …")
         sp.add_argument("--quick", action="store_true",
-                        help="reduced protocol (3 realisations × 3 periods) for tests")
-        sp.add_argument("--seed", type=int, help="base seed (default 0)")
-        sp.add_argument("--out", help="output folder, or a .json path for the record")
+                        help="the task's quick protocol (Duffing: 3 realisations × 3 periods "
+                             "of 10 s) instead of the thesis protocol")
+        sp.add_argument("--seed", type=int,
+                        help="base seed: sub-environment j is seeded seed + j (default 0)")
+        sp.add_argument("--out", help="output: a folder (record.json and plots inside) or a "
+                                      ".json path (plots beside it, named after it); default "
+                                      f"runs/<env>_<agent>_<hash>/, one folder per {what}")
+        sp.add_argument("--force", action="store_true",
+                        help="replace an existing result at --out")
+        sp.add_argument("--no-plots", action="store_true", help="write the record only")
+        sp.add_argument("--allow-unstable", action="store_true",
+                        help="accept a model file whose linear part is unstable")
         sp.add_argument("--no-progress", action="store_true", help="no progress bars")
 
-    sa = sub.add_parser("analyse", help="distortion analysis of one agent (default open loop)")
-    agent_args(sa, "open-loop")
+    sa = sub.add_parser("analyse", formatter_class=_fmt_class,
+                        help="distortion analysis of one agent (default: open loop)",
+                        description="Nonlinear distortion analysis of one agent's closed loop "
+                                    "(default: open loop, thesis Figures 3.3a/3.7): odd and "
+                                    "even detection lines against the noise floor.")
+    common(sa, "open-loop", "configuration")
     sa.set_defaults(func=lambda a: cmd_evaluate(a, analyse_only=True))
-    se = sub.add_parser("evaluate", help="score an agent against open loop")
-    agent_args(se, "mpc-ukf")
-    se.add_argument("--rerun", metavar="FILE.rrd", help="also log the run to a rerun file")
-    se.add_argument("--spawn", action="store_true", help="open the rerun viewer")
+
+    se = sub.add_parser("evaluate", formatter_class=_fmt_class,
+                        help="score an agent against open loop (record, plots, rerun)",
+                        description="Score an agent with the task's distortion protocol "
+                                    "against open loop on the same seeds, plus the sine "
+                                    "test; write the result record and plots.",
+                        epilog="examples:\n  fblin-gym evaluate fblin_gym/Duffing-v0\n"
+                               "  fblin-gym evaluate fblin_gym/DuffingIdeal-v0 --agent "
+                               "mpc-oracle\n  fblin-gym evaluate fblin_gym/Duffing-v0 --agent "
+                               "fl-physics --env kc=1.2e8 --quick\n"
+                               "  fblin-gym evaluate fblin_gym/Duffing-v0 --rerun run.rrd")
+    common(se, "mpc-ukf", "configuration")
+    se.add_argument("--rerun", metavar="FILE.rrd", help="also log the run to a rerun file "
+                                                        "(open it with: rerun FILE.rrd)")
+    se.add_argument("--spawn", action="store_true", help="open the rerun viewer afterwards")
     se.add_argument("--rerun-stride", type=int, default=10, metavar="K",
-                    help="log every K-th sample of the time series (default 10: the "
-                         "thesis protocol is ~32 MB instead of ~340 MB; 1 logs all)")
+                    help="log every K-th sample of the time series (default 10: the thesis "
+                         "protocol is ~32 MB instead of ~340 MB; 1 logs all)")
     se.set_defaults(func=cmd_evaluate)
-    si = sub.add_parser("identify", help="identify a PNLSS model from open-loop data")
-    si.add_argument("env_id")
-    si.add_argument("--out", required=True, help="model file to write (.json)")
-    si.add_argument("--quick", action="store_true", help="reduced protocol for tests")
-    si.add_argument("--seed", type=int, default=0)
-    si.add_argument("--plots", help="folder for the BLA/validation figures "
-                                    "(default: beside the model file)")
-    si.add_argument("--no-progress", action="store_true")
+
+    si = sub.add_parser("identify", formatter_class=_fmt_class,
+                        help="identify a PNLSS model (through an env, or from --data)",
+                        description="Identify a PNLSS model: BLA → subspace → PNLSS fit, "
+                                    "from open-loop multisine data collected through an "
+                                    "environment, or from a measured data file (--data).",
+                        epilog=textwrap.dedent("""\
+                            data files (--data):
+                              .npz / .mat  arrays u, y of shape (R, P, N), fs; optional u_val, y_val
+                              .csv         columns u, y [, realisation, t, role]; --fs or a t column
+                            examples:
+                              fblin-gym identify fblin_gym/Duffing-v0
+                              fblin-gym identify fblin_gym/Duffing-v0 --quick --basis "y^3,y^5"
+                              fblin-gym identify --data run.npz --order 2 --basis "y|y|"
+                            """))
+    si.add_argument("env_id", nargs="?",
+                    help="environment id to collect data through (optional with --data: "
+                         "then only its order and basis are used as defaults)")
+    si.add_argument("--data", metavar="FILE", help="identify from a measured data file")
+    si.add_argument("--fs", type=float, help="sample rate [Hz] of a .csv without a t column")
+    si.add_argument("--period", type=int, help="samples per period of a .csv (default: "
+                                               "detected from u)")
+    si.add_argument("--order", type=int, help="model order (default: the plant's)")
+    si.add_argument("--basis", help="model basis, e.g. 'y^2,y^3', 'y|y|', '3,5,7', "
+                                    "'tanh(y/0.001)' (default: the plant's)")
+    si.add_argument("--exponents", help="monomial exponents, e.g. 2,3 (shorthand for --basis)")
+    si.add_argument("--validation", type=int, metavar="R",
+                    help="realisation of --data held out for validation (default: the last)")
+    si.add_argument("--env", action="extend", nargs="+", metavar="KEY=VALUE",
+                    help="environment overrides, JSON values (e.g. kc=1.2e8)")
+    si.add_argument("--out", help="model file to write (.json; default "
+                                  "runs/identify/<env>_<hash>/model.json)")
+    si.add_argument("--force", action="store_true", help="replace an existing model file")
+    si.add_argument("--quick", action="store_true",
+                    help="the task's quick identification protocol (a few seconds)")
+    si.add_argument("--seed", type=int, default=0, help="seed of the multisine phases and the "
+                                                        "noise (default 0)")
+    si.add_argument("--plots", metavar="DIR", help="folder for the BLA/validation figures "
+                                                   "(default: beside the model file)")
+    si.add_argument("--no-plots", action="store_true", help="write the model only")
+    si.add_argument("--no-progress", action="store_true", help="no progress bars")
     si.set_defaults(func=cmd_identify)
-    sl = sub.add_parser("leaderboard", help="render leaderboards from result records")
-    sl.add_argument("--results", default="leaderboards/results")
-    sl.add_argument("--out", default="leaderboards")
+
+    sl = sub.add_parser("leaderboard", formatter_class=_fmt_class,
+                        help="render the leaderboards from result records",
+                        description="Render leaderboards/*.md from the result records; with "
+                                    "--rerun, first re-evaluate every leaderboard entry "
+                                    "(leaderboards/entries.json).")
+    sl.add_argument("--results", default="leaderboards/results",
+                    help="folder of the result records (default: leaderboards/results)")
+    sl.add_argument("--out", default="leaderboards",
+                    help="folder the pages are written to (default: leaderboards)")
+    sl.add_argument("--entries", default="leaderboards/entries.json",
+                    help="the list of leaderboard entries (default: leaderboards/entries.json)")
     sl.add_argument("--rerun", action="store_true",
-                    help="re-evaluate every agent first (baselines/run_all.py)")
+                    help="re-evaluate every entry first (thesis protocol, minutes each)")
+    sl.add_argument("--only", metavar="SUBSTRING",
+                    help="with --rerun: only entries whose id, agent or label contains it")
     sl.add_argument("--quick", action="store_true", help="with --rerun: quick protocol")
+    sl.add_argument("--no-progress", action="store_true", help="no progress bars")
     sl.set_defaults(func=cmd_leaderboard)
     return p
 
@@ -249,9 +586,19 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ValueError as e:  # bad input: a clear message, not a traceback
-        print(f"fblin-gym: error: {e}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("fblin-gym: interrupted (nothing was written for the unfinished run)",
+              file=sys.stderr)
+        return 130
+    except (UserError, ValueError, TypeError, FileNotFoundError, FileExistsError,
+            ModuleNotFoundError, PermissionError) as e:  # user input: one line, no traceback
+        if os.environ.get("FBLIN_GYM_DEBUG"):
+            raise
+        print(f"fblin-gym {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        print(f"fblin-gym {args.command}: error: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -370,10 +370,12 @@ def _algo_class(name: str):
 
 
 def _read_json(path: Path, what: str) -> dict:
-    if not path.is_file():
+    from fblin_gym._files import read_limited
+
+    if not path.exists():
         raise ValueError(f"{what} not found: {path} (expected beside model.zip)")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(read_limited(path, 16 * 1024 * 1024, what).decode("utf-8"))
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"{what} {path} is not valid JSON: {exc}") from exc
     if not isinstance(data, dict):
@@ -381,29 +383,119 @@ def _read_json(path: Path, what: str) -> dict:
     return data
 
 
-def load_sb3_agent(model_path, env_id: str, n_envs: int) -> SB3Agent:
-    """Load ``model.zip`` with the ``vecnormalize.json`` and ``config.json`` beside it.
+MAX_ZIP_MEMBER_BYTES = 64 * 1024 * 1024
+"""Largest ``policy.pth`` read from a model zip."""
+
+
+def policy_spec(algo: str, args: dict) -> dict:
+    """How to rebuild a trained policy: SB3 policy class and JSON ``policy_kwargs``.
+
+    Stored in ``config.json`` as ``policy`` (runs saved before it existed are rebuilt from
+    their ``args``: ``net_arch`` and, for PPO, ``log_std_init``).
+    """
+    kw = {"net_arch": [int(x) for x in args.get("net_arch", [64, 64])]}
+    if algo == "ppo" and "log_std_init" in args:
+        kw["log_std_init"] = float(args["log_std_init"])
+    return {"class": "MlpPolicy", "policy_kwargs": kw}
+
+
+def _build_policy(algo: str, obs_dim: int, pspec: dict):
+    """A fresh SB3 policy with the training architecture (weights loaded separately)."""
+    from gymnasium import spaces
+
+    if pspec.get("class") != "MlpPolicy":
+        raise ValueError(f"policy class must be 'MlpPolicy', got {pspec.get('class')!r}")
+    kw = pspec.get("policy_kwargs", {})
+    if not isinstance(kw, dict) or set(kw) - {"net_arch", "log_std_init"}:
+        raise ValueError(f"policy_kwargs may hold net_arch and log_std_init only, got {kw!r}")
+    net = kw.get("net_arch", [64, 64])
+    if not (isinstance(net, list) and net and all(isinstance(x, int) and 1 <= x <= 4096
+                                                  for x in net)):
+        raise ValueError(f"net_arch must be a list of layer sizes in [1, 4096], got {net!r}")
+    obs_space = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float64)
+    act_space = spaces.Box(-1.0, 1.0, (1,), np.float64)
+    lr = lambda _progress: 0.0  # noqa: E731  (no optimiser steps: evaluation only)
+    if algo == "ppo":
+        from stable_baselines3.ppo import MlpPolicy
+
+        extra = {"log_std_init": float(kw["log_std_init"])} if "log_std_init" in kw else {}
+        return MlpPolicy(obs_space, act_space, lr, net_arch=list(net), **extra)
+    if algo == "sac":
+        from stable_baselines3.sac import MlpPolicy
+
+        return MlpPolicy(obs_space, act_space, lr, net_arch=list(net))
+    if algo == "td3":
+        from stable_baselines3.td3 import MlpPolicy
+
+        return MlpPolicy(obs_space, act_space, lr, net_arch=list(net))
+    raise ValueError(f"algorithm must be one of {list(ALGOS)}, got {algo!r}")
+
+
+def _policy_weights(path: Path) -> dict:
+    """``policy.pth`` of an SB3 zip, loaded as plain tensors (``weights_only=True``).
+
+    Nothing else in the zip is read: its ``data`` member may carry pickled objects
+    (``":serialized:"`` entries), which SB3's own loader would unpickle — that would run
+    code from a file a user hands us.
+    """
+    import io
+
+    import torch
+
+    from fblin_gym._files import check_regular_file
+
+    check_regular_file(path, "model file", max_bytes=4 * MAX_ZIP_MEMBER_BYTES)
+    try:
+        with zipfile.ZipFile(path) as zf:
+            try:
+                info = zf.getinfo("policy.pth")
+            except KeyError:
+                raise ValueError(f"model file {path} has no policy.pth (not an SB3 model "
+                                 "zip)") from None
+            if info.file_size > MAX_ZIP_MEMBER_BYTES:
+                raise ValueError(f"model file {path}: policy.pth is {info.file_size} bytes, "
+                                 f"more than {MAX_ZIP_MEMBER_BYTES}")
+            raw = zf.read(info)
+    except zipfile.BadZipFile as exc:
+        raise ValueError(f"model file {path} is not a valid zip: {exc}") from None
+    try:
+        state = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many kinds on foreign or damaged data
+        raise ValueError(f"model file {path}: policy.pth is not a plain tensor state dict "
+                         f"({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor)
+                                              for v in state.values()):
+        raise ValueError(f"model file {path}: policy.pth must hold a dict of tensors")
+    return state
+
+
+def load_sb3_agent(model_path, spec, n_envs: int) -> SB3Agent:
+    """Load a trained policy safely: weights from ``model.zip``, the rest from JSON beside it.
+
+    The policy network is rebuilt from ``config.json`` (algorithm, architecture, action
+    mapping) and ``vecnormalize.json`` (observation statistics); only the tensors of
+    ``policy.pth`` are read from the zip, with ``torch.load(weights_only=True)``, so no code
+    in the files is ever executed.
 
     Parameters
     ----------
     model_path : str or Path
         The SB3 model zip (or the run folder holding ``model.zip``).
-    env_id : str
-        Environment the agent will act in (its observation length must match).
+    spec : TaskSpec or str
+        Task of the environment the agent will act in (its observation length must match).
     n_envs : int
 
     Raises
     ------
     ValueError
-        Missing or corrupt files, or an observation length that does not match ``env_id``.
+        Missing or corrupt files, foreign content, or an observation length that does not
+        match the task.
     """
     path = Path(model_path)
     if path.is_dir():
         path = path / "model.zip"
-    if not path.is_file():
+    if not path.exists():
         raise ValueError(f"model file not found: {path}")
-    if not zipfile.is_zipfile(path):
-        raise ValueError(f"model file {path} is not an SB3 model zip (corrupt or wrong file)")
     cfg = _read_json(path.parent / "config.json", "run configuration")
     if cfg.get("format") != FORMAT:
         raise ValueError(f"{path.parent / 'config.json'}: format {cfg.get('format')!r} is not "
@@ -413,44 +505,50 @@ def load_sb3_agent(model_path, env_id: str, n_envs: int) -> SB3Agent:
         mode, scale = cfg["action"]["mode"], float(cfg["action"]["scale"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path.parent / 'config.json'} lacks algo/action: {exc}") from exc
+    if algo not in ALGOS:
+        raise ValueError(f"{path.parent / 'config.json'}: algo must be one of {list(ALGOS)}, "
+                         f"got {algo!r}")
     norm = ObsNormaliser.from_dict(_read_json(path.parent / "vecnormalize.json",
                                               "observation statistics"))
-    spec = env_spec(env_id)
+    spec = env_spec(spec)
     if norm.obs_dim != spec.obs_dim:
         raise ValueError(f"model {path} was trained on observations of length {norm.obs_dim} "
-                         f"({cfg.get('env_id')}); {env_id} has {spec.obs_dim}")
-    cls = _algo_class(algo)
+                         f"({cfg.get('env_id')}); {spec.env_id} has {spec.obs_dim}")
+    pspec = cfg.get("policy") or policy_spec(algo, cfg.get("args") or {})
+    policy = _build_policy(algo, norm.obs_dim, pspec)
+    state = _policy_weights(path)
     try:
-        model = cls.load(path, device="cpu")
-    except Exception as exc:  # SB3 raises many kinds on a damaged zip
-        raise ValueError(f"could not load SB3 {algo.upper()} model {path}: "
-                         f"{type(exc).__name__}: {exc}") from exc
-    return SB3Agent(model, norm, mode, scale, spec.observation_layout, n_envs,
+        policy.load_state_dict(state, strict=True)
+    except (RuntimeError, KeyError) as exc:
+        raise ValueError(f"model file {path}: the weights do not fit the {algo.upper()} "
+                         f"policy described in config.json ({exc})") from None
+    policy.set_training_mode(False)
+    return SB3Agent(policy, norm, mode, scale, spec.observation_layout, n_envs,
                     name=f"sb3-{algo}")
 
 
-def make_sb3(env_id: str, n_envs: int, model=None, torch_threads: int = 1,
-             **config) -> SB3Agent:
+def make_sb3(spec, n_envs: int, model=None, *, torch_threads: int = 1) -> SB3Agent:
     """Registry factory of the ``sb3`` agent: ``--model baselines/trained/RUN/model.zip``.
 
     Parameters
     ----------
-    env_id : str
+    spec : TaskSpec
+        The spec of the environment the agent acts on.
     n_envs : int
     model : str or Path
         Model zip (or run folder); the algorithm, action mapping and observation
-        statistics are read from the files beside it.
+        statistics are read from the JSON files beside it (no pickle is ever loaded).
     torch_threads : int
         ``torch.set_num_threads`` (process-wide; 1 is fastest for these small MLPs).
     """
+    from fblin_gym._validate import as_int
+
     if model is None:
         raise ValueError("agent 'sb3' needs --model PATH/model.zip (see docs/rl.md)")
-    if config:
-        raise ValueError(f"agent 'sb3' takes only torch_threads, got {sorted(config)}")
     import torch
 
-    torch.set_num_threads(int(torch_threads))
-    return load_sb3_agent(model, env_id, n_envs)
+    torch.set_num_threads(as_int("torch_threads", torch_threads, ge=1, le=256))
+    return load_sb3_agent(model, spec, n_envs)
 
 
 # -- callbacks ----------------------------------------------------------------------
@@ -513,14 +611,13 @@ class DistortionEvalCallback(BaseCallback):
 
     def __init__(self, args: CommonArgs, vecnorm, save_dir: Path | None, algo: str):
         super().__init__()
-        from fblin_gym.benchmark.protocol import get_protocol
-
         self.args = args
         self.vecnorm = vecnorm
         self.save_dir = save_dir
         self.algo = algo
-        self.protocol = get_protocol(args.env_id, "quick", n_realisations=2, n_periods=3,
-                                     n_points=int(args.eval_points), seed=VALIDATION_SEED)
+        self.protocol = env_spec(args.env_id).protocol(
+            "quick", n_realisations=2, n_periods=3, n_points=int(args.eval_points),
+            seed=VALIDATION_SEED)
         self.layout = env_spec(args.env_id).observation_layout
         self.history: list[dict] = []
         self.best: dict | None = None
@@ -533,9 +630,9 @@ class DistortionEvalCallback(BaseCallback):
         norm = ObsNormaliser.from_vecnormalize(self.vecnorm)
         t0 = time.perf_counter()
 
-        def factory(n):
+        def factory(spec, n):
             return SB3Agent(self.model, norm, self.args.action_mode, self.args.action_scale,
-                            self.layout, n)
+                            spec.observation_layout, n)
 
         ev = evaluate(factory, self.args.env_id, self.protocol, open_loop=False, sine=False)
         sc = {"step": int(self.model.num_timesteps), **_scores(ev.record),
@@ -604,6 +701,7 @@ def save_artifacts(out_dir: Path, model, normaliser: ObsNormaliser, args: Common
     cfg = {"format": FORMAT, "algo": algo, "env_id": args.env_id,
            "env_kwargs": args.env_kwargs(),
            "action": {"mode": args.action_mode, "scale": float(args.action_scale)},
+           "policy": policy_spec(algo, dataclasses.asdict(args)),
            "obs_dim": normaliser.obs_dim, "args": dataclasses.asdict(args),
            "versions": versions(), **(extra or {})}
     _atomic_write_text(out_dir / "config.json", json.dumps(cfg, indent=1) + "\n")
@@ -659,7 +757,7 @@ def train(algo: str, args: CommonArgs, build_model) -> dict:
     if args.final_eval:
         from fblin_gym.benchmark.protocol import evaluate
 
-        ev = evaluate(lambda n: load_sb3_agent(out_dir / "model.zip", args.env_id, n),
+        ev = evaluate(lambda spec, n: load_sb3_agent(out_dir / "model.zip", spec, n),
                       args.env_id, "quick")
         final = _scores(ev.record)
     extra = {"status": "done", "selected": selected, "evaluations": evalcb.history,

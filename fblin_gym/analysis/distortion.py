@@ -1,4 +1,4 @@
-"""Nonparametric nonlinear distortion analysis (thesis section 2.2.2, SPEC.md section 4).
+"""Nonparametric nonlinear distortion analysis (thesis section 2.2.2).
 
 An odd random-phase multisine excites the odd lines of a period of ``N`` samples, leaving
 one odd line of every group unexcited (odd detection lines) and all even lines unexcited
@@ -378,6 +378,14 @@ class DistortionSummary:
         ``10 log10(p_exc)`` [dB re 1 output unit].
     noise_level_db : float
         ``10 log10(p_noise)`` [dB re 1 output unit].
+    d_odd_dbmean, d_even_dbmean, d_tot_dbmean : float or None
+        The second convention, the *mean of per-line dB levels*: the mean over the
+        detection lines of ``10 log10 level(q)`` minus the mean over the excited lines of
+        ``10 log10 level(q)`` [dB].  How one reads a spectrum plot such as the thesis'
+        figures; unlike the power mean ``d_*`` it is not dominated by the few strongest
+        (resonant) lines.
+    dnr_tot_dbmean, dnr_odd_dbmean, dnr_even_dbmean : float or None
+        Mean over the detection lines of ``10 log10(level(q) / noise(q))`` [dB].
     """
 
     band: tuple[float, float]
@@ -400,6 +408,12 @@ class DistortionSummary:
     dnr_even: float | None
     output_level_db: float
     noise_level_db: float
+    d_odd_dbmean: float | None = None
+    d_even_dbmean: float | None = None
+    d_tot_dbmean: float | None = None
+    dnr_tot_dbmean: float | None = None
+    dnr_odd_dbmean: float | None = None
+    dnr_even_dbmean: float | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready dict (plain floats/ints, ``None`` for empty line sets, no NaN/inf)."""
@@ -416,6 +430,20 @@ def _ratio_db(num: float | None, den: float | None) -> float | None:
     if num is None or den is None:
         return None
     return power_db(num) - power_db(den)
+
+
+def _db_mean(level: np.ndarray) -> float | None:
+    return float(np.mean(power_db(level))) if level.size else None
+
+
+def _db_diff(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None else a - b
+
+
+def _dnr_dbmean(level: np.ndarray, noise: np.ndarray) -> float | None:
+    if not level.size:
+        return None
+    return float(np.mean(np.atleast_1d(power_db(level)) - np.atleast_1d(power_db(noise))))
 
 
 def summarise(analysis: DistortionAnalysis, band) -> DistortionSummary:
@@ -439,7 +467,7 @@ def summarise(analysis: DistortionAnalysis, band) -> DistortionSummary:
     Notes
     -----
     ``D_odd = 10 log10(P_odd/P_exc)`` with the powers the *mean* over the lines of each
-    set (SPEC.md section 4); logarithms use :data:`POWER_FLOOR`.
+    set; logarithms use :data:`POWER_FLOOR`.
     """
     if not isinstance(analysis, DistortionAnalysis):
         raise TypeError(f"analysis must be a DistortionAnalysis, got {type(analysis).__name__}")
@@ -456,6 +484,8 @@ def summarise(analysis: DistortionAnalysis, band) -> DistortionSummary:
     p_det = float(np.mean(np.concatenate([lev_o, lev_v])))
     pn_odd, pn_even = _mean_or_none(noi_o), _mean_or_none(noi_v)
     p_noise = float(np.mean(np.concatenate([noi_o, noi_v])))
+    lev_d, noi_d = np.concatenate([lev_o, lev_v]), np.concatenate([noi_o, noi_v])
+    exc_db = _db_mean(lev_e)
     return DistortionSummary(
         band=band, n_excited=int(lev_e.size), n_odd=int(lev_o.size), n_even=int(lev_v.size),
         p_exc=p_exc, p_odd=p_odd, p_even=p_even, p_det=p_det,
@@ -465,7 +495,12 @@ def summarise(analysis: DistortionAnalysis, band) -> DistortionSummary:
         d_tot=_ratio_db(p_det, p_exc),
         dnr_tot=_ratio_db(p_det, p_noise), dnr_odd=_ratio_db(p_odd, pn_odd),
         dnr_even=_ratio_db(p_even, pn_even),
-        output_level_db=power_db(p_exc), noise_level_db=power_db(p_noise))
+        output_level_db=power_db(p_exc), noise_level_db=power_db(p_noise),
+        d_odd_dbmean=_db_diff(_db_mean(lev_o), exc_db),
+        d_even_dbmean=_db_diff(_db_mean(lev_v), exc_db),
+        d_tot_dbmean=_db_diff(_db_mean(lev_d), exc_db),
+        dnr_tot_dbmean=_dnr_dbmean(lev_d, noi_d), dnr_odd_dbmean=_dnr_dbmean(lev_o, noi_o),
+        dnr_even_dbmean=_dnr_dbmean(lev_v, noi_v))
 
 
 def suppression(before: DistortionSummary, after: DistortionSummary) -> dict:
@@ -479,8 +514,9 @@ def suppression(before: DistortionSummary, after: DistortionSummary) -> dict:
     Returns
     -------
     dict
-        ``{"odd": float | None, "even": float | None, "tot": float}``; ``None`` where a
-        detection set is empty in the band.
+        ``{"odd", "even", "tot"}`` in the power-mean convention and ``{"odd_dbmean",
+        "even_dbmean", "tot_dbmean"}`` in the mean-of-dB convention (:class:`DistortionSummary`);
+        ``None`` where a detection set is empty in the band.
     """
     for name, s in (("before", before), ("after", after)):
         if not isinstance(s, DistortionSummary):
@@ -493,7 +529,10 @@ def suppression(before: DistortionSummary, after: DistortionSummary) -> dict:
         return None if a is None or b is None else float(a - b)
 
     return {"odd": diff(before.d_odd, after.d_odd), "even": diff(before.d_even, after.d_even),
-            "tot": diff(before.d_tot, after.d_tot)}
+            "tot": diff(before.d_tot, after.d_tot),
+            "odd_dbmean": diff(before.d_odd_dbmean, after.d_odd_dbmean),
+            "even_dbmean": diff(before.d_even_dbmean, after.d_even_dbmean),
+            "tot_dbmean": diff(before.d_tot_dbmean, after.d_tot_dbmean)}
 
 
 def linear_dynamics_deviation(analysis: DistortionAnalysis, G_target, band) -> float:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["OpenLoopAgent", "ReplayAgent"]
+__all__ = ["OpenLoopAgent", "ReplayAgent", "make_open_loop"]
 
 
 class OpenLoopAgent:
@@ -66,3 +66,10 @@ class ReplayAgent:
         a = self.u[:, self.t : self.t + 1].copy()
         self.t += 1
         return a, state
+
+
+def make_open_loop(spec, n_envs: int, model=None) -> OpenLoopAgent:
+    """Factory of the ``open-loop`` agent (takes no model and no configuration)."""
+    if model is not None:
+        raise ValueError("open-loop takes no model")
+    return OpenLoopAgent(spec.observation_layout)

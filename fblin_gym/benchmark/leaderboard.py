@@ -12,10 +12,19 @@ Rows and ranking
 * Records of the same environment, protocol and ``agent["group"]`` (the training seeds of
   one RL configuration) form one row showing mean ± sample standard deviation (ddof=1)
   over the seeds.  A record without a group is a row of its own.
-* Rows are ranked by the mean ``D_tot`` of the scoring band (lower is better).  A row whose
-  (mean) linear-dynamics deviation exceeds :data:`LINEAR_DYNAMICS_TOLERANCE_DB` does not
-  preserve the target dynamics — an agent could lower ``D_tot`` merely by suppressing the
-  output — so it is flagged and ranked after every row that does.
+* Rows are ranked by the mean ``D_tot`` of the scoring band (lower is better).  A row is
+  flagged, and listed unranked after every row that is not, when (:data:`RANKING_RULES`)
+
+  - its (mean) linear-dynamics deviation exceeds :data:`LINEAR_DYNAMICS_TOLERANCE_DB`: it
+    does not preserve the target dynamics (an agent could lower ``D_tot`` merely by
+    suppressing the output);
+  - it clips more than :data:`MAX_CLIPPED_PCT` % of its samples at the action bound, or its
+    effort ratio RMS(u)/RMS(v) exceeds :data:`MAX_EFFORT_RATIO`: chattering at the bound is
+    not linearisation, however linear the sampled output looks;
+  - an episode left the safe range (``metrics.terminated``): the figures cover only the
+    samples before it.
+* Every value taken from a record is escaped for Markdown and HTML before it is put on a
+  page, and page file names come from a sanitised id (:func:`page_name`).
 * Protocols are never mixed in one table (``thesis`` first, then ``quick``).
 
 Reproduction check
@@ -32,37 +41,59 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
+import urllib.parse
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from .._atomic import atomic_output
 from .results import RESULT_FORMAT, read_json
 
-__all__ = ["LINEAR_DYNAMICS_TOLERANCE_DB", "QUICK_CHECK_FIELDS", "REQUIRED_FIELDS", "Row",
+__all__ = ["LINEAR_DYNAMICS_TOLERANCE_DB", "MAX_CLIPPED_PCT", "MAX_EFFORT_RATIO",
+           "QUICK_CHECK_FIELDS", "RANKING_RULES", "REQUIRED_FIELDS", "Row",
            "compare_quick_check", "env_short", "get_field", "group_rows", "load_records",
-           "quick_check_values", "render", "run_leaderboard", "validate_record",
-           "write_pages"]
+           "page_name", "quick_check_values", "render", "validate_record", "write_pages"]
 
 LINEAR_DYNAMICS_TOLERANCE_DB = 3.0
 """Largest linear-dynamics deviation [dB] of an entry that preserves the target dynamics."""
+
+MAX_CLIPPED_PCT = 1.0
+"""Largest share [%] of samples clipped at the action bound of a ranked entry."""
+
+MAX_EFFORT_RATIO = 10.0
+"""Largest effort ratio RMS(u)/RMS(v) of a ranked entry."""
+
+RANKING_RULES = (
+    f"linear-dynamics deviation above {LINEAR_DYNAMICS_TOLERANCE_DB:g} dB (the closed loop "
+    "does not preserve the target dynamics: D_tot alone could be gamed by suppressing the "
+    "output)",
+    f"more than {MAX_CLIPPED_PCT:g} % of the samples clipped at the action bound, or an "
+    f"effort ratio RMS(u)/RMS(v) above {MAX_EFFORT_RATIO:g} (chattering at the bound is not "
+    "linearisation)",
+    "an episode left the safe range (unsafe: the figures cover only the samples before it)",
+)
+"""The rules under which an entry is flagged and not ranked (stated on the overview)."""
 
 REQUIRED_FIELDS = (
     "format", "version", "env_id", "agent.name", "agent.config", "protocol.name",
     "protocol.n_realisations", "protocol.n_periods", "protocol.seed", "protocol.band",
     "summary.scoring.d_tot", "summary.scoring.d_odd", "summary.scoring.d_even",
     "summary.scoring.dnr_tot", "summary.scoring.suppression_tot",
+    "summary.scoring.suppression_tot_dbmean",
     "summary.scoring.linear_dynamics_deviation_db", "metrics.linear_tracking_error_pct",
-    "metrics.effort_rms_ratio", "metrics.agent_us_per_step", "provenance.git_commit",
+    "metrics.effort_rms_ratio", "metrics.clipped_pct", "metrics.terminated",
+    "metrics.agent_us_per_step", "provenance.git_commit",
     "provenance.date", "provenance.versions", "provenance.command", "quick_check.protocol",
     "quick_check.values",
 )
 """Dotted paths every leaderboard record must hold."""
 
 _NULLABLE = frozenset({"provenance.git_commit", "summary.scoring.d_odd",
-                       "summary.scoring.d_even"})
-# may be None: no git checkout; a detection set with no line in the band
+                       "summary.scoring.d_even", "metrics.linear_tracking_error_pct",
+                       "metrics.effort_rms_ratio"})
+# may be None: no git checkout; a detection set with no line in the band; a signal metric
+# that cannot be computed (a zero reference)
+_SUMMARY_FIELDS = tuple(p for p in REQUIRED_FIELDS if p.startswith("summary."))
 
 QUICK_CHECK_FIELDS = (
     "summary.scoring.d_tot", "summary.scoring.d_odd", "summary.scoring.d_even",
@@ -79,6 +110,7 @@ _COLUMNS = (
     ("D_odd [dBc]", "summary.scoring.d_odd", ".2f"),
     ("D_even [dBc]", "summary.scoring.d_even", ".2f"),
     ("suppression [dB]", "summary.scoring.suppression_tot", ".2f"),
+    ("suppression, line-dB mean [dB]", "summary.scoring.suppression_tot_dbmean", ".2f"),
     ("dist./noise [dB]", "summary.scoring.dnr_tot", ".2f"),
     ("lin. tracking error [%]", "metrics.linear_tracking_error_pct", ".4g"),
     ("lin.-dyn. deviation [dB]", "summary.scoring.linear_dynamics_deviation_db", ".2f"),
@@ -90,8 +122,9 @@ _LDD = "summary.scoring.linear_dynamics_deviation_db"
 _DTOT = "summary.scoring.d_tot"
 # effort and clipping beside the score: a law that chatters at the input bound can still
 # score well on the sampled output (the one-step inverse does)
-_OVERVIEW_COLUMNS = ("D_tot [dBc]", "suppression [dB]", "lin. tracking error [%]",
-                     "lin.-dyn. deviation [dB]", "effort", "clipped [%]")
+_OVERVIEW_COLUMNS = ("D_tot [dBc]", "suppression [dB]", "suppression, line-dB mean [dB]",
+                     "lin. tracking error [%]", "lin.-dyn. deviation [dB]", "effort",
+                     "clipped [%]")
 _N_TOP = 5
 _PROTOCOL_ORDER = ("thesis", "quick")
 _FLAG = "⚠"
@@ -100,7 +133,35 @@ _MISSING = object()
 
 def env_short(env_id: str) -> str:
     """``fblin_gym/Duffing-v0`` → ``Duffing-v0`` (file names of records and pages)."""
-    return env_id.split("/")[-1]
+    return str(env_id).split(":")[-1].split("/")[-1]
+
+
+def page_name(env_id: str) -> str:
+    """Sanitised page file name of an id: letters, digits, ``.``, ``-``, ``_`` only."""
+    stem = "".join(c if c.isascii() and (c.isalnum() or c in "-_.") else "_"
+                   for c in env_short(env_id)).lstrip(".") or "env"
+    return f"{stem[:100]}.md"
+
+
+def _esc(text) -> str:
+    """A record value as safe Markdown/HTML text: one line, HTML and table syntax escaped."""
+    import html
+
+    t = " ".join(str(text).split())  # no newlines: no injected headings or rows
+    t = html.escape(t, quote=True)
+    for ch in "\\|[]*_#`":
+        t = t.replace(ch, "\\" + ch)
+    return t
+
+
+def _code(text) -> str:
+    """A record value as an inline code span (CommonMark shows its content literally)."""
+    t = " ".join(str(text).split())
+    n = 1
+    while "`" * n in t:  # a fence longer than any backtick run inside
+        n += 1
+    fence = "`" * n
+    return f"{fence} {t} {fence}" if n > 1 else f"`{t}`"
 
 
 def get_field(record: Mapping, path: str, default=_MISSING):
@@ -134,17 +195,23 @@ def validate_record(record, where: str = "record") -> None:
         raise ValueError(f"{where}: unsupported record version {record.get('version')!r} "
                          f"(this fblin_gym reads version {RESULT_FORMAT['version']})")
     missing, absent = [], object()
+    unsafe_no_summary = (get_field(record, "metrics.terminated", False) is True
+                         and record.get("summary") is None)
     for p in REQUIRED_FIELDS:
+        if unsafe_no_summary and p in _SUMMARY_FIELDS:
+            continue  # an unsafe run too short for a distortion analysis
         v = get_field(record, p, absent)
         if v is absent or (v is None and p not in _NULLABLE):
             missing.append(p)
     if missing:
         raise ValueError(f"{where}: missing required field(s) {missing} (see the "
                          "'What a record must contain' section of leaderboards/README.md)")
-    for p in (_DTOT, _LDD):
+    for p in ((_DTOT, _LDD) if not unsafe_no_summary else ()):
         v = get_field(record, p)
-        if not isinstance(v, int | float) or not math.isfinite(v):
+        if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
             raise ValueError(f"{where}: {p} must be a finite number, got {v!r}")
+    if not isinstance(record.get("env_id"), str):
+        raise ValueError(f"{where}: env_id must be a string")
 
 
 def load_records(folder) -> dict[str, dict]:
@@ -216,6 +283,8 @@ def compare_quick_check(expected: Mapping, record: Mapping, rtol: float = 1e-6,
 
 # -- rows -------------------------------------------------------------------------------
 
+_FLAG_LDD, _FLAG_EFFORT, _FLAG_UNSAFE = "lin.-dyn.", "effort", "unsafe"
+
 
 @dataclass(frozen=True)
 class Row:
@@ -228,14 +297,16 @@ class Row:
         Entry label (group name for grouped seeds).
     agent : str
     configuration : str
-        Human-readable configuration (``key=value``, model file).
+        Human-readable configuration (escaped Markdown: agent, ``key=value``, model file,
+        environment overrides).
     files : tuple of str
         Record file names, ordered by training seed then name.
     stats : dict
         Column path → ``(mean, std, n)``; ``std`` is ``None`` for ``n == 1``; ``mean`` is
         ``None`` when no record defines the quantity.
-    flagged : bool
-        Mean linear-dynamics deviation above :data:`LINEAR_DYNAMICS_TOLERANCE_DB`.
+    flags : tuple of str
+        Why the row is not ranked (:data:`RANKING_RULES`): ``"lin.-dyn."``, ``"effort"``,
+        ``"unsafe"``; empty for a ranked row.
     records : tuple of dict
     """
 
@@ -246,8 +317,13 @@ class Row:
     configuration: str
     files: tuple
     stats: dict
-    flagged: bool
+    flags: tuple
     records: tuple
+
+    @property
+    def flagged(self) -> bool:
+        """Whether the row breaks a ranking rule (and is listed unranked)."""
+        return bool(self.flags)
 
     @property
     def anchor(self) -> str:
@@ -261,7 +337,7 @@ class Row:
 
 
 def _slug(text: str) -> str:
-    return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")
+    return "".join(c if c.isascii() and c.isalnum() else "-" for c in text.lower()).strip("-")
 
 
 def _label(record: Mapping, fname: str) -> str:
@@ -277,21 +353,29 @@ def _model_name(model) -> str:
     return p.parent.name if p.name == "model.zip" else p.name
 
 
+def _kv(k, v) -> str:
+    return f"{k}={v if isinstance(v, str) else json.dumps(v, default=str)}"
+
+
 def _format_config(records: tuple) -> str:
-    """Agent name; ``key=value`` (seed excluded); model (common prefix for seed groups)."""
+    """Agent; ``key=value`` (seed excluded); model (common prefix for seed groups); overrides."""
     ag = records[0]["agent"]
-    parts = [f"`{_agent_name(records[0])}`"]
-    parts += [f"{k}={v if isinstance(v, str) else json.dumps(v)}"
-              for k, v in sorted(_config_without_seed(ag.get("config")).items())]
+    parts = [_code(_agent_name(records[0]))]
+    parts += [_esc(_kv(k, v)) for k, v in sorted(_config_without_seed(ag.get("config")).items())]
     models = sorted({_model_name(r["agent"]["model"]) for r in records
                      if r["agent"].get("model")})
     if len(models) == 1:
-        parts.append(f"model {models[0]}")
+        parts.append(f"model {_esc(models[0])}")
     elif models:
         lo, hi = models[0], models[-1]  # sorted: their common prefix is everyone's
         n = next((i for i, (a, b) in enumerate(zip(lo, hi, strict=False)) if a != b),
                  min(len(lo), len(hi)))
-        parts.append(f"models {lo[:n]}* ({len(models)})")
+        parts.append(rf"models {_esc(lo[:n])}\* ({len(models)})")
+    ov = records[0].get("env_overrides") or {}
+    if ov:
+        items = [_kv(k, v) if k != "plant" else "plant=" + str((v or {}).get("name", "custom"))
+                 for k, v in sorted(ov.items())]
+        parts.append("env " + _esc(", ".join(items)))
     return "; ".join(parts)
 
 
@@ -306,7 +390,7 @@ def _training_seed(record: Mapping):
 
 
 def _mean_std(values: list) -> tuple:
-    vals = [float(v) for v in values if v is not None]
+    vals = [float(v) for v in values if v is not None and not isinstance(v, bool)]
     if not vals:
         return (None, None, 0)
     n = len(vals)
@@ -315,6 +399,20 @@ def _mean_std(values: list) -> tuple:
         return (mean, None, 1)
     var = math.fsum((v - mean) ** 2 for v in vals) / (n - 1)
     return (mean, math.sqrt(var), n)
+
+
+def _flags(stats: dict, records: tuple) -> tuple:
+    flags = []
+    ldd = stats[_LDD][0]
+    if ldd is not None and ldd > LINEAR_DYNAMICS_TOLERANCE_DB:
+        flags.append(_FLAG_LDD)
+    clip, eff = stats["metrics.clipped_pct"][0], stats["metrics.effort_rms_ratio"][0]
+    if (clip is not None and clip > MAX_CLIPPED_PCT) or (eff is not None
+                                                        and eff > MAX_EFFORT_RATIO):
+        flags.append(_FLAG_EFFORT)
+    if any(get_field(r, "metrics.terminated", False) for r in records):
+        flags.append(_FLAG_UNSAFE)
+    return tuple(flags)
 
 
 def group_rows(records: Mapping[str, Mapping]) -> list[Row]:
@@ -353,22 +451,21 @@ def group_rows(records: Mapping[str, Mapping]) -> list[Row]:
                                  f"or configuration ({sorted(agents)}, {sorted(configs)})")
         stats = {path: _mean_std([get_field(r, path, None) for r in recs])
                  for _, path, _ in _COLUMNS}
-        ldd = stats[_LDD][0]
+        stats["metrics.terminated"] = (None, None, 0)
         rows.append(Row(env_id=env_id, protocol=proto,
                         label=name if kind == "group" else _label(first, name),
                         agent=_agent_name(first), configuration=_format_config(recs),
                         files=tuple(m[0] for m in members), stats=stats,
-                        flagged=ldd is not None and ldd > LINEAR_DYNAMICS_TOLERANCE_DB,
-                        records=recs))
+                        flags=_flags(stats, recs), records=recs))
     return sorted(rows, key=lambda r: (_env_order(r.env_id), _protocol_order(r.protocol),
                                        r.sort_key()))
 
 
 def _env_order(env_id: str):
-    from ..envs.registration import BENCHMARK_ENVS
+    from ..envs.registration import benchmark_ids
 
-    return (0, BENCHMARK_ENVS.index(env_id), env_id) if env_id in BENCHMARK_ENVS \
-        else (1, 0, env_id)
+    bench = benchmark_ids()
+    return (0, bench.index(env_id), env_id) if env_id in bench else (1, 0, env_id)
 
 
 def _protocol_order(name: str):
@@ -387,7 +484,8 @@ def _num(mean, std, fmt: str) -> str:
 
 
 def _cell(text: str) -> str:
-    return str(text).replace("|", "\\|").replace("\n", " ")
+    """A table cell of already-escaped text (pipes of generated Markdown kept escaped)."""
+    return str(text).replace("\n", " ")
 
 
 def _steps(n) -> str:
@@ -401,6 +499,7 @@ def _steps(n) -> str:
 def _budget(row: Row) -> str:
     steps = sorted({get_field(r, "training.total_timesteps", None) for r in row.records}
                    - {None})
+    steps = [s for s in steps if isinstance(s, int | float) and not isinstance(s, bool)]
     if not steps:
         return "—"
     return " / ".join(f"{_steps(s)} steps" for s in steps)
@@ -410,7 +509,7 @@ def _seeds(row: Row) -> str:
     seeds = [_training_seed(r) for r in row.records]
     if all(s is None for s in seeds):
         return "—"
-    shown = ", ".join("?" if s is None else str(s) for s in seeds)
+    shown = ", ".join("?" if s is None else _esc(s) for s in seeds)
     return f"{len(seeds)} ({shown})"
 
 
@@ -419,14 +518,15 @@ def _commit(row: Row) -> str:
     for r in row.records:
         p = r["provenance"]
         c = p.get("git_commit")
-        text = "unknown" if not c else str(c)[:7] + ("+dirty" if p.get("git_dirty") else "")
+        text = "unknown" if not c else _esc(str(c)[:7]) + ("+dirty" if p.get("git_dirty")
+                                                            else "")
         if text not in out:
             out.append(text)
     return ", ".join(out)
 
 
 def _date(row: Row) -> str:
-    dates = sorted({str(r["provenance"]["date"])[:10] for r in row.records})
+    dates = sorted({_esc(str(r["provenance"]["date"])[:10]) for r in row.records})
     return dates[0] if len(dates) == 1 else f"{dates[0]} … {dates[-1]}"
 
 
@@ -447,8 +547,13 @@ def _value_cells(row: Row, columns) -> list[str]:
     for h in columns:
         path, fmt = fmts[h]
         text = _num(row.stats[path][0], row.stats[path][1], fmt)
-        if path == _LDD and row.flagged:
+        if path == _LDD and _FLAG_LDD in row.flags:
             text += f" {_FLAG}"
+        if path in ("metrics.effort_rms_ratio", "metrics.clipped_pct") and \
+                _FLAG_EFFORT in row.flags:
+            text += f" {_FLAG}"
+        if path == _DTOT and _FLAG_UNSAFE in row.flags:
+            text += f" {_FLAG} unsafe"
         cells.append(text)
     return cells
 
@@ -464,15 +569,14 @@ def _table(header: list[str], body: list[list[str]]) -> list[str]:
 def _protocol_heading(row: Row) -> str:
     p = row.records[0]["protocol"]
     lo, hi = p["band"]
-    return (f"{p['name']} protocol: R = {p['n_realisations']} realisations × "
-            f"P = {p['n_periods']} periods, scoring band ({lo:g}, {hi:g}] Hz")
+    return (f"{_esc(p['name'])} protocol: R = {int(p['n_realisations'])} realisations × "
+            f"P = {int(p['n_periods'])} periods, scoring band ({lo:g}, {hi:g}] Hz")
 
 
 def _flag_note() -> str:
-    return (f"{_FLAG} linear-dynamics deviation above {LINEAR_DYNAMICS_TOLERANCE_DB:g} dB: "
-            "the closed loop does not preserve the target dynamics (the distortion metric "
-            "alone could be gamed by suppressing the output), so the entry is not ranked and "
-            "is listed after the entries that do.")
+    rules = "; ".join(f"({i}) {r}" for i, r in enumerate(RANKING_RULES, 1))
+    return (f"{_FLAG} not ranked, listed after the ranked entries, because of a ranking "
+            f"rule: {rules}.")
 
 
 _FULL_HEADER = ["rank", "agent", "configuration", *[h for h, _, _ in _COLUMNS],
@@ -480,7 +584,7 @@ _FULL_HEADER = ["rank", "agent", "configuration", *[h for h, _, _ in _COLUMNS],
 
 
 def _env_page(env_id: str, rows: list[Row]) -> str:
-    out = [f"# {env_id} — leaderboard", "",
+    out = [f"# {_esc(env_id)} — leaderboard", "",
            "_Generated by `fblin-gym leaderboard` from the result records in "
            "[`results/`](results/); do not edit by hand._", "",
            "Columns are defined in the [overview](README.md#columns). Mean ± sample standard "
@@ -488,7 +592,7 @@ def _env_page(env_id: str, rows: list[Row]) -> str:
     for proto in sorted({r.protocol for r in rows}, key=_protocol_order):
         prow = [r for r in rows if r.protocol == proto]
         out += [f"## {_protocol_heading(prow[0])}", ""]
-        body = [[rank, f"[{r.label}](#{r.anchor})", r.configuration,
+        body = [[rank, f"[{_esc(r.label)}](#{r.anchor})", r.configuration,
                  *_value_cells(r, [h for h, _, _ in _COLUMNS]), _budget(r), _seeds(r),
                  _commit(r), _date(r)] for rank, r in zip(_rank_cells(prow), prow, strict=True)]
         out += _table(_FULL_HEADER, body)
@@ -503,50 +607,60 @@ def _env_page(env_id: str, rows: list[Row]) -> str:
 
 def _n_points(env_id: str, protocol: Mapping) -> str:
     if protocol.get("n_points"):
-        return str(protocol["n_points"])
-    from ..envs.registration import ENVS, env_spec
+        return _esc(protocol["n_points"])
+    from ..envs.registration import env_spec
 
-    if env_id in ENVS:
+    try:
         return f"{env_spec(env_id).task.n_points} (env default)"
-    return "env default"
+    except (ValueError, TypeError, ModuleNotFoundError):
+        return "env default"
 
 
 def _provenance(row: Row) -> list[str]:
     first = row.records[0]
     p = first["protocol"]
     out = [f'<a id="{row.anchor}"></a>', "",
-           f"### {row.label} ({row.protocol} protocol)", "",
+           f"### {_esc(row.label)} ({_esc(row.protocol)} protocol)", "",
            f"- configuration: {row.configuration}",
-           f"- protocol: {p['name']}, R = {p['n_realisations']}, P = {p['n_periods']} "
-           f"(first {p.get('n_transient', 1)} dropped), seed {p['seed']}, "
-           f"outer samples per period {_n_points(row.env_id, p)}, "
+           f"- protocol: {_esc(p['name'])}, R = {int(p['n_realisations'])}, "
+           f"P = {int(p['n_periods'])} (first {int(p.get('n_transient', 1))} dropped), "
+           f"seed {int(p['seed'])}, outer samples per period {_n_points(row.env_id, p)}, "
            f"scoring band ({p['band'][0]:g}, {p['band'][1]:g}] Hz"]
+    if row.flags:
+        out.append(f"- not ranked: {', '.join(row.flags)}")
     for fname, r in zip(row.files, row.records, strict=True):
         prov = r["provenance"]
         seed = _training_seed(r)
-        head = f"- record [`{fname}`](results/{fname})"
+        head = f"- record [{_code(fname)}](results/{urllib.parse.quote(fname)})"
         if seed is not None:
-            head += f" (training seed {seed})"
+            head += f" (training seed {_esc(seed)})"
         out.append(head)
+        m = r.get("metrics") or {}
+        if m.get("terminated"):
+            out.append(f"  - unsafe: left the safe range at agent sample "
+                       f"{_esc(m.get('terminated_at_step'))}")
         cmd = get_field(r, "reproduce.command", None)
         if cmd:
-            out.append(f"  - reproduce: `{cmd}`")
-        out.append(f"  - produced by: `{' '.join(map(str, prov.get('command') or []))}`")
-        commit = prov.get("git_commit") or "unknown"
+            out.append(f"  - reproduce: {_code(cmd)}")
+        out.append(f"  - produced by: {_code(' '.join(map(str, prov.get('command') or [])))}")
+        commit = _esc(prov.get("git_commit") or "unknown")
         dirty = " (uncommitted changes)" if prov.get("git_dirty") else ""
-        out.append(f"  - commit {commit}{dirty}, {prov.get('date')}")
-        versions = ", ".join(f"{k} {v}" for k, v in sorted(prov.get("versions", {}).items()))
-        out.append(f"  - versions: {versions}; python {prov.get('python', '?')}")
+        out.append(f"  - commit {commit}{dirty}, {_esc(prov.get('date'))}")
+        versions = ", ".join(f"{_esc(k)} {_esc(v)}"
+                             for k, v in sorted((prov.get("versions") or {}).items()))
+        out.append(f"  - versions: {versions}; python {_esc(prov.get('python', '?'))}")
         mach = prov.get("machine") or {}
-        out.append(f"  - machine: {mach.get('platform', '?')}, {mach.get('cpu_count', '?')} "
-                   f"CPUs; evaluation wall time {_num(r.get('wall_seconds'), None, '.1f')} s")
+        out.append(f"  - machine: {_esc(mach.get('platform', '?'))}, "
+                   f"{_esc(mach.get('cpu_count', '?'))} CPUs; evaluation wall time "
+                   f"{_num(r.get('wall_seconds'), None, '.1f')} s")
         model = r["agent"].get("model")
         if model:
             sha = r["agent"].get("model_sha256")
-            out.append(f"  - model `{model}`" + (f" (sha256 {sha[:12]}…)" if sha else ""))
+            out.append(f"  - model {_code(model)}" + (f" (sha256 {_esc(str(sha)[:12])}…)"
+                                                      if sha else ""))
         tr = r.get("training") or {}
         if tr:
-            tr_items = ", ".join(f"{k} {tr[k]}" for k in sorted(tr) if k != "seed")
+            tr_items = ", ".join(f"{_esc(k)} {_esc(tr[k])}" for k in sorted(tr) if k != "seed")
             out.append(f"  - training: {tr_items}")
     out.append("")
     return out
@@ -558,20 +672,21 @@ def _overview(rows: list[Row]) -> str:
            "_Generated by `fblin-gym leaderboard` from the result records in "
            "[`results/`](results/); do not edit by hand._", "",
            "Agents are scored by the nonlinear distortion that remains in the closed loop "
-           "(nonparametric distortion analysis with odd random-phase multisines; record "
-           "schema in the [main README](../README.md#result-records-schema-fblin_gymresult-"
-           "version-1)) over the scoring band, and ranked by D_tot (lower is better). "
-           "Entries whose closed loop deviates from the target linear dynamics by more than "
-           f"{LINEAR_DYNAMICS_TOLERANCE_DB:g} dB are flagged {_FLAG} and not ranked.", ""]
+           "(nonparametric distortion analysis with odd random-phase multisines; every figure "
+           "is defined in [docs/protocol.md](../docs/protocol.md)) over the scoring band, "
+           "and ranked by D_tot (lower is better).", "",
+           "**Ranking rules.** An entry is flagged " + _FLAG + " and not ranked (it is "
+           "listed after the ranked entries) if any of these holds:", ""]
+    out += [f"{i}. {rule}" for i, rule in enumerate(RANKING_RULES, 1)] + [""]
     for env_id in envs:
         erows = [r for r in rows if r.env_id == env_id]
         proto = min({r.protocol for r in erows}, key=_protocol_order)
         prow = [r for r in erows if r.protocol == proto]
-        page = f"{env_short(env_id)}.md"
-        out += [f"## {env_id}", "",
+        page = page_name(env_id)
+        out += [f"## {_esc(env_id)}", "",
                 f"Top entries, {_protocol_heading(prow[0])}. Full table, all protocols and "
-                f"provenance: [{page}]({page}).", ""]
-        body = [[rank, f"[{r.label}]({page}#{r.anchor})", r.configuration,
+                f"provenance: [{_esc(page)}]({page}).", ""]
+        body = [[rank, f"[{_esc(r.label)}]({page}#{r.anchor})", r.configuration,
                  *_value_cells(r, _OVERVIEW_COLUMNS), _seeds(r)]
                 for rank, r in list(zip(_rank_cells(prow), prow, strict=True))[:_N_TOP]]
         out += _table(["rank", "agent", "configuration", *_OVERVIEW_COLUMNS, "seeds"], body)
@@ -585,8 +700,12 @@ def _overview(rows: list[Row]) -> str:
 _COLUMNS_DOC = [
     "## Columns", "",
     "- **D_tot / D_odd / D_even** [dBc]: mean output power at all / odd / even detection "
-    "lines relative to the mean power at the excited lines, over the scoring band.",
-    "- **suppression** [dB]: D_tot of open loop on the same seeds minus the agent's D_tot.",
+    "lines relative to the mean power at the excited lines, over the scoring band "
+    "(power mean over lines).",
+    "- **suppression** [dB]: D_tot of open loop on the same seeds minus the agent's D_tot "
+    "(power mean: dominated by the strongest, resonant lines of the open loop).",
+    "- **suppression, line-dB mean** [dB]: the same with every level in dB averaged over "
+    "the lines (how one reads a spectrum plot such as the thesis' figures).",
     "- **dist./noise** [dB]: detection-line power over the noise estimate at those lines "
     "(≈ 0 dB: the remaining distortion is buried in noise).",
     "- **lin. tracking error** [%]: std(y_true − y_ref) / std(y_ref) after the transient "
@@ -605,18 +724,18 @@ _COLUMNS_DOC = [
 
 _PRODUCED_DOC = [
     "## How the records are produced", "",
-    "`baselines/run_all.py` holds the list of leaderboard entries (environment, agent, "
-    "configuration, model, label) and evaluates each with the thesis protocol "
-    "(`fblin_gym.benchmark.protocol.evaluate`), writing "
-    "`results/<env>__<label>.json` atomically. Regenerate everything with",
-    "", "```sh", "fblin-gym leaderboard --rerun        # or: python baselines/run_all.py; "
-    "fblin-gym leaderboard", "```", "",
+    "[`entries.json`](entries.json) lists the leaderboard entries (environment, agent, "
+    "configuration, model, environment overrides, label); `fblin-gym leaderboard --rerun` "
+    "evaluates each with the thesis protocol (`fblin_gym.benchmark.protocol.evaluate`), "
+    "writing `results/<env>__<label>.json` atomically, then renders these pages:",
+    "", "```sh", "fblin-gym leaderboard --rerun        # all entries, then the pages",
+    "fblin-gym leaderboard --rerun --only mpc-ukf", "fblin-gym leaderboard                "
+    "# the pages only", "```", "",
     "(`--quick` writes `<env>__<label>__quick.json` with the quick protocol instead, shown "
-    "in separate tables; `python baselines/run_all.py --only SUBSTRING` re-runs a subset.) "
-    "Entries whose agent is not registered or whose model file is missing are skipped with "
-    "a note. Each record also stores a `quick_check`: the quick-protocol result of the "
-    "same agent and seed, which the test suite re-evaluates to check that committed "
-    "records are reproduced.", ""]
+    "in separate tables.) Entries whose agent is not registered or whose model file is "
+    "missing are skipped with a note. Each record also stores a `quick_check`: the "
+    "quick-protocol result of the same agent and seed, which the test suite re-evaluates "
+    "to check that committed records are reproduced.", ""]
 
 
 def _submission_doc() -> list[str]:
@@ -634,27 +753,28 @@ def _submission_doc() -> list[str]:
         "   ```python",
         "   actions, state = agent.predict(obs, state=None, episode_start=None,",
         "                                  deterministic=True)",
-        "   # obs: (n_envs, obs_dim) → actions: (n_envs, 1) plant input u [N]",
+        "   # obs: (n_envs, obs_dim) → actions: (n_envs, 1) plant input u",
         "   ```", "",
         "   Reset internal state (observers) for the rows flagged in `episode_start`. "
         "Optionally expose `config` (a dict, stored in the record; learned agents: "
         "`total_timesteps`, `seed`) and `record()` (per-step values to log). The "
-        "observation layout is `env.unwrapped.spec_.observation_layout` "
+        "observation layout is `env.unwrapped.task_spec.observation_layout` "
         "(`fblin_gym/envs/core.py`).",
-        "2. **Register** a factory `make(env_id, n_envs, model=None, **config)` under a name "
-        "in `baselines/registry.py` (`fblin-gym list` shows the registered agents).",
+        "2. **Register** a factory `make(spec, n_envs, model=None, **config)` with "
+        "`fblin_gym.agents.register_agent`, or from your own package through the "
+        "`fblin_gym.agents` entry-point group (`fblin-gym list` shows the registered "
+        "agents).",
         "3. **Evaluate** with the thesis protocol:", "",
         "   ```sh",
         "   fblin-gym evaluate fblin_gym/Duffing-v0 --agent NAME [--model FILE] "
-        "[--config KEY=VALUE ...] --out runs/NAME",
+        "[--config KEY=VALUE ...]",
         "   ```", "",
-        "4. **Add an entry** to `ENTRIES` in `baselines/run_all.py`, run "
-        "`python baselines/run_all.py --only LABEL` and `fblin-gym leaderboard`, and open a "
-        "pull request with the record in `leaderboards/results/` and the re-rendered pages "
-        "(the tests check both).", "",
-        "**What a record must contain** (JSON, format `fblin_gym.result` version 1, written "
-        "by `evaluate`; `run_all.py` adds `agent.label`, `agent.group`, `training`, "
-        "`reproduce` and `quick_check`):", "", fields, ""]
+        "4. **Add an entry** to [`entries.json`](entries.json), run `fblin-gym leaderboard "
+        "--rerun --only LABEL`, and open a pull request with the record in "
+        "`leaderboards/results/` and the re-rendered pages (the tests check both).", "",
+        "**What a record must contain** (JSON, format `fblin_gym.result` version "
+        f"{RESULT_FORMAT['version']}, written by `evaluate`; `--rerun` adds `agent.label`, "
+        "`agent.group`, `training`, `reproduce` and `quick_check`):", "", fields, ""]
 
 
 def render(records: Mapping[str, Mapping]) -> dict[str, str]:
@@ -669,7 +789,7 @@ def render(records: Mapping[str, Mapping]) -> dict[str, str]:
     -------
     dict
         Page file name (relative to the leaderboard folder) → Markdown text:
-        ``README.md`` and one ``<env-short>.md`` per environment.
+        ``README.md`` and one :func:`page_name` page per environment.
 
     Raises
     ------
@@ -678,27 +798,14 @@ def render(records: Mapping[str, Mapping]) -> dict[str, str]:
         configuration.
     """
     if not records:
-        raise ValueError("no result records to render (run baselines/run_all.py first)")
+        raise ValueError("no result records to render (fblin-gym leaderboard --rerun first)")
     for fname, rec in records.items():
         validate_record(rec, fname)
     rows = group_rows(records)
     pages = {"README.md": _overview(rows)}
     for env_id in sorted({r.env_id for r in rows}, key=_env_order):
-        pages[f"{env_short(env_id)}.md"] = _env_page(
-            env_id, [r for r in rows if r.env_id == env_id])
+        pages[page_name(env_id)] = _env_page(env_id, [r for r in rows if r.env_id == env_id])
     return pages
-
-
-def _write_text_atomic(text: str, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_pages(pages: Mapping[str, str], out_dir) -> list[Path]:
@@ -706,30 +813,10 @@ def write_pages(pages: Mapping[str, str], out_dir) -> list[Path]:
     out_dir = Path(out_dir)
     paths = []
     for name in sorted(pages):
+        if Path(name).name != name or name.startswith("."):
+            raise ValueError(f"page name {name!r} must be a plain file name")
         path = out_dir / name
-        _write_text_atomic(pages[name], path)
+        with atomic_output(path, "w") as fh:
+            fh.write(pages[name])
         paths.append(path)
     return paths
-
-
-def run_leaderboard(args) -> int:
-    """``fblin-gym leaderboard``: optionally re-evaluate every entry, then render.
-
-    Parameters
-    ----------
-    args : argparse.Namespace
-        ``results`` (records folder), ``out`` (pages folder), ``rerun`` (run
-        ``baselines/run_all.py`` first), ``quick`` (with ``rerun``: quick protocol).
-    """
-    if getattr(args, "rerun", False):
-        from baselines.run_all import run_all
-
-        quick = bool(getattr(args, "quick", False))
-        run_all(results=args.results, quick=quick,
-                command=["fblin-gym", "leaderboard", "--rerun", "--results", str(args.results),
-                         *(["--quick"] if quick else [])])
-    records = load_records(args.results)
-    for path in write_pages(render(records), args.out):
-        print(f"wrote {path}")
-    print(f"{len(records)} record(s) from {args.results}")
-    return 0

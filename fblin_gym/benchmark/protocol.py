@@ -1,19 +1,30 @@
-"""The evaluation protocol that scores any agent (SPEC.md section 4).
+"""The evaluation protocol that scores any agent.
 
-``evaluate`` runs the distortion protocol — R realisations × P periods of the
-environment's odd random-phase multisine, one realisation per sub-environment of the
-native vector environment — for the agent and, on the same seeds, open loop; then the
-sine test.  It returns a result record (JSON-ready dict, schema in the README) and the
-raw artefacts (rollouts and analyses) for plots and rerun logging.
+``evaluate`` runs the distortion protocol — R realisations × P periods of the task's odd
+random-phase multisine, one realisation per sub-environment of the native vector
+environment — for the agent and, on the same seeds, open loop; then the sine test.  It
+returns a result record (JSON-ready dict, schema in :mod:`fblin_gym.benchmark.results`) and
+the raw artefacts (rollouts and analyses) for plots and rerun logging.
+
+The protocols themselves (sizes, bands) are fields of the task's spec
+(:attr:`~fblin_gym.envs.spec.TaskSpec.protocols`).  The agent is built by
+``agent_factory(spec, n_envs)`` from the spec of the vector environment it acts on, with
+every ``env_kwargs`` override applied.
 
 Alignment: the rollout records ``y[:, t] = y(t+1)`` against ``v[:, t]``, a one-sample
 advance, so the target FRF used for the linear-dynamics deviation is
 ``z·C (zI − Ad)⁻¹ Bd`` with ``z = e^{jωΔt}``.
+
+Unsafe episodes.  If a sub-environment leaves its safe range (the plant or the agent
+diverged), the rollout stops there; the record says ``metrics.terminated`` with the sample
+``metrics.terminated_at_step`` and the rows, the signal metrics cover the samples before it,
+and the distortion summary uses the complete periods before it when at least
+``n_transient + 2`` of them exist (``summary_periods`` says how many), and is ``null``
+otherwise.  Leaderboards flag such entries and do not rank them.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -26,7 +37,8 @@ from ..analysis import (
     summarise,
     suppression,
 )
-from ..envs.registration import ENVS
+from ..envs.registration import env_spec
+from ..envs.spec import Protocol, TaskSpec
 from .agents import OpenLoopAgent
 from .results import RESULT_FORMAT, provenance
 from .rollout import Rollout, make_vec, rollout
@@ -36,108 +48,18 @@ __all__ = ["PROTOCOL_NAMES", "Evaluation", "Protocol", "evaluate", "get_protocol
 PROTOCOL_NAMES = ("thesis", "quick")
 
 
-@dataclass(frozen=True)
-class Protocol:
-    """A distortion-analysis protocol.
-
-    Attributes
-    ----------
-    name : str
-        ``"thesis"`` (the thesis' sizes) or ``"quick"`` (reduced, for tests).
-    n_realisations, n_periods, n_transient : int
-        R, P and the leading periods dropped as transient.
-    seed : int
-        Sub-environment ``j`` is reset with ``seed + j`` (agent and open loop alike).
-    band : tuple of float
-        Scoring band (f_lo, f_hi] [Hz].
-    extended_band : tuple of float or None
-        A second band reported beside the scoring band.
-    resonance_band : tuple of float or None
-        A band around the (stiffened) first resonance, reported as ``resonance``.
-    n_points : int or None
-        Outer samples per period (None: the environment default).
-    rms : float or None
-        Multisine RMS (None: the environment default).
-    sine_seconds, sine_transient_seconds : float
-        Duration of the sine test and the leading part excluded from its error.
-    """
-
-    name: str
-    n_realisations: int
-    n_periods: int
-    band: tuple[float, float]
-    n_transient: int = 1
-    seed: int = 0
-    extended_band: tuple[float, float] | None = None
-    resonance_band: tuple[float, float] | None = None
-    n_points: int | None = None
-    rms: float | None = None
-    # The target's rigid mode has 2.24 % damping (time constant ≈ 2 s): the first 5 s
-    # of the sine test are a transient, measured to add ≈ 4 % to the steady-state error.
-    sine_seconds: float = 10.0
-    sine_transient_seconds: float = 5.0
-
-    def __post_init__(self):
-        if self.n_realisations < 1:
-            raise ValueError(f"n_realisations must be >= 1, got {self.n_realisations}")
-        if self.n_periods - self.n_transient < 2:
-            raise ValueError("need n_periods - n_transient >= 2 for a noise estimate, got "
-                             f"n_periods={self.n_periods}, n_transient={self.n_transient}")
-
-    def replace(self, **changes) -> Protocol:
-        """Copy with fields replaced."""
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        """JSON-ready description."""
-        return dataclasses.asdict(self)
-
-    def reset_options(self) -> dict:
-        """``reset`` options of the multisine task."""
-        opts = {"task": "multisine", "n_periods": self.n_periods}
-        if self.n_points is not None:
-            opts["n_points"] = self.n_points
-        if self.rms is not None:
-            opts["rms"] = self.rms
-        return opts
-
-
-# Benchmark task per environment: the thesis protocol and its scoring bands.
-_THESIS = {
-    "duffing": dict(n_realisations=10, n_periods=5, band=(0.0, 14.0)),
-    # beam: the rigid-body mode sits at 3.6 Hz (linear) / ≈ 5.4 Hz (stiffened, open loop)
-    "beam": dict(n_realisations=5, n_periods=4, band=(0.0, 15.0), extended_band=(0.0, 50.0),
-                 resonance_band=(3.0, 8.0)),
-}
-_QUICK = {
-    "duffing": dict(n_realisations=3, n_periods=3, n_points=1000, sine_seconds=4.0,
-                    sine_transient_seconds=2.0),
-    "beam": dict(n_realisations=3, n_periods=3, n_points=820, sine_seconds=4.0,
-                 sine_transient_seconds=2.0),
-}
-
-
-def _family(env_id: str) -> str:
-    if env_id not in ENVS:
-        raise ValueError(f"unknown environment id {env_id!r}; registered: {sorted(ENVS)}")
-    return "beam" if "Beam" in env_id else "duffing"
-
-
-def get_protocol(env_id: str, name: str = "thesis", **overrides) -> Protocol:
-    """The named protocol for ``env_id`` (``"thesis"`` or ``"quick"``), with overrides."""
-    if name not in PROTOCOL_NAMES:
-        raise ValueError(f"protocol must be one of {PROTOCOL_NAMES}, got {name!r}")
-    fam = _family(env_id)
-    kw = dict(_THESIS[fam])
-    if name == "quick":
-        kw.update(_QUICK[fam])
-    kw.update(overrides)
-    return Protocol(name=name, **kw)
+def get_protocol(env, name: str = "thesis", **overrides) -> Protocol:
+    """The named protocol of a task (an id or a TaskSpec), with fields overridden."""
+    return env_spec(env).protocol(name, **overrides)
 
 
 @dataclass
 class Evaluation:
-    """Result record plus the artefacts behind it (for plots and rerun)."""
+    """Result record plus the artefacts behind it (for plots and rerun).
+
+    ``spec`` is the task spec the run used (overrides applied); the analyses are ``None``
+    when an episode ended too early for a distortion analysis.
+    """
 
     record: dict
     agent_rollout: Rollout
@@ -146,15 +68,16 @@ class Evaluation:
     open_loop_analysis: object | None
     sine_rollout: Rollout | None
     sine_open_loop: Rollout | None
+    spec: TaskSpec | None = None
 
 
-def _periods(x: np.ndarray, P: int) -> np.ndarray:
-    R, T = x.shape
-    return x.reshape(R, P, T // P)
+def _periods(x: np.ndarray, P: int, N: int) -> np.ndarray:
+    return x[:, : P * N].reshape(x.shape[0], P, N)
 
 
-def _std_ratio_pct(num: np.ndarray, den: np.ndarray) -> float:
-    return float(100.0 * np.std(num) / np.std(den))
+def _std_ratio_pct(num: np.ndarray, den: np.ndarray) -> float | None:
+    d = float(np.std(den))
+    return float(100.0 * np.std(num) / d) if d > 0 and np.all(np.isfinite(num)) else None
 
 
 def _spectra(analysis, f_max: float) -> dict:
@@ -168,9 +91,12 @@ def _spectra(analysis, f_max: float) -> dict:
     return out
 
 
-def _analyse(ro: Rollout, lines, P: int, n_transient: int):
-    return distortion_analysis(_periods(ro.v, P), _periods(ro.y_meas, P), lines,
+def _analyse(ro: Rollout, lines, P: int, N: int, n_transient: int):
+    return distortion_analysis(_periods(ro.v, P, N), _periods(ro.y_meas, P, N), lines,
                                n_transient=n_transient)
+
+
+_SUPPRESSION_KEYS = ("odd", "even", "tot", "odd_dbmean", "even_dbmean", "tot_dbmean")
 
 
 def _summary_block(an, band, an_ol, target_frf) -> dict:
@@ -178,29 +104,33 @@ def _summary_block(an, band, an_ol, target_frf) -> dict:
     if an_ol is not None:
         s["open_loop"] = summarise(an_ol, band).to_dict()
         sup = suppression(summarise(an_ol, band), summarise(an, band))
-        s["suppression_odd"], s["suppression_even"], s["suppression_tot"] = (
-            sup["odd"], sup["even"], sup["tot"])
+        for k in _SUPPRESSION_KEYS:
+            s[f"suppression_{k}"] = sup[k]
     s["linear_dynamics_deviation_db"] = linear_dynamics_deviation(an, target_frf, band)
     return s
 
 
-def _signal_metrics(ro: Rollout, P: int, n_transient: int) -> dict:
-    N = ro.n_steps // P
-    sl = slice(n_transient * N, None)
+def _signal_metrics(ro: Rollout, start: int) -> dict:
+    """Signal figures after sample ``start`` (the transient periods) of what was recorded."""
+    sl = slice(min(start, max(ro.n_steps - 1, 0)), None)
     u, v = ro.u[:, sl], ro.v[:, sl]
     yt, yr, ym = ro.y_true[:, sl], ro.y_ref[:, sl], ro.y_meas[:, sl]
+    v_rms = float(np.sqrt(np.mean(v**2)))
     m = {"linear_tracking_error_pct": _std_ratio_pct(yt - yr, yr),
          "output_rms_m": float(np.sqrt(np.mean(ym**2))),
          "true_output_rms_m": float(np.sqrt(np.mean(yt**2))),
-         "effort_rms_ratio": float(np.sqrt(np.mean(u**2)) / np.sqrt(np.mean(v**2))),
+         "effort_rms_ratio": float(np.sqrt(np.mean(u**2))) / v_rms if v_rms > 0 else None,
          "u_max_abs": float(np.max(np.abs(u))),
          "n_clipped": int(ro.n_clipped.sum()),
          "clipped_pct": float(100 * ro.n_clipped.sum() / ro.u.size),
-         "terminated": bool(ro.terminated.any())}
+         "terminated": bool(ro.terminated.any()),
+         "terminated_at_step": ro.terminated_at,
+         "terminated_rows": np.flatnonzero(ro.terminated).tolist(),
+         "samples_scored": int(yt.shape[1])}
     yf = ro.extra.get("y_filt")
-    if yf is not None:
+    if yf is not None and ro.n_steps > start + 1:
         # extra[:, t] is at sample t while y_true/y_ref[:, t] are at t+1: shift by one
-        yf_, yr_, yt_ = _align_filtered(yf, ro.y_ref, ro.y_true, n_transient * N)
+        yf_, yr_, yt_ = _align_filtered(yf, ro.y_ref, ro.y_true, start)
         # thesis Table 3.3: RMS values and ratios to the measured output RMS
         rms_meas = np.sqrt(np.mean(ym**2))
         mpc = np.sqrt(np.mean((yf_ - yr_) ** 2))
@@ -219,34 +149,58 @@ def _align_filtered(yf, y_ref, y_true, start: int):
 
 
 def _sine_metrics(ro: Rollout, transient_steps: int) -> dict:
-    sl = slice(transient_steps, None)
+    start = min(transient_steps, max(ro.n_steps - 1, 0))
+    sl = slice(start, None)
     yt, yr = ro.y_true[:, sl], ro.y_ref[:, sl]
     out = {"tracking_error_pct": _std_ratio_pct(yt - yr, yt),
            "u_max_abs": float(np.max(np.abs(ro.u[:, sl]))),
-           "output_rms_m": float(np.sqrt(np.mean(yt**2)))}
+           "output_rms_m": float(np.sqrt(np.mean(yt**2))),
+           "terminated": bool(ro.terminated.any()),
+           "terminated_at_step": ro.terminated_at}
     yf = ro.extra.get("y_filt")
-    if yf is not None:
-        yf_, yr_, yt_ = _align_filtered(yf, ro.y_ref, ro.y_true, transient_steps)
+    if yf is not None and ro.n_steps > start + 1:
+        yf_, yr_, yt_ = _align_filtered(yf, ro.y_ref, ro.y_true, start)
         out["filtered_tracking_error_pct"] = _std_ratio_pct(yf_ - yr_, yt_)
         out["observer_error_pct"] = _std_ratio_pct(yf_ - yt_, yt_)
     return out
 
 
-def evaluate(agent_factory, env_id: str, protocol: Protocol | str = "thesis",
+def _complete_periods(ro: Rollout, N: int, P: int) -> int:
+    """Number of whole periods recorded (all of them unless the rollout stopped early)."""
+    return min(P, ro.n_steps // N)
+
+
+def _target_frf(spec: TaskSpec, an, lines) -> np.ndarray:
+    Ad, Bd, Cr = spec.target()
+    f = an.freqs[lines.excited]
+    return np.exp(2j * np.pi * f * spec.dt) * state_space_frf(Ad, Bd, Cr, 0.0, spec.dt, f)
+
+
+def _bands(proto: Protocol) -> dict:
+    bands = {"scoring": proto.band}
+    if proto.extended_band is not None:
+        bands["extended"] = proto.extended_band
+    if proto.resonance_band is not None:
+        bands["resonance"] = proto.resonance_band
+    return bands
+
+
+def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
              agent_info: dict | None = None, open_loop: bool = True, sine: bool = True,
              progress: bool = False, command: list[str] | None = None,
              env_kwargs: dict | None = None) -> Evaluation:
-    """Score an agent on ``env_id`` with the distortion protocol and the sine test.
+    """Score an agent on a task with the distortion protocol and the sine test.
 
     Parameters
     ----------
     agent_factory : callable
-        ``agent_factory(n_envs) -> agent``; a fresh agent (SB3 ``predict`` protocol) for
-        each rollout.
-    env_id : str
-        Registered environment id.
+        ``agent_factory(spec, n_envs) -> agent``: a fresh agent (SB3 ``predict`` protocol)
+        for each rollout, built from the :class:`~fblin_gym.envs.spec.TaskSpec` of the
+        vector environment it will act on (overrides applied).
+    env : str or TaskSpec
+        Registered id (``"module:id"`` form too) or a task spec.
     protocol : Protocol or str
-        A :class:`Protocol` or a name for :func:`get_protocol`.
+        A :class:`Protocol` or the name of one of the task's protocols.
     agent_info : dict, optional
         Name and configuration of the agent (stored in the record).
     open_loop : bool
@@ -258,67 +212,78 @@ def evaluate(agent_factory, env_id: str, protocol: Protocol | str = "thesis",
     command : list of str, optional
         The command line to store in the provenance.
     env_kwargs : dict, optional
-        ``gym.make_vec`` overrides (e.g. another ``plant``); stored in the record.
+        ``gym.make`` overrides (plant parameters, noise, rates, …); they reach the agent
+        through the spec and are stored in the record as ``env_overrides``.
 
     Returns
     -------
     Evaluation
     """
     t0 = time.perf_counter()
-    proto = get_protocol(env_id, protocol) if isinstance(protocol, str) else protocol
+    base = env_spec(env)
     env_kwargs = dict(env_kwargs or {})
+    spec = base.with_overrides(**env_kwargs)  # validates the overrides before any work
+    proto = spec.protocol(protocol) if isinstance(protocol, str) else protocol
+    if not isinstance(proto, Protocol):
+        raise TypeError(f"protocol must be a Protocol or a name, got {type(protocol).__name__}")
     R, P = proto.n_realisations, proto.n_periods
     opts = proto.reset_options()
-    venv = make_vec(env_id, R, **env_kwargs)
-    spec = venv.unwrapped.spec_
+    venv = make_vec(base, R, **env_kwargs)
+    spec = venv.unwrapped.task_spec
+    N = (proto.n_points or spec.task.n_points) * spec.np_max
 
     def run(agent, options, n_envs=R):
-        env = venv if n_envs == R else make_vec(env_id, n_envs, **env_kwargs)
-        return rollout(agent, env_id, n_envs, proto.seed, options=options, env=env,
-                       progress=progress)
+        env_ = venv if n_envs == R else make_vec(base, n_envs, **env_kwargs)
+        try:
+            return rollout(agent, env_, seed=proto.seed, options=options, progress=progress)
+        finally:
+            if env_ is not venv:
+                env_.close()
 
-    ro = run(agent_factory(R), opts)
+    ro = run(agent_factory(spec, R), opts)
     lines = venv.unwrapped.task_lines[0].at_rate(1.0 / spec.dt)
-    an = _analyse(ro, lines, P, proto.n_transient)
-    ro_ol = an_ol = None
+    ro_ol = None
     if open_loop:
         ro_ol = run(OpenLoopAgent(spec.observation_layout), opts)
-        an_ol = _analyse(ro_ol, lines, P, proto.n_transient)
-    Ad, Bd, Cr = spec.target()
-    z = np.exp(2j * np.pi * an.freqs[lines.excited] * spec.dt)
-    target = z * state_space_frf(Ad, Bd, Cr, 0.0, spec.dt, an.freqs[lines.excited])
-
-    bands = {"scoring": proto.band}
-    if proto.extended_band is not None:
-        bands["extended"] = proto.extended_band
-    if proto.resonance_band is not None:
-        bands["resonance"] = proto.resonance_band
-    summary = {k: _summary_block(an, b, an_ol, target) for k, b in bands.items()}
-    metrics = _signal_metrics(ro, P, proto.n_transient)
+    # complete periods available to the analysis (fewer if some episode terminated)
+    P_used = min(_complete_periods(ro, N, P),
+                 _complete_periods(ro_ol, N, P) if ro_ol is not None else P)
+    analysable = P_used - proto.n_transient >= 2
+    an = an_ol = None
+    summary = None
+    bands = _bands(proto)
+    if analysable:
+        an = _analyse(ro, lines, P_used, N, proto.n_transient)
+        if ro_ol is not None:
+            an_ol = _analyse(ro_ol, lines, P_used, N, proto.n_transient)
+        target = _target_frf(spec, an, lines)
+        summary = {k: _summary_block(an, b, an_ol, target) for k, b in bands.items()}
+    metrics = _signal_metrics(ro, proto.n_transient * N)
     n_steps = ro.n_steps * R
-    metrics["agent_us_per_step"] = 1e6 * ro.agent_seconds / n_steps
+    metrics["agent_us_per_step"] = 1e6 * ro.agent_seconds / max(n_steps, 1)
     metrics["agent_seconds"] = ro.agent_seconds
     metrics["rollout_seconds"] = ro.wall_seconds
     f_max = 1.5 * max(b[1] for b in bands.values())
     record = {
         **RESULT_FORMAT,
-        "env_id": env_id,
+        "env_id": spec.env_id,
         "agent": dict(agent_info or {"name": getattr(agent_factory, "__name__", "agent")}),
         "protocol": proto.to_dict(),
-        "env_kwargs": {k: repr(v) for k, v in env_kwargs.items()},
+        "env_overrides": spec.overrides_json(),
         "summary": summary,
+        "summary_periods": P_used if analysable else 0,
         "metrics": metrics,
-        "spectra": {"agent": _spectra(an, f_max),
+        "spectra": {"agent": _spectra(an, f_max) if an is not None else None,
                     "open_loop": _spectra(an_ol, f_max) if an_ol is not None else None},
     }
     if open_loop:
-        record["open_loop_metrics"] = _signal_metrics(ro_ol, P, proto.n_transient)
+        record["open_loop_metrics"] = _signal_metrics(ro_ol, proto.n_transient * N)
     ro_s = ro_s_ol = None
     if sine:
         n_out = round(proto.sine_seconds * spec.task.fs_outer)
         s_opts = {"task": "sine", "n_samples": n_out}
         tr = round(proto.sine_transient_seconds / spec.dt)
-        ro_s = run(agent_factory(1), s_opts, n_envs=1)
+        ro_s = run(agent_factory(spec, 1), s_opts, n_envs=1)
         record["sine"] = {"amplitude": spec.task.sine_amplitude,
                           "frequency": spec.task.sine_frequency,
                           "seconds": proto.sine_seconds, **_sine_metrics(ro_s, tr)}
@@ -328,4 +293,4 @@ def evaluate(agent_factory, env_id: str, protocol: Protocol | str = "thesis",
     venv.close()
     record["wall_seconds"] = time.perf_counter() - t0
     record["provenance"] = provenance(command)
-    return Evaluation(record, ro, ro_ol, an, an_ol, ro_s, ro_s_ol)
+    return Evaluation(record, ro, ro_ol, an, an_ol, ro_s, ro_s_ol, spec)

@@ -1,7 +1,7 @@
 """Result records: provenance, JSON-safe conversion and atomic writes.
 
-A result record is a JSON object (schema ``fblin_gym.result``, version 1; documented in
-the README, section "Result records").  Records are written atomically (temporary
+A result record is a JSON object (schema ``fblin_gym.result``, version 2; every key is
+documented in ``docs/protocol.md``).  Records are written atomically (temporary
 file in the target folder, then :func:`os.replace`) so a crash never leaves a
 half-written file.
 """
@@ -21,10 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_output
+from .._files import MAX_JSON_BYTES, read_limited
 
-__all__ = ["RESULT_FORMAT", "provenance", "read_json", "to_jsonable", "write_json_atomic"]
+__all__ = ["RESULT_FORMAT", "format_record", "provenance", "read_json", "to_jsonable",
+           "write_json_atomic"]
 
-RESULT_FORMAT = {"format": "fblin_gym.result", "version": 1}
+RESULT_FORMAT = {"format": "fblin_gym.result", "version": 2}
 _PACKAGES = ("fblin-gym", "numpy", "scipy", "gymnasium", "numba", "filterpy",
              "stable-baselines3", "torch", "rerun-sdk")
 
@@ -92,12 +94,85 @@ def write_json_atomic(obj, path) -> Path:
 def read_json(path, expect_format: str | None = None) -> dict:
     """Read a JSON file; raise ``ValueError`` naming the file if it is corrupt or foreign."""
     path = Path(path)
+    raw = read_limited(path, MAX_JSON_BYTES, what="JSON file")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not a UTF-8 text file ({e})") from None
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from e
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
     if expect_format is not None and (not isinstance(data, dict)
                                       or data.get("format") != expect_format):
         raise ValueError(f"{path}: expected a {expect_format!r} file, found format "
                          f"{data.get('format') if isinstance(data, dict) else type(data)!r}")
     return data
+
+
+def _fmt(x, spec="8.2f"):
+    return "     n/a" if x is None else format(x, spec)
+
+
+def _pct(x, spec=".4g") -> str:
+    return "n/a" if x is None else f"{format(x, spec)} %"
+
+
+def format_record(rec: dict) -> str:
+    """Human-readable summary table of a result record (what ``fblin-gym evaluate`` prints)."""
+    p = rec["protocol"]
+    lines = [f"{rec['env_id']}  agent={rec['agent'].get('name')}  "
+             f"protocol={p['name']} (R={p['n_realisations']}, P={p['n_periods']})"]
+    ov = rec.get("env_overrides") or {}
+    if ov:
+        lines.append("  environment overrides: " + ", ".join(
+            f"{k}={v if k != 'plant' else v.get('name', 'plant')}" for k, v in sorted(ov.items())))
+    m = rec["metrics"]
+    if m.get("terminated"):
+        lines.append(f"  UNSAFE: the episode left the safe range at agent sample "
+                     f"{m.get('terminated_at_step')} (rows {m.get('terminated_rows')}); "
+                     "figures below cover the samples before it")
+    summary = rec.get("summary")
+    if summary is None:
+        lines.append("  distortion analysis: not computable (fewer than n_transient + 2 "
+                     "complete periods before the episode ended)")
+    for bname, s in (summary or {}).items():
+        lo, hi = s["band"]
+        lines.append(f"  band {bname} ({lo:g}, {hi:g}] Hz")
+        lines.append("                      D_odd   D_even    D_tot  dist/noise  "
+                     "(power mean over lines)")
+        lines.append("                       dBc      dBc      dBc       dB")
+        ol = s.get("open_loop")
+        if ol is not None:
+            lines.append(f"    open loop       {_fmt(ol['d_odd'])} {_fmt(ol['d_even'])} "
+                         f"{_fmt(ol['d_tot'])} {_fmt(ol['dnr_tot'])}")
+        lines.append(f"    agent           {_fmt(s['d_odd'])} {_fmt(s['d_even'])} "
+                     f"{_fmt(s['d_tot'])} {_fmt(s['dnr_tot'])}")
+        if "suppression_tot" in s:
+            lines.append(f"    suppression     {_fmt(s['suppression_odd'])} "
+                         f"{_fmt(s['suppression_even'])} {_fmt(s['suppression_tot'])}")
+            if s.get("suppression_tot_dbmean") is not None:
+                lines.append(f"    suppression     {_fmt(s.get('suppression_odd_dbmean'))} "
+                             f"{_fmt(s.get('suppression_even_dbmean'))} "
+                             f"{_fmt(s.get('suppression_tot_dbmean'))}            "
+                             "(mean of per-line dB)")
+        lines.append(f"    linear-dynamics deviation {s['linear_dynamics_deviation_db']:.2f} dB")
+    eff = m.get("effort_rms_ratio")
+    lines.append(f"  linear tracking error {_pct(m['linear_tracking_error_pct'])}   "
+                 f"output RMS {m['output_rms_m']:.3e} m   effort RMS(u)/RMS(v) "
+                 f"{'n/a' if eff is None else format(eff, '.3f')}   max|u| {m['u_max_abs']:.3g}"
+                 f"   clipped {m.get('clipped_pct', 0.0):.3g} %")
+    if "table_3_3" in m:
+        t = m["table_3_3"]
+        lines.append(f"  Table 3.3 row: measured output {t['measured_output_rms_m']:.3e} m, "
+                     f"MPC error {t['mpc_error_rms_m']:.3e} m ({t['mpc_error_pct']:.4f} %), "
+                     f"UKF error {t['ukf_error_rms_m']:.3e} m ({t['ukf_error_pct']:.2f} %)")
+    lines.append(f"  agent {m['agent_us_per_step']:.2f} µs per plant-step; "
+                 f"wall {rec.get('wall_seconds', float('nan')):.1f} s")
+    if "sine" in rec:
+        s = rec["sine"]
+        extra = ""
+        if s.get("filtered_tracking_error_pct") is not None:
+            extra = f", filtered − ref {_pct(s['filtered_tracking_error_pct'])}"
+        ol = s.get("open_loop", {}).get("tracking_error_pct")
+        lines.append(f"  sine test {s['amplitude']:g} @ {s['frequency']:g} Hz: tracking error "
+                     f"{_pct(s['tracking_error_pct'])}{extra} (open loop {_pct(ol)})")
+    return "\n".join(lines)

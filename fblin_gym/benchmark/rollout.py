@@ -8,7 +8,9 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
-from ..envs.registration import ENVS
+from ..envs.core import INFO_KEYS, LureVectorEnv
+from ..envs.registration import env_spec, split_env_id
+from ..envs.spec import TaskSpec
 
 __all__ = ["Rollout", "make_vec", "rollout"]
 
@@ -34,6 +36,9 @@ class Rollout:
         Total wall time of the loop.
     extra : dict
         Agent-recorded series (e.g. filtered output), each (n_envs, T).
+    terminated_at : int or None
+        Agent sample at which the rollout stopped because a sub-environment terminated
+        (left its safe range); ``None`` if every episode ran to its end.
     """
 
     u: np.ndarray
@@ -51,6 +56,7 @@ class Rollout:
     y_meas_initial: np.ndarray | None = None
     options: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
+    terminated_at: int | None = None
 
     @property
     def n_steps(self) -> int:
@@ -69,17 +75,30 @@ class Rollout:
         return y
 
 
-def make_vec(env_id: str, n_envs: int, **env_kwargs):
-    """``gym.make_vec`` with the native vector implementation (clear error for unknown ids)."""
-    if env_id not in ENVS:
-        raise ValueError(f"unknown environment id {env_id!r}; registered: {sorted(ENVS)}")
-    return gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point",
-                        **env_kwargs)
+def make_vec(env, n_envs: int, **overrides):
+    """The native vector environment of a task: an id (``gym.make_vec``) or a TaskSpec.
+
+    Parameters
+    ----------
+    env : str or TaskSpec
+        Registered id (``"module:id"`` imports the module first) or a spec (registered or
+        not).
+    n_envs : int
+    **overrides
+        ``gym.make`` keywords (:meth:`~fblin_gym.envs.spec.TaskSpec.with_overrides`).
+    """
+    if isinstance(env, TaskSpec):
+        return LureVectorEnv(env, num_envs=n_envs, **overrides)
+    env_spec(env)  # clear error for an unknown id, imports "module:" first
+    _, name = split_env_id(env)
+    return gym.make_vec(name, num_envs=n_envs, vectorization_mode="vector_entry_point",
+                        **overrides)
 
 
-def rollout(agent, env_id: str, n_envs: int, seed: int, options: dict | None = None,
-            env_kwargs: dict | None = None, progress: bool = False, env=None) -> Rollout:
-    """Run one episode in each of ``n_envs`` sub-environments with ``agent``.
+def rollout(agent, env, n_envs: int | None = None, seed: int = 0,
+            options: dict | None = None, progress: bool = False,
+            stop_on_termination: bool = True) -> Rollout:
+    """Run one episode in each sub-environment of a vector environment with ``agent``.
 
     Parameters
     ----------
@@ -88,37 +107,41 @@ def rollout(agent, env_id: str, n_envs: int, seed: int, options: dict | None = N
         on a batch ``(n_envs, obs_dim)`` and returning actions ``(n_envs, 1)``.  An
         optional ``record()`` method returns a dict of per-env scalars to record each step
         (e.g. the observer's filtered output).
-    env_id : str
-        Registered id.
-    n_envs : int
-        Number of sub-environments (one realisation each).
+    env : LureVectorEnv, str or TaskSpec
+        A native vector environment, or a task to make one of ``n_envs`` sub-environments.
+    n_envs : int, optional
+        Number of sub-environments when ``env`` is a task.
     seed : int
         Sub-environment ``j`` is seeded ``seed + j``.
     options : dict, optional
         ``reset`` options (task selection).
-    env_kwargs : dict, optional
-        ``gym.make_vec`` keyword arguments.
     progress : bool
         Show a tqdm progress bar.
-    env : gymnasium.vector.VectorEnv, optional
-        Reuse an existing vector environment instead of making one.
+    stop_on_termination : bool
+        Stop at the first sample at which some sub-environment terminates (left the safe
+        range): the recorded signals then end there, for every row.
 
     Returns
     -------
     Rollout
     """
     t_start = time.perf_counter()
-    venv = env if env is not None else make_vec(env_id, n_envs, **(env_kwargs or {}))
+    own = not isinstance(env, gym.vector.VectorEnv)
+    venv = make_vec(env, n_envs) if own else env
+    base = venv.unwrapped
+    if not isinstance(base, LureVectorEnv):
+        raise TypeError(f"env must be an fblin_gym vector environment, got "
+                        f"{type(base).__name__}")
+    n_envs = base.num_envs
+    spec = base.task_spec
     obs, _ = venv.reset(seed=seed, options=options)
-    sim = venv.unwrapped._sim
-    y0 = obs[:, sim.spec.observation_layout["y_meas"].start].copy()
-    T = int(sim.IT[:, 1].max()) * sim.spec.np_max
-    if np.any(sim.IT[:, 1] * sim.spec.np_max != T):
+    sim = base.sim
+    y0 = obs[:, spec.observation_layout["y_meas"].start].copy()
+    T = int(sim.IT[:, 1].max()) * spec.np_max
+    if np.any(sim.IT[:, 1] * spec.np_max != T):
         raise ValueError("rollout needs tasks of equal length in every sub-environment")
     # time-major while recording (contiguous row writes), transposed at the end
     # the kernel's info block (INFO_KEYS × n_envs) is copied once per step
-    from ..envs.core import INFO_KEYS
-
     block = np.empty((T, len(INFO_KEYS), n_envs))
     reward = np.empty((T, n_envs))
     extra: dict[str, np.ndarray] = {}
@@ -127,40 +150,49 @@ def rollout(agent, env_id: str, n_envs: int, seed: int, options: dict | None = N
     state = None
     t_agent = 0.0
     steps = range(T)
+    bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        steps = tqdm(steps, desc=f"rollout {env_id}", unit="step", mininterval=0.5,
-                     leave=False)
+        bar = tqdm(steps, desc=f"rollout {spec.name or 'env'}", unit="step", mininterval=0.5,
+                   leave=False)
+        steps = bar
     has_record = hasattr(agent, "record")
     perf = time.perf_counter
-    for t in steps:
-        t0 = perf()
-        actions, state = agent.predict(obs, state=state, episode_start=episode_start,
-                                       deterministic=True)
-        t_agent += perf() - t0
-        episode_start = np.zeros(n_envs, dtype=bool) if t == 0 else episode_start
-        obs, r, term, _trunc, _info = venv.step(actions)
-        reward[t] = r
-        block[t] = sim.INFO
-        if has_record:
-            for k, val in agent.record().items():
-                if k not in extra:
-                    extra[k] = np.full((T, n_envs), np.nan)
-                extra[k][t] = val
-        if sim.any_done and term.any():  # the kernel flags any ended episode
-            terminated |= term
-            T = t + 1
-            break
+    stopped_at = None
+    try:
+        for t in steps:
+            t0 = perf()
+            actions, state = agent.predict(obs, state=state, episode_start=episode_start,
+                                           deterministic=True)
+            t_agent += perf() - t0
+            episode_start = np.zeros(n_envs, dtype=bool) if t == 0 else episode_start
+            obs, r, term, _trunc, _info = venv.step(actions)
+            reward[t] = r
+            block[t] = sim.INFO
+            if has_record:
+                for k, val in agent.record().items():
+                    if k not in extra:
+                        extra[k] = np.full((T, n_envs), np.nan)
+                    extra[k][t] = val
+            if sim.any_done and term.any():  # the kernel flags any ended episode
+                terminated |= term
+                if stop_on_termination:
+                    stopped_at = t
+                    T = t + 1
+                    break
+    finally:
+        if bar is not None:
+            bar.close()
     n_clipped = sim.IT[:, 3].copy()
     rec = {k: np.ascontiguousarray(block[:T, INFO_KEYS.index(k)].T) for k in RECORD_KEYS}
     reward = np.ascontiguousarray(reward[:T].T)
     extra = {k: np.ascontiguousarray(a[:T].T) for k, a in extra.items()}
-    if env is None:
+    if own:
         venv.close()
     return Rollout(u=rec["u"], v=rec["v"], y_meas=rec["y_meas"], y_true=rec["y_true"],
                    y_ref=rec["y_ref"], reward=reward, n_clipped=n_clipped,
                    terminated=terminated, agent_seconds=t_agent,
-                   wall_seconds=perf() - t_start, env_id=env_id, seed=int(seed),
-                   y_meas_initial=y0,
-                   options=dict(options or {}), extra=extra)
+                   wall_seconds=perf() - t_start, env_id=spec.env_id, seed=int(seed),
+                   y_meas_initial=y0, options=dict(options or {}), extra=extra,
+                   terminated_at=stopped_at)

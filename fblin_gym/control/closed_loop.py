@@ -21,12 +21,12 @@ __all__ = ["observe_and_control"]
 
 @njit(cache=True)
 def _kernel(use_ukf, y_meas, u_prev, i_sub, y_ref, x_true,
-            X, P, fresh_u, A, B, C, D, E, exps, lam_n, W, c0, Q, R, y_hat,
+            X, P, fresh_u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat,
             K, Sx, Sg, Dm, x_prev, y_prev, fresh_m, u_out):
     n_pl, n = X.shape
     ok = True
     if use_ukf:
-        ok = _ukf_step_batch(X, P, fresh_u, u_prev, y_meas, A, B, C, D, E, exps, lam_n, W,
+        ok = _ukf_step_batch(X, P, fresh_u, u_prev, y_meas, A, B, C, D, E, exps, zsc, lam_n, W,
                              c0, Q, R, y_hat)
     else:
         for p in range(n_pl):
@@ -37,7 +37,7 @@ def _kernel(use_ukf, y_meas, u_prev, i_sub, y_ref, x_true,
             y_hat[p] = yy + D * u_prev[p]  # same order as x @ C + D * u
     if not ok:
         return False
-    ok = _mpc_kernel(K, Sx, Sg, Dm, exps, X, x_prev, y_hat, y_prev, fresh_m, u_prev, y_ref,
+    ok = _mpc_kernel(K, Sx, Sg, Dm, exps, zsc, X, x_prev, y_hat, y_prev, fresh_m, u_prev, y_ref,
                      i_sub, u_out)
     for p in range(n_pl):
         for j in range(n):
@@ -88,7 +88,7 @@ def observe_and_control(mpc: LinearisingMPC, ukf: UKF | None, y_meas, u_prev, i_
         xt = np.zeros((1, 1))
     else:
         m = state_model if state_model is not None else mpc.model
-        consts = (m.A, m.B, m.C, m.D, m.E, np.asarray(m.exponents, dtype=np.int64), 0.0,
+        consts = (m.A, m.B, m.C, m.D, m.E, *m.basis.codes(), 0.0,
                   0.0, 0.0, np.zeros((m.order, m.order)), 1.0)  # filter constants unused
         X = np.empty((n_pl, m.order))
         P = np.zeros((1, 1, 1))

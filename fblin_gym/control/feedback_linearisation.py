@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..ident.model import PNLSSModel
+from ..systems.basis import Basis, as_basis
 
 __all__ = [
     "INVERSE_FEEDTHROUGH",
@@ -55,6 +56,7 @@ __all__ = [
     "io_law",
     "io_linearisation",
     "lie_derivatives",
+    "matched_cancellation",
     "matched_gains",
     "one_step_inverse",
     "physics_cancellation",
@@ -124,6 +126,40 @@ def physics_cancellation(v, y, kq: float = 0.0, kc: float = 0.0) -> np.ndarray:
     return v + (kq + kc * y) * (y * y)
 
 
+def matched_cancellation(v, y, gains, basis) -> np.ndarray:
+    """Law 1 for any matched nonlinearity: ``u = v + Σ_j g_j ζ_j(y)``.
+
+    The general form of :func:`physics_cancellation` for a plant whose nonlinearity is
+    ``E ζ(y)`` with ``E = −B gᵀ`` (:func:`matched_gains`) and any basis ``ζ``
+    (:mod:`fblin_gym.systems.basis`: ``y|y|``, ``tanh``, user functions).
+
+    Parameters
+    ----------
+    v, y : array_like, shape (n_plants,)
+    gains : array_like, shape (s,)
+        Input-referred coefficients ``g`` (the believed plant's).
+    basis : Basis or tuple of int
+        The output functions ``ζ``.
+
+    Returns
+    -------
+    u : ndarray, shape (n_plants,)
+
+    Examples
+    --------
+    >>> float(matched_cancellation(0.1, 1e-3, [5e4, 1e8], (2, 3)))
+    0.25
+    """
+    bas = as_basis(basis)
+    g = _finite_array("gains", gains)
+    if g.shape != (len(bas),):
+        raise ValueError(f"gains must have shape ({len(bas)},) (one per basis term), got "
+                         f"{g.shape}")
+    v = _finite_array("v", v)
+    y = _finite_array("y", y)
+    return v + bas.eval(y) @ g
+
+
 def matched_gains(B, E, tol: float = 1e-9) -> np.ndarray:
     """Gains ``g`` with ``E = −B gᵀ``: the nonlinearity acts through the input channel.
 
@@ -190,7 +226,15 @@ def _check_rho2(A, B, C, E):
     return A, B, C, E, cab
 
 
-def lie_derivatives(x, A, B, C, E=None, exponents=()) -> tuple[np.ndarray, np.ndarray]:
+def _basis_for(E, basis) -> Basis:
+    bas = as_basis(basis)
+    if len(bas) != E.shape[1]:
+        raise ValueError(f"basis must have {E.shape[1]} terms (columns of E), got "
+                         f"{list(bas.labels)}")
+    return bas
+
+
+def lie_derivatives(x, A, B, C, E=None, basis=()) -> tuple[np.ndarray, np.ndarray]:
     """``L_f² h(x)`` and ``L_g L_f h`` of a continuous Lur'e plant with relative degree 2.
 
     Plant (1.4) in Lur'e form: ``f(x) = A x + E ζ(C x)``, ``g = B``, ``h(x) = C x``, with
@@ -204,9 +248,9 @@ def lie_derivatives(x, A, B, C, E=None, exponents=()) -> tuple[np.ndarray, np.nd
     A : array_like, shape (n, n)
     B, C : array_like, shape (n,)
     E : array_like, shape (n, s), optional
-        Monomial coefficients (none: linear plant).
-    exponents : tuple of int, length s
-        ``ζ(y) = [y**p for p in exponents]``.
+        Coefficients of the output functions (none: linear plant).
+    basis : Basis or tuple of int, length s
+        ``ζ(y)`` (a tuple of ints: monomials ``y**p``).
 
     Returns
     -------
@@ -221,24 +265,22 @@ def lie_derivatives(x, A, B, C, E=None, exponents=()) -> tuple[np.ndarray, np.nd
         If the relative degree is not 2 (``C B ≠ 0``, ``C E ≠ 0`` or ``C A B = 0``).
     """
     A, B, C, E, cab = _check_rho2(A, B, C, E)
-    exps = tuple(int(p) for p in exponents)
-    if len(exps) != E.shape[1]:
-        raise ValueError(f"exponents must have {E.shape[1]} entries (columns of E), got "
-                         f"{exps}")
+    bas = _basis_for(E, basis)
     x = _finite_array("x", x)
     if x.shape[-1] != A.shape[0]:
         raise ValueError(f"x must have shape (n_plants, {A.shape[0]}), got {x.shape}")
     CA = C @ A
     lf2h = x @ (CA @ A)
-    if exps:
+    if len(bas):
         y = x @ C
         cae = CA @ E
-        for j, p in enumerate(exps):
-            lf2h = lf2h + cae[j] * y**p
+        z = bas.eval(y)
+        for j in range(len(bas)):
+            lf2h = lf2h + cae[j] * z[..., j]
     return lf2h, np.float64(cab)
 
 
-def io_linearisation(x, w, A, B, C, E=None, exponents=()) -> np.ndarray:
+def io_linearisation(x, w, A, B, C, E=None, basis=()) -> np.ndarray:
     """Textbook input–output linearisation, ρ = 2: ``u = (w − L_f²h(x)) / (L_g L_f h)``.
 
     Parameters
@@ -248,7 +290,7 @@ def io_linearisation(x, w, A, B, C, E=None, exponents=()) -> np.ndarray:
     w : array_like, shape (n_plants,)
         Commanded second derivative of the output (output of the outer law,
         :func:`target_outer_law`).
-    A, B, C, E, exponents
+    A, B, C, E, basis
         Continuous model of the plant, as in :func:`lie_derivatives`.
 
     Returns
@@ -263,7 +305,7 @@ def io_linearisation(x, w, A, B, C, E=None, exponents=()) -> np.ndarray:
     is known; the zero dynamics (order ``n − 2``) are stable — none for the Duffing, the
     collocated (left half-plane) zeros for the beam.
     """
-    lf2h, lglfh = lie_derivatives(x, A, B, C, E, exponents)
+    lf2h, lglfh = lie_derivatives(x, A, B, C, E, basis)
     return (_finite_array("w", w) - lf2h) / lglfh
 
 
@@ -330,7 +372,7 @@ class IOLaw:
     """Precomputed ρ = 2 law ``u = (w − L_f²h(x)) / L_gL_fh`` with ``w`` from the outer law.
 
     Build with :func:`io_law`; ``law(x, v)`` equals
-    ``io_linearisation(x, target_outer_law(x, v, A_t, B_t, C), A, B, C, E, exponents)``
+    ``io_linearisation(x, target_outer_law(x, v, A_t, B_t, C), A, B, C, E, basis)``
     without re-validating the matrices at every sample.
 
     Attributes
@@ -338,31 +380,31 @@ class IOLaw:
     kx : ndarray, shape (n,)
         ``(C A_t² − C A²) / C A B``: the state feedback.
     kz : ndarray, shape (s,)
-        ``−C A E / C A B``: coefficients of the monomials ``ζ(C x)``.
+        ``−C A E / C A B``: coefficients of the output functions ``ζ(C x)``.
     kv : float
         ``C A_t B_t / C A B``: gain of the outer input.
     C : ndarray, shape (n,)
-    exponents : tuple of int
+    basis : Basis
     """
 
     kx: np.ndarray
     kz: np.ndarray
     kv: float
     C: np.ndarray
-    exponents: tuple[int, ...]
+    basis: Basis
 
     def __call__(self, x, v) -> np.ndarray:
         """Plant input ``u`` (shape (n_plants,)) for states ``x`` (n_plants, n), inputs ``v``."""
         x = np.asarray(x, dtype=np.float64)
         u = x @ self.kx + self.kv * np.asarray(v, dtype=np.float64)
-        if self.exponents:
-            y = x @ self.C
-            for j, p in enumerate(self.exponents):
-                u = u + self.kz[j] * y**p
+        if len(self.basis):
+            z = self.basis.eval(x @ self.C)
+            for j in range(len(self.basis)):
+                u = u + self.kz[j] * z[..., j]
         return u
 
 
-def io_law(A, B, C, E, exponents, A_t, B_t) -> IOLaw:
+def io_law(A, B, C, E, basis, A_t, B_t) -> IOLaw:
     """The textbook ρ = 2 law with the target outer law, precomputed (:class:`IOLaw`).
 
     Parameters
@@ -370,7 +412,7 @@ def io_law(A, B, C, E, exponents, A_t, B_t) -> IOLaw:
     A : array_like, shape (n, n)
     B, C : array_like, shape (n,)
     E : array_like, shape (n, s)
-    exponents : tuple of int, length s
+    basis : Basis or tuple of int, length s
         Continuous model of the plant (as in :func:`lie_derivatives`).
     A_t : array_like, shape (n, n)
     B_t : array_like, shape (n,)
@@ -381,10 +423,7 @@ def io_law(A, B, C, E, exponents, A_t, B_t) -> IOLaw:
     IOLaw
     """
     A, B, C, E, cab = _check_rho2(A, B, C, E)
-    exps = tuple(int(p) for p in exponents)
-    if len(exps) != E.shape[1]:
-        raise ValueError(f"exponents must have {E.shape[1]} entries (columns of E), got "
-                         f"{exps}")
+    bas = _basis_for(E, basis)
     A_t, B_t, _, _, cab_t = _check_rho2(A_t, B_t, C, None)
     if A_t.shape != A.shape:
         raise ValueError(f"A_t must have shape {A.shape}, got {A_t.shape}")
@@ -395,7 +434,7 @@ def io_law(A, B, C, E, exponents, A_t, B_t) -> IOLaw:
         a.setflags(write=False)
     C = C.copy()
     C.setflags(write=False)
-    return IOLaw(kx, kz, cab_t / cab, C, exps)
+    return IOLaw(kx, kz, cab_t / cab, C, bas)
 
 
 def inverse_gain(model: PNLSSModel, feedthrough: str = "exclude") -> float:
@@ -479,6 +518,7 @@ def one_step_inverse(model: PNLSSModel, x, y, y_ref_next,
     free = x @ (model.C @ model.A)
     if model.n_monomials:
         ce = model.C @ model.E
-        for j, p in enumerate(model.exponents):
-            free = free + ce[j] * y**p
+        z = model.zeta(y)
+        for j in range(model.n_monomials):
+            free = free + ce[j] * z[..., j]
     return (r - free) / g

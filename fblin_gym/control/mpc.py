@@ -50,6 +50,7 @@ import numpy as np
 from numba import njit
 
 from ..ident.model import PNLSSModel
+from ..systems.basis import zeta1
 
 __all__ = [
     "BEAM_TUNING",
@@ -279,6 +280,9 @@ class MPCGains:
         Prediction matrices for ``Np_max``; horizon ``Np`` uses the leading blocks.
     D : float
     exponents : ndarray of int64, shape (s,)
+        Basis codes ``exps`` (:meth:`fblin_gym.systems.basis.Basis.codes`).
+    zeta_scales : ndarray of float64, shape (s,)
+        Basis codes ``zsc``.
     Q, R_delta : float
     Np_max : int
     feedthrough : str
@@ -289,6 +293,7 @@ class MPCGains:
     Sg: np.ndarray
     D: float
     exponents: np.ndarray
+    zeta_scales: np.ndarray
     Q: float
     R_delta: float
     Np_max: int
@@ -336,7 +341,7 @@ def mpc_gains(model: PNLSSModel, Q: float, R_delta: float, Np_max: int,
     if not np.all(np.isfinite(K)):
         raise ValueError("MPC gains are not finite; check the model and the weights")
     return MPCGains(K=K, Sx=pm.Sx, Sg=pm.Sg, D=model.D,
-                    exponents=np.asarray(model.exponents, dtype=np.int64),
+                    exponents=model.basis.codes()[0], zeta_scales=model.basis.codes()[1],
                     Q=Q, R_delta=R_delta, Np_max=Np_max, feedthrough=feedthrough)
 
 
@@ -355,7 +360,7 @@ def zeta_diff(a, b, p):
 
 
 @njit(cache=True)
-def _mpc_kernel(K, Sx, Sg, D, exps, x_hat, x_prev, y_hat, y_prev, fresh, u_prev, y_ref,
+def _mpc_kernel(K, Sx, Sg, D, exps, zsc, x_hat, x_prev, y_hat, y_prev, fresh, u_prev, y_ref,
                 i_sub, u_out):
     n_pl, n = x_hat.shape
     Np_max = K.shape[0]
@@ -385,7 +390,11 @@ def _mpc_kernel(K, Sx, Sg, D, exps, x_hat, x_prev, y_hat, y_prev, fresh, u_prev,
             else:
                 a, b = y_ref[p, m - 1], y_ref[p, m - 2]
             for q in range(s):
-                dG[m * s + q] = zeta_diff(a, b, exps[q])
+                ex = exps[q]
+                if ex > 0:
+                    dG[m * s + q] = zeta_diff(a, b, ex)
+                else:
+                    dG[m * s + q] = zeta1(ex, zsc[q], a) - zeta1(ex, zsc[q], b)
         # free response minus reference, then the first row of W^-1 F   (2.11), (2.14)
         du = 0.0
         for j in range(Np):
@@ -469,7 +478,8 @@ def mpc_control(gains: MPCGains, x_hat, x_prev, y_hat, y_prev, u_prev, y_ref_pre
             raise ValueError(f"fresh must have shape ({n_pl},), got {fr.shape}")
         fr = np.ascontiguousarray(fr)
     u = np.empty(n_pl)
-    if not _mpc_kernel(gains.K, gains.Sx, gains.Sg, gains.D, gains.exponents, x_hat, x_prev,
+    if not _mpc_kernel(gains.K, gains.Sx, gains.Sg, gains.D, gains.exponents, gains.zeta_scales,
+                       x_hat, x_prev,
                        y_hat, y_prev, fr, u_prev, y_ref, ii, u):
         bad = np.flatnonzero(~np.isfinite(u))
         raise ValueError(f"MPC input is not finite for plants {bad.tolist()}; check that "

@@ -44,6 +44,7 @@ from filterpy.kalman import MerweScaledSigmaPoints
 from numba import njit
 
 from ..ident.model import PNLSSModel
+from ..systems.basis import zeta1
 
 __all__ = ["UKF", "merwe_weights", "ukf_filter", "ukf_noise", "ukf_predict", "ukf_update"]
 
@@ -185,7 +186,7 @@ def _workspace(n, s):
 
 
 @njit(cache=True)
-def _predict_into(x, P, u, A, B, C, D, E, exps, lam_n, W, c0, Q, ws, x_out, P_out):
+def _predict_into(x, P, u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, ws, x_out, P_out):
     """Body of :func:`ukf_predict`, writing into ``x_out`` (n,) and ``P_out`` (n, n)."""
     L, Ps, _, delta, ALk, d, dzp, dzm = ws
     n = x.shape[0]
@@ -204,7 +205,8 @@ def _predict_into(x, P, u, A, B, C, D, E, exps, lam_n, W, c0, Q, ws, x_out, P_ou
         for j in range(n):
             acc += A[r, j] * x[j]
         for m in range(s):
-            acc += E[r, m] * y0 ** exps[m]
+            ex = exps[m]
+            acc += E[r, m] * (y0 ** ex if ex > 0 else zeta1(ex, zsc[m], y0))
         x_out[r] = acc
         delta[r] = 0.0
         for c in range(n):
@@ -219,8 +221,14 @@ def _predict_into(x, P, u, A, B, C, D, E, exps, lam_n, W, c0, Q, ws, x_out, P_ou
                 acc += A[r, j] * L[j, k]
             ALk[r] = acc
         for m in range(s):
-            dzp[m] = zeta_inc(y0, ck, exps[m])
-            dzm[m] = zeta_inc(y0, -ck, exps[m])
+            ex = exps[m]
+            if ex > 0:
+                dzp[m] = zeta_inc(y0, ck, ex)
+                dzm[m] = zeta_inc(y0, -ck, ex)
+            else:  # y|y|^k, tanh: no binomial form; a direct difference
+                z0 = zeta1(ex, zsc[m], y0)
+                dzp[m] = zeta1(ex, zsc[m], y0 + ck) - z0
+                dzm[m] = zeta1(ex, zsc[m], y0 - ck) - z0
         # deviations of the two sigma points x ± L_k from the centre, after f
         for side in range(2):
             for r in range(n):
@@ -292,7 +300,7 @@ def _update_into(x_prior, P_prior, u, y_meas, C, D, R, ws, x_out, P_out):
 
 
 @njit(cache=True)
-def ukf_predict(x, P, u, A, B, C, D, E, exps, lam_n, W, c0, Q):
+def ukf_predict(x, P, u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q):
     """Unscented prediction through ``f(x, u) = A x + B u + E ζ(C x + D u)``.
 
     Parameters
@@ -303,8 +311,9 @@ def ukf_predict(x, P, u, A, B, C, D, E, exps, lam_n, W, c0, Q):
         Posterior covariance.
     u : float
         ``u(i−1)``.
-    A, B, C, D, E, exps
-        Model arrays, shapes (n, n), (n,), (n,), float, (n, s), (s,) int64.
+    A, B, C, D, E, exps, zsc
+        Model arrays, shapes (n, n), (n,), (n,), float, (n, s), and the basis codes
+        (s,) int64 and (s,) float64 (:meth:`fblin_gym.systems.basis.Basis.codes`).
     lam_n : float
         ``n + λ = α² (n + κ)``.
     W : float
@@ -324,7 +333,7 @@ def ukf_predict(x, P, u, A, B, C, D, E, exps, lam_n, W, c0, Q):
     n = x.shape[0]
     x_out = np.empty(n)
     P_out = np.empty((n, n))
-    ok = _predict_into(x, P, u, A, B, C, D, E, exps, lam_n, W, c0, Q,
+    ok = _predict_into(x, P, u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q,
                        _workspace(n, exps.shape[0]), x_out, P_out)
     if not ok:
         x_out[:] = np.nan
@@ -366,7 +375,8 @@ def ukf_update(x_prior, P_prior, u, y_meas, C, D, R):
 
 
 @njit(cache=True)
-def _ukf_step_batch(X, P, fresh, U, Y, A, B, C, D, E, exps, lam_n, W, c0, Q, R, y_out):
+def _ukf_step_batch(X, P, fresh, U, Y, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
+                    y_out):
     """One filter step for every plant, in place on ``X`` (n_pl, n) and ``P``."""
     n_pl, n = X.shape
     ws = _workspace(n, exps.shape[0])
@@ -377,7 +387,7 @@ def _ukf_step_batch(X, P, fresh, U, Y, A, B, C, D, E, exps, lam_n, W, c0, Q, R, 
         if fresh[p]:
             xp[:] = X[p]
             Pp[:, :] = P[p]
-        elif not _predict_into(X[p], P[p], U[p], A, B, C, D, E, exps, lam_n, W, c0, Q, ws,
+        elif not _predict_into(X[p], P[p], U[p], A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, ws,
                                xp, Pp):
             ok_all = False
             y_out[p] = np.nan
@@ -390,7 +400,7 @@ def _ukf_step_batch(X, P, fresh, U, Y, A, B, C, D, E, exps, lam_n, W, c0, Q, R, 
 
 
 @njit(cache=True)
-def _ukf_filter_kernel(U, u_prev, Y, X0, P0, A, B, C, D, E, exps, lam_n, W, c0, Q, R,
+def _ukf_filter_kernel(U, u_prev, Y, X0, P0, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
                        x_out, y_out, P_out):
     n_pl, N = Y.shape
     n = X0.shape[1]
@@ -404,7 +414,7 @@ def _ukf_filter_kernel(U, u_prev, Y, X0, P0, A, B, C, D, E, exps, lam_n, W, c0, 
                 xp[:] = X0[p]
                 Pp[:, :] = P0[p]
             elif not _predict_into(x_out[p, k - 1], P_out[p, k - 1], uk, A, B, C, D, E,
-                                   exps, lam_n, W, c0, Q, ws, xp, Pp):
+                                   exps, zsc, lam_n, W, c0, Q, ws, xp, Pp):
                 return False
             y_out[p, k] = _update_into(xp, Pp, uk, Y[p, k], C, D, R, ws, x_out[p, k],
                                        P_out[p, k])
@@ -443,8 +453,7 @@ class _Filter:
             Wc[0] - Wm[0] - 1.0, self.c0, rtol=1e-6, atol=1e-9)
         self.arrays = (np.ascontiguousarray(model.A), np.ascontiguousarray(model.B),
                        np.ascontiguousarray(model.C), float(model.D),
-                       np.ascontiguousarray(model.E),
-                       np.asarray(model.exponents, dtype=np.int64))
+                       np.ascontiguousarray(model.E), *model.basis.codes())
 
     def consts(self):
         return (*self.arrays, self.lam_n, self.W, self.c0, self.Q, self.R)

@@ -1,11 +1,23 @@
-"""Gymnasium environments; importing this package registers them.
+"""Gymnasium environments of the fblin_gym tasks; importing this package registers them.
 
-See :mod:`fblin_gym.envs.core` for the observation layout and timing, and
-:mod:`fblin_gym.envs.duffing` for the Duffing environments.
+See :mod:`fblin_gym.envs.spec` for the task spec, :mod:`fblin_gym.envs.core` for the
+observation layout and timing, :mod:`fblin_gym.envs.duffing` and :mod:`fblin_gym.envs.beam`
+for the built-in tasks.
 """
 
-from .registration import BENCHMARK_ENVS, ENVS, env_spec, register_all
+from .core import LureEnv, LureVectorEnv
+from .registration import (
+    benchmark_ids,
+    env_spec,
+    register_all,
+    register_env,
+    register_spec,
+    registered_ids,
+)
+from .spec import BaselineTuning, IdentProtocol, Protocol, TaskSpec
 
 register_all()
 
-__all__ = ["BENCHMARK_ENVS", "ENVS", "env_spec", "register_all"]
+__all__ = ["BaselineTuning", "IdentProtocol", "LureEnv", "LureVectorEnv", "Protocol",
+           "TaskSpec", "benchmark_ids", "env_spec", "register_all", "register_env",
+           "register_spec", "registered_ids"]

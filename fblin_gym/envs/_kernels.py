@@ -154,7 +154,8 @@ def step_lure_kernel(exps2=None):
     EXPS = tuple(int(p) for p in exps2) if FUSED else (2,)
 
     @njit(cache=True)
-    def step_lure(A, Bp, Cp, Dp, E, exps, dt, n_sub, Ad, Bd, Cr, np_max, u_max, y_max,
+    def step_lure(A, Bp, Cp, Dp, E, exps, zsc, uidx, ufun, dt, n_sub, Ad, Bd, Cr, np_max,
+                  u_max, y_max,
                   y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active,
                   OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN):
         """One agent sample of a batch of continuous Lur'e plants (RK4, ZOH input).
@@ -191,7 +192,8 @@ def step_lure_kernel(exps2=None):
         if FUSED:
             rk4_hold_soa_n2(A, Bp, Cp, Dp, E, EXPS, XS, UE, dt, n_sub, 0, B, active, FIN)
         else:
-            rk4_hold_soa(A, Bp, Cp, Dp, E, exps, XS, UE, dt, n_sub, 0, B, active, FIN)
+            rk4_hold_soa(A, Bp, Cp, Dp, E, exps, zsc, uidx, ufun, XS, UE, dt, n_sub, 0, B,
+                         active, FIN)
         # The per-row bookkeeping below is repeated in envs/beam.py::step_beam on purpose:
         # moving it into a shared njit function (inline="always" or a plain call) made this
         # kernel 3x slower at 1000 envs (75 -> 235 us per step, measured).  Keep the copies
@@ -275,10 +277,11 @@ def lure_kernel(spec):
     from ..systems import plant_arrays
 
     plant = spec.plant
-    exps = plant.exponents
     # the fused kernel indexes the exponent tuple, so it needs at least one monomial
-    fused = (plant.order == 2 and 1 <= len(exps) <= N2_MAX_MONOMIALS
-             and all(p <= N2_MAX_EXPONENT for p in exps))
+    fused = (plant.order == 2 and plant.basis.is_monomial
+             and 1 <= len(plant.basis) <= N2_MAX_MONOMIALS
+             and all(p <= N2_MAX_EXPONENT for p in plant.basis.exponents))
+    exps = plant.basis.exponents if fused else None
     kernel = step_lure_kernel(tuple(exps) if fused else None)
     return kernel, (*plant_arrays(plant), float(spec.dt), int(spec.substeps())), 1
 

@@ -1,6 +1,6 @@
-"""Flexible-beam environments with an artificial hardening spring (thesis chapter 4).
+"""Flexible-beam tasks with an artificial hardening spring (thesis chapter 4).
 
-Plant (:func:`fblin_gym.systems.beam`, SPEC.md 1.2): two-mode collocated modal model of the
+Plant (:func:`fblin_gym.systems.beam`): two-mode collocated modal model of the
 middle voice-coil / fibre-optic pair, rigid-body mode 3.565 Hz (ζ = 16.06 %), first flexible
 mode 38.68 Hz (ζ = 1.554 %), DC gain 0.0207 m/V; the hardening spring is a digital feedback
 in the 4096 Hz sensor–actuator loop, ``u_act(j) = u(j) − kc·y_meas(j−1)³`` with
@@ -37,17 +37,25 @@ Default task: odd random-phase multisine, 3280 points per period at 102.4 Hz (T 
 f_res ≈ 0.031 Hz), RMS 0.015 V, all odd lines up to 51.2 Hz, one of every 4 rejected; one
 period per episode (``n_periods=`` to change).  Sine test: 0.02 V, 2 Hz.
 
+Every parameter of :func:`fblin_gym.systems.beam` but the sensor noise (``noise_std``) is a
+``gym.make`` keyword (``gym.make("fblin_gym/Beam-v0", kc=2.4e9, f1=3.7)``).
+
+Protocols: thesis — 5 realisations × 4 periods (first dropped), scored over (0, 15] Hz, also
+reported over (0, 50] Hz and around the rigid-body resonance (3, 8] Hz; quick — 3 × 3
+periods of 820 points.  Identification: 10 × 5 periods of 8192 samples at 512 Hz, 0.015 V,
+every line up to 51.2 Hz; the model basis is the spring's, ζ = [y³], of order 4.  Baseline
+tuning (Table 4.1): Q = 3e8, R_Δ = 1, Q_UKF = 10·R_UKF·I.
+
 Version history: v0 — initial release.
 """
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 from numba import njit
 
 from ..systems.beam import BeamPlant, beam, beam_fast_soa
+from ..systems.family import BEAM_FAMILY
 from ._kernels import (
     I_CLIP,
     I_U,
@@ -61,20 +69,10 @@ from ._kernels import (
     register_plant_kernel,
     status_code,
 )
-from .core import EnvSpec, LureEnv, LureVectorEnv
+from .spec import BaselineTuning, IdentProtocol, Protocol, TaskSpec
 from .tasks import TaskDefaults
 
-__all__ = [
-    "BEAM",
-    "BEAM_IDEAL",
-    "BEAM_TASK",
-    "BeamEnv",
-    "BeamIdealEnv",
-    "BeamIdealVectorEnv",
-    "BeamVectorEnv",
-    "beam_kernel",
-    "step_beam",
-]
+__all__ = ["BEAM", "BEAM_IDEAL", "BEAM_TASK", "beam_kernel", "step_beam"]
 
 
 @njit(cache=True)
@@ -180,7 +178,7 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
     return status_code(IT, NB, n_fast if noisy else 0, TERM, TRUNC)
 
 
-def beam_kernel(spec: EnvSpec):
+def beam_kernel(spec: TaskSpec):
     """Kernel, plant arguments and noise draws per step for a :class:`BeamPlant` spec.
 
     Returns
@@ -210,32 +208,29 @@ register_plant_kernel(BeamPlant, beam_kernel)
 BEAM_TASK = TaskDefaults(fs_outer=102.4, n_points=3280, rms=0.015, f_max=None, n_f=4,
                          n_periods=1, lines_seed=0, sine_amplitude=0.02, sine_frequency=2.0)
 
+PROTOCOLS = {
+    # the rigid-body mode sits at 3.6 Hz (linear) / ≈ 5.4 Hz (stiffened, open loop)
+    "thesis": Protocol("thesis", n_realisations=5, n_periods=4, band=(0.0, 15.0),
+                       extended_band=(0.0, 50.0), resonance_band=(3.0, 8.0)),
+    "quick": Protocol("quick", n_realisations=3, n_periods=3, band=(0.0, 15.0),
+                      extended_band=(0.0, 50.0), resonance_band=(3.0, 8.0), n_points=820,
+                      sine_seconds=4.0, sine_transient_seconds=2.0),
+}
+IDENT = {
+    "thesis": IdentProtocol(10, 5, 8192, 0.015, f_max=51.2),
+    "quick": IdentProtocol(4, 3, 2048, 0.015, f_max=51.2, name="quick"),
+}
+TUNING = BaselineTuning(Q=3e8, R_delta=1.0, q_ratio=10.0)
+REFERENCE = {"ident_bla_pct": 57.4, "ident_pnlss_pct": 7.34}
+
 _PLANT = beam()
-BEAM = EnvSpec(plant=_PLANT, dt=1.0 / 512.0, np_max=5, noise_std=_PLANT.sensor_noise,
-               ideal=False, u_max=2.0, y_max=5e-3, y_scale=2e-4, task=BEAM_TASK,
-               name="Beam-v0")
-BEAM_IDEAL = dataclasses.replace(BEAM, noise_std=0.0, ideal=True, name="BeamIdeal-v0")
-
-
-class BeamEnv(LureEnv):
-    """``fblin_gym/Beam-v0``: noisy displacement measurement only (σ = 1e-6 m)."""
-
-    SPEC = BEAM
-
-
-class BeamVectorEnv(LureVectorEnv):
-    """Native vector version of :class:`BeamEnv`."""
-
-    SPEC = BEAM
-
-
-class BeamIdealEnv(LureEnv):
-    """``fblin_gym/BeamIdeal-v0``: no sensor noise, true modal state observed."""
-
-    SPEC = BEAM_IDEAL
-
-
-class BeamIdealVectorEnv(LureVectorEnv):
-    """Native vector version of :class:`BeamIdealEnv`."""
-
-    SPEC = BEAM_IDEAL
+BEAM = TaskSpec(
+    plant=_PLANT, dt=1.0 / 512.0, np_max=5, noise_std=_PLANT.sensor_noise, ideal=False,
+    u_max=2.0, y_max=5e-3, y_scale=2e-4, task=BEAM_TASK, env_id="fblin_gym/Beam-v0",
+    family=BEAM_FAMILY, plant_params=dict(BEAM_FAMILY.params), protocols=PROTOCOLS,
+    ident=IDENT, tuning=TUNING, default_model="data/models/beam_pnlss.json",
+    tags={"benchmark", "realistic", "beam"}, reference=REFERENCE,
+    description="flexible beam with a digital cubic spring, noisy displacement (thesis ch. 4)")
+BEAM_IDEAL = BEAM.replace(
+    noise_std=0.0, ideal=True, env_id="fblin_gym/BeamIdeal-v0", tags={"ideal", "beam"},
+    description="flexible beam, no sensor noise, true modal state observed")

@@ -35,7 +35,6 @@ slot   name                   meaning
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -45,104 +44,14 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from ..systems import LureSystem, rk4_substeps, zoh
 from . import _kernels as K
-from .tasks import TaskDefaults, make_task
+from .spec import TaskSpec
+from .tasks import check_task_options, make_task
 
-__all__ = ["INFO_KEYS", "BatchSim", "EnvSpec", "LureEnv", "LureVectorEnv"]
+__all__ = ["INFO_KEYS", "BatchSim", "LureEnv", "LureVectorEnv"]
 
 INFO_KEYS = ("y_true", "y_meas", "y_ref", "v", "u", "clipped")
 _NOISE_CHUNK = 4096
-
-
-@dataclass(frozen=True, eq=False)
-class EnvSpec:
-    """Static description of an environment.
-
-    Attributes
-    ----------
-    plant : LureSystem or BeamPlant
-        The plant; its type selects the compiled kernel (``envs/_kernels.py``).
-    dt : float
-        Agent (inner) sample time [s].
-    np_max : int
-        Agent samples per outer sample (maximum prediction horizon).
-    noise_std : float
-        Standard deviation of the white Gaussian output noise [m] (0: noiseless).
-    ideal : bool
-        Whether the observation includes the true plant state.
-    u_max : float
-        Action bound (plant input clipped to ``[-u_max, u_max]``).
-    y_max : float
-        Safe range: the episode terminates if ``|y| > y_max`` or the state is not finite.
-    y_scale : float
-        Reward scale [m]: reward = -((y - y_ref)/y_scale)².
-    task : TaskDefaults
-        Default task.
-    n_sub : int
-        RK4 substeps per agent sample (0: use :func:`rk4_substeps`).
-    """
-
-    plant: LureSystem
-    dt: float
-    np_max: int
-    noise_std: float
-    ideal: bool
-    u_max: float
-    y_max: float
-    y_scale: float
-    task: TaskDefaults
-    n_sub: int = 0
-    name: str = ""
-    extra: dict = field(default_factory=dict)
-
-    @property
-    def obs_dim(self) -> int:
-        """Length of the observation vector."""
-        return 4 + self.np_max + (self.plant.order if self.ideal else 0)
-
-    @property
-    def observation_layout(self) -> dict[str, slice]:
-        """Slot names → slices of the observation vector."""
-        lay = {"y_meas": slice(0, 1), "u_prev": slice(1, 2), "v": slice(2, 3),
-               "i": slice(3, 4), "y_ref_preview": slice(4, 4 + self.np_max)}
-        if self.ideal:
-            lay["x_true"] = slice(4 + self.np_max, 4 + self.np_max + self.plant.order)
-        return lay
-
-    def target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Target linear dynamics ``(Ad, Bd, C)`` at the agent rate (no D)."""
-        Ad, Bd = zoh(self.plant.A, self.plant.B, self.dt)
-        return Ad, Bd, np.array(self.plant.C)
-
-    def substeps(self) -> int:
-        """RK4 substeps used per agent sample."""
-        return self.n_sub if self.n_sub > 0 else rk4_substeps(self.plant, self.dt)
-
-
-def _override(spec: EnvSpec, kwargs: dict) -> EnvSpec:
-    """Apply ``gym.make`` keyword overrides to a spec (task defaults and a few fields)."""
-    import dataclasses
-
-    task_fields = {f.name for f in dataclasses.fields(TaskDefaults)}
-    spec_fields = {"noise_std", "u_max", "y_max", "y_scale", "n_sub", "np_max", "dt", "plant"}
-    bad = set(kwargs) - task_fields - spec_fields
-    if bad:
-        raise TypeError(f"unknown environment argument(s) {sorted(bad)}; accepted: "
-                        f"{sorted(task_fields | spec_fields)}")
-    tk = {k: v for k, v in kwargs.items() if k in task_fields}
-    sk = {k: v for k, v in kwargs.items() if k in spec_fields}
-    task = dataclasses.replace(spec.task, **tk) if tk else spec.task
-    out = dataclasses.replace(spec, task=task, **sk)
-    for name in ("dt", "u_max", "y_max", "y_scale"):
-        val = getattr(out, name)
-        if not (np.isfinite(val) and val > 0):
-            raise ValueError(f"{name} must be finite and > 0, got {val}")
-    if not (np.isfinite(out.noise_std) and out.noise_std >= 0):
-        raise ValueError(f"noise_std must be finite and >= 0, got {out.noise_std}")
-    if int(out.np_max) < 1:
-        raise ValueError(f"np_max must be >= 1, got {out.np_max}")
-    return out
 
 
 class BatchSim:
@@ -151,7 +60,7 @@ class BatchSim:
     Not a Gymnasium object; :class:`LureEnv` and :class:`LureVectorEnv` wrap it.
     """
 
-    def __init__(self, spec: EnvSpec, n: int):
+    def __init__(self, spec: TaskSpec, n: int):
         self.spec = spec
         self.n = int(n)
         p = spec.plant
@@ -217,19 +126,21 @@ class BatchSim:
             self.V[: len(v), r] = v
             self.V[len(v):, r] = 0.0
             self.IT[r, 1] = len(v)
-            self.XS[:, r] = 0.0 if x0 is None else self._check_x0(x0)
+            self.XS[:, r] = 0.0 if x0 is None else self.check_x0(x0)
             self.NB[:, r] = self.rngs[r].standard_normal(_NOISE_CHUNK)
         K.reset_rows(rows, self.XS, self.XR, self.ST, self.IT, self.V, self.YR, self.NB,
                      self._cp, *self._ref, self.spec.noise_std)
         K.write_obs(self.XS, self.ST, self.IT, self.V, self.YR, self.spec.np_max,
                     self.spec.ideal, self.OBS)
 
-    def _check_x0(self, x0):
-        x0 = np.asarray(x0, dtype=np.float64)
-        if x0.shape != (self.spec.plant.order,) or not np.all(np.isfinite(x0)):
-            raise ValueError(f"options['x0'] must be a finite array of shape "
-                             f"({self.spec.plant.order},), got {x0!r}")
-        return x0
+    def check_x0(self, x0) -> np.ndarray:
+        """``options['x0']`` as a finite float64 array of the plant's order (or an error)."""
+        a = np.asarray(x0)
+        n = self.spec.plant.order
+        if a.dtype.kind not in "iuf" or a.shape != (n,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"options['x0'] must be a finite real array of shape ({n},), got "
+                             f"{x0!r}")
+        return a.astype(np.float64)
 
     def _refill_noise(self):
         need = np.flatnonzero(self.IT[:, 2] > _NOISE_CHUNK - self._noise_per_step)
@@ -269,39 +180,74 @@ class BatchSim:
 
 
 def _validate_action(action, shape: tuple[int, ...], u_max: float) -> np.ndarray:
-    a = np.asarray(action, dtype=np.float64)
+    """The action as a float64 array of exactly ``shape`` (or ``(n,)`` for ``(n, 1)``).
+
+    Raises ``ValueError`` for a wrong shape or non-finite entries and ``TypeError`` for
+    complex, boolean or non-numeric input; nothing is reshaped but ``(n,)`` ↔ ``(n, 1)``.
+    """
+    a = np.asarray(action)
+    if a.dtype.kind not in "iuf":
+        raise TypeError(f"action must be real numbers (plant input, bound ±{u_max:g}), got "
+                        f"dtype {a.dtype}")
+    a = a.astype(np.float64, copy=False)
     if a.shape != shape:
-        if a.size == int(np.prod(shape)) and a.ndim <= len(shape) + 1:
+        if len(shape) == 2 and shape[1] == 1 and a.shape == shape[:1]:
             a = a.reshape(shape)
         else:
-            raise ValueError(f"action must have shape {shape} (plant input, bound "
-                             f"±{u_max}), got shape {np.shape(action)}")
+            alt = f" or {shape[:1]}" if len(shape) == 2 else ""
+            raise ValueError(f"action must have shape {shape}{alt} (plant input, bound "
+                             f"±{u_max:g}), got shape {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"action must be finite (plant input in [-{u_max}, {u_max}], larger "
-                         f"values are clipped), got {action!r}")
+        raise ValueError(f"action must be finite (plant input in [-{u_max:g}, {u_max:g}], "
+                         f"larger values are clipped), got {action!r}")
     return a
 
 
-class LureEnv(gym.Env):
-    """Single environment: a batch of one :class:`BatchSim` row.
+def _check_spec(spec) -> TaskSpec:
+    if not isinstance(spec, TaskSpec):
+        raise TypeError(f"spec must be a fblin_gym TaskSpec (register the id with "
+                        f"fblin_gym.register_env), got {type(spec).__name__}")
+    return spec
 
-    Subclasses set ``SPEC`` (an :class:`EnvSpec`); keyword arguments override the
-    task defaults (``n_periods``, ``rms``, …) and a few spec fields.
+
+def _check_seed(seed):
+    if seed is None:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or int(seed) < 0:
+        raise TypeError(f"seed must be None or an integer >= 0, got {seed!r}")
+    return int(seed)
+
+
+class LureEnv(gym.Env):
+    """Single environment of any fblin_gym task: a batch of one :class:`BatchSim` row.
+
+    Parameters
+    ----------
+    spec : TaskSpec
+        The task (registered ids pass it through Gymnasium's ``kwargs``).
+    render_mode : None
+        fblin_gym environments do not render (see :mod:`fblin_gym.viz`).
+    **overrides
+        ``gym.make`` keywords (:meth:`TaskSpec.with_overrides`): plant parameters, rates,
+        noise, bounds, task defaults.
+
+    Attributes
+    ----------
+    task_spec : TaskSpec
+        The spec with the overrides applied: the facts an agent must be built from.
     """
 
     metadata = {"render_modes": []}
-    SPEC: EnvSpec
 
-    def __init__(self, render_mode: str | None = None, **kwargs):
+    def __init__(self, spec: TaskSpec, render_mode: str | None = None, **overrides):
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (use fblin_gym.viz), got {render_mode!r}")
-        self.spec_ = _override(self.SPEC, kwargs)
-        s = self.spec_
+        self.task_spec = _check_spec(spec).with_overrides(**overrides)
+        s = self.task_spec
         self._sim = BatchSim(s, 1)
         self.observation_space = spaces.Box(-np.inf, np.inf, (s.obs_dim,), np.float64)
         self.action_space = spaces.Box(-s.u_max, s.u_max, (1,), np.float64)
         self.observation_layout = s.observation_layout
-        self._u = np.zeros(1)
         self._needs_reset = True
 
     @property
@@ -321,6 +267,10 @@ class LureEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode; ``options`` selects the task (see :mod:`fblin_gym.envs.tasks`)."""
+        seed = _check_seed(seed)
+        options = check_task_options(self.task_spec.task, options, self.task_spec.u_max)
+        if options.get("x0") is not None:
+            self._sim.check_x0(options["x0"])
         super().reset(seed=seed)
         self._sim.rngs[0] = self.np_random
         self._sim.reset_rows(np.zeros(1, dtype=np.int64), options)
@@ -331,11 +281,11 @@ class LureEnv(gym.Env):
     def step(self, action):
         """Apply the plant input ``action`` (shape (1,)) for one agent sample."""
         if self._needs_reset:
-            raise RuntimeError("call reset() before step() (the episode has ended)")
+            raise RuntimeError("call reset() before step() (no episode is running)")
         if type(action) is np.ndarray and action.shape == (1,) and action.dtype == np.float64:
             u = action  # finiteness is checked by the kernel
         else:
-            u = _validate_action(action, (1,), self.spec_.u_max)
+            u = _validate_action(action, (1,), self.task_spec.u_max)
         sim = self._sim
         sim.step(u)
         term = bool(sim.TERM[0])
@@ -351,20 +301,29 @@ class LureVectorEnv(gym.vector.VectorEnv):
     Autoreset mode: ``NEXT_STEP`` (the step after an episode ends resets that
     sub-environment and ignores its action).  ``reset(seed=s)`` seeds sub-environment
     ``j`` with ``s + j``, as :class:`gymnasium.vector.SyncVectorEnv` does.
+
+    Parameters
+    ----------
+    spec : TaskSpec
+    num_envs : int
+    render_mode : None
+    **overrides
+        As for :class:`LureEnv`.
     """
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
-    SPEC: EnvSpec
 
-    def __init__(self, num_envs: int = 1, render_mode: str | None = None, **kwargs):
-        if int(num_envs) < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    def __init__(self, spec: TaskSpec, num_envs: int = 1, render_mode: str | None = None,
+                 **overrides):
+        from .._validate import as_int
+
+        num_envs = as_int("num_envs", num_envs, ge=1, le=10_000_000)
         if render_mode is not None:
             raise ValueError(f"render_mode must be None, got {render_mode!r}")
-        kwargs.pop("max_episode_steps", None)
-        self.spec_ = _override(self.SPEC, kwargs)
-        s = self.spec_
-        self.num_envs = int(num_envs)
+        overrides.pop("max_episode_steps", None)
+        self.task_spec = _check_spec(spec).with_overrides(**overrides)
+        s = self.task_spec
+        self.num_envs = num_envs
         self.render_mode = None
         self._sim = BatchSim(s, self.num_envs)
         self.single_observation_space = spaces.Box(-np.inf, np.inf, (s.obs_dim,), np.float64)
@@ -375,6 +334,7 @@ class LureVectorEnv(gym.vector.VectorEnv):
         self._autoreset = np.zeros(self.num_envs, dtype=np.bool_)
         self._any_autoreset = False
         self._options: dict | None = None
+        self._needs_reset = True
         self._ashape = (self.num_envs, 1)
         ones = np.ones(self.num_envs, dtype=np.bool_)
         ones.setflags(write=False)
@@ -385,16 +345,32 @@ class LureVectorEnv(gym.vector.VectorEnv):
         """Line sets of the sub-environments' current multisine tasks (list)."""
         return list(self._sim.lines)
 
+    @property
+    def sim(self) -> BatchSim:
+        """The batch state (read-only use: counters, info block, task lengths)."""
+        return self._sim
+
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
         """Reset every sub-environment (``seed`` int → ``seed + j``, or a list)."""
         if seed is None:
             seeds = [None] * self.num_envs
-        elif isinstance(seed, int | np.integer):
-            seeds = [int(seed) + j for j in range(self.num_envs)]
-        else:
-            seeds = list(seed)
+        elif isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+            seeds = [_check_seed(seed) + j for j in range(self.num_envs)]
+        elif isinstance(seed, list | tuple):
+            seeds = [_check_seed(sd) for sd in seed]
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed list must have {self.num_envs} entries, got {len(seeds)}")
+        else:
+            raise TypeError(f"seed must be None, an integer >= 0 or a list of them, got "
+                            f"{seed!r}")
+        options = check_task_options(self.task_spec.task, options, self.task_spec.u_max)
+        if options.get("x0") is not None:
+            self._sim.check_x0(options["x0"])
+        kind = options.get("task")
+        if kind is not None and not isinstance(kind, str) and np.ndim(kind) == 2 \
+                and np.shape(kind)[0] != self.num_envs:
+            raise ValueError(f"options['task'] has {np.shape(kind)[0]} rows, need "
+                             f"{self.num_envs} (one per sub-environment)")
         for j, sd in enumerate(seeds):
             if sd is not None or self._sim.rngs[j] is None:
                 self._sim.rngs[j], _ = seeding.np_random(sd)
@@ -402,24 +378,33 @@ class LureVectorEnv(gym.vector.VectorEnv):
         self._sim.reset_rows(np.arange(self.num_envs), options)
         self._autoreset[:] = False
         self._any_autoreset = False
+        self._needs_reset = False
         info = {"y_meas": self._sim.ST[:, 1].copy()}
         return self._sim.OBS.copy(), info
 
     def step(self, actions):
-        """Step every sub-environment; ``actions`` has shape (num_envs, 1)."""
+        """Step every sub-environment; ``actions`` has shape (num_envs, 1) or (num_envs,)."""
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
         a = actions
         if not (type(a) is np.ndarray and a.dtype == np.float64 and a.shape == self._ashape):
-            a = _validate_action(actions, self._ashape, self.spec_.u_max)
+            a = _validate_action(actions, self._ashape, self.task_spec.u_max)
         U = a.reshape(self.num_envs)
         if not U.flags.c_contiguous:
             U = np.ascontiguousarray(U)
         sim = self._sim
         if self._any_autoreset:
+            # validated here, before any state changes: a rejected action leaves the env as
+            # it was (the kernel's own check would fire after `active` was changed)
+            if not np.all(np.isfinite(U)):
+                _validate_action(U, (self.num_envs,), self.task_spec.u_max)
             rows = np.flatnonzero(self._autoreset)
             sim.active[:] = ~self._autoreset
-            sim.step(U)
+            try:
+                sim.step(U)
+            finally:
+                sim.active[:] = True
             sim.reset_rows(rows, self._options)
-            sim.active[:] = True
             sim.REW[rows] = 0.0
             sim.TERM[rows] = False
             sim.TRUNC[rows] = False

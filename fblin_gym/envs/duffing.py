@@ -1,15 +1,17 @@
-"""Duffing oscillator environments (thesis chapter 3).
+"""Duffing oscillator tasks (thesis chapter 3).
 
-Plant (Table 3.1): ``m ÿ + c ẏ + k y + kq y² + kc y³ = u`` with m = 1 kg, c = 1 N s/m,
-k = 500 N/m, kq = 5e4 N/m², kc = 1e8 N/m³; input force u [N], output displacement y [m].
+Plant (Table 3.1, :func:`fblin_gym.systems.duffing`): ``m ÿ + c ẏ + k y + kq y² + kc y³ = u``
+with m = 1 kg, c = 1 N s/m, k = 500 N/m, kq = 5e4 N/m², kc = 1e8 N/m³; input force u [N],
+output displacement y [m].  Every parameter is a ``gym.make`` keyword
+(``gym.make("fblin_gym/Duffing-v0", kc=3e8, kq=0.0)``).
 
-=========================  ===========================================================
-``fblin_gym/Duffing-v0``    realistic (thesis 3.2): only the noisy displacement is
-                            measured, white Gaussian noise σ = 3.8e-6 m (≈ 40 dB SNR)
-``fblin_gym/DuffingIdeal-v0``  no noise; the true state [y, ẏ] is observed (thesis 3.1)
+=================================  ===========================================================
+``fblin_gym/Duffing-v0``           realistic (thesis 3.2): only the noisy displacement is
+                                   measured, white Gaussian noise σ = 3.8e-6 m (≈ 40 dB SNR)
+``fblin_gym/DuffingIdeal-v0``      no noise; the true state [y, ẏ] is observed (thesis 3.1)
 ``fblin_gym/DuffingFeedthrough-v0``  Ideal with direct feedthrough D = 2e-4 m/N
-                            (thesis 3.1.2); the target excludes D
-=========================  ===========================================================
+                                   (thesis 3.1.2); the target excludes D
+=================================  ===========================================================
 
 Rates: agent 1000 Hz, outer input held for 10 samples (100 Hz).  Action: plant input
 u [N] in [-20, 20] (clipped beyond, counted in ``info``).  Reward
@@ -17,59 +19,54 @@ u [N] in [-20, 20] (clipped beyond, counted in ``info``).  Reward
 multisine, 4000 points per period at 100 Hz (f_res = 0.025 Hz), RMS 0.12 N, all odd lines
 up to 50 Hz, one of every 4 rejected; one period per episode (``n_periods=`` to change).
 
+Protocols: thesis — 10 realisations × 5 periods (first dropped), scored over (0, 14] Hz, and
+a 10 s, 0.5 N, 2 Hz sine test; quick — 3 × 3 periods of 1000 points, a 4 s sine.
+Identification: 20 realisations × 5 periods of 40 000 samples of a full multisine, 0.12 N
+RMS, every line up to 50 Hz (thesis 3.2.1); model order and basis from the plant (n = 2,
+ζ = [y², y³]).  Baseline tuning (Table 3.2): Q = 1e12, R_Δ = 1, Q_UKF = 0.05·R_UKF·I.
+
 Version history: v0 — initial release.
 """
 
 from __future__ import annotations
 
-import dataclasses
-
 from ..systems import duffing
-from .core import EnvSpec, LureEnv, LureVectorEnv
+from ..systems.family import DUFFING_FAMILY
+from .spec import BaselineTuning, IdentProtocol, Protocol, TaskSpec
 from .tasks import TaskDefaults
+
+__all__ = ["DUFFING", "DUFFING_FEEDTHROUGH", "DUFFING_IDEAL", "DUFFING_TASK"]
 
 DUFFING_TASK = TaskDefaults(fs_outer=100.0, n_points=4000, rms=0.12, f_max=None, n_f=4,
                             n_periods=1, lines_seed=0, sine_amplitude=0.5, sine_frequency=2.0)
 
-DUFFING = EnvSpec(plant=duffing(), dt=1e-3, np_max=10, noise_std=3.8e-6, ideal=False,
-                  u_max=20.0, y_max=0.02, y_scale=1e-4, task=DUFFING_TASK,
-                  name="Duffing-v0")
-DUFFING_IDEAL = dataclasses.replace(DUFFING, noise_std=0.0, ideal=True, name="DuffingIdeal-v0")
-DUFFING_FEEDTHROUGH = dataclasses.replace(DUFFING_IDEAL, plant=duffing(D=2e-4),
-                                          name="DuffingFeedthrough-v0")
+PROTOCOLS = {
+    "thesis": Protocol("thesis", n_realisations=10, n_periods=5, band=(0.0, 14.0)),
+    "quick": Protocol("quick", n_realisations=3, n_periods=3, band=(0.0, 14.0), n_points=1000,
+                      sine_seconds=4.0, sine_transient_seconds=2.0),
+}
+IDENT = {
+    "thesis": IdentProtocol(20, 5, 40000, 0.12, f_max=50.0),
+    "quick": IdentProtocol(4, 3, 5000, 0.12, f_max=50.0, name="quick"),
+}
+TUNING = BaselineTuning(Q=1e12, R_delta=1.0, q_ratio=0.05)
+REFERENCE = {"ident_bla_pct": 59.2, "ident_pnlss_pct": 6.64, "ident_model": "table_b1"}
+"""Thesis figures the identification is compared with (validation error, %), and the
+thesis model (Table B.1) re-scored on the same data."""
 
-
-class DuffingEnv(LureEnv):
-    """``fblin_gym/Duffing-v0``: noisy displacement measurement only."""
-
-    SPEC = DUFFING
-
-
-class DuffingVectorEnv(LureVectorEnv):
-    """Native vector version of :class:`DuffingEnv`."""
-
-    SPEC = DUFFING
-
-
-class DuffingIdealEnv(LureEnv):
-    """``fblin_gym/DuffingIdeal-v0``: noiseless, true state observed."""
-
-    SPEC = DUFFING_IDEAL
-
-
-class DuffingIdealVectorEnv(LureVectorEnv):
-    """Native vector version of :class:`DuffingIdealEnv`."""
-
-    SPEC = DUFFING_IDEAL
-
-
-class DuffingFeedthroughEnv(LureEnv):
-    """``fblin_gym/DuffingFeedthrough-v0``: Ideal with D = 2e-4 m/N."""
-
-    SPEC = DUFFING_FEEDTHROUGH
-
-
-class DuffingFeedthroughVectorEnv(LureVectorEnv):
-    """Native vector version of :class:`DuffingFeedthroughEnv`."""
-
-    SPEC = DUFFING_FEEDTHROUGH
+DUFFING = TaskSpec(
+    plant=duffing(), dt=1e-3, np_max=10, noise_std=3.8e-6, ideal=False, u_max=20.0,
+    y_max=0.02, y_scale=1e-4, task=DUFFING_TASK, env_id="fblin_gym/Duffing-v0",
+    family=DUFFING_FAMILY, plant_params=dict(DUFFING_FAMILY.params), protocols=PROTOCOLS,
+    ident=IDENT, tuning=TUNING, default_model="data/models/duffing_pnlss.json",
+    tags={"benchmark", "realistic", "duffing"}, reference=REFERENCE,
+    description="Duffing oscillator, noisy displacement only (thesis 3.2)")
+DUFFING_IDEAL = DUFFING.replace(
+    noise_std=0.0, ideal=True, env_id="fblin_gym/DuffingIdeal-v0",
+    tags={"benchmark", "ideal", "duffing"},
+    description="Duffing oscillator, noiseless, true state observed (thesis 3.1)")
+DUFFING_FEEDTHROUGH = DUFFING_IDEAL.replace(
+    plant=duffing(D=2e-4), plant_params={**DUFFING_FAMILY.params, "D": 2e-4},
+    env_id="fblin_gym/DuffingFeedthrough-v0", default_model=None,
+    tags={"ideal", "duffing", "feedthrough"},
+    description="Ideal Duffing with direct feedthrough D = 2e-4 m/N (thesis 3.1.2)")

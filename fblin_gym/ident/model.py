@@ -3,7 +3,10 @@
 ::
 
     x(k+1) = A x(k) + B u(k) + E ζ(y(k))
-    y(k)   = C x(k) + D u(k),          ζ(y) = [y**p for p in exponents]
+    y(k)   = C x(k) + D u(k),          ζ(y) = [ζ_1(y), …, ζ_s(y)]
+
+with ζ a :class:`~fblin_gym.systems.basis.Basis` of built-in output functions (the
+thesis' monomials ``y**p`` by default).
 
 This frozen dataclass is the contract shared by identification (``fblin_gym.ident``),
 control (``fblin_gym.control``) and the model files.
@@ -12,9 +15,12 @@ control (``fblin_gym.control``) and the model files.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
+
+from .._validate import as_float
+from ..systems.basis import Basis, as_basis
 
 __all__ = ["PNLSSModel"]
 
@@ -31,9 +37,9 @@ def _arr(name, value, shape):
     return a
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, init=False)
 class PNLSSModel:
-    """Discrete-time SISO PNLSS model with output monomials.
+    """Discrete-time SISO PNLSS model with a basis of output functions.
 
     Parameters
     ----------
@@ -42,12 +48,16 @@ class PNLSSModel:
     C : ndarray, shape (n,)
     D : float
     E : ndarray, shape (n, s)
-    exponents : tuple of int, length s
-        ``ζ(y) = [y**p for p in exponents]``.
+    basis : Basis, tuple of int or str
+        ``ζ(y)``: built-in terms of :mod:`fblin_gym.systems.basis` (monomials ``y**p``,
+        ``y|y|``, ``tanh(y/a)``); a tuple of integers gives monomials.  User functions are
+        not allowed in models (model files never carry code).
     dt : float
         Sample time [s].
     meta : dict
         Free-form provenance and fit statistics (not used in computations).
+    exponents : tuple of int, optional
+        Keyword alias of ``basis`` for monomials.
     """
 
     A: np.ndarray
@@ -55,30 +65,37 @@ class PNLSSModel:
     C: np.ndarray
     D: float
     E: np.ndarray
-    exponents: tuple[int, ...]
+    basis: Basis
     dt: float
-    meta: dict = field(default_factory=dict)
+    meta: dict
 
-    def __post_init__(self):
-        A = np.array(self.A, dtype=np.float64)
+    def __init__(self, A, B, C, D, E, basis=(), dt=None, meta=None, *, exponents=None):
+        if exponents is not None:
+            basis = exponents
+        A = np.array(A, dtype=np.float64)
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
             raise ValueError(f"A must be square, got shape {A.shape}")
         n = A.shape[0]
-        exps = tuple(int(p) for p in self.exponents)
-        if any(p < 1 for p in exps):
-            raise ValueError(f"exponents must be positive integers, got {exps}")
-        object.__setattr__(self, "exponents", exps)
+        bas = as_basis(basis)
+        if bas.has_user:
+            raise ValueError("a PNLSS model's basis must use built-in terms only (y^p, y|y|, "
+                             "tanh(y/a)): model files never carry code")
+        object.__setattr__(self, "basis", bas)
         object.__setattr__(self, "A", _arr("A", A, (n, n)))
-        object.__setattr__(self, "B", _arr("B", self.B, (n,)))
-        object.__setattr__(self, "C", _arr("C", self.C, (n,)))
-        object.__setattr__(self, "E", _arr("E", self.E, (n, len(exps))))
-        d = float(self.D)
+        object.__setattr__(self, "B", _arr("B", B, (n,)))
+        object.__setattr__(self, "C", _arr("C", C, (n,)))
+        object.__setattr__(self, "E", _arr("E", E, (n, len(bas))))
+        try:
+            d = float(D)
+        except (TypeError, ValueError):
+            raise TypeError(f"D must be a number, got {D!r}") from None
         if not np.isfinite(d):
             raise ValueError("D must be finite")
         object.__setattr__(self, "D", d)
-        if not (np.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt must be finite and > 0, got {self.dt}")
-        object.__setattr__(self, "dt", float(self.dt))
+        if dt is None:
+            raise TypeError("dt (the sample time) is required")
+        object.__setattr__(self, "dt", as_float("dt", dt, gt=0))
+        object.__setattr__(self, "meta", dict(meta or {}))
 
     @property
     def order(self) -> int:
@@ -87,8 +104,13 @@ class PNLSSModel:
 
     @property
     def n_monomials(self) -> int:
-        """Number s of output monomials."""
-        return len(self.exponents)
+        """Number s of output functions (columns of E)."""
+        return len(self.basis)
+
+    @property
+    def exponents(self) -> tuple[int, ...]:
+        """Exponents of a monomial basis (``ValueError`` for other bases)."""
+        return self.basis.exponents
 
     def replace(self, **changes) -> PNLSSModel:
         """Copy with fields replaced."""
@@ -104,8 +126,7 @@ class PNLSSModel:
 
     def zeta(self, y):
         """ζ(y), shape ``y.shape + (s,)``."""
-        y = np.asarray(y, dtype=np.float64)
-        return np.stack([y**p for p in self.exponents], axis=-1)
+        return self.basis.eval(y)
 
     def transform(self, T) -> PNLSSModel:
         """The same input-output model in the state basis ``x = T x'`` (``T`` invertible)."""

@@ -50,19 +50,25 @@ import numpy as np
 from numba import njit, prange
 from scipy.optimize import least_squares
 
+from ..systems.basis import as_basis, dzeta1, zeta1
 from .bla import bla, check_excited
 from .model import PNLSSModel
 from .subspace import frf, parametric_bla
 
 __all__ = [
+    "LEAD_TOLERANCE",
+    "MAX_LEAD_PERIODS",
+    "choose_lead",
     "fit_pnlss",
     "identify",
     "n_params",
     "pack",
+    "prepare_data",
     "simulate",
     "simulate_periodic",
     "steady_state_jacobian",
     "unpack",
+    "validate_model",
 ]
 
 
@@ -105,17 +111,17 @@ def _split(theta, n, s):
 
 
 def _arrays(model: PNLSSModel):
+    exps, zsc = model.basis.codes()
     return (np.ascontiguousarray(model.A), np.ascontiguousarray(model.B),
             np.ascontiguousarray(model.C), float(model.D),
-            np.ascontiguousarray(model.E.reshape(model.order, model.n_monomials)),
-            np.asarray(model.exponents, dtype=np.int64))
+            np.ascontiguousarray(model.E.reshape(model.order, model.n_monomials)), exps, zsc)
 
 
 # ---------------------------------------------------------------------------------------------
 # compiled kernels
 # ---------------------------------------------------------------------------------------------
 @njit(cache=True)
-def _step(A, B, C, D, E, exps, x, u, xn):
+def _step(A, B, C, D, E, exps, zsc, x, u, xn):
     """One step; writes x(k+1) into ``xn`` and returns y(k)."""
     n = x.shape[0]
     y = D * u
@@ -127,14 +133,15 @@ def _step(A, B, C, D, E, exps, x, u, xn):
             acc += A[i, j] * x[j]
         xn[i] = acc
     for m in range(exps.shape[0]):
-        z = y ** exps[m]
+        p = exps[m]
+        z = y ** p if p > 0 else zeta1(p, zsc[m], y)
         for i in range(n):
             xn[i] += E[i, m] * z
     return y
 
 
 @njit(cache=True, parallel=True)
-def _sim_batch(A, B, C, D, E, exps, X0, U, n_lead, ylim, Y, Xend):
+def _sim_batch(A, B, C, D, E, exps, zsc, X0, U, n_lead, ylim, Y, Xend):
     """Simulate each row of ``U`` (shape (R, N)) from ``X0`` (R, n).
 
     The first ``n_lead`` samples are the periodic extension ``U[r, (k − n_lead) mod N]``
@@ -149,7 +156,7 @@ def _sim_batch(A, B, C, D, E, exps, X0, U, n_lead, ylim, Y, Xend):
         xn = np.empty(n)
         for k in range(n_lead + N):
             idx = (k - n_lead) % N
-            y = _step(A, B, C, D, E, exps, x, U[r, idx], xn)
+            y = _step(A, B, C, D, E, exps, zsc, x, U[r, idx], xn)
             if not (abs(y) <= ylim and math.isfinite(y)):
                 flags[r] = 1
                 break
@@ -164,7 +171,7 @@ def _sim_batch(A, B, C, D, E, exps, X0, U, n_lead, ylim, Y, Xend):
 
 
 @njit(cache=True, parallel=True)
-def _sens_batch(A, B, C, D, E, exps, U, n_lead, ylim, Y, J):
+def _sens_batch(A, B, C, D, E, exps, zsc, U, n_lead, ylim, Y, J):
     """Simulate with forward sensitivity over periodic input, from zero state.
 
     ``J`` has shape (R, n_θ, N) and receives ∂y(k)/∂θ of the last N samples.
@@ -189,7 +196,7 @@ def _sens_batch(A, B, C, D, E, exps, U, n_lead, ylim, Y, J):
         zeta = np.empty(s)
         for k in range(n_lead + N):
             u = U[r, (k - n_lead) % N]
-            y = _step(A, B, C, D, E, exps, x, u, xn)
+            y = _step(A, B, C, D, E, exps, zsc, x, u, xn)
             if not (abs(y) <= ylim and math.isfinite(y)):
                 flags[r] = 1
                 break
@@ -207,8 +214,12 @@ def _sens_batch(A, B, C, D, E, exps, U, n_lead, ylim, Y, J):
                 g[i] = 0.0
             for m in range(s):
                 p = exps[m]
-                zeta[m] = y ** p
-                dz = p * y ** (p - 1)
+                if p > 0:
+                    zeta[m] = y ** p
+                    dz = p * y ** (p - 1)
+                else:
+                    zeta[m] = zeta1(p, zsc[m], y)
+                    dz = dzeta1(p, zsc[m], y)
                 for i in range(n):
                     g[i] += E[i, m] * dz
             # S(k+1) = A S + g dyᵀ + direct terms
@@ -367,14 +378,21 @@ def steady_state_jacobian(model: PNLSSModel, u_period, n_lead: int | None = None
 # normalisation
 # ---------------------------------------------------------------------------------------------
 def _scale_model(model: PNLSSModel, su: float, sy: float) -> PNLSSModel:
-    """Express the model in normalised signals ``ũ = u/su``, ``ỹ = y/sy`` (same state)."""
-    E = model.E * np.array([sy**p for p in model.exponents])[None, :]
-    return model.replace(B=model.B * su, C=model.C / sy, D=model.D * su / sy, E=E)
+    """Express the model in normalised signals ``ũ = u/su``, ``ỹ = y/sy`` (same state).
+
+    ``ζ_j(sy·ỹ) = c_j ζ̃_j(ỹ)`` (:meth:`~fblin_gym.systems.basis.Basis.scaled`), so column
+    ``j`` of ``E`` is multiplied by ``c_j`` (``sy^p`` for monomials).
+    """
+    basis, c = model.basis.scaled(sy)
+    return model.replace(B=model.B * su, C=model.C / sy, D=model.D * su / sy,
+                         E=model.E * c[None, :], basis=basis)
 
 
-def _unscale_model(model: PNLSSModel, su: float, sy: float) -> PNLSSModel:
-    E = model.E / np.array([sy**p for p in model.exponents])[None, :]
-    return model.replace(B=model.B / su, C=model.C * sy, D=model.D * sy / su, E=E)
+def _unscale_model(model: PNLSSModel, su: float, sy: float, basis) -> PNLSSModel:
+    """Inverse of :func:`_scale_model` (``basis``: the original basis)."""
+    _, c = basis.scaled(sy)
+    return model.replace(B=model.B / su, C=model.C * sy, D=model.D * sy / su,
+                         E=model.E / c[None, :], basis=basis)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -534,7 +552,7 @@ def fit_pnlss(model0: PNLSSModel, u_period, y_period, excited, sigma_G=None,
             "message": str(res.message), "time": time.perf_counter() - t0,
             "accepted": accepted, "su": su, "sy": sy, "n_realisations": R,
             "n_lines": F}
-    return _unscale_model(m_fit, su, sy), info
+    return _unscale_model(m_fit, su, sy, model0.basis), info
 
 
 # ---------------------------------------------------------------------------------------------
@@ -569,9 +587,105 @@ def _mode_frequencies(A, dt):
     return np.sort(np.abs(s) / (2 * np.pi))
 
 
-def identify(u_est, y_est, u_val, y_val, fs: float, excited, order, exponents,
-             r_range=None, n_transient: int = 1, progress=None, max_nfev: int = 200,
-             meta: dict | None = None):
+LEAD_TOLERANCE = 1e-5
+"""The simulation lead must let the slowest mode decay to this fraction of its start."""
+MAX_LEAD_PERIODS = 64
+
+
+def choose_lead(A, n_points: int, tol: float = LEAD_TOLERANCE) -> tuple[int, dict]:
+    """Lead samples before the recorded period of every steady-state simulation.
+
+    The lead is the number of samples after which the slowest mode of the linear model
+    ``A`` (spectral radius ρ) has decayed to ``tol``, ``ln(tol)/ln(ρ)``, rounded up to whole
+    periods and at least one period.  One fixed period (the old rule) leaves a slowly
+    settling plant's transient in the simulated period: measured on a plant with 16 384
+    samples per period, 1, 2 and 4 lead periods gave 8.4, 1.2 and 0.65 % validation error.
+
+    Returns
+    -------
+    n_lead : int
+        Samples (a multiple of ``n_points``).
+    info : dict
+        ``spectral_radius``, ``decay_samples``, ``lead_periods``.
+    """
+    rho = float(np.max(np.abs(np.linalg.eigvals(np.asarray(A, dtype=np.float64)))))
+    if not rho < 1.0:
+        raise ValueError(f"the linear model is not stable (spectral radius {rho:.6g})")
+    decay = math.inf if rho == 0 else math.log(tol) / math.log(rho) if rho > 0 else 0.0
+    periods = max(1, math.ceil(decay / n_points)) if math.isfinite(decay) else 1
+    if periods > MAX_LEAD_PERIODS:
+        raise ValueError(f"the slowest mode (spectral radius {rho:.8f}) needs {periods} "
+                         f"periods of {n_points} samples to settle (more than "
+                         f"{MAX_LEAD_PERIODS}); measure longer periods")
+    return periods * n_points, {"spectral_radius": rho,
+                                "decay_samples": float(decay) if math.isfinite(decay) else 0.0,
+                                "lead_periods": periods}
+
+
+def prepare_data(u, y, fs, excited=None, n_transient=None):
+    """Checks and the data-driven choices of :func:`identify`, before any fitting.
+
+    Returns
+    -------
+    u, y : ndarray, shape (R, P, N)
+    excited : ndarray of int
+        The given bins, or those found in ``u`` (:func:`~fblin_gym.ident.data.excited_bins`).
+    n_transient : int
+    info : dict
+        ``excited_from`` ("given" or "data"), ``steady_state`` (the
+        :func:`~fblin_gym.ident.data.steady_state` result, when chosen from the data).
+    """
+    from .data import check_experiment, check_periodic, excited_bins, steady_state
+
+    u, y, fs = check_experiment(u, y, fs, name="estimation data")
+    check_periodic(u)
+    info: dict = {}
+    if excited is None:
+        excited = excited_bins(u)
+        info["excited_from"] = "data"
+    else:
+        excited = check_excited(excited, u.shape[-1])
+        info["excited_from"] = "given"
+    if n_transient is None:
+        st = steady_state(y)
+        n_transient = int(st["n_transient"])
+        info["steady_state"] = {k: v for k, v in st.items() if k != "ratios_db"} | {
+            "ratios_db": [float(r) for r in st["ratios_db"]]}
+        info["n_transient_from"] = "data"
+    else:
+        n_transient = int(n_transient)
+        info["n_transient_from"] = "given"
+    return u, y, fs, np.asarray(excited, dtype=np.int64), n_transient, info
+
+
+def _resonance(b, A, B, C, D, fs, dt):
+    f_fine = np.linspace(b.freqs[0], b.freqs[-1], 20 * b.freqs.size)
+    w = min(9, b.freqs.size)
+    smooth = np.convolve(np.abs(b.G), np.ones(w) / w, mode="same")
+    return {"f_bla_peak": float(b.freqs[np.argmax(np.abs(b.G))]),
+            "f_bla_peak_smooth": float(b.freqs[np.argmax(smooth)]),
+            "f_param_peak": float(f_fine[np.argmax(np.abs(frf(A, B, C, D, f_fine, fs)))]),
+            "f_modes": _mode_frequencies(A, dt).tolist()}
+
+
+def validate_model(model: PNLSSModel, u_val, y_val) -> tuple[float, np.ndarray]:
+    """Validation error ``100·std(y − ŷ)/std(y)`` over the last period, and ``ŷ``.
+
+    The model is simulated from rest over every period of the validation record; a model
+    that blows up scores ``inf`` (``ŷ`` NaN).
+    """
+    uv, yv = _validation_arrays(u_val, y_val)
+    Nv = uv.shape[1]
+    try:
+        y_hat = simulate(model, uv.reshape(-1), ylim=1e3 * float(np.max(np.abs(yv))))[-Nv:]
+    except FloatingPointError:
+        return float("inf"), np.full(Nv, np.nan)
+    return _val_error(yv[-1], y_hat), y_hat
+
+
+def identify(u, y, fs: float, basis, order, *, u_val=None, y_val=None, excited=None,
+             n_transient: int | None = None, n_lead: int | None = None, r_range=None,
+             progress=None, max_nfev: int = 200, meta: dict | None = None):
     """Identify a PNLSS model (1.3) from periodic multisine data: the chain of thesis 2.2.3.
 
     BLA (:func:`~fblin_gym.ident.bla.bla`) → subspace scan + LM refinement
@@ -581,23 +695,29 @@ def identify(u_est, y_est, u_val, y_val, fs: float, excited, order, exponents,
 
     Parameters
     ----------
-    u_est, y_est : ndarray, shape (R, P, N)
-        Estimation data (noiseless periodic input, measured output), ``R >= 2``.
-    u_val, y_val : ndarray, shape (P_v, N_v) or (1, P_v, N_v)
-        One validation realisation of ``P_v`` periods (the model is simulated from rest over
-        all of them; the errors use the last period).
+    u, y : ndarray, shape (R, P, N)
+        Estimation data: noiseless periodic input and measured output, ``R >= 2``.
     fs : float
         Sample rate [Hz]; the model's ``dt`` is ``1/fs``.
-    excited : array_like of int, shape (F,)
-        Excited DFT bins of the estimation multisine.
+    basis : Basis, tuple of int or str
+        Model basis ``ζ`` (monomials ``(2, 3)``, ``"y|y|"``, ``"y^3, y^5"`` …).
     order : int or iterable of int
         Model order(s) scanned for the parametric BLA.
-    exponents : tuple of int
-        Monomials ``ζ(y) = [y**p]``.
+    u_val, y_val : ndarray, shape (P_v, N_v) or (1, P_v, N_v), optional
+        One validation realisation of ``P_v`` periods (the model is simulated from rest
+        over all of them; the errors use the last period).  Default: the last realisation
+        of ``u, y`` is held out (then ``R >= 3``).
+    excited : array_like of int, optional
+        Excited DFT bins; default: found from ``u``.
+    n_transient : int, optional
+        Leading periods dropped from the estimation data; default: chosen from the data
+        (period-to-period change of ``y`` against its noise,
+        :func:`~fblin_gym.ident.data.steady_state`).
+    n_lead : int, optional
+        Lead samples of every steady-state simulation; default :func:`choose_lead` on the
+        parametric BLA.
     r_range : iterable of int, optional
         Subspace dimension parameters (default ``n+1 … n+10``).
-    n_transient : int
-        Leading periods dropped from the estimation data.
     progress : None, True, callable or tqdm-like
         ``True`` shows a tqdm bar over the LM iterations of the nonlinear fit; a callable is
         called as ``progress(stage, info)`` after each stage and each LM iteration; a
@@ -610,41 +730,39 @@ def identify(u_est, y_est, u_val, y_val, fs: float, excited, order, exponents,
     Returns
     -------
     model : PNLSSModel
-        The nonlinear model; ``meta["fit"]`` holds the fit statistics, ``meta["data"]``
-        the data provenance, ``meta["linear"]`` the parametric BLA (A, B, C, D).
+        The nonlinear model in the balanced realisation of its linear part;
+        ``meta["fit"]`` holds the fit statistics, ``meta["data"]`` the data provenance and
+        the choices made from the data, ``meta["linear"]`` the parametric BLA.
     report : dict
-        * ``timing``: seconds per stage (``bla``, ``subspace``, ``lm_linear``, ``pnlss``,
-          ``validation``, ``total``);
-        * ``freqs`` (F,), ``G_bla`` (F,), ``sigma_total`` (F,), ``sigma_noise`` (F,),
-          ``sigma_nl`` (F,), ``G_param`` (F,), ``G_nl_linear`` (F,) — FRFs at the excited
-          lines (standard deviations of ``Ĝ_BLA``; ``G_nl_linear`` is the FRF of the
-          nonlinear model's linear part);
-        * ``err_bla_pct``, ``err_nl_pct``: validation errors ``100·std(y − ŷ)/std(y)``;
-        * ``validation``: ``t`` (N_v,), ``y``, ``y_lin``, ``y_nl`` (N_v,) — last period;
-        * ``linear``: order, r, cost and the (n, r) scan; ``pnlss``: LM statistics;
-        * ``resonance``: ``f_bla_peak`` (peak line of ``|Ĝ_BLA|``), ``f_bla_peak_smooth``
-          (peak of ``|Ĝ_BLA|`` averaged over 9 adjacent lines, less sensitive to the
-          distortion scatter near a resonance), ``f_param_peak``
-          (peak of the parametric BLA on a 20× finer grid), ``f_modes`` (natural
-          frequencies of the parametric BLA's poles) [Hz];
-        * ``linear_model``: the parametric BLA as a PNLSSModel with ``E = 0``.
+        ``timing`` (seconds per stage), the FRFs at the excited lines (``freqs``,
+        ``G_bla``, ``sigma_total``, ``sigma_noise``, ``sigma_nl``, ``G_param``,
+        ``G_nl_linear``), ``err_bla_pct``, ``err_nl_pct``, ``validation`` (``t``, ``y``,
+        ``y_lin``, ``y_nl`` over the last period), ``linear`` and ``pnlss`` (fit
+        statistics), ``resonance`` (peak and mode frequencies [Hz]), ``choices``
+        (excited lines, transient and lead periods and how they were chosen),
+        ``linear_model``.
 
     Raises
     ------
     ValueError
-        Bad data (see :func:`~fblin_gym.ident.bla.bla`).
+        Bad data (:func:`prepare_data`), a model that cannot settle within
+        :data:`MAX_LEAD_PERIODS` periods.
     RuntimeError
         If no stable parametric BLA exists in the scan.
     """
     t_start = time.perf_counter()
-    exps = tuple(int(p) for p in exponents)
+    bas = as_basis(basis)
+    u, y, fs, excited, n_transient, choices = prepare_data(u, y, fs, excited, n_transient)
+    if u_val is None or y_val is None:
+        if u_val is not None or y_val is not None:
+            raise ValueError("give both u_val and y_val, or neither")
+        if u.shape[0] < 3:
+            raise ValueError("holding out a validation realisation needs R >= 3 (2 remain "
+                             "for the BLA); pass u_val, y_val")
+        u, y, u_val, y_val = u[:-1], y[:-1], u[-1], y[-1]
+        choices["validation"] = "last realisation held out"
     uv, yv = _validation_arrays(u_val, y_val)
-    own_bar = None
-    if progress is True:
-        from tqdm.auto import tqdm
-
-        own_bar = tqdm(desc="pnlss LM", unit="it", leave=False)
-        progress = own_bar
+    own_bar, progress = _own_bar(progress)
     stage_hook = progress if (callable(progress) and not hasattr(progress, "update")) else None
 
     def stage(name, **info):
@@ -653,77 +771,82 @@ def identify(u_est, y_est, u_val, y_val, fs: float, excited, order, exponents,
 
     timing = {}
     t0 = time.perf_counter()
-    b = bla(u_est, y_est, excited, n_transient=n_transient, fs=fs)
+    b = bla(u, y, excited, n_transient=n_transient, fs=fs)
     timing["bla"] = time.perf_counter() - t0
     stage("bla", time=timing["bla"])
-
     (A, B, C, D), lin = parametric_bla(b.G, b.freqs, fs, b.var_total, order, r_range)
-    timing["subspace"] = lin["time_subspace"]
-    timing["lm_linear"] = lin["time_lm"]
+    timing["subspace"], timing["lm_linear"] = lin["time_subspace"], lin["time_lm"]
     stage("parametric_bla", time=timing["subspace"] + timing["lm_linear"], cost=lin["cost"],
           order=lin["order"], r=lin["r"])
-    n = A.shape[0]
-    dt = 1.0 / fs
-    m_lin = PNLSSModel(A=A, B=B, C=C, D=D, E=np.zeros((n, len(exps))), exponents=exps, dt=dt)
-
+    n, dt = A.shape[0], 1.0 / fs
+    m_lin = PNLSSModel(A=A, B=B, C=C, D=D, E=np.zeros((n, len(bas))), basis=bas, dt=dt)
+    if n_lead is None:
+        n_lead, lead_info = choose_lead(A, b.n_points)
+        choices["lead"] = {"from": "model", **lead_info}
+    else:
+        choices["lead"] = {"from": "given", "lead_periods": n_lead / b.n_points}
+    choices.update(n_transient=n_transient, n_lead=int(n_lead), n_excited=int(excited.size))
     t0 = time.perf_counter()
-    R = b.n_realisations
     try:
         m_nl, fit = fit_pnlss(m_lin, b.u_period, b.y_mean, b.bins,
-                              np.sqrt(R * b.var_total), max_nfev=max_nfev, progress=progress)
+                              np.sqrt(b.n_realisations * b.var_total), n_lead=n_lead,
+                              max_nfev=max_nfev, progress=progress)
     finally:
         if own_bar is not None:
             own_bar.close()
     timing["pnlss"] = time.perf_counter() - t0
     stage("pnlss", time=timing["pnlss"], cost=fit["cost"], cost0=fit["cost0"])
-
     t0 = time.perf_counter()
-    Pv, Nv = uv.shape
-    y_last = yv[-1]
-    y_lin = simulate(m_lin, uv.reshape(-1))[-Nv:]
-    try:
-        y_nl = simulate(m_nl, uv.reshape(-1), ylim=1e3 * float(np.max(np.abs(yv))))[-Nv:]
-        err_nl = _val_error(y_last, y_nl)
-    except FloatingPointError:
-        y_nl = np.full(Nv, np.nan)
-        err_nl = float("inf")
-    err_lin = _val_error(y_last, y_lin)
+    err_lin, y_lin = validate_model(m_lin, uv, yv)
+    err_nl, y_nl = validate_model(m_nl, uv, yv)
     timing["validation"] = time.perf_counter() - t0
     stage("validation", time=timing["validation"], err_bla_pct=err_lin, err_nl_pct=err_nl)
     timing["total"] = time.perf_counter() - t_start
+    model = _finish_model(m_nl, A, B, C, D, b, lin, fit, err_lin, err_nl, choices, timing,
+                          n_transient, u.shape[1], meta)
+    Pv, Nv = uv.shape
+    report = {"timing": timing, "freqs": b.freqs, "G_bla": b.G, "sigma_total": b.sigma_total,
+              "sigma_noise": b.sigma_noise, "sigma_nl": np.sqrt(b.var_nl),
+              "G_param": frf(A, B, C, D, b.freqs, fs), "G_nl_linear": m_nl.frf(b.freqs),
+              "err_bla_pct": err_lin, "err_nl_pct": err_nl,
+              "validation": {"t": (Pv - 1) * Nv * dt + np.arange(Nv) * dt, "y": yv[-1],
+                             "y_lin": y_lin, "y_nl": y_nl},
+              "linear": lin, "pnlss": fit, "resonance": _resonance(b, A, B, C, D, fs, dt),
+              "choices": choices, "linear_model": m_lin}
+    return model, report
 
-    G_param = frf(A, B, C, D, b.freqs, fs)
-    f_fine = np.linspace(b.freqs[0], b.freqs[-1], 20 * b.freqs.size)
-    w = min(9, b.freqs.size)
-    smooth = np.convolve(np.abs(b.G), np.ones(w) / w, mode="same")
-    resonance = {"f_bla_peak": float(b.freqs[np.argmax(np.abs(b.G))]),
-                 "f_bla_peak_smooth": float(b.freqs[np.argmax(smooth)]),
-                 "f_param_peak": float(f_fine[np.argmax(np.abs(frf(A, B, C, D, f_fine, fs)))]),
-                 "f_modes": _mode_frequencies(A, dt).tolist()}
+
+def _own_bar(progress):
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(desc="pnlss LM", unit="it", leave=False)
+        return bar, bar
+    return None, progress
+
+
+def _finish_model(m_nl, A, B, C, D, b, lin, fit, err_lin, err_nl, choices, timing,
+                  n_transient, n_periods, meta):
+    """The fitted model in its balanced basis, with the fit statistics and provenance."""
     fit_stats = {"err_bla_pct": err_lin, "err_nl_pct": err_nl, "cost_linear": lin["cost"],
-                 "cost_nl0": fit["cost0"], "cost_nl": fit["cost"], "order": n, "r": lin["r"],
-                 "nfev": fit["nfev"], "njev": fit["njev"], "lm_message": fit["message"],
-                 "accepted": fit["accepted"], "linear_stable": m_nl.is_stable(),
-                 "time_total_s": timing["total"]}
-    data = {"fs": float(fs), "n_realisations_est": R, "n_periods_total": int(np.shape(u_est)[1]),
-            "n_transient": int(n_transient), "n_points": b.n_points,
-            "n_excited": int(b.bins.size), "excited_range": [int(b.bins[0]), int(b.bins[-1])],
+                 "cost_nl0": fit["cost0"], "cost_nl": fit["cost"], "order": A.shape[0],
+                 "r": lin["r"], "nfev": fit["nfev"], "njev": fit["njev"],
+                 "lm_message": fit["message"], "accepted": fit["accepted"],
+                 "linear_stable": m_nl.is_stable(), "time_total_s": timing["total"]}
+    data = {"fs": float(b.fs), "n_realisations_est": b.n_realisations,
+            "n_periods_total": int(n_periods), "n_transient": int(n_transient),
+            "n_points": b.n_points, "n_excited": int(b.bins.size),
+            "excited_range": [int(b.bins[0]), int(b.bins[-1])],
             "u_rms": float(np.sqrt(np.mean(b.u_period**2))), "y_std": float(np.std(b.y_mean)),
-            "fitted_on": "all estimation realisations, period-averaged output, excited lines"}
+            "fitted_on": "all estimation realisations, period-averaged output, excited lines",
+            "choices": {k: v for k, v in choices.items() if k != "steady_state"}}
     if meta:
         data.update(meta)
     # Store the model in the balanced realisation of its linear part: a canonical basis
     # for quantities given in state units (UKF process noise), see PNLSSModel.balanced.
     if m_nl.is_stable():
         m_nl = m_nl.balanced()
-    model = m_nl.replace(meta={"fit": fit_stats, "data": data, "basis": "balanced",
-                               "linear": {"A": A.tolist(), "B": B.tolist(), "C": C.tolist(),
-                                          "D": float(D)},
-                               "source": "fblin_gym.ident.identify"})
-    report = {"timing": timing, "freqs": b.freqs, "G_bla": b.G, "sigma_total": b.sigma_total,
-              "sigma_noise": b.sigma_noise, "sigma_nl": np.sqrt(b.var_nl), "G_param": G_param,
-              "G_nl_linear": m_nl.frf(b.freqs), "err_bla_pct": err_lin, "err_nl_pct": err_nl,
-              "validation": {"t": (Pv - 1) * Nv * dt + np.arange(Nv) * dt, "y": y_last,
-                             "y_lin": y_lin, "y_nl": y_nl},
-              "linear": lin, "pnlss": fit, "resonance": resonance, "linear_model": m_lin}
-    return model, report
+    return m_nl.replace(meta={"fit": fit_stats, "data": data, "basis": "balanced",
+                              "linear": {"A": A.tolist(), "B": B.tolist(), "C": C.tolist(),
+                                         "D": float(D)},
+                              "source": "fblin_gym.ident.identify"})

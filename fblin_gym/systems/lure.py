@@ -3,7 +3,10 @@
 A Lur'e plant is an LTI system with a static output nonlinearity fed back into
 its state equation::
 
-    dx/dt = A x + B u + E ζ(y),     y = C x + D u,     ζ(y) = [y**p for p in exponents]
+    dx/dt = A x + B u + E ζ(y),     y = C x + D u,     ζ(y) = [ζ_1(y), …, ζ_s(y)]
+
+with the output functions ζ_j a :class:`~fblin_gym.systems.basis.Basis` (monomials
+``y**p`` by default; ``y|y|``, ``tanh(y/a)`` and user functions too).
 
 The state of the art in this package is a frozen description (:class:`LureSystem`)
 and pure functions on arrays that use it; nothing here holds state.
@@ -11,9 +14,12 @@ and pure functions on arrays that use it; nothing here holds state.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
+
+from .._validate import as_float
+from .basis import Basis, as_basis
 
 __all__ = ["LureSystem", "duffing", "linear_natural_frequency"]
 
@@ -30,7 +36,7 @@ def _as_matrix(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, init=False)
 class LureSystem:
     """Frozen description of a continuous-time SISO Lur'e plant.
 
@@ -45,54 +51,74 @@ class LureSystem:
     D : float
         Direct feedthrough of the plant output (m per input unit).
     E : ndarray, shape (n, s)
-        Coefficients of the output monomials in the state equation.
-    exponents : tuple of int, length s
-        Exponents of the output monomials, ``ζ(y) = [y**p for p in exponents]``.
+        Coefficients of the output functions in the state equation.
+    basis : Basis, tuple of int or str
+        The output functions ``ζ(y)`` (:mod:`fblin_gym.systems.basis`): a
+        :class:`~fblin_gym.systems.basis.Basis`, a tuple of integer exponents (monomials
+        ``y**p``) or a text such as ``"y^2, y^3"`` or ``"y|y|"``.
     name : str
         Human-readable name.
     input_unit, output_unit : str
         Units of ``u`` and ``y``.
+    exponents : tuple of int, optional
+        Keyword alias of ``basis`` for monomials (``exponents=(2, 3)``).
 
     Notes
     -----
     The *underlying linear part* is ``(A, B, C, D)``; the *target dynamics* of the
-    benchmark are ``(A, B, C)`` without ``D`` (SPEC.md section 3).
+    benchmark are ``(A, B, C)`` without ``D``.
     """
 
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
-    D: float = 0.0
-    E: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
-    exponents: tuple[int, ...] = ()
-    name: str = "lure"
-    input_unit: str = "N"
-    output_unit: str = "m"
+    D: float
+    E: np.ndarray
+    basis: Basis
+    name: str
+    input_unit: str
+    output_unit: str
 
-    def __post_init__(self):
-        A = np.array(self.A, dtype=np.float64)
+    def __init__(self, A, B, C, D: float = 0.0, E=None, basis=(), name: str = "lure",
+                 input_unit: str = "N", output_unit: str = "m", *, exponents=None):
+        if exponents is not None:
+            basis = exponents
+        A = np.array(A, dtype=np.float64)
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
             raise ValueError(f"A must be square, got shape {A.shape}")
         n = A.shape[0]
-        exps = tuple(int(p) for p in self.exponents)
-        if any(p < 2 for p in exps):
-            raise ValueError(f"exponents must be integers >= 2, got {exps}")
-        s = len(exps)
-        E = np.zeros((n, 0)) if (s == 0 and np.size(self.E) == 0) else self.E
+        bas = as_basis(basis)
+        if any(t.kind == "pow" and t.p < 2 for t in bas):
+            raise ValueError(f"plant basis terms y^p need p >= 2 (the linear term belongs to "
+                             f"A), got {list(bas.labels)}")
+        s = len(bas)
+        if E is None or (s == 0 and np.size(E) == 0):
+            E = np.zeros((n, s))
         object.__setattr__(self, "A", _as_matrix("A", A, (n, n)))
-        object.__setattr__(self, "B", _as_matrix("B", self.B, (n,)))
-        object.__setattr__(self, "C", _as_matrix("C", self.C, (n,)))
+        object.__setattr__(self, "B", _as_matrix("B", B, (n,)))
+        object.__setattr__(self, "C", _as_matrix("C", C, (n,)))
         object.__setattr__(self, "E", _as_matrix("E", E, (n, s)))
-        object.__setattr__(self, "exponents", exps)
-        d = float(self.D)
+        object.__setattr__(self, "basis", bas)
+        try:
+            d = float(D)
+        except (TypeError, ValueError):
+            raise TypeError(f"D must be a number, got {D!r}") from None
         if not np.isfinite(d):
-            raise ValueError("D must be finite")
+            raise ValueError(f"D must be finite, got {D!r}")
         object.__setattr__(self, "D", d)
+        object.__setattr__(self, "name", str(name))
+        object.__setattr__(self, "input_unit", str(input_unit))
+        object.__setattr__(self, "output_unit", str(output_unit))
 
     @property
     def order(self) -> int:
         """State dimension n."""
         return self.A.shape[0]
+
+    @property
+    def exponents(self) -> tuple[int, ...]:
+        """Exponents of a monomial basis (``ValueError`` for other bases)."""
+        return self.basis.exponents
 
     def linear_part(self) -> LureSystem:
         """Return the same plant with the nonlinearity removed (E = 0)."""
@@ -107,15 +133,14 @@ class LureSystem:
 
     def zeta(self, y):
         """Evaluate ζ(y), shape ``y.shape + (s,)``."""
-        y = np.asarray(y, dtype=np.float64)
-        return np.stack([y**p for p in self.exponents], axis=-1)
+        return self.basis.eval(y)
 
     def rhs(self, x, u):
         """Continuous-time state derivative for state ``x`` (shape (..., n)) and input ``u``."""
         x = np.asarray(x, dtype=np.float64)
         y = x @ self.C + self.D * np.asarray(u)
         dx = x @ self.A.T + np.multiply.outer(np.asarray(u, dtype=np.float64), self.B)
-        if self.exponents:
+        if len(self.basis):
             dx = dx + self.zeta(y) @ self.E.T
         return dx
 
@@ -148,12 +173,16 @@ def duffing(m: float = 1.0, c: float = 1.0, k: float = 500.0, kq: float = 5e4,
     Examples
     --------
     >>> sys = duffing()
-    >>> round(linear_natural_frequency(sys)[0], 2)
-    3.56
+    >>> fn, zeta = linear_natural_frequency(sys)
+    >>> round(float(fn[0]), 2), round(float(zeta[0]), 4)
+    (3.56, 0.0224)
     """
-    for name, val in (("m", m), ("c", c), ("k", k)):
-        if not (np.isfinite(val) and val > 0):
-            raise ValueError(f"{name} must be finite and > 0, got {val}")
+    m = as_float("m", m, gt=0)
+    c = as_float("c", c, gt=0)
+    k = as_float("k", k, gt=0)
+    kq = as_float("kq", kq)
+    kc = as_float("kc", kc)
+    D = as_float("D", D)
     A = [[0.0, 1.0], [-k / m, -c / m]]
     B = [0.0, 1.0 / m]
     C = [1.0, 0.0]

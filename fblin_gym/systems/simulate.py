@@ -32,11 +32,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import cfunc, njit, types
 
+from .basis import Basis, dzeta1, ipow, zeta1  # noqa: F401  (ipow re-exported)
 from .lure import LureSystem
 
 __all__ = [
+    "NO_USER",
+    "USER_SIGNATURE",
+    "basis_arrays",
     "plant_arrays",
     "rk4_hold",
     "rk4_hold_batch",
@@ -44,21 +48,90 @@ __all__ = [
     "rk4_hold_soa_n2",
     "rk4_substeps",
     "simulate",
+    "user_dispatcher",
 ]
 
 OMEGA_H_MAX = 0.006
 
+USER_SIGNATURE = types.float64(types.int64, types.float64)
+"""Signature ``f(slot, y) -> float`` of the compiled dispatcher of a plant's user terms."""
+
+
+@cfunc(USER_SIGNATURE, cache=True)
+def NO_USER(slot, y):
+    """The user dispatcher of a plant without user terms (never called)."""
+    return 0.0
+
+
+_USER_DISPATCHERS: dict = {}
+
+
+def _chain(funcs):
+    f0 = funcs[0]
+    if len(funcs) == 1:
+        @njit
+        def call(slot, y):
+            return f0(y)
+        return call
+    rest = _chain(funcs[1:])
+
+    @njit
+    def call(slot, y):
+        if slot == 0:
+            return f0(y)
+        return rest(slot - 1, y)
+    return call
+
+
+def user_dispatcher(basis: Basis):
+    """Compiled ``f(slot, y)`` evaluating user term number ``slot`` of ``basis``.
+
+    Kernels take it as a first-class function argument (numba ``FunctionType``), so one
+    compiled kernel serves every user function: only this small dispatcher is compiled
+    per set of user functions (and kept for the process).
+    """
+    funcs = basis.user_funcs
+    if not funcs:
+        return NO_USER
+    key = tuple(funcs)
+    if key not in _USER_DISPATCHERS:
+        chain = _chain(funcs)
+
+        @cfunc(USER_SIGNATURE)
+        def dispatch(slot, y):
+            return chain(slot, y)
+
+        _USER_DISPATCHERS[key] = dispatch
+    return _USER_DISPATCHERS[key]
+
+
+def basis_arrays(basis: Basis):
+    """``(exps, zsc, uidx, ufun)``: a plant basis for the compiled kernels.
+
+    ``exps``/``zsc`` are :meth:`Basis.codes`; ``uidx[q]`` is the user slot of term ``q``
+    (−1 for built-in terms) and ``ufun`` the :func:`user_dispatcher`.
+    """
+    exps, zsc = basis.codes()
+    uidx = np.full(len(basis), -1, dtype=np.int64)
+    k = 0
+    for q, t in enumerate(basis):
+        if t.kind == "user":
+            uidx[q] = k
+            k += 1
+    return exps, zsc, uidx, user_dispatcher(basis)
+
 
 def plant_arrays(sys: LureSystem):
-    """Contiguous, writeable float64/int64 copies ``(A, B, C, D, E, exps)`` for the kernels.
+    """Contiguous, writeable copies ``(A, B, C, D, E, exps, zsc, uidx, ufun)`` for the kernels.
 
-    Writeable copies on purpose: numba types read-only arrays differently, so passing
-    the dataclass' frozen arrays would compile a second specialisation after a pickle
-    round trip (which restores writeable arrays).
+    ``exps, zsc, uidx, ufun`` encode the basis (:func:`basis_arrays`).  Writeable copies on
+    purpose: numba types read-only arrays differently, so passing the dataclass' frozen
+    arrays would compile a second specialisation after a pickle round trip (which restores
+    writeable arrays).
     """
     return (np.array(sys.A, order="C"), np.array(sys.B, order="C"),
             np.array(sys.C, order="C"), float(sys.D), np.array(sys.E, order="C"),
-            np.asarray(sys.exponents, dtype=np.int64))
+            *basis_arrays(sys.basis))
 
 
 def rk4_substeps(sys: LureSystem, dt: float, amplitude: float = 0.0,
@@ -81,27 +154,14 @@ def rk4_substeps(sys: LureSystem, dt: float, amplitude: float = 0.0,
         At least 1.
     """
     J = sys.A.copy()
-    if sys.exponents and amplitude:
-        dzeta = np.array([p * amplitude ** (p - 1) for p in sys.exponents])
-        J = J + np.outer(sys.E @ dzeta, sys.C)
+    if len(sys.basis) and amplitude:
+        J = J + np.outer(sys.E @ sys.basis.deriv(amplitude), sys.C)
     omega = float(np.max(np.abs(np.linalg.eigvals(J))))
     return max(1, math.ceil(omega * dt / omega_h - 1e-12))
 
 
-@njit(cache=True, inline="always")
-def ipow(y, p):
-    """``y**p`` for a small non-negative integer ``p`` by repeated multiplication.
-
-    Measured: libm ``pow`` made the RK4 kernel ~5x slower than this loop.
-    """
-    z = 1.0
-    for _ in range(p):
-        z *= y
-    return z
-
-
 @njit(cache=True, fastmath=False)
-def _rhs(A, B, C, D, E, exps, x, u, out):
+def _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, x, u, out):
     n = x.shape[0]
     y = D * u
     for j in range(n):
@@ -112,33 +172,38 @@ def _rhs(A, B, C, D, E, exps, x, u, out):
             acc += A[i, j] * x[j]
         out[i] = acc
     for m in range(exps.shape[0]):
-        z = ipow(y, exps[m])
+        if uidx[m] >= 0:
+            z = ufun(uidx[m], y)
+        elif exps[m] > 0:
+            z = ipow(y, exps[m])
+        else:
+            z = zeta1(exps[m], zsc[m], y)
         for i in range(n):
             out[i] += E[i, m] * z
 
 
 @njit(cache=True, fastmath=False)
-def rk4_hold(A, B, C, D, E, exps, x, u, dt, n_sub, k1, k2, k3, k4, tmp):
+def rk4_hold(A, B, C, D, E, exps, zsc, uidx, ufun, x, u, dt, n_sub, k1, k2, k3, k4, tmp):
     """Advance one state ``x`` (shape (n,)) in place over one held sample."""
     n = x.shape[0]
     h = dt / n_sub
     for _ in range(n_sub):
-        _rhs(A, B, C, D, E, exps, x, u, k1)
+        _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, x, u, k1)
         for i in range(n):
             tmp[i] = x[i] + 0.5 * h * k1[i]
-        _rhs(A, B, C, D, E, exps, tmp, u, k2)
+        _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, tmp, u, k2)
         for i in range(n):
             tmp[i] = x[i] + 0.5 * h * k2[i]
-        _rhs(A, B, C, D, E, exps, tmp, u, k3)
+        _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, tmp, u, k3)
         for i in range(n):
             tmp[i] = x[i] + h * k3[i]
-        _rhs(A, B, C, D, E, exps, tmp, u, k4)
+        _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, tmp, u, k4)
         for i in range(n):
             x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
 @njit(cache=True)
-def rk4_hold_batch(A, B, C, D, E, exps, X, U, dt, n_sub):
+def rk4_hold_batch(A, B, C, D, E, exps, zsc, uidx, ufun, X, U, dt, n_sub):
     """Advance a batch of states ``X`` (shape (n_plants, n)) in place over one sample.
 
     ``U`` has shape (n_plants,) and is held over the sample.
@@ -150,15 +215,21 @@ def rk4_hold_batch(A, B, C, D, E, exps, X, U, dt, n_sub):
     k4 = np.empty(n)
     tmp = np.empty(n)
     for b in range(X.shape[0]):
-        rk4_hold(A, B, C, D, E, exps, X[b], U[b], dt, n_sub, k1, k2, k3, k4, tmp)
+        rk4_hold(A, B, C, D, E, exps, zsc, uidx, ufun, X[b], U[b], dt, n_sub, k1, k2, k3, k4,
+                 tmp)
 
 
 @njit(cache=True)
-def rk4_hold_soa(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi, update, finite):
+def rk4_hold_soa(A, B, C, D, E, exps, zsc, uidx, ufun, X, U, dt, n_sub, lo, hi, update,
+                 finite):
     """Advance columns ``lo:hi`` of a structure-of-arrays batch over one held sample.
 
     Parameters
     ----------
+    A, B, C, D, E : plant arrays
+        As from :func:`plant_arrays`.
+    exps, zsc, uidx, ufun
+        The basis (:func:`basis_arrays`).
     X : ndarray, shape (n, n_plants)
         States, modified in place.
     U : ndarray, shape (n_plants,)
@@ -216,12 +287,19 @@ def rk4_hold_soa(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi, update, finite):
                     for b in range(m):
                         K[st, i, b] += aij * src[j, b]
             for q in range(s):
-                # z = y**p as in ipow (1.0*y == y exactly, then p-1 products)
-                for b in range(m):
-                    z[b] = y[b]
-                for _r in range(exps[q] - 1):
+                if uidx[q] >= 0:  # a user function
                     for b in range(m):
-                        z[b] *= y[b]
+                        z[b] = ufun(uidx[q], y[b])
+                elif exps[q] > 0:
+                    # z = y**p as in ipow (1.0*y == y exactly, then p-1 products)
+                    for b in range(m):
+                        z[b] = y[b]
+                    for _r in range(exps[q] - 1):
+                        for b in range(m):
+                            z[b] *= y[b]
+                else:
+                    for b in range(m):
+                        z[b] = zeta1(exps[q], zsc[q], y[b])
                 for i in range(n):
                     eiq = E[i, q]
                     for b in range(m):
@@ -325,7 +403,7 @@ def rk4_hold_soa_n2(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi, update, finite
 
 
 @njit(cache=True)
-def _simulate(A, B, C, D, E, exps, X, U, u_prev, dt, n_sub, Y):
+def _simulate(A, B, C, D, E, exps, zsc, uidx, ufun, X, U, u_prev, dt, n_sub, Y):
     n_pl, N = U.shape
     n = X.shape[1]
     k1 = np.empty(n)
@@ -341,7 +419,8 @@ def _simulate(A, B, C, D, E, exps, X, U, u_prev, dt, n_sub, Y):
             for j in range(n):
                 y += C[j] * x[j]
             Y[b, k] = y
-            rk4_hold(A, B, C, D, E, exps, x, U[b, k], dt, n_sub, k1, k2, k3, k4, tmp)
+            rk4_hold(A, B, C, D, E, exps, zsc, uidx, ufun, x, U[b, k], dt, n_sub, k1, k2, k3,
+                     k4, tmp)
             up = U[b, k]
 
 

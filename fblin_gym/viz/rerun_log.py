@@ -234,7 +234,7 @@ def log_metadata(rec: rr.RecordingStream, record: dict) -> None:
 
     Also names the recording ``"<env_id> — <agent>"``.
     """
-    from ..cli import format_record
+    from ..benchmark.results import format_record
 
     agent = record.get("agent", {})
     title = f"{record.get('env_id')} — {agent.get('label') or agent.get('name')}"
@@ -343,10 +343,10 @@ def log_evaluation(ev, path, spawn: bool = False, realisations=None, stride: int
     if bad or not reals:
         raise ValueError(f"realisations must be a non-empty subset of 0…{R - 1}, got "
                          f"{realisations!r}")
-    from ..envs import env_spec
-
-    dt = env_spec(ev.record["env_id"]).dt
-    bands = [b["band"][1] for b in ev.record["summary"].values()]
+    dt = ev.spec.dt
+    proto = ev.record["protocol"]
+    bands = [b[1] for b in (proto["band"], proto.get("extended_band"),
+                            proto.get("resonance_band")) if b is not None]
     f_max = 1.5 * max(bands)
 
     path.parent.mkdir(parents=True, exist_ok=True)

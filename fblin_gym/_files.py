@@ -1,0 +1,69 @@
+"""Reading files a user hands us: regular files only, with a size cap.
+
+Every reader in the package (model files, data files, trained-policy files, result records)
+goes through :func:`read_limited`, so a path that is a device (``/dev/zero``), a FIFO, a
+directory, or a link to one of them is refused before anything is read, and no file is read
+beyond its cap (a link to a huge file cannot exhaust memory).
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+__all__ = ["MAX_JSON_BYTES", "check_regular_file", "read_limited"]
+
+MAX_JSON_BYTES = 64 * 1024 * 1024
+"""Cap on a JSON file (model file, record, configuration): 64 MiB."""
+
+
+def check_regular_file(path, what: str = "file", max_bytes: int | None = None) -> Path:
+    """Return ``path`` as a :class:`~pathlib.Path` if it is a readable regular file.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    what : str
+        What the file is, for messages ("model file", "data file", ...).
+    max_bytes : int, optional
+        Largest accepted size.
+
+    Raises
+    ------
+    FileNotFoundError
+        If nothing exists at ``path``.
+    ValueError
+        If it is not a regular file (directory, device, FIFO, socket; links are followed)
+        or larger than ``max_bytes``.
+    """
+    p = Path(path)
+    try:
+        st = os.stat(p)  # follows symlinks: the target decides
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{what} {p} does not exist") from None
+    except OSError as exc:
+        raise ValueError(f"{what} {p} cannot be read: {exc.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a directory" if stat.S_ISDIR(st.st_mode) else
+                "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
+                "a FIFO" if stat.S_ISFIFO(st.st_mode) else "not a regular file")
+        raise ValueError(f"{what} {p} is {kind}; a regular file is needed")
+    if max_bytes is not None and st.st_size > max_bytes:
+        raise ValueError(f"{what} {p} is {st.st_size} bytes, more than the limit of "
+                         f"{max_bytes} bytes")
+    return p
+
+
+def read_limited(path, max_bytes: int = MAX_JSON_BYTES, what: str = "file") -> bytes:
+    """The bytes of a regular file of at most ``max_bytes`` (see :func:`check_regular_file`).
+
+    The size is checked before reading and the read itself stops after ``max_bytes + 1``
+    bytes, so a file that grows meanwhile is refused too.
+    """
+    p = check_regular_file(path, what, max_bytes)
+    with open(p, "rb") as fh:
+        data = fh.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise ValueError(f"{what} {p} is larger than the limit of {max_bytes} bytes")
+    return data

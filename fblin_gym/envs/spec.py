@@ -1,0 +1,515 @@
+"""The task spec: every fact about an environment id in one frozen object.
+
+A :class:`TaskSpec` holds the plant (and the family it was built from), the rates, the noise,
+the bounds, the default task, the evaluation protocols with their bands, the identification
+protocol, the reference baseline's tuning, the default model file and the tags that put the
+id in the benchmark suite.  It is registered with Gymnasium as the ``spec`` keyword of one
+generic entry point (:mod:`fblin_gym.envs.registration`), so ``gym.make(id)``,
+``gym.make_vec(id)``, :func:`fblin_gym.env_spec` and every command of the package read the
+same object, and an id registered by a user (:func:`fblin_gym.register_env`) works
+everywhere.  Nothing in the package branches on an id string: what differs between tasks is
+a field here.
+
+``gym.make(id, **overrides)`` builds the environment from ``spec.with_overrides(**overrides)``
+(:meth:`TaskSpec.with_overrides`): plant parameters of the spec's family (Duffing: ``m, c,
+k, kq, kc, D``; beam: ``f1, zeta1, r1, f2, zeta2, r2, kc, delay, fs_sensor``), the spec's
+own fields (``dt, np_max, noise_std, u_max, y_max, y_scale, n_sub, plant``) and the default
+task's fields (``n_points, rms, n_periods, …``).  The environment's :attr:`task_spec` is the
+overridden spec and records what was overridden in :attr:`TaskSpec.overrides`; agents are
+built from it, so an override reaches the agent as well as the plant.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+
+from .._validate import as_bool, as_float, as_int
+from ..systems import LureSystem, rk4_substeps, zoh
+from ..systems.basis import Basis, as_basis
+from ..systems.beam import BeamPlant
+from ..systems.family import PlantFamily
+from .tasks import TaskDefaults
+
+__all__ = ["BaselineTuning", "IdentProtocol", "Protocol", "TaskSpec", "plant_description"]
+
+
+def _band(name: str, band) -> tuple[float, float]:
+    try:
+        lo, hi = (float(b) for b in band)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a pair (f_lo, f_hi) in Hz, got {band!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
+        raise ValueError(f"{name} must satisfy 0 <= f_lo < f_hi, got {band!r}")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """A distortion-analysis protocol.
+
+    Attributes
+    ----------
+    name : str
+        ``"thesis"`` (the thesis' sizes) or ``"quick"`` (reduced, for tests and sweeps).
+    n_realisations, n_periods, n_transient : int
+        R, P and the leading periods dropped as transient.
+    band : tuple of float
+        Scoring band (f_lo, f_hi] [Hz].
+    seed : int
+        Sub-environment ``j`` is reset with ``seed + j`` (agent and open loop alike).
+    extended_band : tuple of float or None
+        A second band reported beside the scoring band.
+    resonance_band : tuple of float or None
+        A band around the (stiffened) first resonance, reported as ``resonance``.
+    n_points : int or None
+        Outer samples per period (None: the environment default).
+    rms : float or None
+        Multisine RMS (None: the environment default).
+    sine_seconds, sine_transient_seconds : float
+        Duration of the sine test and the leading part excluded from its error.
+    """
+
+    name: str
+    n_realisations: int
+    n_periods: int
+    band: tuple[float, float]
+    n_transient: int = 1
+    seed: int = 0
+    extended_band: tuple[float, float] | None = None
+    resonance_band: tuple[float, float] | None = None
+    n_points: int | None = None
+    rms: float | None = None
+    # The Duffing target's rigid mode has 2.24 % damping (time constant ≈ 2 s): the first
+    # 5 s of the sine test are a transient, measured to add ≈ 4 % to the steady-state error.
+    sine_seconds: float = 10.0
+    sine_transient_seconds: float = 5.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "n_realisations",
+                           as_int("n_realisations", self.n_realisations, ge=1))
+        object.__setattr__(self, "n_periods", as_int("n_periods", self.n_periods, ge=1))
+        object.__setattr__(self, "n_transient", as_int("n_transient", self.n_transient, ge=0))
+        object.__setattr__(self, "seed", as_int("seed", self.seed, ge=0))
+        object.__setattr__(self, "band", _band("band", self.band))
+        for name in ("extended_band", "resonance_band"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, _band(name, getattr(self, name)))
+        if self.n_points is not None:
+            object.__setattr__(self, "n_points", as_int("n_points", self.n_points, ge=8))
+        if self.rms is not None:
+            object.__setattr__(self, "rms", as_float("rms", self.rms, gt=0))
+        object.__setattr__(self, "sine_seconds",
+                           as_float("sine_seconds", self.sine_seconds, gt=0))
+        object.__setattr__(self, "sine_transient_seconds",
+                           as_float("sine_transient_seconds", self.sine_transient_seconds,
+                                    ge=0, lt=self.sine_seconds))
+        if self.n_periods - self.n_transient < 2:
+            raise ValueError("need n_periods - n_transient >= 2 for a noise estimate, got "
+                             f"n_periods={self.n_periods}, n_transient={self.n_transient}")
+
+    def replace(self, **changes) -> Protocol:
+        """Copy with fields replaced (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """JSON-ready description."""
+        d = dataclasses.asdict(self)
+        for k in ("band", "extended_band", "resonance_band"):
+            if d[k] is not None:
+                d[k] = list(d[k])
+        return d
+
+    def reset_options(self) -> dict:
+        """``reset`` options of the multisine task."""
+        opts = {"task": "multisine", "n_periods": self.n_periods}
+        if self.n_points is not None:
+            opts["n_points"] = self.n_points
+        if self.rms is not None:
+            opts["rms"] = self.rms
+        return opts
+
+
+@dataclass(frozen=True)
+class IdentProtocol:
+    """Identification experiment and model structure.
+
+    Attributes
+    ----------
+    n_realisations, n_periods, n_points : int
+        R realisations (the last one is kept for validation) of P periods of N samples at
+        the agent rate.
+    rms : float
+        RMS of the full random-phase multisine [input unit].
+    f_max : float or None
+        Highest excited frequency [Hz] (None: the agent-rate Nyquist frequency).
+    order : int or None
+        Model order (None: the plant's order).
+    basis : Basis or None
+        Model basis (None: derived from the plant, :meth:`TaskSpec.ident_protocol`).
+    n_transient : int or None
+        Leading periods dropped (None: chosen from the data).
+    seed : int
+        Seed of the multisine phases and of the environments' noise.
+    name : str
+    max_nfev : int
+        Residual evaluations allowed to the nonlinear Levenberg–Marquardt fit.
+    """
+
+    n_realisations: int
+    n_periods: int
+    n_points: int
+    rms: float
+    f_max: float | None = None
+    order: int | None = None
+    basis: Basis | None = None
+    n_transient: int | None = 1
+    seed: int = 0
+    name: str = "thesis"
+    max_nfev: int = 200
+
+    def __post_init__(self):
+        object.__setattr__(self, "n_realisations",
+                           as_int("n_realisations", self.n_realisations, ge=3))
+        object.__setattr__(self, "n_periods", as_int("n_periods", self.n_periods, ge=2))
+        object.__setattr__(self, "n_points", as_int("n_points", self.n_points, ge=16))
+        object.__setattr__(self, "rms", as_float("rms", self.rms, gt=0))
+        if self.f_max is not None:
+            object.__setattr__(self, "f_max", as_float("f_max", self.f_max, gt=0))
+        if self.order is not None:
+            object.__setattr__(self, "order", as_int("order", self.order, ge=1, le=64))
+        if self.basis is not None:
+            object.__setattr__(self, "basis", as_basis(self.basis))
+        if self.n_transient is not None:
+            object.__setattr__(self, "n_transient",
+                               as_int("n_transient", self.n_transient, ge=0,
+                                      lt=self.n_periods - 1))
+        object.__setattr__(self, "seed", as_int("seed", self.seed, ge=0))
+        object.__setattr__(self, "max_nfev", as_int("max_nfev", self.max_nfev, ge=1))
+
+    def replace(self, **changes) -> IdentProtocol:
+        """Copy with fields replaced (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """JSON-ready description."""
+        d = dataclasses.asdict(self)
+        d["basis"] = None if self.basis is None else list(self.basis.labels)
+        return d
+
+
+@dataclass(frozen=True)
+class BaselineTuning:
+    """Tuning of the reference MPC + UKF baseline for a task (thesis Tables 3.2, 4.1).
+
+    Attributes
+    ----------
+    Q : float
+        MPC tracking weight (Ω = Q I).
+    R_delta : float
+        MPC input-increment weight (Ψ = R_Δ I).
+    q_ratio : float
+        UKF process noise ``Q_UKF = q_ratio · R_UKF · I`` in the model's (balanced) basis.
+    observer_noise : float or None
+        Measurement-noise standard deviation the UKF assumes [m] (None: the environment's
+        ``noise_std``, so a ``noise_std`` override reaches the observer).
+    """
+
+    Q: float
+    R_delta: float
+    q_ratio: float
+    observer_noise: float | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "Q", as_float("Q", self.Q, gt=0))
+        object.__setattr__(self, "R_delta", as_float("R_delta", self.R_delta, gt=0))
+        object.__setattr__(self, "q_ratio", as_float("q_ratio", self.q_ratio, gt=0))
+        if self.observer_noise is not None:
+            object.__setattr__(self, "observer_noise",
+                               as_float("observer_noise", self.observer_noise, gt=0))
+
+
+def plant_description(plant) -> dict:
+    """JSON-ready description of a plant (for records and leaderboards)."""
+    d = {"type": type(plant).__name__, "name": plant.name, "order": int(plant.order)}
+    if isinstance(plant, LureSystem):
+        d.update(A=plant.A.tolist(), B=plant.B.tolist(), C=plant.C.tolist(), D=plant.D,
+                 E=plant.E.tolist(), basis=list(plant.basis.labels))
+    elif isinstance(plant, BeamPlant):
+        d.update(modes=[list(m) for m in plant.modes], kc=plant.kc, delay=plant.delay,
+                 fs_sensor=plant.fs_sensor)
+    return d
+
+
+_SPEC_FIELDS = ("dt", "np_max", "noise_std", "u_max", "y_max", "y_scale", "n_sub", "plant")
+_TASK_FIELDS = tuple(f.name for f in dataclasses.fields(TaskDefaults))
+
+
+def _frozen(m) -> MappingProxyType:
+    return MappingProxyType(dict(m or {}))
+
+
+@dataclass(frozen=True, eq=False)
+class TaskSpec:
+    """Static description of an environment id (the single source of truth).
+
+    Attributes
+    ----------
+    plant : LureSystem or BeamPlant
+        The plant; its type selects the compiled kernel (``envs/_kernels.py``).
+    dt : float
+        Agent (inner) sample time [s].
+    np_max : int
+        Agent samples per outer sample (maximum prediction horizon).
+    noise_std : float
+        Standard deviation of the white Gaussian output noise [m] (0: noiseless).
+    ideal : bool
+        Whether the observation includes the true plant state.
+    u_max : float
+        Action bound (plant input clipped to ``[-u_max, u_max]``).
+    y_max : float
+        Safe range: the episode terminates if ``|y| > y_max`` or the state is not finite.
+    y_scale : float
+        Reward scale [m]: reward = -((y - y_ref)/y_scale)².
+    task : TaskDefaults
+        Default task.
+    n_sub : int
+        RK4 substeps per agent sample (0: use :func:`~fblin_gym.systems.rk4_substeps`).
+    env_id : str
+        The registered id (``"fblin_gym/Duffing-v0"``).
+    family : PlantFamily or None
+        The family the plant was built from; its parameters are ``gym.make`` keywords.
+    plant_params : Mapping
+        The family parameters of ``plant`` (empty without a family).
+    protocols : Mapping of str to Protocol
+        Evaluation protocols, at least ``"thesis"`` and ``"quick"``.
+    ident : Mapping of str to IdentProtocol
+        Identification protocols ``"thesis"`` and ``"quick"``.
+    tuning : BaselineTuning or None
+        Reference MPC + UKF tuning.
+    default_model : str or None
+        Model file of the reference baseline: a path relative to the ``fblin_gym`` package
+        (``"data/models/duffing_pnlss.json"``) or an absolute path.
+    tags : frozenset of str
+        ``"benchmark"`` (the leaderboard suite), ``"realistic"``/``"ideal"``, the family…
+    overrides : Mapping
+        What ``gym.make`` keywords changed relative to the registered spec (JSON values).
+    reference : Mapping
+        Published figures this task is compared with (identification errors, the name of a
+        thesis model in :mod:`fblin_gym.ident.thesis_models` to re-score on the same data).
+    description : str
+        One line for listings.
+    """
+
+    plant: LureSystem | BeamPlant
+    dt: float
+    np_max: int
+    noise_std: float
+    ideal: bool
+    u_max: float
+    y_max: float
+    y_scale: float
+    task: TaskDefaults
+    n_sub: int = 0
+    env_id: str = ""
+    family: PlantFamily | None = None
+    plant_params: Mapping = field(default_factory=dict)
+    protocols: Mapping = field(default_factory=dict)
+    ident: Mapping = field(default_factory=dict)
+    tuning: BaselineTuning | None = None
+    default_model: str | None = None
+    tags: frozenset = frozenset()
+    overrides: Mapping = field(default_factory=dict)
+    reference: Mapping = field(default_factory=dict)
+    description: str = ""
+
+    def __post_init__(self):
+        if not isinstance(self.plant, LureSystem | BeamPlant):
+            raise TypeError(f"plant must be a LureSystem or a BeamPlant, got "
+                            f"{type(self.plant).__name__}")
+        object.__setattr__(self, "dt", as_float("dt", self.dt, gt=0))
+        object.__setattr__(self, "np_max", as_int("np_max", self.np_max, ge=1, le=10_000))
+        object.__setattr__(self, "noise_std", as_float("noise_std", self.noise_std, ge=0))
+        object.__setattr__(self, "ideal", as_bool("ideal", self.ideal))
+        for name in ("u_max", "y_max", "y_scale"):
+            object.__setattr__(self, name, as_float(name, getattr(self, name), gt=0))
+        object.__setattr__(self, "n_sub", as_int("n_sub", self.n_sub, ge=0, le=10_000))
+        if not isinstance(self.task, TaskDefaults):
+            raise TypeError(f"task must be a TaskDefaults, got {type(self.task).__name__}")
+        if self.family is not None and not isinstance(self.family, PlantFamily):
+            raise TypeError(f"family must be a PlantFamily, got {type(self.family).__name__}")
+        for name in ("plant_params", "protocols", "ident", "overrides", "reference"):
+            object.__setattr__(self, name, _frozen(getattr(self, name)))
+        for k, p in self.protocols.items():
+            if not isinstance(p, Protocol):
+                raise TypeError(f"protocols[{k!r}] must be a Protocol")
+        for k, p in self.ident.items():
+            if not isinstance(p, IdentProtocol):
+                raise TypeError(f"ident[{k!r}] must be an IdentProtocol")
+        object.__setattr__(self, "tags", frozenset(self.tags))
+
+    # immutable: copies are the object itself (gym.make deep-copies its kwargs)
+    def __copy__(self):
+        return self
+
+    def __deepcopy__(self, memo):
+        return self
+
+    # -- derived facts ------------------------------------------------------------------
+    @property
+    def name(self) -> str:
+        """Short name: the id without its namespace (``Duffing-v0``)."""
+        return self.env_id.split("/")[-1] if self.env_id else ""
+
+    @property
+    def obs_dim(self) -> int:
+        """Length of the observation vector."""
+        return 4 + self.np_max + (self.plant.order if self.ideal else 0)
+
+    @property
+    def observation_layout(self) -> dict[str, slice]:
+        """Slot names → slices of the observation vector."""
+        lay = {"y_meas": slice(0, 1), "u_prev": slice(1, 2), "v": slice(2, 3),
+               "i": slice(3, 4), "y_ref_preview": slice(4, 4 + self.np_max)}
+        if self.ideal:
+            lay["x_true"] = slice(4 + self.np_max, 4 + self.np_max + self.plant.order)
+        return lay
+
+    @property
+    def input_unit(self) -> str:
+        """Unit of the plant input (N, V)."""
+        return self.plant.input_unit
+
+    def target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Target linear dynamics ``(Ad, Bd, C)`` at the agent rate (no D)."""
+        Ad, Bd = zoh(self.plant.A, self.plant.B, self.dt)
+        return Ad, Bd, np.array(self.plant.C)
+
+    def substeps(self) -> int:
+        """RK4 substeps used per agent sample (continuous plants)."""
+        if not isinstance(self.plant, LureSystem):
+            return 0
+        return self.n_sub if self.n_sub > 0 else rk4_substeps(self.plant, self.dt)
+
+    def protocol(self, name: str = "thesis", **changes) -> Protocol:
+        """Evaluation protocol ``name`` of this task, with fields changed."""
+        if name not in self.protocols:
+            raise ValueError(f"protocol must be one of {sorted(self.protocols)} for "
+                             f"{self.env_id or 'this task'}, got {name!r}")
+        p = self.protocols[name]
+        return p.replace(**changes) if changes else p
+
+    def model_basis(self) -> Basis:
+        """Model basis derived from the plant (the continuous nonlinearity's terms)."""
+        p = self.plant
+        bas = p.basis if isinstance(p, LureSystem) else p.continuous_lure().basis
+        if bas.has_user:
+            raise ValueError(f"the plant of {self.env_id or 'this task'} has a user basis "
+                             f"term; choose the model basis explicitly (identify --basis, "
+                             f"e.g. 'y^3, y^5' or 'y|y|')")
+        return bas
+
+    def ident_protocol(self, quick: bool = False, **changes) -> IdentProtocol:
+        """Identification protocol with the order and basis filled in from the plant."""
+        key = "quick" if quick else "thesis"
+        if key not in self.ident:
+            raise ValueError(f"{self.env_id or 'this task'} has no {key!r} identification "
+                             "protocol")
+        p = self.ident[key].replace(**changes) if changes else self.ident[key]
+        if p.order is None:
+            p = p.replace(order=self.plant.order)
+        if p.basis is None:
+            p = p.replace(basis=self.model_basis())
+        return p
+
+    def default_model_path(self) -> Path | None:
+        """Absolute path of the default model file (None if the task has none)."""
+        if self.default_model is None:
+            return None
+        p = Path(self.default_model)
+        if p.is_absolute():
+            return p
+        from importlib.resources import files
+
+        return Path(str(files("fblin_gym").joinpath(self.default_model)))
+
+    def overrides_json(self) -> dict:
+        """:attr:`overrides` with plant objects described (JSON-ready)."""
+        out = {}
+        for k, v in self.overrides.items():
+            out[k] = plant_description(v) if k == "plant" else v
+        return out
+
+    # -- overrides ------------------------------------------------------------------------
+    def accepted_overrides(self) -> list[str]:
+        """Every keyword :meth:`with_overrides` accepts."""
+        fam = list(self.family.params) if self.family is not None else []
+        return sorted(set(_SPEC_FIELDS) | set(_TASK_FIELDS) | set(fam))
+
+    def with_overrides(self, **kwargs) -> TaskSpec:
+        """The spec with ``gym.make`` keywords applied (validated; see the module docstring).
+
+        Raises
+        ------
+        TypeError
+            An unknown keyword (the message lists the accepted ones) or a wrong type.
+        ValueError
+            A value out of range.
+        """
+        if not kwargs:
+            return self
+        fam_keys = set(self.family.params) if self.family is not None else set()
+        bad = set(kwargs) - set(_SPEC_FIELDS) - set(_TASK_FIELDS) - fam_keys
+        if bad:
+            hint = ""
+            if self.family is None and bad & {"m", "c", "k", "kq", "kc", "D"}:
+                hint = " (this task's plant has no parameter family: pass plant=...)"
+            raise TypeError(f"unknown environment argument(s) {sorted(bad)} for "
+                            f"{self.env_id or 'this task'}{hint}; accepted: "
+                            f"{self.accepted_overrides()}")
+        plant_kw = {k: v for k, v in kwargs.items() if k in fam_keys}
+        if plant_kw and "plant" in kwargs:
+            raise TypeError(f"pass either plant=... or plant parameters {sorted(plant_kw)}, "
+                            "not both")
+        changes: dict = {}
+        plant_params = dict(self.plant_params)
+        family = self.family
+        if plant_kw:
+            plant_params.update(plant_kw)
+            changes["plant"] = self.family.make(**plant_params)
+        if "plant" in kwargs:
+            plant = kwargs["plant"]
+            if not isinstance(plant, LureSystem | BeamPlant):
+                raise TypeError(f"plant must be a LureSystem or a BeamPlant, got "
+                                f"{type(plant).__name__}")
+            changes["plant"] = plant
+            family, plant_params = None, {}
+        task_kw = {k: v for k, v in kwargs.items() if k in _TASK_FIELDS}
+        if task_kw:
+            changes["task"] = self.task.replace(**task_kw)
+        for k in _SPEC_FIELDS:
+            if k in kwargs and k != "plant":
+                changes[k] = kwargs[k]
+        overrides = dict(self.overrides)
+        for k, v in kwargs.items():
+            overrides[k] = v if k == "plant" else _json_value(k, v)
+        return dataclasses.replace(self, family=family, plant_params=plant_params,
+                                   overrides=overrides, **changes)
+
+    def replace(self, **changes) -> TaskSpec:
+        """Copy with spec fields replaced (no override bookkeeping; see with_overrides)."""
+        return dataclasses.replace(self, **changes)
+
+
+def _json_value(name, v):
+    if isinstance(v, bool | int | float | str) or v is None:
+        return v
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"{name} must be a number, got {v!r} ({type(v).__name__})")
