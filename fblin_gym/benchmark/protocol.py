@@ -188,7 +188,7 @@ def _bands(proto: Protocol) -> dict:
 def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
              agent_info: dict | None = None, open_loop: bool = True, sine: bool = True,
              progress: bool = False, command: list[str] | None = None,
-             env_kwargs: dict | None = None) -> Evaluation:
+             env_kwargs: dict | None = None, reset_options: dict | None = None) -> Evaluation:
     """Score an agent on a task with the distortion protocol and the sine test.
 
     Parameters
@@ -214,6 +214,9 @@ def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
     env_kwargs : dict, optional
         ``gym.make`` overrides (plant parameters, noise, rates, …); they reach the agent
         through the spec and are stored in the record as ``env_overrides``.
+    reset_options : dict, optional
+        Extra ``reset`` options of every rollout, e.g. ``{"plant_params": {...}}`` to fix
+        the plant of a perturbed task (the agent is not told); stored in the record.
 
     Returns
     -------
@@ -227,7 +230,8 @@ def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
     if not isinstance(proto, Protocol):
         raise TypeError(f"protocol must be a Protocol or a name, got {type(protocol).__name__}")
     R, P = proto.n_realisations, proto.n_periods
-    opts = proto.reset_options()
+    extra = dict(reset_options or {})
+    opts = {**proto.reset_options(), **extra}
     venv = make_vec(base, R, **env_kwargs)
     spec = venv.unwrapped.task_spec
     N = (proto.n_points or spec.task.n_points) * spec.np_max
@@ -270,6 +274,7 @@ def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
         "agent": dict(agent_info or {"name": getattr(agent_factory, "__name__", "agent")}),
         "protocol": proto.to_dict(),
         "env_overrides": spec.overrides_json(),
+        **({"reset_options": extra} if extra else {}),
         "summary": summary,
         "summary_periods": P_used if analysable else 0,
         "metrics": metrics,
@@ -281,7 +286,7 @@ def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
     ro_s = ro_s_ol = None
     if sine:
         n_out = round(proto.sine_seconds * spec.task.fs_outer)
-        s_opts = {"task": "sine", "n_samples": n_out}
+        s_opts = {"task": "sine", "n_samples": n_out, **extra}
         tr = round(proto.sine_transient_seconds / spec.dt)
         ro_s = run(agent_factory(spec, 1), s_opts, n_envs=1)
         record["sine"] = {"amplitude": spec.task.sine_amplitude,

@@ -30,6 +30,7 @@ from numba import njit
 from ..systems.simulate import (
     N2_MAX_EXPONENT,
     N2_MAX_MONOMIALS,
+    rk4_hold,
     rk4_hold_soa,
     rk4_hold_soa_n2,
 )
@@ -315,3 +316,246 @@ def _register_lure():
 
 
 _register_lure()
+
+
+# -- per-row plants (perturbed tasks) ---------------------------------------------------
+# A perturbed task draws one plant per sub-environment at every reset, so the plant and
+# target arrays carry a leading row axis and the kernels loop over plants with each row's
+# matrices.  These kernels serve domain-randomised training and robustness protocols,
+# where a few hundred plants at most are stepped; the fast fixed-plant kernels above are
+# unchanged.  Their bookkeeping is one shared function (the fast kernels keep their inline
+# copies, see the note in step_lure_kernel: a call cost 3x there, it does not matter here).
+
+
+@njit(cache=True)
+def _preview_row(RA, RB, RC, r, XR, YR, v):
+    """:func:`_preview` with the target ``(RA[r], RB[r], RC[r])`` of row ``r``."""
+    n = XR.shape[0]
+    tmp = np.empty(n)
+    for j in range(YR.shape[0]):
+        for a in range(n):
+            acc = RB[r, a] * v
+            for c in range(n):
+                acc += RA[r, a, c] * XR[c]
+            tmp[a] = acc
+        y = 0.0
+        for a in range(n):
+            XR[a] = tmp[a]
+            y += RC[r, a] * tmp[a]
+        YR[j] = y
+
+
+@njit(cache=True)
+def reset_rows_per_row(rows, XS, XR, ST, IT, V, YR, NB, PC, PD, RA, RB, RC, noise_std):
+    """:func:`reset_rows` for per-row plants (output vector ``PC[b]``, target of row ``b``)."""
+    for r in range(rows.shape[0]):
+        b = rows[r]
+        IT[b, 0] = 0
+        IT[b, 3] = 0
+        IT[b, 4] = 0
+        IT[b, 5] = 0
+        ST[b, 0] = 0.0
+        y = 0.0
+        for a in range(XS.shape[0]):
+            y += PC[b, a] * XS[a, b]
+        ym = y + noise_std * NB[0, b]
+        IT[b, 2] = 1
+        ST[b, 1] = ym
+        ST[b, 2] = ym
+        for a in range(XR.shape[1]):
+            XR[b, a] = 0.0
+        v0 = V[0, b] if IT[b, 1] > 0 else 0.0
+        _preview_row(RA, RB, RC, b, XR[b], YR[b], v0)
+
+
+@njit(cache=True)
+def bookkeep_rows(Y, YM, YFB, noise_inc, RA, RB, RC, np_max, y_max, y_scale, ideal, XS, XR,
+                  ST, IT, V, YR, NB, active, OBS, REW, TERM, TRUNC, INFO, UE, FIN,
+                  noise_per_step):
+    """Clock, reference preview, reward, flags, info and observation of every active row.
+
+    ``Y``, ``YM``, ``YFB`` (B,) are the true output, the measurement and the fed-back sensor
+    sample after the plant step; ``FIN[b]`` whether row ``b``'s new state is finite;
+    ``noise_inc`` the noise draws a row consumed.  Same semantics as the bookkeeping of
+    :func:`step_lure_kernel` (an unsafe sample is charged as an error of 2·y_max).
+    """
+    B = XS.shape[1]
+    inv_scale = 1.0 / y_scale
+    for b in range(B):
+        if not active[b]:
+            continue
+        u = UE[b]
+        if INFO[I_CLIP, b] > 0.0:
+            IT[b, 3] += 1
+        y = Y[b]
+        t = IT[b, 0]
+        i = IT[b, 4]
+        k = IT[b, 5]
+        v = V[k, b] if k < IT[b, 1] else 0.0
+        y_ref = YR[b, i]
+        e = (y - y_ref) * inv_scale
+        t += 1
+        IT[b, 0] = t
+        i = _tick(IT, b, i, k, np_max)
+        if i == 0:
+            k_new = k + 1
+            v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
+            _preview_row(RA, RB, RC, b, XR[b], YR[b], v_new)
+        IT[b, 2] += noise_inc
+        ST[b, 0] = u
+        ST[b, 1] = YM[b]
+        ST[b, 2] = YFB[b]
+        unsafe = (not FIN[b]) or abs(y) > y_max
+        TERM[b] = unsafe
+        TRUNC[b] = t >= IT[b, 1] * np_max
+        REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
+        INFO[I_YTRUE, b] = y
+        INFO[I_YMEAS, b] = YM[b]
+        INFO[I_YREF, b] = y_ref
+        INFO[I_V, b] = v
+        INFO[I_U, b] = u
+        _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
+    return status_code(IT, NB, noise_per_step, TERM, TRUNC)
+
+
+@njit(cache=True)
+def _clip_inputs(U, u_max, UE, INFO):
+    for b in range(U.shape[0]):
+        if not np.isfinite(U[b]):
+            return False
+    for b in range(U.shape[0]):
+        u = U[b]
+        clipped = 0.0
+        if u > u_max:
+            u = u_max
+            clipped = 1.0
+        elif u < -u_max:
+            u = -u_max
+            clipped = 1.0
+        UE[b] = u
+        INFO[I_CLIP, b] = clipped
+    return True
+
+
+@njit(cache=True)
+def step_lure_rows(PA, PB, PC, PD, PE, exps, zsc, uidx, ufun, dt, n_sub, RA, RB, RC, np_max,
+                   u_max, y_max, y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U,
+                   active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN):
+    """One agent sample of continuous Lur'e plants with a plant per row (RK4, ZOH input).
+
+    ``PA`` (B, n, n), ``PB``/``PC`` (B, n), ``PD`` (B,), ``PE`` (B, n, s): each row's plant;
+    ``RA``, ``RB``, ``RC``: each row's target (its plant's linear part, ZOH at ``dt``).
+    Otherwise the calling convention and return code of :func:`step_lure_kernel`.
+    """
+    if not _clip_inputs(U, u_max, UE, INFO):
+        return -1
+    B = XS.shape[1]
+    n = XS.shape[0]
+    x = np.empty(n)
+    k1 = np.empty(n)
+    k2 = np.empty(n)
+    k3 = np.empty(n)
+    k4 = np.empty(n)
+    tmp = np.empty(n)
+    Y = np.empty(B)
+    YM = np.empty(B)
+    for b in range(B):
+        if not active[b]:
+            continue
+        for a in range(n):
+            x[a] = XS[a, b]
+        rk4_hold(PA[b], PB[b], PC[b], PD[b], PE[b], exps, zsc, uidx, ufun, x, UE[b], dt,
+                 n_sub, k1, k2, k3, k4, tmp)
+        ok = True
+        for a in range(n):
+            if not np.isfinite(x[a]):
+                ok = False
+        FIN[b] = ok
+        if ok:  # a row whose new state is not finite keeps its last finite state
+            for a in range(n):
+                XS[a, b] = x[a]
+        y = PD[b] * UE[b]
+        for a in range(n):
+            y += PC[b, a] * XS[a, b]
+        Y[b] = y
+        YM[b] = y + noise_std * NB[IT[b, 2], b]
+    return bookkeep_rows(Y, YM, YM, 1, RA, RB, RC, np_max, y_max, y_scale, ideal, XS, XR, ST,
+                         IT, V, YR, NB, active, OBS, REW, TERM, TRUNC, INFO, UE, FIN, 1)
+
+
+class LureRows:
+    """Per-row plant and target arrays of a perturbed continuous Lur'e task."""
+
+    def __init__(self, spec, n: int):
+        p = spec.plant
+        nx, s = p.order, len(p.basis)
+        self.spec = spec
+        self.PA = np.zeros((n, nx, nx))
+        self.PB = np.zeros((n, nx))
+        self.PC = np.zeros((n, nx))
+        self.PD = np.zeros(n)
+        self.PE = np.zeros((n, nx, s))
+        self.RA = np.zeros((n, nx, nx))
+        self.RB = np.zeros((n, nx))
+        self.RC = np.zeros((n, nx))
+        self.n_sub = int(spec.substeps())
+        for r in range(n):
+            self.set_row(r, p)
+
+    def set_row(self, r: int, plant) -> None:
+        """Put ``plant`` (same order and basis as the nominal one) in row ``r``."""
+        from ..systems import zoh
+
+        if plant.order != self.spec.plant.order or plant.basis != self.spec.plant.basis:
+            raise ValueError("a perturbed plant must keep the nominal order and basis")
+        self.PA[r], self.PB[r], self.PC[r] = plant.A, plant.B, plant.C
+        self.PD[r] = plant.D
+        self.PE[r] = plant.E
+        Ad, Bd = zoh(plant.A, plant.B, self.spec.dt)
+        self.RA[r], self.RB[r], self.RC[r] = Ad, Bd, plant.C
+
+    @property
+    def plant_args(self) -> tuple:
+        """Leading kernel arguments (the basis dispatcher is looked up, never stored)."""
+        from ..systems.simulate import basis_arrays
+
+        return (self.PA, self.PB, self.PC, self.PD, self.PE,
+                *basis_arrays(self.spec.plant.basis), float(self.spec.dt), self.n_sub)
+
+    @property
+    def ref_args(self) -> tuple:
+        """Per-row target arguments."""
+        return (self.RA, self.RB, self.RC)
+
+    @property
+    def out_args(self) -> tuple:
+        """``(PC, PD)`` for :func:`reset_rows_per_row`."""
+        return (self.PC, self.PD)
+
+
+# Plant type → (row-array class, kernel, noise_per_step(spec)) for perturbed tasks.
+PLANT_ROW_KERNELS: dict = {}
+
+
+def register_row_kernel(plant_type, rows_class, kernel, noise_per_step) -> None:
+    """Declare how perturbed environments step plants of ``plant_type``."""
+    PLANT_ROW_KERNELS[plant_type] = (rows_class, kernel, noise_per_step)
+
+
+def row_kernel_for(spec, n: int):
+    """``(rows, kernel, noise_per_step)`` of a perturbed task with ``n`` rows."""
+    for typ, (cls, kernel, nps) in PLANT_ROW_KERNELS.items():
+        if isinstance(spec.plant, typ):
+            return cls(spec, n), kernel, nps(spec)
+    raise TypeError(f"no per-row environment kernel for plant type "
+                    f"{type(spec.plant).__name__}; known: "
+                    f"{[t.__name__ for t in PLANT_ROW_KERNELS]}")
+
+
+def _register_lure_rows():
+    from ..systems import LureSystem
+
+    register_row_kernel(LureSystem, LureRows, step_lure_rows, lambda spec: 1)
+
+
+_register_lure_rows()

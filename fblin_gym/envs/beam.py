@@ -63,16 +63,27 @@ from ._kernels import (
     I_YMEAS,
     I_YREF,
     I_YTRUE,
+    _clip_inputs,
     _obs_row,
     _preview,
     _tick,
+    bookkeep_rows,
     register_plant_kernel,
+    register_row_kernel,
     status_code,
 )
-from .spec import BaselineTuning, IdentProtocol, Protocol, TaskSpec
+from .spec import (
+    BaselineTuning,
+    IdentProtocol,
+    Perturbation,
+    Protocol,
+    RobustnessProtocol,
+    TaskSpec,
+)
 from .tasks import TaskDefaults
 
-__all__ = ["BEAM", "BEAM_IDEAL", "BEAM_TASK", "beam_kernel", "step_beam"]
+__all__ = ["BEAM", "BEAM_IDEAL", "BEAM_PERTURBED", "BEAM_TASK", "beam_kernel", "step_beam",
+           "step_beam_rows"]
 
 
 @njit(cache=True)
@@ -205,6 +216,110 @@ def beam_kernel(spec: TaskSpec):
 
 register_plant_kernel(BeamPlant, beam_kernel)
 
+
+@njit(cache=True)
+def step_beam_rows(PAf, PBf, PC, PKC, delay, n_fast, RA, RB, RC, np_max, u_max, y_max,
+                   y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active, OBS, REW,
+                   TERM, TRUNC, INFO, UE, XSAVE, FIN):
+    """:func:`step_beam` with a beam per row (perturbed tasks).
+
+    ``PAf`` (B, n, n), ``PBf``/``PC`` (B, n), ``PKC`` (B,): each row's sensor-rate matrices,
+    output vector and cubic gain; ``RA``, ``RB``, ``RC`` each row's target.
+    """
+    if not _clip_inputs(U, u_max, UE, INFO):
+        return -1
+    nb = XS.shape[1]
+    n = XS.shape[0]
+    W = np.zeros((n_fast, nb))
+    YFB = np.empty(nb)
+    YM = np.empty(nb)
+    Y = np.empty(nb)
+    noisy = noise_std != 0.0
+    for b in range(nb):
+        YFB[b] = ST[b, 2]
+        YM[b] = ST[b, 1]
+        if not active[b]:
+            continue
+        for a in range(n):
+            XSAVE[a, b] = XS[a, b]
+        if noisy:
+            for s_ in range(n_fast):
+                W[s_, b] = NB[IT[b, 2] + s_, b]
+        beam_fast_soa(PAf[b], PBf[b], PC[b], PKC[b], delay, noise_std, XS, YFB, YM, UE, W,
+                      b, b + 1)
+        finite = np.isfinite(YM[b]) and np.isfinite(YFB[b])
+        for a in range(n):
+            if not np.isfinite(XS[a, b]):
+                finite = False
+        if not finite:  # keep the last finite state; the episode terminates
+            for a in range(n):
+                XS[a, b] = XSAVE[a, b]
+        y = 0.0
+        for a in range(n):
+            y += PC[b, a] * XS[a, b]
+        Y[b] = y
+        if not finite:
+            YM[b] = y
+            YFB[b] = y
+        FIN[b] = finite
+    return bookkeep_rows(Y, YM, YFB, n_fast if noisy else 0, RA, RB, RC, np_max, y_max,
+                         y_scale, ideal, XS, XR, ST, IT, V, YR, NB, active, OBS, REW, TERM,
+                         TRUNC, INFO, UE, FIN, n_fast if noisy else 0)
+
+
+class BeamRows:
+    """Per-row plant and target arrays of a perturbed beam task."""
+
+    def __init__(self, spec, n: int):
+        p = spec.plant
+        nx = p.order
+        self.spec = spec
+        self.n_fast = p.n_fast(1.0 / spec.dt)
+        self.delay = int(p.delay)
+        self.PAf = np.zeros((n, nx, nx))
+        self.PBf = np.zeros((n, nx))
+        self.PC = np.zeros((n, nx))
+        self.PD = np.zeros(n)
+        self.PKC = np.zeros(n)
+        self.RA = np.zeros((n, nx, nx))
+        self.RB = np.zeros((n, nx))
+        self.RC = np.zeros((n, nx))
+        for r in range(n):
+            self.set_row(r, p)
+
+    def set_row(self, r: int, plant) -> None:
+        """Put ``plant`` (same order, rates and delay as the nominal one) in row ``r``."""
+        from ..systems import zoh
+
+        nom = self.spec.plant
+        if plant.order != nom.order or plant.fs_sensor != nom.fs_sensor or \
+                plant.delay != nom.delay:
+            raise ValueError("a perturbed beam must keep the nominal order, rate and delay")
+        self.PAf[r], self.PBf[r] = plant.fast_matrices()
+        self.PC[r] = plant.C
+        self.PKC[r] = plant.kc
+        Ad, Bd = zoh(plant.A, plant.B, self.spec.dt)
+        self.RA[r], self.RB[r], self.RC[r] = Ad, Bd, plant.C
+
+    @property
+    def plant_args(self) -> tuple:
+        """Leading kernel arguments."""
+        return (self.PAf, self.PBf, self.PC, self.PKC, self.delay, int(self.n_fast))
+
+    @property
+    def ref_args(self) -> tuple:
+        """Per-row target arguments."""
+        return (self.RA, self.RB, self.RC)
+
+    @property
+    def out_args(self) -> tuple:
+        """``(PC, PD)`` for ``reset_rows_per_row``."""
+        return (self.PC, self.PD)
+
+
+register_row_kernel(BeamPlant, BeamRows, step_beam_rows,
+                    lambda spec: spec.plant.n_fast(1.0 / spec.dt))
+
 BEAM_TASK = TaskDefaults(fs_outer=102.4, n_points=3280, rms=0.015, f_max=None, n_f=4,
                          n_periods=1, lines_seed=0, sine_amplitude=0.02, sine_frequency=2.0)
 
@@ -234,3 +349,15 @@ BEAM = TaskSpec(
 BEAM_IDEAL = BEAM.replace(
     noise_std=0.0, ideal=True, env_id="fblin_gym/BeamIdeal-v0", tags={"ideal", "beam"},
     description="flexible beam, no sensor noise, true modal state observed")
+
+PERTURBATION = Perturbation({"kc": (0.8, 1.2), "f1": (0.95, 1.05), "f2": (0.95, 1.05),
+                             "zeta1": (0.8, 1.2), "zeta2": (0.8, 1.2)})
+"""Robustness track: cubic gain ±20 %, mode frequencies ±5 %, damping ±20 %."""
+
+BEAM_PERTURBED = BEAM.replace(
+    env_id="fblin_gym/BeamPerturbed-v0", perturbation=PERTURBATION,
+    robustness=RobustnessProtocol(base="thesis", n_random=8, seed=2024,
+                                  corners=({"kc": 0.8}, {"kc": 1.2})),
+    tags={"robustness", "realistic", "beam", "perturbed"},
+    description="Beam-v0 with kc ±20 %, mode frequencies ±5 %, damping ±20 % drawn at every "
+                "reset")

@@ -64,11 +64,7 @@ class BatchSim:
         self.spec = spec
         self.n = int(n)
         p = spec.plant
-        self._kernel, self._plant_args, self._noise_per_step = K.kernel_for(spec)
-        self._cp = np.ascontiguousarray(p.C)
-        Ad, Bd, Cr = spec.target()
-        self._ref = (np.ascontiguousarray(Ad), np.ascontiguousarray(Bd),
-                     np.ascontiguousarray(Cr))
+        self._set_kernel()
         self.XS = np.zeros((p.order, n))  # structure-of-arrays plant states
         self.XR = np.zeros((n, p.order))
         self.ST = np.zeros((n, 3))
@@ -91,6 +87,40 @@ class BatchSim:
         self.rngs: list[np.random.Generator | None] = [None] * n
         self.lines = [None] * n
         self.task_info: list[dict] = [{}] * n
+        self.plant_params: list[dict | None] = [None] * n
+
+    def _set_kernel(self) -> None:
+        """Kernel, plant and target arguments: fixed plant, or a plant per row (perturbed)."""
+        spec = self.spec
+        if spec.perturbation is not None:
+            self.rows, self._kernel, self._noise_per_step = K.row_kernel_for(spec, self.n)
+            self._plant_args = self.rows.plant_args
+            self._ref = self.rows.ref_args
+            return
+        self.rows = None
+        self._kernel, self._plant_args, self._noise_per_step = K.kernel_for(spec)
+        self._cp = np.ascontiguousarray(spec.plant.C)
+        Ad, Bd, Cr = spec.target()
+        self._ref = (np.ascontiguousarray(Ad), np.ascontiguousarray(Bd),
+                     np.ascontiguousarray(Cr))
+
+    # The compiled kernel and its plant arguments (which hold a compiled user-term
+    # dispatcher, not picklable) are rebuilt from the spec after unpickling.
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        for k in ("_kernel", "_plant_args", "_args"):
+            d.pop(k, None)
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        if self.rows is not None:  # keep the drawn plants, rebuild the kernel
+            _, self._kernel, self._noise_per_step = K.row_kernel_for(self.spec, 0)
+            self._plant_args = self.rows.plant_args
+            self._ref = self.rows.ref_args
+        else:
+            self._kernel, self._plant_args, self._noise_per_step = K.kernel_for(self.spec)
+        self._build_args()
 
     def _build_args(self) -> None:
         """The kernel's argument tuple, built once (rebuilt when ``V`` is reallocated).
@@ -110,7 +140,13 @@ class BatchSim:
         if rows.size == 0:
             return
         tasks = []
+        fixed = None if options is None else options.get("plant_params")
         for r in rows:
+            if self.rows is not None:  # a perturbed task: this row's plant first
+                params = (dict(fixed) if fixed is not None else
+                          self.spec.perturbation.draw(self.spec.plant_params, self.rngs[r]))
+                self.rows.set_row(int(r), self.spec.plant_for(params))
+                self.plant_params[r] = {**self.spec.plant_params, **params}
             v, lines, info = make_task(self.spec.task, options, self.rngs[r], row=int(r))
             tasks.append(v)
             self.lines[r] = lines
@@ -128,8 +164,13 @@ class BatchSim:
             self.IT[r, 1] = len(v)
             self.XS[:, r] = 0.0 if x0 is None else self.check_x0(x0)
             self.NB[:, r] = self.rngs[r].standard_normal(_NOISE_CHUNK)
-        K.reset_rows(rows, self.XS, self.XR, self.ST, self.IT, self.V, self.YR, self.NB,
-                     self._cp, *self._ref, self.spec.noise_std)
+        if self.rows is not None:
+            K.reset_rows_per_row(rows, self.XS, self.XR, self.ST, self.IT, self.V, self.YR,
+                                 self.NB, *self.rows.out_args, *self._ref,
+                                 self.spec.noise_std)
+        else:
+            K.reset_rows(rows, self.XS, self.XR, self.ST, self.IT, self.V, self.YR, self.NB,
+                         self._cp, *self._ref, self.spec.noise_std)
         K.write_obs(self.XS, self.ST, self.IT, self.V, self.YR, self.spec.np_max,
                     self.spec.ideal, self.OBS)
 
@@ -210,6 +251,32 @@ def _check_spec(spec) -> TaskSpec:
     return spec
 
 
+def _check_plant_option(spec: TaskSpec, options: dict) -> None:
+    """``options['plant_params']``: perturbed tasks only; family parameters; a valid plant."""
+    params = options.get("plant_params")
+    if params is None:
+        return
+    if spec.perturbation is None:
+        raise ValueError(f"options['plant_params'] applies only to perturbed tasks; "
+                         f"{spec.env_id or 'this task'} has a fixed plant (use gym.make "
+                         "keywords to change it)")
+    if not isinstance(params, dict):
+        raise TypeError(f"options['plant_params'] must be a dict of plant parameters, got "
+                        f"{type(params).__name__}")
+    bad = sorted(set(params) - set(spec.family.params))
+    if bad:
+        raise ValueError(f"options['plant_params'] has unknown parameter(s) {bad}; accepted: "
+                         f"{sorted(spec.family.params)}")
+    spec.plant_for(params)  # validates the values (clear errors naming the parameter)
+
+
+def _plant_info(sim, rows) -> dict:
+    if sim.rows is None:
+        return {}
+    names = sorted(sim.spec.family.params)
+    return {k: np.array([sim.plant_params[r][k] for r in rows]) for k in names}
+
+
 def _check_seed(seed):
     if seed is None:
         return None
@@ -269,6 +336,7 @@ class LureEnv(gym.Env):
         """Start an episode; ``options`` selects the task (see :mod:`fblin_gym.envs.tasks`)."""
         seed = _check_seed(seed)
         options = check_task_options(self.task_spec.task, options, self.task_spec.u_max)
+        _check_plant_option(self.task_spec, options)
         if options.get("x0") is not None:
             self._sim.check_x0(options["x0"])
         super().reset(seed=seed)
@@ -276,6 +344,8 @@ class LureEnv(gym.Env):
         self._sim.reset_rows(np.zeros(1, dtype=np.int64), options)
         self._needs_reset = False
         info = {"task": self._sim.task_info[0], "y_meas": self._sim.ST[0, 1]}
+        if self._sim.rows is not None:
+            info["plant_params"] = dict(self._sim.plant_params[0])
         return self._sim.OBS[0].copy(), info
 
     def step(self, action):
@@ -364,6 +434,7 @@ class LureVectorEnv(gym.vector.VectorEnv):
             raise TypeError(f"seed must be None, an integer >= 0 or a list of them, got "
                             f"{seed!r}")
         options = check_task_options(self.task_spec.task, options, self.task_spec.u_max)
+        _check_plant_option(self.task_spec, options)
         if options.get("x0") is not None:
             self._sim.check_x0(options["x0"])
         kind = options.get("task")
@@ -380,6 +451,9 @@ class LureVectorEnv(gym.vector.VectorEnv):
         self._any_autoreset = False
         self._needs_reset = False
         info = {"y_meas": self._sim.ST[:, 1].copy()}
+        pinfo = _plant_info(self._sim, range(self.num_envs))
+        if pinfo:
+            info["plant_params"] = pinfo
         return self._sim.OBS.copy(), info
 
     def step(self, actions):

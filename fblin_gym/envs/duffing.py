@@ -11,6 +11,9 @@ output displacement y [m].  Every parameter is a ``gym.make`` keyword
 ``fblin_gym/DuffingIdeal-v0``      no noise; the true state [y, ẏ] is observed (thesis 3.1)
 ``fblin_gym/DuffingFeedthrough-v0``  Ideal with direct feedthrough D = 2e-4 m/N
                                    (thesis 3.1.2); the target excludes D
+``fblin_gym/DuffingPerturbed-v0``  Duffing-v0 whose plant is drawn at every reset: kc, kq
+                                   ±20 %, k, c ±10 % (uniform); agents see the nominal
+                                   plant; the target is the drawn plant's linear part
 =================================  ===========================================================
 
 Rates: agent 1000 Hz, outer input held for 10 samples (100 Hz).  Action: plant input
@@ -22,8 +25,9 @@ up to 50 Hz, one of every 4 rejected; one period per episode (``n_periods=`` to 
 Protocols: thesis — 10 realisations × 5 periods (first dropped), scored over (0, 14] Hz, and
 a 10 s, 0.5 N, 2 Hz sine test; quick — 3 × 3 periods of 1000 points, a 4 s sine.
 Identification: 20 realisations × 5 periods of 40 000 samples of a full multisine, 0.12 N
-RMS, every line up to 50 Hz (thesis 3.2.1); model order and basis from the plant (n = 2,
-ζ = [y², y³]).  Baseline tuning (Table 3.2): Q = 1e12, R_Δ = 1, Q_UKF = 0.05·R_UKF·I.
+RMS, every line up to 50 Hz (thesis 3.2.1); quick — 6 × 3 periods of 10 000 samples; model
+order and basis from the plant (n = 2, ζ = [y², y³]).  Baseline tuning (Table 3.2):
+Q = 1e12, R_Δ = 1, Q_UKF = 0.05·R_UKF·I.
 
 Version history: v0 — initial release.
 """
@@ -32,10 +36,18 @@ from __future__ import annotations
 
 from ..systems import duffing
 from ..systems.family import DUFFING_FAMILY
-from .spec import BaselineTuning, IdentProtocol, Protocol, TaskSpec
+from .spec import (
+    BaselineTuning,
+    IdentProtocol,
+    Perturbation,
+    Protocol,
+    RobustnessProtocol,
+    TaskSpec,
+)
 from .tasks import TaskDefaults
 
-__all__ = ["DUFFING", "DUFFING_FEEDTHROUGH", "DUFFING_IDEAL", "DUFFING_TASK"]
+__all__ = ["DUFFING", "DUFFING_FEEDTHROUGH", "DUFFING_IDEAL", "DUFFING_PERTURBED",
+           "DUFFING_TASK"]
 
 DUFFING_TASK = TaskDefaults(fs_outer=100.0, n_points=4000, rms=0.12, f_max=None, n_f=4,
                             n_periods=1, lines_seed=0, sine_amplitude=0.5, sine_frequency=2.0)
@@ -47,7 +59,10 @@ PROTOCOLS = {
 }
 IDENT = {
     "thesis": IdentProtocol(20, 5, 40000, 0.12, f_max=50.0),
-    "quick": IdentProtocol(4, 3, 5000, 0.12, f_max=50.0, name="quick"),
+    # 5 estimation realisations + 1 for validation, 10 s periods (5 time constants of the
+    # rigid mode, so one dropped period leaves the data steady): 1.5 % validation error
+    # against a fresh noiseless multisine in about 1.5 s (4 s periods gave 12-30 %)
+    "quick": IdentProtocol(6, 3, 10000, 0.12, f_max=50.0, name="quick"),
 }
 TUNING = BaselineTuning(Q=1e12, R_delta=1.0, q_ratio=0.05)
 REFERENCE = {"ident_bla_pct": 59.2, "ident_pnlss_pct": 6.64, "ident_model": "table_b1"}
@@ -70,3 +85,14 @@ DUFFING_FEEDTHROUGH = DUFFING_IDEAL.replace(
     env_id="fblin_gym/DuffingFeedthrough-v0", default_model=None,
     tags={"ideal", "duffing", "feedthrough"},
     description="Ideal Duffing with direct feedthrough D = 2e-4 m/N (thesis 3.1.2)")
+
+PERTURBATION = Perturbation({"kc": (0.8, 1.2), "kq": (0.8, 1.2), "k": (0.9, 1.1),
+                             "c": (0.9, 1.1)})
+"""Robustness track: kc, kq ±20 %, k, c ±10 %, uniform, drawn at every reset."""
+
+DUFFING_PERTURBED = DUFFING.replace(
+    env_id="fblin_gym/DuffingPerturbed-v0", perturbation=PERTURBATION,
+    robustness=RobustnessProtocol(base="thesis", n_random=8, seed=2024,
+                                  corners=({"kc": 0.8}, {"kc": 1.2})),
+    tags={"robustness", "realistic", "duffing", "perturbed"},
+    description="Duffing-v0 with kc, kq ±20 % and k, c ±10 % drawn at every reset")

@@ -27,11 +27,12 @@ VECTOR_ENTRY_POINT = "fblin_gym.envs.core:LureVectorEnv"
 
 
 def _builtin_specs() -> tuple[TaskSpec, ...]:
-    from .beam import BEAM, BEAM_IDEAL
-    from .duffing import DUFFING, DUFFING_FEEDTHROUGH, DUFFING_IDEAL
+    from .beam import BEAM, BEAM_IDEAL, BEAM_PERTURBED
+    from .duffing import DUFFING, DUFFING_FEEDTHROUGH, DUFFING_IDEAL, DUFFING_PERTURBED
 
     # registration order = benchmark order on the leaderboards
-    return (DUFFING, DUFFING_IDEAL, DUFFING_FEEDTHROUGH, BEAM, BEAM_IDEAL)
+    return (DUFFING, DUFFING_IDEAL, DUFFING_FEEDTHROUGH, BEAM, BEAM_IDEAL, DUFFING_PERTURBED,
+            BEAM_PERTURBED)
 
 
 def register_spec(spec: TaskSpec, overwrite: bool = False) -> str:
@@ -45,7 +46,7 @@ def register_spec(spec: TaskSpec, overwrite: bool = False) -> str:
     if not isinstance(spec, TaskSpec):
         raise TypeError(f"spec must be a TaskSpec, got {type(spec).__name__}")
     env_id = spec.env_id
-    if not env_id or ":" in env_id:
+    if not env_id or env_id.count(":"):
         raise ValueError(f"a task spec needs an env_id like 'user/MyPlant-v0' (no ':'), got "
                          f"{env_id!r}")
     if env_id in gym.registry:
@@ -72,9 +73,9 @@ def split_env_id(env_id: str) -> tuple[str | None, str]:
     """``"pkg.mod:ns/Name-v0"`` → ``("pkg.mod", "ns/Name-v0")``; no module → ``(None, id)``."""
     if not isinstance(env_id, str) or not env_id:
         raise TypeError(f"env_id must be a non-empty string, got {env_id!r}")
-    if ":" in env_id:
-        module, _, name = env_id.partition(":")
-        if not module or not name or ":" in name:
+    module, sep, name = env_id.partition(":")
+    if sep:
+        if not module or not name or name.count(":"):
             raise ValueError(f"env_id must be 'ns/Name-vN' or 'module:ns/Name-vN', got "
                              f"{env_id!r}")
         return module, name

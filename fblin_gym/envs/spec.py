@@ -37,7 +37,8 @@ from ..systems.beam import BeamPlant
 from ..systems.family import PlantFamily
 from .tasks import TaskDefaults
 
-__all__ = ["BaselineTuning", "IdentProtocol", "Protocol", "TaskSpec", "plant_description"]
+__all__ = ["BaselineTuning", "IdentProtocol", "Perturbation", "Protocol", "RobustnessProtocol",
+           "TaskSpec", "plant_description"]
 
 
 def _band(name: str, band) -> tuple[float, float]:
@@ -235,6 +236,106 @@ class BaselineTuning:
                                as_float("observer_noise", self.observer_noise, gt=0))
 
 
+@dataclass(frozen=True)
+class Perturbation:
+    """A seeded distribution of a family's plant parameters around their nominal values.
+
+    Every episode of a perturbed task draws each listed parameter as ``nominal × f`` with
+    ``f`` uniform in ``ranges[name]`` (in the order of the sorted names, from the
+    environment's own generator), so ``reset(seed=s)`` always gives the same plant.
+
+    Attributes
+    ----------
+    ranges : Mapping of str to (float, float)
+        Factor range per family parameter, e.g. ``{"kc": (0.8, 1.2)}``.
+    """
+
+    ranges: Mapping
+
+    def __post_init__(self):
+        out = {}
+        for k, r in dict(self.ranges).items():
+            try:
+                lo, hi = (float(x) for x in r)
+            except (TypeError, ValueError):
+                raise TypeError(f"perturbation range of {k!r} must be (low, high) factors, "
+                                f"got {r!r}") from None
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi):
+                raise ValueError(f"perturbation range of {k!r} must satisfy 0 <= low <= high, "
+                                 f"got {r!r}")
+            out[str(k)] = (lo, hi)
+        if not out:
+            raise ValueError("a perturbation needs at least one parameter range")
+        object.__setattr__(self, "ranges", MappingProxyType(dict(sorted(out.items()))))
+
+    def draw(self, nominal: Mapping, rng: np.random.Generator) -> dict:
+        """One draw: ``{name: nominal[name] × U(low, high)}`` for every listed parameter."""
+        return {k: float(nominal[k]) * float(rng.uniform(lo, hi))
+                for k, (lo, hi) in self.ranges.items()}
+
+    def corners(self, nominal: Mapping) -> list[dict]:
+        """Every corner of the box of ranges (for substep rules and worst cases)."""
+        import itertools
+
+        names = list(self.ranges)
+        return [{k: float(nominal[k]) * self.ranges[k][c] for k, c in zip(names, combo,
+                                                                          strict=True)}
+                for combo in itertools.product((0, 1), repeat=len(names))]
+
+    def to_dict(self) -> dict:
+        """JSON-ready ranges."""
+        return {k: list(v) for k, v in self.ranges.items()}
+
+
+@dataclass(frozen=True)
+class RobustnessProtocol:
+    """A fixed, seeded set of perturbed plants, each scored with a distortion protocol.
+
+    Attributes
+    ----------
+    base : str
+        The distortion protocol every plant is scored with (``"thesis"``, ``"quick"``).
+    n_random : int
+        Plants drawn from the task's :class:`Perturbation` with ``seed``.
+    seed : int
+        Seed of the draws (independent of the protocol's phase seeds).
+    corners : tuple of Mapping
+        Extra plants given as factors on nominal parameters, e.g. ``({"kc": 0.8},
+        {"kc": 1.2})``.
+    """
+
+    base: str = "thesis"
+    n_random: int = 8
+    seed: int = 2024
+    corners: tuple = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "n_random", as_int("n_random", self.n_random, ge=0))
+        object.__setattr__(self, "seed", as_int("seed", self.seed, ge=0))
+        object.__setattr__(self, "corners", tuple(MappingProxyType(dict(c))
+                                                  for c in self.corners))
+        if self.n_random + len(self.corners) < 1:
+            raise ValueError("a robustness protocol needs at least one plant")
+
+    def replace(self, **changes) -> RobustnessProtocol:
+        """Copy with fields replaced."""
+        return dataclasses.replace(self, **changes)
+
+    def plants(self, nominal: Mapping, perturbation: Perturbation) -> list[tuple[str, dict]]:
+        """``(name, parameters)`` of every plant of the set, in order."""
+        rng = np.random.default_rng(self.seed)
+        out = [(f"draw-{i}", perturbation.draw(nominal, rng)) for i in range(self.n_random)]
+        for c in self.corners:
+            name = "corner-" + "-".join(f"{k}{v:g}" for k, v in sorted(c.items()))
+            out.append((name, {k: float(nominal[k]) * float(v) for k, v in c.items()}))
+        return out
+
+    def to_dict(self) -> dict:
+        """JSON-ready description."""
+        return {"base": self.base, "n_random": self.n_random, "seed": self.seed,
+                "corners": [dict(c) for c in self.corners]}
+
+
 def plant_description(plant) -> dict:
     """JSON-ready description of a plant (for records and leaderboards)."""
     d = {"type": type(plant).__name__, "name": plant.name, "order": int(plant.order)}
@@ -300,6 +401,12 @@ class TaskSpec:
         ``"benchmark"`` (the leaderboard suite), ``"realistic"``/``"ideal"``, the family…
     overrides : Mapping
         What ``gym.make`` keywords changed relative to the registered spec (JSON values).
+    perturbation : Perturbation or None
+        A perturbed task draws its plant's parameters from this distribution at every
+        reset (one plant per sub-environment); the spec's plant is the nominal one, which
+        is all an agent is told.
+    robustness : RobustnessProtocol or None
+        The fixed evaluation set of perturbed plants (``fblin-gym evaluate --robustness``).
     reference : Mapping
         Published figures this task is compared with (identification errors, the name of a
         thesis model in :mod:`fblin_gym.ident.thesis_models` to re-score on the same data).
@@ -326,6 +433,8 @@ class TaskSpec:
     default_model: str | None = None
     tags: frozenset = frozenset()
     overrides: Mapping = field(default_factory=dict)
+    perturbation: Perturbation | None = None
+    robustness: RobustnessProtocol | None = None
     reference: Mapping = field(default_factory=dict)
     description: str = ""
 
@@ -353,6 +462,16 @@ class TaskSpec:
             if not isinstance(p, IdentProtocol):
                 raise TypeError(f"ident[{k!r}] must be an IdentProtocol")
         object.__setattr__(self, "tags", frozenset(self.tags))
+        if self.perturbation is not None:
+            if not isinstance(self.perturbation, Perturbation):
+                raise TypeError("perturbation must be a Perturbation")
+            if self.family is None:
+                raise ValueError("a perturbed task needs a plant family (its parameters are "
+                                 "what is perturbed)")
+            bad = sorted(set(self.perturbation.ranges) - set(self.family.params))
+            if bad:
+                raise ValueError(f"perturbed parameter(s) {bad} are not parameters of the "
+                                 f"{self.family.name} family: {sorted(self.family.params)}")
 
     # immutable: copies are the object itself (gym.make deep-copies its kwargs)
     def __copy__(self):
@@ -360,6 +479,13 @@ class TaskSpec:
 
     def __deepcopy__(self, memo):
         return self
+
+    # mappingproxy fields cannot be pickled: rebuild from plain dicts (environments pickle)
+    def __reduce__(self):
+        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name in ("plant_params", "protocols", "ident", "overrides", "reference"):
+            kw[name] = dict(kw[name])
+        return (_rebuild_spec, (kw,))
 
     # -- derived facts ------------------------------------------------------------------
     @property
@@ -392,10 +518,28 @@ class TaskSpec:
         return Ad, Bd, np.array(self.plant.C)
 
     def substeps(self) -> int:
-        """RK4 substeps used per agent sample (continuous plants)."""
+        """RK4 substeps used per agent sample (continuous plants).
+
+        A perturbed task uses the largest number any corner of its parameter box needs.
+        """
         if not isinstance(self.plant, LureSystem):
             return 0
-        return self.n_sub if self.n_sub > 0 else rk4_substeps(self.plant, self.dt)
+        if self.n_sub > 0:
+            return self.n_sub
+        n = rk4_substeps(self.plant, self.dt)
+        if self.perturbation is not None:
+            for c in self.perturbation.corners(self.plant_params):
+                n = max(n, rk4_substeps(self.family.make(**{**self.plant_params, **c}),
+                                        self.dt))
+        return n
+
+    def plant_for(self, params: Mapping | None):
+        """The plant with some family parameters set (absolute values; the rest nominal)."""
+        if not params:
+            return self.plant
+        if self.family is None:
+            raise ValueError(f"{self.env_id or 'this task'} has no plant family")
+        return self.family.make(**{**self.plant_params, **dict(params)})
 
     def protocol(self, name: str = "thesis", **changes) -> Protocol:
         """Evaluation protocol ``name`` of this task, with fields changed."""
@@ -505,6 +649,10 @@ class TaskSpec:
     def replace(self, **changes) -> TaskSpec:
         """Copy with spec fields replaced (no override bookkeeping; see with_overrides)."""
         return dataclasses.replace(self, **changes)
+
+
+def _rebuild_spec(kw: dict) -> TaskSpec:
+    return TaskSpec(**kw)
 
 
 def _json_value(name, v):

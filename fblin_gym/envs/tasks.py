@@ -84,8 +84,9 @@ MAX_TASK_GAIN = 1e3
 bound: a larger outer input cannot be followed by any agent, and its target would overflow."""
 
 TASK_OPTION_KEYS = ("task", "rms", "n_periods", "n_points", "f_max", "f_min", "n_f",
-                    "lines_seed", "amplitude", "frequency", "n_samples", "x0")
-"""Every ``reset`` option (``x0`` applies to every task)."""
+                    "lines_seed", "amplitude", "frequency", "n_samples", "x0", "plant_params")
+"""Every ``reset`` option (``x0`` and ``plant_params`` apply to every task; ``plant_params``
+only to perturbed tasks, checked by the environment)."""
 
 _OPTIONS_BY_TASK = {
     "multisine": {"rms", "n_periods", "n_points", "f_max", "f_min", "n_f", "lines_seed"},
@@ -126,10 +127,11 @@ def check_task_options(defaults: TaskDefaults, options, u_max: float) -> dict:
     """
     opts = _check_options(options)
     kind = task_kind(opts)
-    extra = set(opts) - _OPTIONS_BY_TASK[kind] - {"task", "x0"}
+    common = {"task", "x0", "plant_params"}
+    extra = set(opts) - _OPTIONS_BY_TASK[kind] - common
     if extra:
         raise ValueError(f"reset option(s) {sorted(extra)} do not apply to a {kind} task "
-                         f"(accepted for it: {sorted(_OPTIONS_BY_TASK[kind] | {'task', 'x0'})})")
+                         f"(accepted for it: {sorted(_OPTIONS_BY_TASK[kind] | common)})")
     v_max = MAX_TASK_GAIN * u_max
     if kind == "multisine":
         n_points = as_int("options['n_points']", opts.get("n_points", defaults.n_points),

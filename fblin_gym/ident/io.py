@@ -70,7 +70,7 @@ def _jsonable(obj):
 
 
 def model_to_dict(model: PNLSSModel) -> dict:
-    """Convert to the JSON-ready dictionary of format version 1 (see the module docstring)."""
+    """Convert to the JSON-ready dictionary of format version 2 (see the module docstring)."""
     if not isinstance(model, PNLSSModel):
         raise TypeError(f"model must be a PNLSSModel, got {type(model).__name__}")
     meta = dict(model.meta)
@@ -89,16 +89,23 @@ def _is_number(x) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool)
 
 
-def _numbers(value, shape, key, where):
-    """Nested lists of JSON numbers of exactly ``shape`` → float64 array (strings refused)."""
+def _numbers(value, shape, key, where, full=None):
+    """Nested lists of JSON numbers of exactly ``shape`` → float64 array (strings refused).
+
+    ``full`` is the shape of the whole field (messages name it, not a row's shape).
+    """
+    full = shape if full is None else full
     if len(shape) == 0:
         if not _is_number(value):
             raise ValueError(f"{where}: field {key!r} must be a number, got {value!r}")
         return np.float64(value)
     if not isinstance(value, list) or len(value) != shape[0]:
         got = f"a list of {len(value)}" if isinstance(value, list) else repr(value)[:60]
-        raise ValueError(f"{where}: field {key!r} must have shape {shape}, got {got}")
-    return np.array([_numbers(v, shape[1:], key, where) for v in value], dtype=np.float64)
+        if len(shape) < len(full):
+            got += " in a row"
+        raise ValueError(f"{where}: field {key!r} must have shape {full}, got {got}")
+    return np.array([_numbers(v, shape[1:], key, where, full) for v in value],
+                    dtype=np.float64)
 
 
 _MAX_ABS = 1e150  # a product of two entries must stay finite inside the filter and MPC

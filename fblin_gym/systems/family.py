@@ -46,6 +46,10 @@ class PlantFamily:
         object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
         object.__setattr__(self, "units", MappingProxyType(dict(self.units)))
 
+    # mappingproxy fields cannot be pickled: rebuild from plain dicts (environments pickle)
+    def __reduce__(self):
+        return (PlantFamily, (self.name, self.build, dict(self.params), dict(self.units)))
+
     def make(self, **params):
         """Build the plant with some parameters changed (unknown names rejected)."""
         bad = sorted(set(params) - set(self.params))

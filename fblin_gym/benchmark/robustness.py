@@ -1,0 +1,121 @@
+"""The robustness protocol: one agent on a fixed, seeded set of perturbed plants.
+
+A perturbed task (``fblin_gym/DuffingPerturbed-v0``, ``fblin_gym/BeamPerturbed-v0``) carries a
+:class:`~fblin_gym.envs.spec.RobustnessProtocol`: ``n_random`` plants drawn from its
+:class:`~fblin_gym.envs.spec.Perturbation` with a fixed seed, plus named corners (the ±20 %
+cubic-gain plants).  Every plant is scored with the distortion protocol against open loop
+*on the same plant* (:func:`~fblin_gym.benchmark.protocol.evaluate` with the reset option
+``plant_params``: the plant is fixed for all realisations, and the agent — built from the
+task's nominal spec — is not told which plant it acts on).
+
+The record (``fblin_gym.result`` version 2, ``kind: "robustness"``) holds the per-plant
+figures under ``plants``, and ``summary.scoring`` holds the *worst case* over the plants of
+every field a leaderboard ranks by (highest D, lowest suppression, largest deviation,
+effort, clipping and tracking error), so a robustness page ranks by worst-case D_tot; the
+means are under ``summary.mean``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from ..envs.registration import env_spec
+from .results import RESULT_FORMAT, provenance
+
+__all__ = ["evaluate_robustness"]
+
+# field → True if larger is worse
+_WORST = {"d_tot": True, "d_odd": True, "d_even": True, "dnr_tot": True,
+          "d_tot_dbmean": True, "suppression_tot": False, "suppression_odd": False,
+          "suppression_even": False, "suppression_tot_dbmean": False,
+          "suppression_odd_dbmean": False, "suppression_even_dbmean": False,
+          "linear_dynamics_deviation_db": True}
+_METRICS_WORST = {"linear_tracking_error_pct": True, "effort_rms_ratio": True,
+                  "clipped_pct": True, "u_max_abs": True}
+
+
+def _worst(values, larger_is_worse: bool):
+    vals = [v for v in values if v is not None and math.isfinite(v)]
+    if not vals:
+        return None
+    return max(vals) if larger_is_worse else min(vals)
+
+
+def _mean(values):
+    vals = [v for v in values if v is not None and math.isfinite(v)]
+    return math.fsum(vals) / len(vals) if vals else None
+
+
+def evaluate_robustness(agent_factory, env, base: str | None = None,
+                        agent_info: dict | None = None, progress: bool = False,
+                        command: list[str] | None = None, sine: bool = False,
+                        n_random: int | None = None) -> dict:
+    """Score an agent on every plant of a perturbed task's robustness protocol.
+
+    Parameters
+    ----------
+    agent_factory : callable
+        ``agent_factory(spec, n_envs)`` (the nominal spec of the perturbed task).
+    env : str or TaskSpec
+        A perturbed task.
+    base : str, optional
+        Distortion protocol per plant (default: the robustness protocol's, ``"thesis"``).
+    agent_info : dict, optional
+    progress : bool
+    command : list of str, optional
+    sine : bool
+        Also run the sine test on every plant.
+    n_random : int, optional
+        Override the number of random plants (e.g. fewer for a smoke test).
+
+    Returns
+    -------
+    dict
+        The robustness record.
+    """
+    from .protocol import evaluate
+
+    t0 = time.perf_counter()
+    spec = env_spec(env)
+    rp = spec.robustness
+    if rp is None or spec.perturbation is None:
+        raise ValueError(f"{spec.env_id} is not a perturbed task with a robustness protocol; "
+                         f"perturbed tasks: fblin_gym/DuffingPerturbed-v0, "
+                         f"fblin_gym/BeamPerturbed-v0")
+    if n_random is not None:
+        rp = rp.replace(n_random=n_random)
+    base = base or rp.base
+    proto = spec.protocol(base)
+    plants = []
+    for name, params in rp.plants(spec.plant_params, spec.perturbation):
+        ev = evaluate(agent_factory, spec, proto, agent_info=agent_info, sine=sine,
+                      progress=progress, reset_options={"plant_params": params})
+        rec = ev.record
+        sc = (rec["summary"] or {}).get("scoring") or {}
+        plants.append({"name": name, "params": params,
+                       "scoring": {k: sc.get(k) for k in _WORST},
+                       "open_loop_d_tot": (sc.get("open_loop") or {}).get("d_tot"),
+                       "metrics": {k: rec["metrics"].get(k) for k in
+                                   (*_METRICS_WORST, "terminated", "terminated_at_step",
+                                    "agent_us_per_step")},
+                       **({"sine": {"tracking_error_pct": rec["sine"]["tracking_error_pct"]}}
+                          if sine else {})})
+    worst = {k: _worst([p["scoring"][k] for p in plants], lw) for k, lw in _WORST.items()}
+    mean = {k: _mean([p["scoring"][k] for p in plants]) for k in _WORST}
+    worst["band"] = list(proto.band)
+    mworst = {k: _worst([p["metrics"][k] for p in plants], lw)
+              for k, lw in _METRICS_WORST.items()}
+    mworst["terminated"] = any(p["metrics"]["terminated"] for p in plants)
+    mworst["agent_us_per_step"] = _mean([p["metrics"]["agent_us_per_step"] for p in plants])
+    worst_plant = max(plants, key=lambda p: -math.inf if p["scoring"]["d_tot"] is None
+                      else p["scoring"]["d_tot"])["name"]
+    return {
+        **RESULT_FORMAT, "kind": "robustness", "env_id": spec.env_id,
+        "agent": dict(agent_info or {"name": getattr(agent_factory, "__name__", "agent")}),
+        "protocol": {**proto.to_dict(), "robustness": rp.to_dict(),
+                     "perturbation": spec.perturbation.to_dict()},
+        "env_overrides": spec.overrides_json(),
+        "summary": {"scoring": worst, "mean": mean, "worst_plant": worst_plant},
+        "metrics": mworst, "plants": plants,
+        "wall_seconds": time.perf_counter() - t0, "provenance": provenance(command)}

@@ -1,0 +1,1 @@
+"""Worked examples that register their own tasks (``fblin-gym … fblin_gym.examples.MOD:ID``)."""
