@@ -130,7 +130,7 @@ def reset_rows(rows, XS, XR, ST, IT, V, YR, NB, Cp, Ad, Bd, Cr, noise_std):
 
 
 @functools.cache
-def step_lure_kernel(exps2=None):
+def step_lure_kernel(exps2=None, user_rk4=None):
     """The step kernel for continuous Lur'e plants, optionally fused for order 2.
 
     Parameters
@@ -141,6 +141,10 @@ def step_lure_kernel(exps2=None):
         integrates with :func:`~fblin_gym.systems.simulate.rk4_hold_soa_n2` with the
         exponents as compile-time constants (2.4x faster RK4 at 1000 plants, measured;
         bitwise the same results).
+    user_rk4 : numba dispatcher, optional
+        The structure-of-arrays RK4 of a plant with user basis terms
+        (:func:`fblin_gym.systems.simulate.user_kernels`); such a kernel closes over a
+        compiled function and is compiled once per process (not cached on disk).
 
     Notes
     -----
@@ -151,11 +155,13 @@ def step_lure_kernel(exps2=None):
     split into a second closure.
     """
     FUSED = exps2 is not None
+    USER = user_rk4 is not None
     # (a placeholder in the generic kernel, whose fused branch is never taken)
     EXPS = tuple(int(p) for p in exps2) if FUSED else (2,)
+    rk4_user = user_rk4
 
-    @njit(cache=True)
-    def step_lure(A, Bp, Cp, Dp, E, exps, zsc, uidx, ufun, dt, n_sub, Ad, Bd, Cr, np_max,
+    @njit(cache=not USER)
+    def step_lure(A, Bp, Cp, Dp, E, exps, zsc, dt, n_sub, Ad, Bd, Cr, np_max,
                   u_max, y_max,
                   y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active,
                   OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN):
@@ -192,9 +198,10 @@ def step_lure_kernel(exps2=None):
         # last finite state and terminates (FIN[b] is False)
         if FUSED:
             rk4_hold_soa_n2(A, Bp, Cp, Dp, E, EXPS, XS, UE, dt, n_sub, 0, B, active, FIN)
+        elif USER:
+            rk4_user(A, Bp, Cp, Dp, E, exps, zsc, XS, UE, dt, n_sub, 0, B, active, FIN)
         else:
-            rk4_hold_soa(A, Bp, Cp, Dp, E, exps, zsc, uidx, ufun, XS, UE, dt, n_sub, 0, B,
-                         active, FIN)
+            rk4_hold_soa(A, Bp, Cp, Dp, E, exps, zsc, XS, UE, dt, n_sub, 0, B, active, FIN)
         # The per-row bookkeeping below is repeated in envs/beam.py::step_beam on purpose:
         # moving it into a shared njit function (inline="always" or a plain call) made this
         # kernel 3x slower at 1000 envs (75 -> 235 us per step, measured).  Keep the copies
@@ -283,7 +290,12 @@ def lure_kernel(spec):
              and 1 <= len(plant.basis) <= N2_MAX_MONOMIALS
              and all(p <= N2_MAX_EXPONENT for p in plant.basis.exponents))
     exps = plant.basis.exponents if fused else None
-    kernel = step_lure_kernel(tuple(exps) if fused else None)
+    if plant.basis.has_user:
+        from ..systems.simulate import user_kernels
+
+        kernel = step_lure_kernel(None, user_kernels(plant.basis)[0])
+    else:
+        kernel = step_lure_kernel(tuple(exps) if fused else None)
     return kernel, (*plant_arrays(plant), float(spec.dt), int(spec.substeps())), 1
 
 
@@ -438,7 +450,7 @@ def _clip_inputs(U, u_max, UE, INFO):
 
 
 @njit(cache=True)
-def step_lure_rows(PA, PB, PC, PD, PE, exps, zsc, uidx, ufun, dt, n_sub, RA, RB, RC, np_max,
+def step_lure_rows(PA, PB, PC, PD, PE, exps, zsc, dt, n_sub, RA, RB, RC, np_max,
                    u_max, y_max, y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U,
                    active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN):
     """One agent sample of continuous Lur'e plants with a plant per row (RK4, ZOH input).
@@ -464,7 +476,7 @@ def step_lure_rows(PA, PB, PC, PD, PE, exps, zsc, uidx, ufun, dt, n_sub, RA, RB,
             continue
         for a in range(n):
             x[a] = XS[a, b]
-        rk4_hold(PA[b], PB[b], PC[b], PD[b], PE[b], exps, zsc, uidx, ufun, x, UE[b], dt,
+        rk4_hold(PA[b], PB[b], PC[b], PD[b], PE[b], exps, zsc, x, UE[b], dt,
                  n_sub, k1, k2, k3, k4, tmp)
         ok = True
         for a in range(n):
@@ -488,6 +500,9 @@ class LureRows:
 
     def __init__(self, spec, n: int):
         p = spec.plant
+        if p.basis.has_user:
+            raise NotImplementedError("perturbed tasks with user basis terms are not "
+                                      "supported (use built-in terms for the family)")
         nx, s = p.order, len(p.basis)
         self.spec = spec
         self.PA = np.zeros((n, nx, nx))
@@ -516,7 +531,7 @@ class LureRows:
 
     @property
     def plant_args(self) -> tuple:
-        """Leading kernel arguments (the basis dispatcher is looked up, never stored)."""
+        """Leading kernel arguments."""
         from ..systems.simulate import basis_arrays
 
         return (self.PA, self.PB, self.PC, self.PD, self.PE,

@@ -32,14 +32,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import cfunc, njit, types
+from numba import njit
 
 from .basis import Basis, dzeta1, ipow, zeta1  # noqa: F401  (ipow re-exported)
 from .lure import LureSystem
 
 __all__ = [
-    "NO_USER",
-    "USER_SIGNATURE",
     "basis_arrays",
     "plant_arrays",
     "rk4_hold",
@@ -48,86 +46,28 @@ __all__ = [
     "rk4_hold_soa_n2",
     "rk4_substeps",
     "simulate",
-    "user_dispatcher",
+    "user_kernels",
 ]
 
 OMEGA_H_MAX = 0.006
 
-USER_SIGNATURE = types.float64(types.int64, types.float64)
-"""Signature ``f(slot, y) -> float`` of the compiled dispatcher of a plant's user terms."""
-
-
-@cfunc(USER_SIGNATURE, cache=True)
-def NO_USER(slot, y):
-    """The user dispatcher of a plant without user terms (never called)."""
-    return 0.0
-
-
-_USER_DISPATCHERS: dict = {}
-
-
-def _chain(funcs):
-    f0 = funcs[0]
-    if len(funcs) == 1:
-        @njit
-        def call(slot, y):
-            return f0(y)
-        return call
-    rest = _chain(funcs[1:])
-
-    @njit
-    def call(slot, y):
-        if slot == 0:
-            return f0(y)
-        return rest(slot - 1, y)
-    return call
-
-
-def user_dispatcher(basis: Basis):
-    """Compiled ``f(slot, y)`` evaluating user term number ``slot`` of ``basis``.
-
-    Kernels take it as a first-class function argument (numba ``FunctionType``), so one
-    compiled kernel serves every user function: only this small dispatcher is compiled
-    per set of user functions (and kept for the process).
-    """
-    funcs = basis.user_funcs
-    if not funcs:
-        return NO_USER
-    key = tuple(funcs)
-    if key not in _USER_DISPATCHERS:
-        chain = _chain(funcs)
-
-        @cfunc(USER_SIGNATURE)
-        def dispatch(slot, y):
-            return chain(slot, y)
-
-        _USER_DISPATCHERS[key] = dispatch
-    return _USER_DISPATCHERS[key]
-
 
 def basis_arrays(basis: Basis):
-    """``(exps, zsc, uidx, ufun)``: a plant basis for the compiled kernels.
+    """``(exps, zsc)``: the built-in terms of a basis for the compiled kernels.
 
-    ``exps``/``zsc`` are :meth:`Basis.codes`; ``uidx[q]`` is the user slot of term ``q``
-    (−1 for built-in terms) and ``ufun`` the :func:`user_dispatcher`.
+    A user term has the code ``(0, 0.0)``; the kernels of a plant with user terms come from
+    :func:`user_kernels`, which close over the user functions.
     """
-    exps, zsc = basis.codes()
-    uidx = np.full(len(basis), -1, dtype=np.int64)
-    k = 0
-    for q, t in enumerate(basis):
-        if t.kind == "user":
-            uidx[q] = k
-            k += 1
-    return exps, zsc, uidx, user_dispatcher(basis)
+    return basis.codes()
 
 
 def plant_arrays(sys: LureSystem):
-    """Contiguous, writeable copies ``(A, B, C, D, E, exps, zsc, uidx, ufun)`` for the kernels.
+    """Contiguous, writeable copies ``(A, B, C, D, E, exps, zsc)`` for the kernels.
 
-    ``exps, zsc, uidx, ufun`` encode the basis (:func:`basis_arrays`).  Writeable copies on
-    purpose: numba types read-only arrays differently, so passing the dataclass' frozen
-    arrays would compile a second specialisation after a pickle round trip (which restores
-    writeable arrays).
+    ``exps, zsc`` encode the basis (:func:`basis_arrays`).  Writeable copies on purpose:
+    numba types read-only arrays differently, so passing the dataclass' frozen arrays would
+    compile a second specialisation after a pickle round trip (which restores writeable
+    arrays).
     """
     return (np.array(sys.A, order="C"), np.array(sys.B, order="C"),
             np.array(sys.C, order="C"), float(sys.D), np.array(sys.E, order="C"),
@@ -161,7 +101,7 @@ def rk4_substeps(sys: LureSystem, dt: float, amplitude: float = 0.0,
 
 
 @njit(cache=True, fastmath=False)
-def _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, x, u, out):
+def _rhs(A, B, C, D, E, exps, zsc, x, u, out):
     n = x.shape[0]
     y = D * u
     for j in range(n):
@@ -172,9 +112,7 @@ def _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, x, u, out):
             acc += A[i, j] * x[j]
         out[i] = acc
     for m in range(exps.shape[0]):
-        if uidx[m] >= 0:
-            z = ufun(uidx[m], y)
-        elif exps[m] > 0:
+        if exps[m] > 0:
             z = ipow(y, exps[m])
         else:
             z = zeta1(exps[m], zsc[m], y)
@@ -183,27 +121,27 @@ def _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, x, u, out):
 
 
 @njit(cache=True, fastmath=False)
-def rk4_hold(A, B, C, D, E, exps, zsc, uidx, ufun, x, u, dt, n_sub, k1, k2, k3, k4, tmp):
+def rk4_hold(A, B, C, D, E, exps, zsc, x, u, dt, n_sub, k1, k2, k3, k4, tmp):
     """Advance one state ``x`` (shape (n,)) in place over one held sample."""
     n = x.shape[0]
     h = dt / n_sub
     for _ in range(n_sub):
-        _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, x, u, k1)
+        _rhs(A, B, C, D, E, exps, zsc, x, u, k1)
         for i in range(n):
             tmp[i] = x[i] + 0.5 * h * k1[i]
-        _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, tmp, u, k2)
+        _rhs(A, B, C, D, E, exps, zsc, tmp, u, k2)
         for i in range(n):
             tmp[i] = x[i] + 0.5 * h * k2[i]
-        _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, tmp, u, k3)
+        _rhs(A, B, C, D, E, exps, zsc, tmp, u, k3)
         for i in range(n):
             tmp[i] = x[i] + h * k3[i]
-        _rhs(A, B, C, D, E, exps, zsc, uidx, ufun, tmp, u, k4)
+        _rhs(A, B, C, D, E, exps, zsc, tmp, u, k4)
         for i in range(n):
             x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
 @njit(cache=True)
-def rk4_hold_batch(A, B, C, D, E, exps, zsc, uidx, ufun, X, U, dt, n_sub):
+def rk4_hold_batch(A, B, C, D, E, exps, zsc, X, U, dt, n_sub):
     """Advance a batch of states ``X`` (shape (n_plants, n)) in place over one sample.
 
     ``U`` has shape (n_plants,) and is held over the sample.
@@ -215,114 +153,200 @@ def rk4_hold_batch(A, B, C, D, E, exps, zsc, uidx, ufun, X, U, dt, n_sub):
     k4 = np.empty(n)
     tmp = np.empty(n)
     for b in range(X.shape[0]):
-        rk4_hold(A, B, C, D, E, exps, zsc, uidx, ufun, X[b], U[b], dt, n_sub, k1, k2, k3, k4,
+        rk4_hold(A, B, C, D, E, exps, zsc, X[b], U[b], dt, n_sub, k1, k2, k3, k4,
                  tmp)
 
 
-@njit(cache=True)
-def rk4_hold_soa(A, B, C, D, E, exps, zsc, uidx, ufun, X, U, dt, n_sub, lo, hi, update,
-                 finite):
-    """Advance columns ``lo:hi`` of a structure-of-arrays batch over one held sample.
+def _make_rk4_soa(user=None):
+    """:func:`rk4_hold_soa`, or its variant for a plant with user basis terms.
 
-    Parameters
-    ----------
-    A, B, C, D, E : plant arrays
-        As from :func:`plant_arrays`.
-    exps, zsc, uidx, ufun
-        The basis (:func:`basis_arrays`).
-    X : ndarray, shape (n, n_plants)
-        States, modified in place.
-    U : ndarray, shape (n_plants,)
-        Held inputs.
-    dt : float
-        Sample time.
-    n_sub : int
-        RK4 substeps.
-    lo, hi : int
-        Column range.
-    update : ndarray of bool, shape (n_plants,)
-        Plants to advance; the others keep their state.
-    finite : ndarray of bool, shape (n_plants,)
-        Output: whether the advanced state is finite.  A plant whose new state is not
-        finite keeps its previous state (the caller decides what that means, e.g. the
-        environment terminates the episode), so no state is ever overwritten by NaN.
-
-    Notes
-    -----
-    The work arrays are allocated here, not passed in: LLVM then knows they do not
-    alias ``X`` and vectorises the plant loops (measured 1.5x faster than with
-    caller-provided work arrays).
+    ``user`` is ``None`` (built-in terms only: the module-level :func:`rk4_hold_soa`,
+    cached on disk) or ``(call, slots)`` with ``call(slot, y)`` a compiled dispatcher of the
+    user functions and ``slots[q]`` the user slot of term ``q`` (−1: built-in).  The user
+    variant closes over ``call``, so numba cannot cache it on disk: it compiles once per
+    process.  Passing the user function as an argument instead (a first-class function
+    type) was measured to cost 5–10 µs of argument typing per kernel call, more than a
+    whole 10-plant environment step.
     """
-    n = X.shape[0]
-    s = exps.shape[0]
-    m = hi - lo
-    h = dt / n_sub
-    x = np.empty((n, m))
-    u = np.empty(m)
-    for b in range(m):
-        u[b] = U[lo + b]
-        for i in range(n):
-            x[i, b] = X[i, lo + b]
-    K = np.empty((4, n, m))
-    tmp = np.empty((n, m))
-    y = np.empty(m)
-    z = np.empty(m)
-    for _ in range(n_sub):
-        for st in range(4):
-            src = x if st == 0 else tmp
-            # Plant index innermost everywhere (stride-1, vectorisable); per plant the
-            # additions happen in the same order as in _rhs, so results are bitwise equal.
-            for b in range(m):
-                y[b] = D * u[b]
-            for j in range(n):
-                cj = C[j]
-                for b in range(m):
-                    y[b] += cj * src[j, b]
+    USER = user is not None
+    call, SLOTS = user if USER else (None, (-1,))
+
+    @njit(cache=not USER)
+    def rk4_hold_soa(A, B, C, D, E, exps, zsc, X, U, dt, n_sub, lo, hi, update, finite):
+        """Advance columns ``lo:hi`` of a structure-of-arrays batch over one held sample.
+
+        Parameters
+        ----------
+        A, B, C, D, E : plant arrays
+            As from :func:`plant_arrays`.
+        exps, zsc
+            The basis (:func:`basis_arrays`).
+        X : ndarray, shape (n, n_plants)
+            States, modified in place.
+        U : ndarray, shape (n_plants,)
+            Held inputs.
+        dt : float
+            Sample time.
+        n_sub : int
+            RK4 substeps.
+        lo, hi : int
+            Column range.
+        update : ndarray of bool, shape (n_plants,)
+            Plants to advance; the others keep their state.
+        finite : ndarray of bool, shape (n_plants,)
+            Output: whether the advanced state is finite.  A plant whose new state is not
+            finite keeps its previous state (the caller decides what that means, e.g. the
+            environment terminates the episode), so no state is ever overwritten by NaN.
+
+        Notes
+        -----
+        The work arrays are allocated here, not passed in: LLVM then knows they do not
+        alias ``X`` and vectorises the plant loops (measured 1.5x faster than with
+        caller-provided work arrays).
+        """
+        n = X.shape[0]
+        s = exps.shape[0]
+        m = hi - lo
+        h = dt / n_sub
+        x = np.empty((n, m))
+        u = np.empty(m)
+        for b in range(m):
+            u[b] = U[lo + b]
             for i in range(n):
-                bi = B[i]
+                x[i, b] = X[i, lo + b]
+        K = np.empty((4, n, m))
+        tmp = np.empty((n, m))
+        y = np.empty(m)
+        z = np.empty(m)
+        for _ in range(n_sub):
+            for st in range(4):
+                src = x if st == 0 else tmp
+                # Plant index innermost everywhere (stride-1, vectorisable); per plant the
+                # additions happen in the same order as in _rhs, so results are bitwise equal.
                 for b in range(m):
-                    K[st, i, b] = bi * u[b]
+                    y[b] = D * u[b]
                 for j in range(n):
-                    aij = A[i, j]
+                    cj = C[j]
                     for b in range(m):
-                        K[st, i, b] += aij * src[j, b]
-            for q in range(s):
-                if uidx[q] >= 0:  # a user function
+                        y[b] += cj * src[j, b]
+                for i in range(n):
+                    bi = B[i]
                     for b in range(m):
-                        z[b] = ufun(uidx[q], y[b])
-                elif exps[q] > 0:
-                    # z = y**p as in ipow (1.0*y == y exactly, then p-1 products)
-                    for b in range(m):
-                        z[b] = y[b]
-                    for _r in range(exps[q] - 1):
+                        K[st, i, b] = bi * u[b]
+                    for j in range(n):
+                        aij = A[i, j]
                         for b in range(m):
-                            z[b] *= y[b]
-                else:
-                    for b in range(m):
-                        z[b] = zeta1(exps[q], zsc[q], y[b])
-                for i in range(n):
-                    eiq = E[i, q]
-                    for b in range(m):
-                        K[st, i, b] += eiq * z[b]
-            if st < 3:
-                c = 0.5 * h if st < 2 else h
-                for i in range(n):
-                    for b in range(m):
-                        tmp[i, b] = x[i, b] + c * K[st, i, b]
-        h6 = h / 6.0
-        for i in range(n):
-            for b in range(m):
-                x[i, b] += h6 * (K[0, i, b] + 2.0 * K[1, i, b] + 2.0 * K[2, i, b]
-                                 + K[3, i, b])
-    for b in range(m):
-        ok = True
-        for i in range(n):
-            if not np.isfinite(x[i, b]):
-                ok = False
-        finite[lo + b] = ok
-        if ok and update[lo + b]:
+                            K[st, i, b] += aij * src[j, b]
+                for q in range(s):
+                    if USER and SLOTS[q] >= 0:  # a user function
+                        for b in range(m):
+                            z[b] = call(SLOTS[q], y[b])
+                    elif exps[q] > 0:
+                        # z = y**p as in ipow (1.0*y == y exactly, then p-1 products)
+                        for b in range(m):
+                            z[b] = y[b]
+                        for _r in range(exps[q] - 1):
+                            for b in range(m):
+                                z[b] *= y[b]
+                    else:
+                        for b in range(m):
+                            z[b] = zeta1(exps[q], zsc[q], y[b])
+                    for i in range(n):
+                        eiq = E[i, q]
+                        for b in range(m):
+                            K[st, i, b] += eiq * z[b]
+                if st < 3:
+                    c = 0.5 * h if st < 2 else h
+                    for i in range(n):
+                        for b in range(m):
+                            tmp[i, b] = x[i, b] + c * K[st, i, b]
+            h6 = h / 6.0
             for i in range(n):
-                X[i, lo + b] = x[i, b]
+                for b in range(m):
+                    x[i, b] += h6 * (K[0, i, b] + 2.0 * K[1, i, b] + 2.0 * K[2, i, b]
+                                     + K[3, i, b])
+        for b in range(m):
+            ok = True
+            for i in range(n):
+                if not np.isfinite(x[i, b]):
+                    ok = False
+            finite[lo + b] = ok
+            if ok and update[lo + b]:
+                for i in range(n):
+                    X[i, lo + b] = x[i, b]
+
+    return rk4_hold_soa
+
+
+rk4_hold_soa = _make_rk4_soa(None)
+
+_USER_KERNELS: dict = {}
+
+
+def _chain(funcs):
+    """Compiled ``call(slot, y)``: user function number ``slot`` at ``y``."""
+    f0 = funcs[0]
+    if len(funcs) == 1:
+        @njit
+        def call(slot, y):
+            return f0(y)
+        return call
+    rest = _chain(funcs[1:])
+
+    @njit
+    def call(slot, y):
+        if slot == 0:
+            return f0(y)
+        return rest(slot - 1, y)
+    return call
+
+
+def user_kernels(basis: Basis):
+    """``(rk4_hold_soa, simulate_kernel)`` for a basis with user terms (kept per process).
+
+    Both close over the user functions (see :func:`_make_rk4_soa`); the simulation kernel
+    steps every plant of the batch at once with the structure-of-arrays RK4, which does
+    the floating-point operations of :func:`rk4_hold` in the same order.
+    """
+    key = tuple(basis.user_funcs)
+    if key not in _USER_KERNELS:
+        slots, k = [], 0
+        for t in basis:
+            slots.append(k if t.kind == "user" else -1)
+            k += t.kind == "user"
+        rk4 = _make_rk4_soa((_chain(key), tuple(slots)))
+
+        @njit
+        def sim_kernel(A, B, C, D, E, exps, zsc, X, U, u_prev, dt, n_sub, Y):
+            n_pl, N = U.shape
+            n = X.shape[1]
+            XS = np.empty((n, n_pl))
+            for b in range(n_pl):
+                for j in range(n):
+                    XS[j, b] = X[b, j]
+            up = u_prev.copy()
+            ones = np.ones(n_pl, dtype=np.bool_)
+            fin = np.ones(n_pl, dtype=np.bool_)
+            u = np.empty(n_pl)
+            for k in range(N):
+                for b in range(n_pl):
+                    y = D * up[b]
+                    for j in range(n):
+                        y += C[j] * XS[j, b]
+                    Y[b, k] = y
+                    u[b] = U[b, k]
+                rk4(A, B, C, D, E, exps, zsc, XS, u, dt, n_sub, 0, n_pl, ones, fin)
+                for b in range(n_pl):
+                    if not fin[b]:
+                        for j in range(n):
+                            XS[j, b] = np.nan
+                    up[b] = U[b, k]
+            for b in range(n_pl):
+                for j in range(n):
+                    X[b, j] = XS[j, b]
+
+        _USER_KERNELS[key] = (rk4, sim_kernel)
+    return _USER_KERNELS[key]
 
 
 # Largest exponent and number of monomials for which the fused second-order kernel is
@@ -403,7 +427,7 @@ def rk4_hold_soa_n2(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi, update, finite
 
 
 @njit(cache=True)
-def _simulate(A, B, C, D, E, exps, zsc, uidx, ufun, X, U, u_prev, dt, n_sub, Y):
+def _simulate(A, B, C, D, E, exps, zsc, X, U, u_prev, dt, n_sub, Y):
     n_pl, N = U.shape
     n = X.shape[1]
     k1 = np.empty(n)
@@ -419,7 +443,7 @@ def _simulate(A, B, C, D, E, exps, zsc, uidx, ufun, X, U, u_prev, dt, n_sub, Y):
             for j in range(n):
                 y += C[j] * x[j]
             Y[b, k] = y
-            rk4_hold(A, B, C, D, E, exps, zsc, uidx, ufun, x, U[b, k], dt, n_sub, k1, k2, k3,
+            rk4_hold(A, B, C, D, E, exps, zsc, x, U[b, k], dt, n_sub, k1, k2, k3,
                      k4, tmp)
             up = U[b, k]
 
@@ -482,7 +506,8 @@ def simulate(sys: LureSystem, u, dt: float, x0=None, n_sub: int | None = None,
     if isinstance(n_sub, bool) or int(n_sub) != n_sub or int(n_sub) < 1:
         raise ValueError(f"n_sub must be an integer >= 1, got {n_sub!r}")
     Y = np.empty_like(U)
-    _simulate(*plant_arrays(sys), X, U, up, float(dt), int(n_sub), Y)
+    kernel = user_kernels(sys.basis)[1] if sys.basis.has_user else _simulate
+    kernel(*plant_arrays(sys), X, U, up, float(dt), int(n_sub), Y)
     y = Y[0] if squeeze else Y
     if return_state:
         return y, (X[0] if squeeze else X)
