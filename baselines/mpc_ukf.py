@@ -32,6 +32,7 @@ from fblin_gym._validate import as_float
 from fblin_gym.control import (
     UKF,
     LinearisingMPC,
+    kernel_state,
     observe_and_control,
     ukf_noise,
 )
@@ -200,6 +201,19 @@ class MPCUKFAgent:
     def record(self) -> dict:
         """Per-step values to record: the filtered output ŷ at the current sample."""
         return {"y_filt": self._y_filt}
+
+    def closed_loop_state(self):
+        """The compiled observer + law, for a rollout loop fused with the environment.
+
+        Returns ``(use_ukf, state)`` with ``state`` the arguments of
+        :func:`fblin_gym.control.closed_loop_kernel` (:func:`fblin_gym.control.kernel_state`),
+        or ``None`` when the agent needs Python per step (``reference="model"``).  The fused
+        loop (:mod:`fblin_gym.envs.fused`) runs exactly the kernel :meth:`predict` runs, on
+        the same state, so both paths give identical records.
+        """
+        if self.reference != "env":
+            return None
+        return self.ukf is not None, kernel_state(self.mpc, self.ukf, self.n_envs)
 
 
 def load_model_arg(model, spec: TaskSpec) -> PNLSSModel:

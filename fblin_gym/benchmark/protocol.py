@@ -264,8 +264,15 @@ def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
         summary = {k: _summary_block(an, b, an_ol, target) for k, b in bands.items()}
     metrics = _signal_metrics(ro, proto.n_transient * N)
     n_steps = ro.n_steps * R
-    metrics["agent_us_per_step"] = 1e6 * ro.agent_seconds / max(n_steps, 1)
-    metrics["agent_seconds"] = ro.agent_seconds
+    agent_s = ro.agent_seconds
+    if ro.fused:  # agent and env ran in one compiled loop: subtract the open loop's time
+        agent_s = (max(ro.wall_seconds - ro_ol.wall_seconds * ro.n_steps
+                       / max(ro_ol.n_steps, 1), 0.0) if ro_ol is not None else None)
+    metrics["agent_us_per_step"] = (1e6 * agent_s / max(n_steps, 1)
+                                    if agent_s is not None else None)
+    metrics["agent_seconds"] = agent_s
+    metrics["agent_time"] = ("closed-loop rollout minus open-loop rollout (the agent ran "
+                             "compiled with the environment)" if ro.fused else "predict calls")
     metrics["rollout_seconds"] = ro.wall_seconds
     f_max = 1.5 * max(b[1] for b in bands.values())
     record = {

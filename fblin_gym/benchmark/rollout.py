@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from ..envs import fused as fused_mod
 from ..envs.core import INFO_KEYS, LureVectorEnv
 from ..envs.registration import env_spec, split_env_id
 from ..envs.spec import TaskSpec
@@ -30,8 +31,9 @@ class Rollout:
     reward : ndarray, shape (n_envs, T)
     y_meas_initial : ndarray, shape (n_envs,)
         The measurement at sample 0 (from the reset observation).
-    agent_seconds : float
-        Wall time spent in ``agent.predict``.
+    agent_seconds : float or None
+        Wall time spent in ``agent.predict`` (None for a fused rollout, whose agent and
+        environment time cannot be told apart).
     wall_seconds : float
         Total wall time of the loop.
     extra : dict
@@ -39,6 +41,8 @@ class Rollout:
     terminated_at : int or None
         Agent sample at which the rollout stopped because a sub-environment terminated
         (left its safe range); ``None`` if every episode ran to its end.
+    fused : bool
+        Whether the agent ran compiled together with the environment.
     """
 
     u: np.ndarray
@@ -57,6 +61,7 @@ class Rollout:
     options: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
     terminated_at: int | None = None
+    fused: bool = False
 
     @property
     def n_steps(self) -> int:
@@ -97,7 +102,7 @@ def make_vec(env, n_envs: int, **overrides):
 
 def rollout(agent, env, n_envs: int | None = None, seed: int = 0,
             options: dict | None = None, progress: bool = False,
-            stop_on_termination: bool = True) -> Rollout:
+            stop_on_termination: bool = True, use_fused: bool = True) -> Rollout:
     """Run one episode in each sub-environment of a vector environment with ``agent``.
 
     Parameters
@@ -120,6 +125,10 @@ def rollout(agent, env, n_envs: int | None = None, seed: int = 0,
     stop_on_termination : bool
         Stop at the first sample at which some sub-environment terminates (left the safe
         range): the recorded signals then end there, for every row.
+    use_fused : bool
+        Run agents that offer a compiled closed loop (``closed_loop_state()``) in one
+        compiled loop with the environment (:mod:`fblin_gym.envs.fused`); same records,
+        without per-sample Python (``agent_seconds`` is then ``None``).
 
     Returns
     -------
@@ -160,6 +169,21 @@ def rollout(agent, env, n_envs: int | None = None, seed: int = 0,
     has_record = hasattr(agent, "record")
     perf = time.perf_counter
     stopped_at = None
+    fused = _fused_loop(agent, venv, base) if use_fused else None
+    if fused is not None:
+        loop, use_ukf, agent_state = fused
+        ycol = np.full((T, n_envs), np.nan)
+        t, why, terminated = _run_fused(loop, use_ukf, agent_state, base, T, block, reward,
+                                        ycol, bar)
+        t_agent = None  # not separable from the environment's time in a fused loop
+        if why == fused_mod.STOP_DONE and terminated.any() and stop_on_termination:
+            stopped_at = t - 1
+            T = t
+        extra["y_filt"] = ycol
+        steps = ()
+        if bar is not None:
+            bar.close()
+            bar = None
     try:
         for t in steps:
             t0 = perf()
@@ -195,4 +219,44 @@ def rollout(agent, env, n_envs: int | None = None, seed: int = 0,
                    terminated=terminated, agent_seconds=t_agent,
                    wall_seconds=perf() - t_start, env_id=spec.env_id, seed=int(seed),
                    y_meas_initial=y0, options=dict(options or {}), extra=extra,
-                   terminated_at=stopped_at)
+                   terminated_at=stopped_at, fused=fused is not None)
+
+
+def _fused_loop(agent, venv, base):
+    """``(loop, use_ukf, agent_state)`` if this agent/env pair can run compiled, else None."""
+    get = getattr(agent, "closed_loop_state", None)
+    if get is None or venv is not base:  # a wrapped env must see every step
+        return None
+    loop = fused_mod.supports(base.sim)
+    if loop is None:
+        return None
+    st = get()
+    if st is None:
+        return None
+    return loop, st[0], st[1]
+
+
+def _run_fused(loop, use_ukf, agent_state, base, T, block, reward, ycol, bar):
+    """Run the compiled closed loop to the end of the episode (or the first that ends)."""
+    sim = base.sim
+    spec = base.task_spec
+    args = sim.kernel_args
+    U = sim.input_buffer
+    t, why = 0, fused_mod.STOP_REFILL
+    terminated = np.zeros(base.num_envs, dtype=bool)
+    while t < T:
+        sim.prepare_step()
+        t_new, why = loop(t, T, use_ukf, agent_state, args, sim.OBS, U, sim.INFO, sim.REW,
+                          spec.np_max, spec.ideal, spec.plant.order, block, reward, ycol)
+        if bar is not None:
+            bar.update(t_new - t)
+        t = t_new
+        sim.after_steps(why == fused_mod.STOP_DONE)
+        if why == fused_mod.STOP_AGENT:
+            raise ValueError("observer or MPC produced a non-finite value (fused loop)")
+        if why == fused_mod.STOP_INPUT:
+            raise ValueError("the agent produced a non-finite input (fused loop)")
+        if why == fused_mod.STOP_DONE:
+            terminated |= sim.TERM
+            break
+    return t, why, terminated

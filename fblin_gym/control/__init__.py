@@ -4,7 +4,7 @@
 law, dynamic horizon); :mod:`.ukf` the unscented Kalman filter that feeds it.
 """
 
-from .closed_loop import observe_and_control
+from .closed_loop import closed_loop_kernel, kernel_state, observe_and_control
 from .feedback_linearisation import (
     INVERSE_FEEDTHROUGH,
     IOLaw,
@@ -49,9 +49,11 @@ __all__ = [
     "PredictionMatrices",
     "augment",
     "chain_gains",
+    "closed_loop_kernel",
     "inverse_gain",
     "io_law",
     "io_linearisation",
+    "kernel_state",
     "lie_derivatives",
     "matched_cancellation",
     "matched_gains",

@@ -16,13 +16,18 @@ from numba import njit
 from .mpc import LinearisingMPC, _mpc_kernel
 from .ukf import UKF, _ukf_step_batch
 
-__all__ = ["observe_and_control"]
+__all__ = ["closed_loop_kernel", "kernel_state", "observe_and_control"]
 
 
 @njit(cache=True)
-def _kernel(use_ukf, y_meas, u_prev, i_sub, y_ref, x_true,
-            X, P, fresh_u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat,
-            K, Sx, Sg, Dm, x_prev, y_prev, fresh_m, u_out):
+def closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, y_ref, x_true,
+                       X, P, fresh_u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat,
+                       K, Sx, Sg, Dm, x_prev, y_prev, fresh_m, u_out):
+    """Observer step (UKF, or the true state) then the MPC law, for every plant.
+
+    Arguments after ``x_true`` are :func:`kernel_state`; ``u_out`` (n_plants,) receives
+    ``u(i)``.  Returns False if a value became non-finite.
+    """
     n_pl, n = X.shape
     ok = True
     if use_ukf:
@@ -45,6 +50,30 @@ def _kernel(use_ukf, y_meas, u_prev, i_sub, y_ref, x_true,
         y_prev[p] = y_hat[p]
         fresh_m[p] = False
     return ok
+
+
+def kernel_state(mpc: LinearisingMPC, ukf: UKF | None, n_pl: int, state_model=None) -> tuple:
+    """The state and constant arguments of :func:`closed_loop_kernel` after ``x_true``.
+
+    ``(X, P, fresh_u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, K, Sx, Sg, Dm,
+    x_prev, y_prev, fresh_m)``: the arrays the filter and controller objects hold (updated
+    in place by the kernel), so a compiled rollout loop
+    (:mod:`fblin_gym.envs.fused`) and :func:`observe_and_control` run the same state.
+    """
+    g = mpc.gains
+    if ukf is not None:
+        consts = ukf._consts
+        X, P, fresh_u, y_hat = ukf._X, ukf._P, ukf._fresh, ukf._y
+    else:
+        m = state_model if state_model is not None else mpc.model
+        consts = (m.A, m.B, m.C, m.D, m.E, *m.basis.codes(), 0.0,
+                  0.0, 0.0, np.zeros((m.order, m.order)), 1.0)  # filter constants unused
+        X = np.empty((n_pl, m.order))
+        P = np.zeros((1, 1, 1))
+        fresh_u = np.zeros(1, dtype=np.bool_)
+        y_hat = np.empty(n_pl)
+    return (X, P, fresh_u, *consts, y_hat, g.K, g.Sx, g.Sg, g.D, mpc._x_prev, mpc._y_prev,
+            mpc._fresh)
 
 
 def observe_and_control(mpc: LinearisingMPC, ukf: UKF | None, y_meas, u_prev, i_sub, y_ref,
@@ -81,22 +110,10 @@ def observe_and_control(mpc: LinearisingMPC, ukf: UKF | None, y_meas, u_prev, i_
     """
     n_pl = y_meas.shape[0]
     u = np.empty(n_pl)
-    g = mpc.gains
-    if ukf is not None:
-        consts = ukf._consts
-        X, P, fresh_u, y_hat = ukf._X, ukf._P, ukf._fresh, ukf._y
-        xt = np.zeros((1, 1))
-    else:
-        m = state_model if state_model is not None else mpc.model
-        consts = (m.A, m.B, m.C, m.D, m.E, *m.basis.codes(), 0.0,
-                  0.0, 0.0, np.zeros((m.order, m.order)), 1.0)  # filter constants unused
-        X = np.empty((n_pl, m.order))
-        P = np.zeros((1, 1, 1))
-        fresh_u = np.zeros(1, dtype=np.bool_)
-        y_hat = np.empty(n_pl)
-        xt = x_true
-    ok = _kernel(ukf is not None, y_meas, u_prev, i_sub, y_ref, xt, X, P, fresh_u, *consts,
-                 y_hat, g.K, g.Sx, g.Sg, g.D, mpc._x_prev, mpc._y_prev, mpc._fresh, u)
+    state = kernel_state(mpc, ukf, n_pl, state_model)
+    xt = np.zeros((1, 1)) if ukf is not None else x_true
+    ok = closed_loop_kernel(ukf is not None, y_meas, u_prev, i_sub, y_ref, xt, *state, u)
+    y_hat = state[15]
     if not ok:
         raise ValueError("observer or MPC produced a non-finite value; check the inputs "
                          "(restart the affected plants with reset_plants)")

@@ -276,7 +276,7 @@ step_lure = step_lure_kernel(None)
 def lure_kernel(spec):
     """Kernel and plant arguments for a continuous :class:`~fblin_gym.systems.LureSystem`.
 
-    Returns ``(kernel, plant_args, noise_per_step)``; the kernel is called as
+    Returns ``(kernel, plant_args, noise_per_step, generic)``; the kernel is called as
     ``kernel(*plant_args, Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal,
     XS, XR, ST, IT, V, YR, NB, U, active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN)`` and
     returns 0 (ok), -1 (non-finite input, nothing changed) or 1 (some row has fewer
@@ -293,10 +293,11 @@ def lure_kernel(spec):
     if plant.basis.has_user:
         from ..systems.simulate import user_kernels
 
-        kernel = step_lure_kernel(None, user_kernels(plant.basis)[0])
+        kernel = generic = step_lure_kernel(None, user_kernels(plant.basis)[0])
     else:
         kernel = step_lure_kernel(tuple(exps) if fused else None)
-    return kernel, (*plant_arrays(plant), float(spec.dt), int(spec.substeps())), 1
+        generic = step_lure
+    return kernel, (*plant_arrays(plant), float(spec.dt), int(spec.substeps())), 1, generic
 
 
 # Plant type → function(spec) returning (kernel, plant_args, noise_per_step).  A new plant kind adds
@@ -310,7 +311,11 @@ def register_plant_kernel(plant_type, factory) -> None:
 
 
 def kernel_for(spec):
-    """``(kernel, plant_args, noise_per_step)`` for ``spec.plant``.
+    """``(kernel, plant_args, noise_per_step, generic)`` for ``spec.plant``.
+
+    ``generic`` is a module-level kernel with the same arguments and bitwise the same
+    results as ``kernel`` (which may be a specialised closure), for compiled loops that
+    call it statically (:mod:`fblin_gym.envs.fused`).
 
     Raises a clear ``TypeError`` for a plant type without a registered kernel.
     """

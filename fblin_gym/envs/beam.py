@@ -195,7 +195,7 @@ def beam_kernel(spec: TaskSpec):
     Returns
     -------
     tuple
-        ``(step_beam, (Af, Bf, C, kc, delay, n_fast), n_fast)``; ``spec.noise_std`` (not
+        ``(step_beam, (Af, Bf, C, kc, delay, n_fast), n_fast, step_beam)``; ``spec.noise_std`` (not
         ``plant.sensor_noise``) is the sensor noise of the environment, in the observation
         and in the feedback.
 
@@ -211,7 +211,7 @@ def beam_kernel(spec: TaskSpec):
     # writeable arrays an unpickled environment holds (that would compile a second kernel).
     args = (np.array(Af, order="C"), np.array(Bf, order="C"), np.array(p.C, order="C"),
             float(p.kc), int(p.delay), int(n_fast))
-    return step_beam, args, n_fast
+    return step_beam, args, n_fast, step_beam
 
 
 register_plant_kernel(BeamPlant, beam_kernel)

@@ -96,9 +96,11 @@ class BatchSim:
             self.rows, self._kernel, self._noise_per_step = K.row_kernel_for(spec, self.n)
             self._plant_args = self.rows.plant_args
             self._ref = self.rows.ref_args
+            self.generic_kernel = None
             return
         self.rows = None
-        self._kernel, self._plant_args, self._noise_per_step = K.kernel_for(spec)
+        (self._kernel, self._plant_args, self._noise_per_step,
+         self.generic_kernel) = K.kernel_for(spec)
         self._cp = np.ascontiguousarray(spec.plant.C)
         Ad, Bd, Cr = spec.target()
         self._ref = (np.ascontiguousarray(Ad), np.ascontiguousarray(Bd),
@@ -108,7 +110,7 @@ class BatchSim:
     # dispatcher, not picklable) are rebuilt from the spec after unpickling.
     def __getstate__(self):
         d = self.__dict__.copy()
-        for k in ("_kernel", "_plant_args", "_args"):
+        for k in ("_kernel", "_plant_args", "_args", "generic_kernel"):
             d.pop(k, None)
         return d
 
@@ -118,8 +120,10 @@ class BatchSim:
             _, self._kernel, self._noise_per_step = K.row_kernel_for(self.spec, 0)
             self._plant_args = self.rows.plant_args
             self._ref = self.rows.ref_args
+            self.generic_kernel = None
         else:
-            self._kernel, self._plant_args, self._noise_per_step = K.kernel_for(self.spec)
+            (self._kernel, self._plant_args, self._noise_per_step,
+             self.generic_kernel) = K.kernel_for(self.spec)
         self._build_args()
 
     def _build_args(self) -> None:
@@ -182,6 +186,27 @@ class BatchSim:
             raise ValueError(f"options['x0'] must be a finite real array of shape ({n},), got "
                              f"{x0!r}")
         return a.astype(np.float64)
+
+    @property
+    def kernel_args(self) -> tuple:
+        """The step kernel's argument tuple (shared arrays: the kernel updates them)."""
+        return self._args
+
+    def prepare_step(self) -> None:
+        """Refill the noise buffers if the last step said so (before a compiled loop)."""
+        if self._refill:
+            self._refill_noise()
+            self._refill = False
+
+    def after_steps(self, code_done: bool) -> None:
+        """Bookkeeping after a compiled loop ran some steps (``code_done``: an episode ended)."""
+        self._refill = bool(np.any(self.IT[:, 2] > _NOISE_CHUNK - self._noise_per_step))
+        self.any_done = code_done
+
+    @property
+    def input_buffer(self) -> np.ndarray:
+        """The array the step kernel reads its inputs from (``kernel_args`` holds it)."""
+        return self._U
 
     def _refill_noise(self):
         need = np.flatnonzero(self.IT[:, 2] > _NOISE_CHUNK - self._noise_per_step)

@@ -1,0 +1,143 @@
+"""Closed-loop rollouts compiled end to end: environment and compiled agent in one loop.
+
+An agent whose whole law is a compiled kernel (the MPC + UKF baseline,
+:meth:`baselines.mpc_ukf.MPCUKFAgent.closed_loop_state`) can run its observer and law and
+the environment's batch step for many samples in one numba call, instead of one
+``predict`` and one ``step`` per sample through Python.  Measured on the thesis-size
+Duffing protocol (10 plants, 200 000 samples): the Python loop spends about 13 µs per sample
+in glue (array views, argument checks, two dispatches), the kernels themselves about 3 µs.
+
+The loops call the *generic* environment kernels (``step_lure``, ``step_beam``), which give
+bitwise the results of the fused second-order kernel (``envs/_kernels.py``), and exactly
+the agent kernel ``predict`` calls (:func:`fblin_gym.control.closed_loop_kernel`) on the
+agent's own state arrays, so a fused rollout and a ``predict`` rollout record the same
+numbers.  A loop returns early whenever Python has work to do: the noise buffer of some row
+needs a refill (every 4096 samples), or an episode ended.
+
+The two loops differ only in the environment kernel they call (numba compiles a call to a
+global function statically; passing the kernel as an argument would recompile the loop in
+every process): change them together.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ..control.closed_loop import closed_loop_kernel
+from . import _kernels as K
+from .beam import step_beam
+
+__all__ = ["STOP_AGENT", "STOP_DONE", "STOP_END", "STOP_INPUT", "STOP_REFILL", "run_beam",
+           "run_lure", "supports"]
+
+STOP_END, STOP_REFILL, STOP_DONE, STOP_INPUT, STOP_AGENT = 0, 1, 2, -1, -2
+"""Why a loop returned: end reached, noise refill needed, an episode ended, a non-finite
+input, the agent's kernel failed."""
+
+step_lure = K.step_lure
+
+
+@njit(cache=True)
+def _agent_inputs(OBS, np_max, ideal, n_state, y_meas, u_prev, i_sub, preview, x_true):
+    for b in range(OBS.shape[0]):
+        y_meas[b] = OBS[b, 0]
+        u_prev[b] = OBS[b, 1]
+        i_sub[b] = int(OBS[b, 3])
+        for j in range(np_max):
+            preview[b, j] = OBS[b, 4 + j]
+        if ideal:
+            for j in range(n_state):
+                x_true[b, j] = OBS[b, 4 + np_max + j]
+
+
+@njit(cache=True)
+def run_lure(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max, ideal,
+             n_state, BLOCK, REWARD, YFILT):
+    """Samples ``t0 … t_end − 1`` of a Lur'e environment under the compiled agent.
+
+    ``agent_state`` is :func:`fblin_gym.control.kernel_state`; ``env_args`` the generic
+    kernel's argument tuple (:meth:`BatchSim.kernel_args`), whose ``U`` is ``U`` here and
+    whose ``OBS``, ``INFO``, ``REW`` are the arrays passed.  ``BLOCK[t]`` (6, B),
+    ``REWARD[t]`` (B,) and ``YFILT[t]`` (B,) receive what the Python rollout records.
+
+    Returns
+    -------
+    (t, why)
+        The next sample to run and the reason the loop stopped (``STOP_*``).
+    """
+    B = OBS.shape[0]
+    y_meas = np.empty(B)
+    u_prev = np.empty(B)
+    i_sub = np.empty(B, dtype=np.int64)
+    preview = np.empty((B, np_max))
+    x_true = np.empty((B, n_state)) if ideal else np.zeros((1, 1))
+    (X, P, fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, Kg, Sx, Sg, Dm,
+     x_prev, y_prev, fresh_m) = agent_state
+    for t in range(t0, t_end):
+        _agent_inputs(OBS, np_max, ideal, n_state, y_meas, u_prev, i_sub, preview, x_true)
+        if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, X, P,
+                                  fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
+                                  y_hat, Kg, Sx, Sg, Dm, x_prev, y_prev, fresh_m, U):
+            return t, STOP_AGENT
+        for b in range(B):
+            YFILT[t, b] = y_hat[b]
+        code = step_lure(*env_args)
+        if code < 0:
+            return t, STOP_INPUT
+        for r in range(INFO.shape[0]):
+            for b in range(B):
+                BLOCK[t, r, b] = INFO[r, b]
+        for b in range(B):
+            REWARD[t, b] = REW[b]
+        if code & K.CODE_DONE:
+            return t + 1, STOP_DONE
+        if code & K.CODE_REFILL:
+            return t + 1, STOP_REFILL
+    return t_end, STOP_END
+
+
+@njit(cache=True)
+def run_beam(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max, ideal,
+             n_state, BLOCK, REWARD, YFILT):
+    """:func:`run_lure` for beam environments (the same loop around ``step_beam``)."""
+    B = OBS.shape[0]
+    y_meas = np.empty(B)
+    u_prev = np.empty(B)
+    i_sub = np.empty(B, dtype=np.int64)
+    preview = np.empty((B, np_max))
+    x_true = np.empty((B, n_state)) if ideal else np.zeros((1, 1))
+    (X, P, fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, Kg, Sx, Sg, Dm,
+     x_prev, y_prev, fresh_m) = agent_state
+    for t in range(t0, t_end):
+        _agent_inputs(OBS, np_max, ideal, n_state, y_meas, u_prev, i_sub, preview, x_true)
+        if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, X, P,
+                                  fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
+                                  y_hat, Kg, Sx, Sg, Dm, x_prev, y_prev, fresh_m, U):
+            return t, STOP_AGENT
+        for b in range(B):
+            YFILT[t, b] = y_hat[b]
+        code = step_beam(*env_args)
+        if code < 0:
+            return t, STOP_INPUT
+        for r in range(INFO.shape[0]):
+            for b in range(B):
+                BLOCK[t, r, b] = INFO[r, b]
+        for b in range(B):
+            REWARD[t, b] = REW[b]
+        if code & K.CODE_DONE:
+            return t + 1, STOP_DONE
+        if code & K.CODE_REFILL:
+            return t + 1, STOP_REFILL
+    return t_end, STOP_END
+
+
+def supports(sim) -> object | None:
+    """The loop for a :class:`~fblin_gym.envs.core.BatchSim`, or None (Python path)."""
+    if sim.rows is not None:
+        return None
+    if sim.generic_kernel is K.step_lure:
+        return run_lure
+    if sim.generic_kernel is step_beam:
+        return run_beam
+    return None
