@@ -216,6 +216,9 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
     def factory(spec_, n):
         return make_agent(args.agent, spec_, n, model=model, **config)
 
+    from .benchmark.warmup import warm_up
+
+    warm_up(factory, spec, env_kw)  # compile first (with a note if slow): honest progress bars
     print(f"{'analysing' if analyse_only else 'evaluating'} {args.agent} on {spec.env_id} "
           f"({proto.name} protocol: {proto.n_realisations} realisations × {proto.n_periods} "
           f"periods) …", flush=True)
@@ -420,6 +423,21 @@ def cmd_identify(args) -> int:
     return 0
 
 
+# -- compile ---------------------------------------------------------------------------------
+
+
+def cmd_compile(args) -> int:
+    """``fblin-gym compile``: compile (and cache) the kernels of the benchmark, in parallel."""
+    from .benchmark.warmup import compile_all
+
+    t0 = time.perf_counter()
+    times = compile_all(workers=args.workers, progress=not args.no_progress)
+    for job, sec in times.items():
+        print(f"  {job.split(':', 1)[1]:44s} {sec:6.1f} s")
+    print(f"kernels compiled and cached in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 # -- leaderboard -----------------------------------------------------------------------------
 
 
@@ -437,6 +455,53 @@ def cmd_leaderboard(args) -> int:
     for path in write_pages(render(records), args.out):
         print(f"wrote {path}")
     print(f"{len(records)} record(s) from {args.results}")
+    return 0
+
+
+# -- sweep -----------------------------------------------------------------------------------
+
+
+def cmd_sweep(args) -> int:
+    """``fblin-gym sweep``: evaluate every cell of a sweep file (on Ray, or in this process)."""
+    from .benchmark.executor import RAY_INSTALL_HINT, ray_available
+    from .benchmark.sweep import load_sweep, prepare_sweep_dir, run_sweep
+
+    if args.max_parallel is not None and args.max_parallel < 1:
+        raise UserError(f"--max-parallel must be >= 1, got {args.max_parallel}")
+    if args.no_ray and args.address:
+        raise UserError("--address joins a Ray cluster; it cannot be combined with --no-ray")
+    sweep = load_sweep(args.file)  # the whole file is validated before any work
+    n = len(sweep.cells)
+    if not args.no_ray and not ray_available():
+        raise UserError(f"Ray is not installed: {RAY_INSTALL_HINT}; or pass --no-ray to run "
+                        f"the {n} cell(s) one after another in this process")
+    out = prepare_sweep_dir(args.out)
+    where = ("in this process, one after another" if args.no_ray else
+             f"on the Ray cluster at {args.address}" if args.address else "on a local Ray")
+    print(f"sweep {args.file}: {n} cell(s) ({len(sweep.envs)} env(s) × {len(sweep.agents)} "
+          f"agent(s) × {n // max(1, len(sweep.envs) * len(sweep.agents) * len(sweep.seeds))} "
+          f"grid point(s) × {len(sweep.seeds)} seed(s), {sweep.protocol} protocol) {where} "
+          f"-> {out}", flush=True)
+
+    def log(msg):
+        from tqdm.auto import tqdm
+
+        tqdm.write(msg, file=sys.stderr)
+
+    res = run_sweep(sweep, out, parallel=not args.no_ray, address=args.address,
+                    max_parallel=args.max_parallel, progress=not args.no_progress,
+                    force=args.force, retry_failed=not args.skip_failed,
+                    command=["fblin-gym", *sys.argv[1:]], plot=not args.no_plots, log=log)
+    failed = sum(r["status"] == "failed" for r in res.rows)
+    print(f"{res.evaluated} cell(s) evaluated, {res.skipped} skipped (already done), "
+          f"{res.failed} failed in this run; {res.seconds:.1f} s")
+    print(f"summary: {res.summary}")
+    if res.plot is not None:
+        print(f"plot:    {res.plot}")
+    if failed:
+        print(f"{failed} cell(s) failed: see the *.failed.json files in {out}",
+              file=sys.stderr)
+        return 1
     return 0
 
 
@@ -560,6 +625,16 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--no-progress", action="store_true", help="no progress bars")
     si.set_defaults(func=cmd_identify)
 
+    sc = sub.add_parser("compile", formatter_class=_fmt_class,
+                        help="compile and cache the numba kernels (once, e.g. after install)",
+                        description="Compile the compiled kernels of the benchmark tasks and "
+                                    "reference agents once and cache them on disk, in "
+                                    "parallel worker processes; later runs load them in "
+                                    "well under a second.")
+    sc.add_argument("--workers", type=int, help="worker processes (default: all cores)")
+    sc.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sc.set_defaults(func=cmd_compile)
+
     sl = sub.add_parser("leaderboard", formatter_class=_fmt_class,
                         help="render the leaderboards from result records",
                         description="Render leaderboards/*.md from the result records; with "
@@ -578,6 +653,51 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument("--quick", action="store_true", help="with --rerun: quick protocol")
     sl.add_argument("--no-progress", action="store_true", help="no progress bars")
     sl.set_defaults(func=cmd_leaderboard)
+
+    sw = sub.add_parser(
+        "sweep", formatter_class=_fmt_class,
+        help="evaluate a grid of envs × agents × env overrides × seeds (Ray, resumable)",
+        description=textwrap.fill(
+            "Evaluate every cell of a sweep file — env × agent × env_grid point × "
+            "seed — with the same evaluation as 'fblin-gym evaluate', one Ray task "
+            "per cell (local Ray with all cores, or a cluster with --address), and "
+            "write one result record per cell into --out, a summary.csv and a plot "
+            "of D_tot over the grid.  The whole file is validated before anything "
+            "runs.  Cells already recorded in --out are skipped, so rerunning the "
+            "same command resumes an interrupted sweep; a cell that fails is "
+            "recorded as <name>.failed.json and the others go on (exit status 1 if "
+            "any cell failed).  See docs/sweeps.md.", 98),
+        epilog=textwrap.dedent("""\
+            sweep file (JSON; YAML too if PyYAML is installed):
+              {"protocol": "quick",                        # or "thesis"
+               "envs": ["fblin_gym/Duffing-v0"],
+               "agents": [{"agent": "fl-physics", "model": null, "config": {}}],
+               "env_grid": {"kc": [8e7, 1e8, 1.2e8], "noise_std": [1e-6, 3.8e-6]},
+               "seeds": [0]}
+            examples:
+              fblin-gym sweep docs/examples/sweep_duffing_kc.json --out runs/sweep_kc
+              fblin-gym sweep sweep.json --out runs/s --max-parallel 2
+              fblin-gym sweep sweep.json --out runs/s --address auto   # after 'ray start --head'
+              fblin-gym sweep sweep.json --out runs/s --no-ray         # no Ray: in this process
+            """))
+    sw.add_argument("file", help="sweep file (.json, or .yaml/.yml with PyYAML)")
+    sw.add_argument("--out", required=True, metavar="DIR",
+                    help="output folder (created; an existing one is resumed: finished cells "
+                         "are skipped)")
+    sw.add_argument("--address", metavar="ADDR",
+                    help="join a running Ray cluster ('auto', or HOST:PORT as printed by "
+                         "'ray start --head'); default: start a local Ray with all cores")
+    sw.add_argument("--max-parallel", type=int, metavar="N",
+                    help="at most N cells at once (default: one per CPU of the Ray cluster)")
+    sw.add_argument("--no-ray", action="store_true",
+                    help="run the cells one after another in this process (no Ray needed)")
+    sw.add_argument("--force", action="store_true",
+                    help="evaluate every cell again, replacing the records in --out")
+    sw.add_argument("--skip-failed", action="store_true",
+                    help="do not retry cells recorded as failed (default: retry them)")
+    sw.add_argument("--no-plots", action="store_true", help="no plot of D_tot over the grid")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sw.set_defaults(func=cmd_sweep)
     return p
 
 

@@ -375,6 +375,15 @@ def ukf_update(x_prior, P_prior, u, y_meas, C, D, R):
 
 
 @njit(cache=True)
+def _copy_state(x, P, x_out, P_out):
+    n = x.shape[0]
+    for r in range(n):
+        x_out[r] = x[r]
+        for c in range(n):
+            P_out[r, c] = P[r, c]
+
+
+@njit(cache=True)
 def _ukf_step_batch(X, P, fresh, U, Y, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
                     y_out):
     """One filter step for every plant, in place on ``X`` (n_pl, n) and ``P``."""
@@ -385,8 +394,9 @@ def _ukf_step_batch(X, P, fresh, U, Y, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q
     ok_all = True
     for p in range(n_pl):
         if fresh[p]:
-            xp[:] = X[p]
-            Pp[:, :] = P[p]
+            # element loops, not slice assignments: those compile shape checks with
+            # message formatting, which tripled this kernel's compile time (measured)
+            _copy_state(X[p], P[p], xp, Pp)
         elif not _predict_into(X[p], P[p], U[p], A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, ws,
                                xp, Pp):
             ok_all = False
@@ -411,8 +421,7 @@ def _ukf_filter_kernel(U, u_prev, Y, X0, P0, A, B, C, D, E, exps, zsc, lam_n, W,
         for k in range(N):
             uk = u_prev[p] if k == 0 else U[p, k - 1]
             if k == 0:
-                xp[:] = X0[p]
-                Pp[:, :] = P0[p]
+                _copy_state(X0[p], P0[p], xp, Pp)
             elif not _predict_into(x_out[p, k - 1], P_out[p, k - 1], uk, A, B, C, D, E,
                                    exps, zsc, lam_n, W, c0, Q, ws, xp, Pp):
                 return False
