@@ -219,6 +219,8 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
     from .benchmark.warmup import warm_up
 
     warm_up(factory, spec, env_kw)  # compile first (with a note if slow): honest progress bars
+    if getattr(args, "robustness", False):
+        return _robustness(args, spec, factory, info, out_path, is_file)
     print(f"{'analysing' if analyse_only else 'evaluating'} {args.agent} on {spec.env_id} "
           f"({proto.name} protocol: {proto.n_realisations} realisations × {proto.n_periods} "
           f"periods) …", flush=True)
@@ -250,6 +252,45 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
     print(f"record: {record_path}")
     for a in rec["artefacts"].values():
         print(f"plot:   {record_path.parent / a['file']}")
+    return 0
+
+
+def _robustness(args, spec, factory, info, out_path, is_file) -> int:
+    """``evaluate --robustness``: the task's fixed set of perturbed plants."""
+    from .benchmark.outputs import RunOutput
+    from .benchmark.results import to_jsonable
+    from .benchmark.robustness import evaluate_robustness
+
+    if spec.robustness is None:
+        raise UserError(f"--robustness: {spec.env_id} is not a perturbed task (try "
+                        "fblin_gym/DuffingPerturbed-v0 or fblin_gym/BeamPerturbed-v0)")
+    rp = spec.robustness
+    base = "quick" if args.quick else rp.base
+    print(f"robustness protocol of {spec.env_id}: {rp.n_random} drawn plants + "
+          f"{len(rp.corners)} corners, {base} protocol each …", flush=True)
+    rec = evaluate_robustness(factory, spec, base=base, agent_info=info,
+                              progress=not args.no_progress,
+                              command=["fblin-gym", *sys.argv[1:]])
+    run = RunOutput(out_path, is_file, force=args.force)
+    try:
+        path = run.commit(json.dumps(to_jsonable(rec), indent=1, allow_nan=False) + "\n")
+    except BaseException:
+        run.abort()
+        raise
+    print(f"  {'plant':22s} {'D_tot':>8s} {'supp. odd':>10s} {'supp. even':>11s} "
+          f"{'lin. err %':>11s}")
+    for p in rec["plants"]:
+        sc, m = p["scoring"], p["metrics"]
+
+        def f(x, spec_=".2f"):
+            return "n/a" if x is None else format(x, spec_)
+        print(f"  {p['name']:22s} {f(sc['d_tot']):>8s} {f(sc['suppression_odd']):>10s} "
+              f"{f(sc['suppression_even']):>11s} "
+              f"{f(m['linear_tracking_error_pct'], '.3g'):>11s}")
+    w = rec["summary"]["scoring"]
+    print(f"  worst case: D_tot {w['d_tot']:.2f} dBc (plant {rec['summary']['worst_plant']}), "
+          f"odd suppression {w['suppression_odd']:.2f} dB; wall {rec['wall_seconds']:.0f} s")
+    print(f"record: {path}")
     return 0
 
 
@@ -575,6 +616,9 @@ def build_parser() -> argparse.ArgumentParser:
                                "fl-physics --env kc=1.2e8 --quick\n"
                                "  fblin-gym evaluate fblin_gym/Duffing-v0 --rerun run.rrd")
     common(se, "mpc-ukf", "configuration")
+    se.add_argument("--robustness", action="store_true",
+                    help="perturbed tasks: score on the task's fixed set of perturbed plants "
+                         "(8 drawn + 2 corners; worst case and mean in the record)")
     se.add_argument("--rerun", metavar="FILE.rrd", help="also log the run to a rerun file "
                                                         "(open it with: rerun FILE.rrd)")
     se.add_argument("--spawn", action="store_true", help="open the rerun viewer afterwards")

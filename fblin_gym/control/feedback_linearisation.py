@@ -2,7 +2,7 @@
 
 The benchmark compares three classical ways of making the input–output map of a Lur'e plant
 ``ẋ = A x + B u + E ζ(y)``, ``y = C x`` linear with the plant's underlying linear part
-(the target, SPEC.md section 3) against the thesis' linearising MPC.  None of them has
+(the target, see docs/protocol.md) against the thesis' linearising MPC.  None of them has
 integral action: what a law does not cancel stays in the output.
 
 1. Physics-based cancellation, :func:`physics_cancellation`.  For a *matched*

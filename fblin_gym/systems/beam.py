@@ -1,4 +1,4 @@
-"""Flexible beam with a digital hardening spring (thesis chapter 4, Figure 4.3; SPEC.md 1.2).
+"""Flexible beam with a digital hardening spring (thesis chapter 4, Figure 4.3).
 
 The physical beam is not available; its linear part is a two-mode modal model of the middle
 collocated voice-coil / fibre-optic pair::
@@ -29,7 +29,7 @@ first sensor sample, ``y_meas(−1) := y_meas(0)`` (the environments and
 
 Do not use thesis Table B.2's identified linear part as the plant: in continuous time it is
 non-minimum phase with relative degree 1 (identification artefacts) and with the cubic
-feedback it diverges within 2 s at 0.015 V RMS (SPEC.md 1.2).
+feedback it diverges within 2 s at 0.015 V RMS (docs/protocol.md).
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ __all__ = [
 ]
 
 BEAM_MODES = ((3.565, 0.1606, 10.32), (38.68, 0.01554, 8.455))
-"""Modal parameters ``(f [Hz], ζ, r [m/(V s²)])`` of SPEC.md 1.2 (rigid-body, flexible)."""
+"""Modal parameters ``(f [Hz], ζ, r [m/(V s²)])`` of the two modes (rigid-body, flexible),
+fitted to the linear part of the thesis' identified beam model (docs/protocol.md)."""
 
 SUPPORTED_DELAYS = (0, 1)
 
