@@ -1,9 +1,11 @@
 """Plots of nonlinear distortion analyses (thesis Figures 2.3, 3.3, 3.13).
 
 Levels are ``10 log10`` of the powers of :class:`~fblin_gym.analysis.DistortionAnalysis`
-(``20 log10 |Y(q)|``, dB re 1 output unit): the output at the excited lines (black), the
-output at the odd (red) and even (blue) detection lines, and the noise estimate at every
-line (grey).
+(``20 log10 |Y(q)|``: dB re 1 output unit, i.e. dB re 1 m for a displacement): the output at
+the excited lines (black), the output at the odd (red) and even (blue) detection lines, and
+the noise estimate at every line (grey).  The scoring band's upper edge is marked (the
+lines beyond it are shown for context and do not enter the score), and the legend sits above
+the axes, clear of the data.
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ def _default_band(analysis: DistortionAnalysis) -> tuple[float, float]:
     return 0.0, float(analysis.freqs[analysis.lines.excited].max())
 
 
-def _draw(ax, analysis: DistortionAnalysis, band, title, legend: bool):
+def _draw(ax, analysis: DistortionAnalysis, band, title, legend: bool, unit: str = "m",
+          score_band=None):
     q_e, f_e, lev_e, noi_e = analysis.line_data("excited", band)
     _, f_o, lev_o, noi_o = analysis.line_data("odd", band)
     _, f_v, lev_v, noi_v = analysis.line_data("even", band)
@@ -51,20 +54,30 @@ def _draw(ax, analysis: DistortionAnalysis, band, title, legend: bool):
     bottom = max(float(np.min(all_db)), top - _DB_RANGE)
     ax.set_ylim(bottom - 0.05 * (top - bottom) - 1.0, top + 0.05 * (top - bottom) + 1.0)
     ax.set_xlim(band[0], band[1])
-    ax.set_xlabel("Frequency [Hz]")
-    ax.set_ylabel("Level [dB]")
+    if score_band is not None and score_band[1] < band[1]:
+        ax.axvspan(score_band[1], band[1], color="0.92", zorder=0, lw=0)
+        ax.axvline(score_band[1], color="0.4", lw=0.8, ls="--", zorder=0,
+                   label=f"scoring band edge ({score_band[1]:g} Hz)")
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel(f"level [dB re 1 {unit}]")
     if title is not None:
-        ax.set_title(title)
+        ax.set_title(title, pad=30 if legend else None)
     if legend:
-        handles, labels = ax.get_legend_handles_labels()
-        order = [labels.index(k) for k in ("output (excited)", "odd detection",
-                                           "even detection", "noise")]
-        ax.legend([handles[i] for i in order], [labels[i] for i in order], loc="best",
-                  markerscale=2.0)
+        handles, labels = _legend_items(ax)
+        ax.legend(handles, labels, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3,
+                  markerscale=2.0, fontsize="small", borderaxespad=0.2)
+
+
+def _legend_items(ax):
+    handles, labels = ax.get_legend_handles_labels()
+    keys = ["output (excited)", "odd detection", "even detection", "noise"]
+    keys += [k for k in labels if k.startswith("scoring band edge")]
+    order = [labels.index(k) for k in keys]
+    return [handles[i] for i in order], [labels[i] for i in order]
 
 
 def plot_distortion(analysis: DistortionAnalysis, band=None, title: str | None = None,
-                    ax=None) -> Figure:
+                    ax=None, unit: str = "m", score_band=None) -> Figure:
     """Plot one distortion analysis: level [dB] versus frequency [Hz].
 
     Parameters
@@ -75,6 +88,10 @@ def plot_distortion(analysis: DistortionAnalysis, band=None, title: str | None =
     title : str, optional
     ax : matplotlib.axes.Axes, optional
         Draw into this axes; otherwise a new figure is made.
+    unit : str
+        Output unit (the dB reference).
+    score_band : tuple of float, optional
+        The scoring band; its upper edge is marked and the rest shaded.
 
     Returns
     -------
@@ -94,14 +111,15 @@ def plot_distortion(analysis: DistortionAnalysis, band=None, title: str | None =
             fig, ax = new_figure()
         else:
             fig = ax.figure
-        _draw(ax, analysis, band, title, legend=True)
+        _draw(ax, analysis, band, title, legend=True, unit=unit, score_band=score_band)
     return fig
 
 
 def plot_distortion_comparison(before: DistortionAnalysis, after: DistortionAnalysis, band,
                                path=None, titles=("before linearisation",
                                                   "after linearisation"),
-                               suptitle: str | None = None) -> Figure:
+                               suptitle: str | None = None, unit: str = "m",
+                               score_band=None) -> Figure:
     """Two panels, before and after (thesis Figures 3.3a/b, 3.7 vs 3.13), shared y axis.
 
     Parameters
@@ -115,6 +133,10 @@ def plot_distortion_comparison(before: DistortionAnalysis, after: DistortionAnal
         Panel titles.
     suptitle : str, optional
         Figure title.
+    unit : str
+        Output unit (the dB reference).
+    score_band : tuple of float, optional
+        The scoring band; its upper edge is marked and the rest shaded.
 
     Returns
     -------
@@ -128,12 +150,18 @@ def plot_distortion_comparison(before: DistortionAnalysis, after: DistortionAnal
     band = _default_band(before) if band is None else tuple(float(b) for b in band)
     with style_context():
         fig, axes = new_figure(ncols=2, size="double", sharey=True)
-        _draw(axes[0], before, band, titles[0], legend=True)
+        _draw(axes[0], before, band, titles[0], legend=False, unit=unit,
+              score_band=score_band)
         lim0 = axes[0].get_ylim()
-        _draw(axes[1], after, band, titles[1], legend=False)
+        _draw(axes[1], after, band, titles[1], legend=False, unit=unit,
+              score_band=score_band)
         lim1 = axes[1].get_ylim()
         axes[0].set_ylim(min(lim0[0], lim1[0]), max(lim0[1], lim1[1]))
         axes[1].set_ylabel("")
+        # one legend for both panels, below them: clear of the data
+        handles, labels = _legend_items(axes[0])
+        fig.legend(handles, labels, loc="outside lower center", ncol=len(labels),
+                   markerscale=2.0, fontsize="small")
         if suptitle is not None:
             fig.suptitle(suptitle)
     if path is not None:

@@ -39,9 +39,10 @@ def plot_bla(report: dict, title: str | None = None):
     ax.plot(f, _db(report["sigma_noise"]), "-", lw=0.8, color=COLORS["noise"],
             label="noise std")
     ax.set_xscale("log")
-    ax.set_xlabel("Frequency [Hz]")
-    ax.set_ylabel("Magnitude [dB]")
-    ax.legend(loc="lower left", fontsize="small")
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel(f"magnitude [dB re 1 {report.get('frf_unit', 'm/N')}]")
+    ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, fontsize="small",
+              borderaxespad=0.2)
     if title:
         ax.set_title(title)
     return fig
@@ -58,18 +59,21 @@ def plot_validation(report: dict, fs: float, title: str | None = None):
               label=f"BLA error ({report['err_bla_pct']:.2f} %)")
     ax_t.plot(t, y - y_nl, color=COLORS["odd"], lw=0.6,
               label=f"PNLSS error ({report['err_nl_pct']:.2f} %)")
+    unit = report.get("output_unit", "m")
     ax_t.set_xlabel("time [s]")
-    ax_t.set_ylabel("output")
-    ax_t.legend(loc="upper right", fontsize="small")
+    ax_t.set_ylabel(f"output [{unit}]")
+    ax_t.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), fontsize="small",
+                borderaxespad=0.2)
     N = y.size
     f = np.fft.rfftfreq(N, 1 / fs)
     for sig, col, lab in ((y, COLORS["output"], "output"), (y - y_lin, "tab:green", "BLA error"),
                           (y - y_nl, COLORS["odd"], "PNLSS error")):
         ax_f.plot(f[1:], _db(np.fft.rfft(sig)[1:] / N), ".", ms=1.5, color=col, label=lab)
     ax_f.set_xlim(0, min(fs / 2, 1.5 * float(np.max(report["freqs"]))))
-    ax_f.set_xlabel("Frequency [Hz]")
-    ax_f.set_ylabel("Level [dB]")
-    ax_f.legend(loc="upper right", fontsize="small")
+    ax_f.set_xlabel("frequency [Hz]")
+    ax_f.set_ylabel(f"level [dB re 1 {unit}]")
+    ax_f.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, fontsize="small",
+                borderaxespad=0.2)
     if title:
         fig.suptitle(title)
     return fig

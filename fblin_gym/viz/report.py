@@ -31,9 +31,10 @@ def save_evaluation_plots(ev, run, title: str, analyse_only: bool = False) -> li
         if proto.get(key) is not None:
             bands[k] = proto[key]
     if ev.agent_analysis is not None:
+        unit = ev.spec.plant.output_unit if ev.spec is not None else "m"
         if analyse_only:
             fig = plot_distortion(ev.agent_analysis, band=(0, 1.5 * bands["scoring"][1]),
-                                  title=title)
+                                  title=title, unit=unit, score_band=bands["scoring"])
             path = save_figure(fig, run.artefact_path("distortion"))
             run.add_artefact("distortion", path)
             written.append(path)
@@ -41,14 +42,17 @@ def save_evaluation_plots(ev, run, title: str, analyse_only: bool = False) -> li
             for name, band in bands.items():
                 fig = plot_distortion_comparison(ev.open_loop_analysis, ev.agent_analysis,
                                                  band=(0, 1.5 * band[1]),
-                                                 suptitle=f"{title} ({name} band)")
+                                                 suptitle=f"{title} ({name} band)",
+                                                 unit=unit, score_band=band)
                 path = save_figure(fig, run.artefact_path(f"distortion_{name}"))
                 run.add_artefact(f"distortion_{name}", path)
                 written.append(path)
     if ev.sine_rollout is not None and ev.spec is not None:
         spec = ev.spec
         fig = plot_sine_test(ev.sine_rollout, ev.sine_open_loop, dt=spec.dt,
-                             seconds=2.0 / spec.task.sine_frequency, title=title + " — sine test")
+                             seconds=2.0 / spec.task.sine_frequency, title=title + " — sine test",
+                             input_unit=spec.plant.input_unit,
+                             output_unit=spec.plant.output_unit)
         path = save_figure(fig, run.artefact_path("sine"))
         run.add_artefact("sine", path)
         written.append(path)
