@@ -8,13 +8,15 @@ kc = 2e9 V/m³ and the noisy sensor reading (Figure 4.3).  Input: actuator volta
 output: displacement [m].  Between sensor samples the plant is linear and is stepped exactly
 (ZOH at 1/4096 s, 8 sensor samples per agent sample).
 
-=========================  ===========================================================
-``fblin_gym/Beam-v0``       realistic: only the noisy displacement is measured, white
-                            Gaussian sensor noise σ = 1e-6 m (also in the feedback loop)
-``fblin_gym/BeamIdeal-v0``  no sensor noise (neither in the observation nor in the
-                            feedback); the true modal state [q₁, q̇₁, q₂, q̇₂] of the
-                            linear part is observed (y = q₁ + q₂)
-=========================  ===========================================================
+===============================  ========================================================
+``fblin_gym/Beam-v0``            realistic: only the noisy displacement is measured, white
+                                 Gaussian sensor noise σ = 1e-6 m (also in the feedback loop)
+``fblin_gym/BeamIdeal-v0``       no sensor noise (neither in the observation nor in the
+                                 feedback); the true modal state [q₁, q̇₁, q₂, q̇₂] of the
+                                 linear part is observed (y = q₁ + q₂)
+``fblin_gym/BeamPerturbed-v0``   Beam-v0 whose plant is drawn at every reset: kc ±20 %,
+                                 mode frequencies ±5 %, damping ±20 %
+===============================  ========================================================
 
 Rates: agent 512 Hz, outer input held for 5 samples (102.4 Hz).  The observation at agent
 sample t holds the sensor sample at t; the reward compares the true output at t+1 with the
@@ -27,9 +29,9 @@ actuator receives ``u − kc·y_meas³``, which is not clipped.  A linearising c
 ≈ 0.4 V on the sine test (thesis: "more than a factor 10" above the 0.02 V sine); ±2 V leaves
 margin for transients.  Reward ``-((y - y_ref)/2e-4 m)²``: the open loop (u = v) scores
 ≈ −0.85 per step on the default task (tracking-error RMS ≈ 1.9e-4 m against an output RMS of
-1.2e-4 m).  Safe range |y| ≤ 5e-3 m, about 8× the target's peak on the default task.  Note:
+1.2e-4 m).  Safe range ``|y| ≤ 5e-3 m``, about 8× the target's peak on the default task.  Note:
 linearised about a displacement y the digital spring has stiffness 3·kc·y²; above 1591 V/m
-(|y| ≈ 0.5 mm held, ≈ 1 mm sine amplitude) the one-sample delay destabilises the flexible
+(``|y|`` ≈ 0.5 mm held, ≈ 1 mm sine amplitude) the one-sample delay destabilises the flexible
 mode (≈ 44 Hz): the bare loop self-excites at large amplitudes, and an agent tracking the
 linear target must keep cancelling the spring.
 

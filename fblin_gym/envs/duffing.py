@@ -5,20 +5,20 @@ with m = 1 kg, c = 1 N s/m, k = 500 N/m, kq = 5e4 N/m², kc = 1e8 N/m³; input f
 output displacement y [m].  Every parameter is a ``gym.make`` keyword
 (``gym.make("fblin_gym/Duffing-v0", kc=3e8, kq=0.0)``).
 
-=================================  ===========================================================
-``fblin_gym/Duffing-v0``           realistic (thesis 3.2): only the noisy displacement is
-                                   measured, white Gaussian noise σ = 3.8e-6 m (≈ 40 dB SNR)
-``fblin_gym/DuffingIdeal-v0``      no noise; the true state [y, ẏ] is observed (thesis 3.1)
-``fblin_gym/DuffingFeedthrough-v0``  Ideal with direct feedthrough D = 2e-4 m/N
-                                   (thesis 3.1.2); the target excludes D
-``fblin_gym/DuffingPerturbed-v0``  Duffing-v0 whose plant is drawn at every reset: kc, kq
-                                   ±20 %, k, c ±10 % (uniform); agents see the nominal
-                                   plant; the target is the drawn plant's linear part
-=================================  ===========================================================
+====================================  ========================================================
+``fblin_gym/Duffing-v0``              realistic (thesis 3.2): only the noisy displacement is
+                                      measured, white Gaussian noise σ = 3.8e-6 m (≈ 40 dB SNR)
+``fblin_gym/DuffingIdeal-v0``         no noise; the true state [y, ẏ] is observed (thesis 3.1)
+``fblin_gym/DuffingFeedthrough-v0``   Ideal with direct feedthrough D = 2e-4 m/N
+                                      (thesis 3.1.2); the target excludes D
+``fblin_gym/DuffingPerturbed-v0``     Duffing-v0 whose plant is drawn at every reset: kc, kq
+                                      ±20 %, k, c ±10 % (uniform); agents see the nominal
+                                      plant; the target is the drawn plant's linear part
+====================================  ========================================================
 
 Rates: agent 1000 Hz, outer input held for 10 samples (100 Hz).  Action: plant input
 u [N] in [-20, 20] (clipped beyond, counted in ``info``).  Reward
-``-((y - y_ref)/1e-4 m)²``.  Safe range |y| ≤ 0.02 m.  Default task: odd random-phase
+``-((y - y_ref)/1e-4 m)²``.  Safe range ``|y| ≤ 0.02 m``.  Default task: odd random-phase
 multisine, 4000 points per period at 100 Hz (f_res = 0.025 Hz), RMS 0.12 N, all odd lines
 up to 50 Hz, one of every 4 rejected; one period per episode (``n_periods=`` to change).
 
