@@ -3,7 +3,10 @@
 Everything the package writes goes to a temporary file in the target directory,
 is flushed and fsync'ed, gets the usual permissions (``0o666`` less the umask;
 ``mkstemp`` alone would leave ``0o600``) and is then renamed over the target with
-:func:`os.replace`, so a reader never sees a partial file and a crash loses nothing.
+:func:`os.replace`, so a reader never sees a partial file and a crash loses nothing.  A
+temporary file left by a killed process (``kill -9`` cannot be cleaned up after) is removed
+by the next write of the same target once it is older than :data:`STALE_SECONDS`; an
+exception removes its own temporary file at once.
 """
 
 from __future__ import annotations
@@ -13,13 +16,33 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_output"]
+__all__ = ["STALE_SECONDS", "atomic_output", "file_mode"]
+
+STALE_SECONDS = 600.0
+"""A temporary file of ours older than this is left over from a killed process and removed
+by the next write of the same target."""
 
 
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def file_mode(directory: bool = False) -> int:
+    """The usual permissions of a new file (``0o666``) or folder (``0o777``) less the umask."""
+    return (0o777 if directory else 0o666) & ~_umask()
+
+
+def _remove_stale(parent: Path, name: str) -> None:
+    """Delete leftover ``.<name>.*.tmp`` files of killed writers (older than STALE_SECONDS)."""
+    import time
+
+    now = time.time()
+    for tmp in parent.glob(f".{name}.*.tmp"):
+        with contextlib.suppress(OSError):
+            if now - tmp.stat().st_mtime > STALE_SECONDS:
+                tmp.unlink()
 
 
 @contextlib.contextmanager
@@ -43,6 +66,7 @@ def atomic_output(path, mode: str = "w", make_parents: bool = True):
         parent.mkdir(parents=True, exist_ok=True)
     elif not parent.is_dir():
         raise ValueError(f"directory {parent} does not exist")
+    _remove_stale(parent, path.name)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
     try:
         kw = {"encoding": "utf-8"} if mode == "w" else {}
@@ -50,7 +74,7 @@ def atomic_output(path, mode: str = "w", make_parents: bool = True):
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

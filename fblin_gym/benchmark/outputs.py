@@ -30,7 +30,7 @@ import tempfile
 import uuid
 from pathlib import Path
 
-from .._atomic import atomic_output
+from .._atomic import atomic_output, file_mode
 
 __all__ = ["RunOutput", "config_hash", "default_run_dir", "fallback_dir", "prepare_output"]
 
@@ -171,6 +171,7 @@ class RunOutput:
             self.stem = self.path.stem
         else:
             self.stage = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.tmp-", dir=parent))
+            os.chmod(self.stage, file_mode(directory=True))  # mkdtemp alone gives 0700
             self.stem = "record"
         self.artefacts: dict[str, str] = {}
 
