@@ -520,9 +520,13 @@ def fit_pnlss(model0: PNLSSModel, u_period, y_period, excited, sigma_G=None,
     it = [0]
 
     def jac(theta):
+        # MINPACK's lmder overwrites the Jacobian it is handed (with its QR factor): always
+        # hand out a copy, keep the cached one pristine.  Returning the cached array itself
+        # made a repeated evaluation depend on what ran before (measured: 16 or 17
+        # evaluations and A[0,0] 0.897 or 0.939 for the same data).
         key = theta.tobytes()
         if key in cache:
-            return cache[key]
+            return cache[key].copy()
         mdl = unpack(theta, m0)
         try:
             Y, J = steady_state_jacobian(mdl, Un, n_lead, ylim)
@@ -538,7 +542,7 @@ def fit_pnlss(model0: PNLSSModel, u_period, y_period, excited, sigma_G=None,
         e = residual_from(Y)
         hook({"cost": float(np.mean(e**2) * 2), "iteration": it[0],
               "elapsed": time.perf_counter() - t0})
-        return Jr
+        return Jr.copy()
 
     res = least_squares(fun, theta0, jac=jac, method="lm", max_nfev=max_nfev, ftol=ftol,
                         xtol=xtol, gtol=gtol)
