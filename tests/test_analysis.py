@@ -164,10 +164,16 @@ def test_summary_against_hand_computed_values():
     assert s.dnr_tot == pytest.approx(10 * np.log10(2.02e-3 / 1e-6), abs=1e-8)
     assert s.output_level_db == pytest.approx(0.0, abs=1e-9)
     assert s.noise_level_db == pytest.approx(-60.0, abs=1e-8)
+    # mean-of-dB convention: both odd detection lines are at 1e-2, the excited ones at 1
+    assert s.d_odd_dbmean == pytest.approx(-20.0, abs=1e-9)
+    assert s.dnr_odd_dbmean == pytest.approx(40.0, abs=1e-8)
     # narrower band (0, 4]: excited 1, 3; no odd detection line; even 2, 4
     s2 = summarise(a, (0.0, 4.0))
     assert s2.n_odd == 0 and s2.p_odd is None and s2.d_odd is None and s2.dnr_odd is None
     assert s2.d_even == pytest.approx(-40.0, abs=1e-9)
+    assert s2.d_odd_dbmean is None and s2.dnr_odd_dbmean is None
+    assert s2.d_even_dbmean == pytest.approx(-40.0, abs=1e-9)      # lines 2 and 4 at 1e-4
+    assert s2.dnr_even_dbmean == pytest.approx(20.0, abs=1e-8)
     json.dumps(s2.to_dict(), allow_nan=False)
 
 
@@ -203,7 +209,15 @@ def test_suppression_sign(lines):
     assert 35 < sup["odd"] < 45 and 15 < sup["even"] < 25 and sup["tot"] > 0
     back = suppression(after, before)
     assert back["odd"] == pytest.approx(-sup["odd"])
-    assert suppression(before, before) == {"odd": 0.0, "even": 0.0, "tot": 0.0}
+    # the mean-of-dB convention: same difference of the summaries' own fields
+    for k in ("odd", "even", "tot"):
+        assert sup[f"{k}_dbmean"] == pytest.approx(getattr(before, f"d_{k}_dbmean")
+                                                   - getattr(after, f"d_{k}_dbmean"))
+        assert back[f"{k}_dbmean"] == pytest.approx(-sup[f"{k}_dbmean"])
+    assert 35 < sup["odd_dbmean"] < 45 and 15 < sup["even_dbmean"] < 25
+    assert suppression(before, before) == {"odd": 0.0, "even": 0.0, "tot": 0.0,
+                                           "odd_dbmean": 0.0, "even_dbmean": 0.0,
+                                           "tot_dbmean": 0.0}
     with pytest.raises(ValueError, match="same band"):
         suppression(before, summarise(distortion_analysis(u, u ** 3, lines), (0.0, 10.0)))
 

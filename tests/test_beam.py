@@ -375,8 +375,7 @@ def test_pickle_roundtrip_continues_identically():
 # --------------------------------------------------------- open-loop distortion analysis
 def _open_loop(env_id, R, P, n_points, seed, **kwargs):
     venv = make_vec(env_id, R, n_points=n_points, n_periods=P, **kwargs)
-    ro = rollout(OpenLoopAgent(venv.unwrapped.observation_layout), env_id, R, seed=seed,
-                 env=venv)
+    ro = rollout(OpenLoopAgent(venv.unwrapped.observation_layout), venv, seed=seed)
     lines = venv.unwrapped.task_lines[0].at_rate(FS_AGENT)
     N = lines.n_points
     a = distortion_analysis(ro.v.reshape(R, P, N), ro.y_meas.reshape(R, P, N), lines)
@@ -447,8 +446,8 @@ def test_noise_floor_flat_unless_shaped_by_the_feedback_loop():
     records = {}
     for kc in (0.0, 2e9):
         venv = make_vec("fblin_gym/Beam-v0", R, plant=beam(kc=kc))
-        ro = rollout(OpenLoopAgent(venv.unwrapped.observation_layout), "fblin_gym/Beam-v0",
-                     R, seed=seed, options={"task": V}, env=venv)
+        ro = rollout(OpenLoopAgent(venv.unwrapped.observation_layout), venv, seed=seed,
+                     options={"task": V})
         records[kc] = distortion_analysis(ro.v.reshape(R, P, N),
                                           ro.y_meas.reshape(R, P, N), lines)
     flat_bands = [(1, 8), (30, 45), (45, 256)]

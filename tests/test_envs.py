@@ -8,11 +8,14 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 
-import fblin_gym  # noqa: F401  (registers)
-from fblin_gym.envs import ENVS, env_spec
+import fblin_gym
+from fblin_gym.envs import env_spec, registered_ids
+from fblin_gym.envs.beam import BEAM, BEAM_IDEAL
+from fblin_gym.envs.duffing import DUFFING, DUFFING_FEEDTHROUGH, DUFFING_IDEAL
 from fblin_gym.systems import duffing, simulate, zoh
 
-ALL_IDS = sorted(ENVS)
+# every built-in task (the package's own namespace), whatever tests register later
+ALL_IDS = sorted(i for i in registered_ids() if i.startswith("fblin_gym/"))
 
 # Checker warnings that are deliberate design choices, each with its reason:
 JUSTIFIED = (
@@ -108,6 +111,84 @@ def test_bad_options_raise():
         env.reset(seed=0, options={"task": np.array([0.0, np.nan])})
 
 
+def test_every_builtin_id_uses_the_one_generic_entry_point():
+    """One entry point for every id; the TaskSpec travels as the ``spec`` keyword."""
+    from fblin_gym.envs.core import LureEnv, LureVectorEnv
+    from fblin_gym.envs.registration import ENTRY_POINT, VECTOR_ENTRY_POINT
+
+    named = (DUFFING, DUFFING_IDEAL, DUFFING_FEEDTHROUGH, BEAM, BEAM_IDEAL)
+    assert {s.env_id for s in named} <= set(ALL_IDS)
+    assert all(env_spec(s.env_id) is s for s in named)
+    for env_id in ALL_IDS:
+        spec = env_spec(env_id)
+        assert spec.env_id == env_id
+        gspec = gym.spec(spec.env_id)
+        assert gspec.entry_point == ENTRY_POINT
+        assert gspec.vector_entry_point == VECTOR_ENTRY_POINT
+        assert gspec.kwargs["spec"] is spec
+        env = gym.make(spec.env_id)
+        assert type(env.unwrapped) is LureEnv
+        assert env.unwrapped.task_spec is spec  # no overrides: the registered object
+        venv = gym.make_vec(spec.env_id, num_envs=2, vectorization_mode="vector_entry_point")
+        assert type(venv.unwrapped) is LureVectorEnv
+        assert venv.unwrapped.task_spec is spec
+    assert set(fblin_gym.benchmark_ids()) <= set(ALL_IDS)
+
+
+def test_overrides_reach_the_plant_and_are_recorded():
+    env = gym.make("fblin_gym/Duffing-v0", kc=3e8, kq=0.0, n_points=100)
+    s = env.unwrapped.task_spec
+    ref = duffing(kc=3e8, kq=0.0)
+    np.testing.assert_array_equal(s.plant.E, ref.E)
+    assert s.plant_params["kc"] == 3e8 and s.plant_params["kq"] == 0.0
+    assert dict(s.overrides) == {"kc": 3e8, "kq": 0.0, "n_points": 100}
+    assert s.task.n_points == 100
+    assert env_spec("fblin_gym/Duffing-v0").plant_params["kc"] == 1e8  # registry untouched
+    with pytest.raises(TypeError, match="either plant"):
+        gym.make("fblin_gym/Duffing-v0", kc=3e8, plant=duffing())
+
+
+@pytest.mark.parametrize("bad", [np.array([1 + 0j]), np.array([True]), np.array(["a"])])
+def test_non_real_actions_raise_type_error(bad):
+    env = gym.make("fblin_gym/Duffing-v0", n_points=100)
+    env.reset(seed=0)
+    with pytest.raises(TypeError, match="action"):
+        env.unwrapped.step(bad)
+
+
+def test_reset_options_validated_per_task():
+    env = gym.make("fblin_gym/Duffing-v0", n_points=100)
+    with pytest.raises(ValueError, match="do not apply"):
+        env.reset(seed=0, options={"task": "sine", "rms": 0.1})
+    with pytest.raises(ValueError, match="do not apply"):
+        env.reset(seed=0, options={"amplitude": 0.1})  # multisine is the default task
+    with pytest.raises(TypeError, match="n_periods"):
+        env.reset(seed=0, options={"n_periods": 2.7})
+    with pytest.raises(TypeError, match="reset options"):
+        env.reset(seed=0, options=[("n_periods", 2)])
+    venv = gym.make_vec("fblin_gym/Duffing-v0", num_envs=2,
+                        vectorization_mode="vector_entry_point", n_points=100)
+    with pytest.raises(ValueError, match="unknown reset option"):
+        venv.reset(seed=0, options={"periods": 3})
+    with pytest.raises(TypeError, match="n_periods"):
+        venv.reset(seed=0, options={"n_periods": 2.7})
+
+
+def test_vector_step_before_reset_and_action_shapes():
+    venv = gym.make_vec("fblin_gym/Duffing-v0", num_envs=3,
+                        vectorization_mode="vector_entry_point", n_points=100)
+    with pytest.raises(RuntimeError):
+        venv.step(np.zeros((3, 1)))
+    venv.reset(seed=0)
+    a = venv.step(np.full((3, 1), 0.1))
+    venv.reset(seed=0)
+    b = venv.step(np.full(3, 0.1))  # (n,) is accepted as (n, 1)
+    assert np.array_equal(a[0], b[0])
+    for bad in (np.zeros((3, 2)), np.zeros(2), np.zeros((1, 3)), np.array([0.0, np.nan, 0.0])):
+        with pytest.raises(ValueError, match="action"):
+            venv.step(bad)
+
+
 def test_step_before_reset_and_after_end():
     env = gym.make("fblin_gym/Duffing-v0", n_points=10).unwrapped
     with pytest.raises(RuntimeError):
@@ -182,7 +263,7 @@ def test_fused_second_order_kernel_equals_generic(env_id):
     for generic in (False, True):
         venv = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point",
                             n_points=40, y_max=2e-3)
-        sim = venv.unwrapped._sim
+        sim = venv.unwrapped.sim
         assert sim._kernel is K.step_lure_kernel((2, 3))
         if generic:
             sim._kernel = K.step_lure
@@ -250,7 +331,7 @@ def test_reference_is_linear_part_response():
     for _ in range(1000):
         _, _, _, _trunc, info = env.step(np.zeros(1))
         yref.append(info["y_ref"])
-    Ad, Bd = zoh(env.spec_.plant.A, env.spec_.plant.B, 1e-3)
+    Ad, Bd = zoh(env.task_spec.plant.A, env.task_spec.plant.B, 1e-3)
     x = np.zeros(2)
     expect = []
     for t in range(1000):
@@ -271,7 +352,7 @@ def test_open_loop_matches_simulate_and_noise_level():
         _, _, _, _trunc, info = env.step(np.array([u[t]]))
         ys.append(info["y_true"])
         ym.append(info["y_meas"])
-    y_sim = simulate(duffing(), u, 1e-3, n_sub=env.spec_.substeps())
+    y_sim = simulate(duffing(), u, 1e-3, n_sub=env.task_spec.substeps())
     # info y_true at step t is y(t+1)
     # bitwise: the env kernel does simulate()'s floating-point operations in its order
     assert np.array_equal(ys[:-1], y_sim[1:])
@@ -301,3 +382,26 @@ def test_preview_layout_dynamic_horizon():
         np.testing.assert_array_equal(p[: 10 - i], prev0[i:])
         assert np.all(p[10 - i:] == prev0[-1])
         assert info["y_ref"] == prev0[i - 1]
+
+
+def test_rollout_takes_a_vector_env_an_id_or_a_spec():
+    from fblin_gym.benchmark.agents import OpenLoopAgent
+    from fblin_gym.benchmark.rollout import make_vec, rollout
+
+    spec = env_spec("fblin_gym/Duffing-v0").with_overrides(n_points=50)
+    agent = OpenLoopAgent(spec.observation_layout)
+    a = rollout(agent, spec, 3, seed=4)
+    b = rollout(agent, make_vec("fblin_gym/Duffing-v0", 3, n_points=50), seed=4)
+    c = rollout(agent, "fblin_gym/Duffing-v0", 3, seed=4, options={"n_points": 50})
+    for r in (b, c):
+        for k in ("u", "v", "y_meas", "y_true", "y_ref", "reward"):
+            assert np.array_equal(getattr(a, k), getattr(r, k)), k
+    assert a.u.shape == (3, 500) and a.terminated_at is None and a.env_id == spec.env_id
+    # y_meas_aligned pairs u(t) with y(t): the reset measurement first
+    np.testing.assert_array_equal(a.y_meas_aligned()[:, 1:], a.y_meas[:, :-1])
+    np.testing.assert_array_equal(a.y_meas_aligned()[:, 0], a.y_meas_initial)
+    other = gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")])
+    with pytest.raises(TypeError, match="fblin_gym vector environment"):
+        rollout(agent, other)
+    with pytest.raises(ValueError, match="unknown environment id"):
+        rollout(agent, "fblin_gym/Nope-v0", 1)

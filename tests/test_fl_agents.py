@@ -1,12 +1,13 @@
 """Classical feedback-linearisation laws and agents against closed forms and measurements."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import scipy.signal
 
 import fblin_gym  # noqa: F401
 from baselines.fl_agents import (
-    ROBUSTNESS_CONFIGS,
     IOLinearisationAgent,
     PhysicsAgent,
     assumed_plant,
@@ -14,11 +15,12 @@ from baselines.fl_agents import (
     make_fl_io,
     make_fl_physics,
     make_fl_physics_ukf,
-    physics_parameters,
+    physics_gains,
     zoh_model,
 )
-from baselines.mpc_ukf import DEFAULT_MODELS, exact_zoh_model
-from baselines.registry import make_agent
+from baselines.mpc_ukf import exact_zoh_model
+from fblin_gym.agents import make_agent
+from fblin_gym.benchmark.entries import load_entries
 from fblin_gym.benchmark.protocol import evaluate, get_protocol
 from fblin_gym.benchmark.rollout import rollout
 from fblin_gym.control import (
@@ -32,12 +34,17 @@ from fblin_gym.control import (
     physics_cancellation,
     target_outer_law,
 )
-from fblin_gym.ident import PNLSSModel, table_b1_model, table_b2_model
+from fblin_gym.envs import env_spec
+from fblin_gym.ident import PNLSSModel, load_model, table_b1_model, table_b2_model
 from fblin_gym.systems import duffing
 
 IDEAL = "fblin_gym/DuffingIdeal-v0"
 NOISY = "fblin_gym/Duffing-v0"
+SI, SN = env_spec(IDEAL), env_spec(NOISY)  # agents are built from the env's TaskSpec
 RNG_SEED = 1
+ROOT = Path(__file__).resolve().parents[1]
+# the leaderboard's robustness entries for fl-physics on the Ideal Duffing (±20 % on both)
+ROBUSTNESS_CONFIGS = ({"kq_scale": 1.2, "kc_scale": 1.2}, {"kq_scale": 0.8, "kc_scale": 0.8})
 
 
 def _states(n_pl, scale=(5e-4, 0.02), seed=RNG_SEED):
@@ -62,7 +69,12 @@ def test_physics_cancellation_leaves_exactly_the_linear_dynamics():
 def test_matched_gains_are_table_3_1_and_reject_unmatched():
     p = duffing()
     np.testing.assert_allclose(matched_gains(p.B, p.E), [5e4, 1e8], rtol=1e-14)
-    assert physics_parameters(IDEAL) == pytest.approx({"kq": 5e4, "kc": 1e8}, rel=1e-14)
+    basis, g = physics_gains(SI)
+    assert basis.exponents == (2, 3)
+    np.testing.assert_allclose(g, [5e4, 1e8], rtol=1e-14)
+    # read from the (overridden) plant of the spec, not from a table of ids
+    basis, g = physics_gains(SI.with_overrides(kq=0.0, kc=3e8, m=2.0))
+    np.testing.assert_allclose(g, [0.0, 3e8], rtol=1e-14)
     with pytest.raises(ValueError, match="not matched"):
         matched_gains(p.B, np.array([[1.0, 0.0], [0.0, -1e8]]))
 
@@ -137,7 +149,7 @@ def test_relative_degree_checks():
         chain_gains(A3, np.array([0.0, 1.0, 0.0]), C3)
     with pytest.raises(ValueError, match="relative degree > 2"):
         chain_gains(A3, np.array([0.0, 0.0, 1.0]), C3)
-    with pytest.raises(ValueError, match="exponents"):
+    with pytest.raises(ValueError, match=r"basis must have 2 terms \(columns of E\)"):
         lie_derivatives(_states(2), p.A, p.B, p.C, p.E, (3,))
 
 
@@ -154,7 +166,7 @@ def test_one_step_inverse_is_deadbeat_on_its_own_model():
     The reference is the target's response (the model's linear part) to a smooth v, as in
     the environments; the input then stays near v (sampling zero −0.9997, inside).
     """
-    m = exact_zoh_model(IDEAL)  # D = 0: the conventions coincide
+    m = exact_zoh_model(SI)  # D = 0: the conventions coincide
     k = np.arange(3000)
     v = np.stack([0.3 * np.sin(2 * np.pi * 2.0 * k * m.dt),
                   0.2 * np.sin(2 * np.pi * 5.0 * k * m.dt) ** 2])
@@ -212,7 +224,7 @@ def test_one_step_inverse_input_grows_with_the_largest_zero():
 
 
 def test_one_step_inverse_errors():
-    m = exact_zoh_model(IDEAL)
+    m = exact_zoh_model(SI)
     dead = m.replace(B=np.array([1.0, 0.0]), C=np.array([0.0, 1.0]))
     with pytest.raises(ValueError, match="relative degree > 1"):
         one_step_inverse(dead, np.zeros((1, 2)), np.zeros(1), np.zeros(1))
@@ -239,9 +251,17 @@ def ideal_results():
     proto = get_protocol(IDEAL, "quick", n_realisations=2)
     cases = {"physics": {}, "physics+20": ROBUSTNESS_CONFIGS[0],
              "physics-20": ROBUSTNESS_CONFIGS[1]}
-    return {key: evaluate(lambda n, cfg=cfg: make_fl_physics(IDEAL, n, **cfg), IDEAL, proto,
-                          sine=False, open_loop=(key == "physics"))
+    return {key: evaluate(lambda spec, n, cfg=cfg: make_fl_physics(spec, n, **cfg), IDEAL,
+                          proto, sine=False, open_loop=(key == "physics"))
             for key, cfg in cases.items()}
+
+
+def test_robustness_configs_are_the_leaderboard_entries():
+    entries = load_entries(ROOT / "leaderboards" / "entries.json")
+    for agent in ("fl-physics",):
+        cfgs = [dict(e.config) for e in entries if e.env_id == IDEAL and e.agent == agent]
+        for cfg in ROBUSTNESS_CONFIGS:
+            assert cfg in cfgs, (agent, cfg)
 
 
 def test_physics_law_suppresses_distortions(ideal_results):
@@ -256,8 +276,8 @@ def test_physics_law_suppresses_distortions(ideal_results):
 
 def test_io_law_with_true_state_equals_physics_law_on_ideal_env():
     """Exact state and physics: the textbook law is law 1 to rounding (same rollout)."""
-    ro_p = rollout(make_fl_physics(IDEAL, 2), IDEAL, 2, seed=0, options=SHORT)
-    ro_i = rollout(make_fl_io(IDEAL, 2), IDEAL, 2, seed=0, options=SHORT)
+    ro_p = rollout(make_fl_physics(SI, 2), IDEAL, 2, seed=0, options=SHORT)
+    ro_i = rollout(make_fl_io(SI, 2), IDEAL, 2, seed=0, options=SHORT)
     np.testing.assert_allclose(ro_i.u, ro_p.u, rtol=0, atol=1e-13)
     err = np.std(ro_i.y_true - ro_i.y_ref) / np.std(ro_i.y_ref)
     assert err < 0.02  # open loop: ≈ 0.6
@@ -275,7 +295,7 @@ def test_parameter_error_suppresses_less(ideal_results):
 
 
 def test_physics_ukf_on_noisy_env_records_filtered_output():
-    ag = make_fl_physics_ukf(NOISY, 2)
+    ag = make_fl_physics_ukf(SN, 2)
     ro = rollout(ag, NOISY, 2, seed=0, options={"task": "multisine", "n_periods": 1,
                                                 "n_points": 500})
     yf = ro.extra["y_filt"]
@@ -284,12 +304,12 @@ def test_physics_ukf_on_noisy_env_records_filtered_output():
     e_f = np.std(yf[:, 1001:] - ro.y_true[:, 1000:-1])
     e_m = np.std(ro.y_meas[:, 1000:] - ro.y_true[:, 1000:])
     assert e_f < 0.5 * e_m
-    assert make_fl_physics(NOISY, 1).record() == {}
+    assert make_fl_physics(SN, 1).record() == {}
 
 
 def test_inverse_with_the_exact_model_on_ideal_env_tracks():
     """Perfect model and state (thesis 1.2's question): measured 1.5e-5 % (quick)."""
-    ro = rollout(make_fl_inverse(IDEAL, 2), IDEAL, 2, seed=0,
+    ro = rollout(make_fl_inverse(SI, 2), IDEAL, 2, seed=0,
                  options=SHORT)
     err = np.std(ro.y_true - ro.y_ref) / np.std(ro.y_ref)
     assert err < 1e-5 and not ro.terminated.any()
@@ -300,10 +320,11 @@ def test_inverse_of_identified_model_saturates_without_nan():
 
     Whatever the model, the agent's output stays finite and the env clips/terminates.
     """
-    model = DEFAULT_MODELS[NOISY] if DEFAULT_MODELS[NOISY].exists() else None
-    if model is None:
+    path = SN.default_model_path()
+    if path is None or not path.exists():
         pytest.skip("no committed Duffing model")
-    ag = make_fl_inverse(NOISY, 2)
+    ag = make_fl_inverse(SN, 2)
+    assert ag.model.meta == load_model(path).meta  # the task's default model
     m = ag.model
     num, _ = scipy.signal.ss2tf(m.A, m.B[:, None], m.C[None, :], [[0.0]])
     zmax = np.abs(np.roots(np.trim_zeros(num[0], "f"))).max()
@@ -315,8 +336,8 @@ def test_inverse_of_identified_model_saturates_without_nan():
 
 
 def test_episode_start_resets_the_observer():
-    ag = make_fl_physics_ukf(NOISY, 2)
-    fresh = make_fl_physics_ukf(NOISY, 2)
+    ag = make_fl_physics_ukf(SN, 2)
+    fresh = make_fl_physics_ukf(SN, 2)
     rng = np.random.default_rng(0)
     obs = rng.standard_normal((2, ag.spec.obs_dim)) * 1e-4
     for _ in range(5):
@@ -328,14 +349,20 @@ def test_episode_start_resets_the_observer():
 
 
 def test_assumed_plant_scales_only_the_nonlinearity():
-    p = assumed_plant(IDEAL, kq_scale=1.2, kc_scale=0.8)
+    p = assumed_plant(SI, kq_scale=1.2, kc_scale=0.8)
     ref = duffing(kq=6e4, kc=8e7)
     np.testing.assert_allclose(p.E, ref.E, rtol=1e-14)
     np.testing.assert_array_equal(p.A, ref.A)
     m = zoh_model(duffing(), 1e-3)
-    np.testing.assert_allclose(m.E, exact_zoh_model(IDEAL).E, rtol=1e-14)
-    ag = PhysicsAgent(IDEAL, 1, kq_scale=1.2, kc_scale=0.8)
-    assert (ag.kq, ag.kc) == pytest.approx((6e4, 8e7))
+    np.testing.assert_allclose(m.E, exact_zoh_model(SI).E, rtol=1e-14)
+    ag = PhysicsAgent(SI, 1, kq_scale=1.2, kc_scale=0.8)
+    assert (ag.config["kq"], ag.config["kc"]) == pytest.approx((6e4, 8e7))
+    np.testing.assert_allclose(ag.gains, [6e4, 8e7], rtol=1e-14)
+    # the belief is relative to the plant of the env the agent acts on (overrides applied)
+    stiff = SI.with_overrides(kc=2e8)
+    ag = PhysicsAgent(stiff, 1, kc_scale=0.5)
+    assert ag.config["kc"] == pytest.approx(1e8, rel=1e-14)
+    np.testing.assert_allclose(assumed_plant(stiff, kc_scale=0.5).E, duffing().E, rtol=1e-14)
 
 
 def test_registry_names_build():
@@ -347,23 +374,29 @@ def test_registry_names_build():
 
 def test_beam_physics_law_uses_the_digital_spring():
     pytest.importorskip("fblin_gym.envs.beam")
-    env = "fblin_gym/Beam-v0"
-    assert physics_parameters(env) == {"kq": 0.0, "kc": 2e9}
-    ag = make_fl_physics(env, 1)
+    spec = env_spec("fblin_gym/Beam-v0")
+    basis, g = physics_gains(spec)
+    assert basis.exponents == (3,)
+    np.testing.assert_allclose(g, [2e9], rtol=1e-12)
+    ag = make_fl_physics(spec, 1)
     obs = np.zeros((1, ag.spec.obs_dim))
     obs[0, ag.lay["y_meas"].start] = 1e-3
     obs[0, ag.lay["v"].start] = 0.01
     a, _ = ag.predict(obs)
     assert a[0, 0] == pytest.approx(0.01 + 2e9 * 1e-9)
-    assert isinstance(make_fl_io("fblin_gym/BeamIdeal-v0", 1), IOLinearisationAgent)
+    assert isinstance(make_fl_io(env_spec("fblin_gym/BeamIdeal-v0"), 1), IOLinearisationAgent)
+    # a kc override of the beam reaches the law
+    ag = make_fl_physics(spec.with_overrides(kc=1e9), 1)
+    a, _ = ag.predict(obs)
+    assert a[0, 0] == pytest.approx(0.01 + 1e9 * 1e-9)
 
 
 @pytest.mark.parametrize(("factory", "env", "kwargs", "match"), [
-    (make_fl_physics, NOISY, {"gain": 1}, "unknown configuration"),
     (make_fl_physics, NOISY, {"observer": "true-state"}, "Ideal environment"),
     (make_fl_physics, IDEAL, {"observer": "ukf"}, "noiseless"),
     (make_fl_physics, NOISY, {"observer": "kalman"}, "observer must be one of"),
-    (make_fl_physics, NOISY, {"kc_scale": -0.2}, "kc_scale must be finite and >= 0"),
+    (make_fl_physics, NOISY, {"kc_scale": -0.2}, "kc_scale must be >= 0"),
+    (make_fl_physics, NOISY, {"kc_scale": "big"}, "kc_scale must be a real number"),
     (make_fl_physics, NOISY, {"model": "exact-zoh"}, "only with observer='ukf'"),
     (make_fl_physics, NOISY, {"q_ratio": 0.1}, "q_ratio applies only"),
     (make_fl_physics_ukf, NOISY, {"model": table_b2_model()}, "sample time"),
@@ -373,17 +406,25 @@ def test_beam_physics_law_uses_the_digital_spring():
     (make_fl_io, "fblin_gym/DuffingFeedthrough-v0", {}, "direct feedthrough"),
     (make_fl_inverse, NOISY, {"feedthrough": "thesis"}, "feedthrough must be one of"),
     (make_fl_inverse, IDEAL, {"model": table_b1_model()}, "state coordinates"),
-    (make_fl_inverse, NOISY, {"kc_scale": 1.2}, "unknown configuration"),
 ])
 def test_bad_configurations_raise(factory, env, kwargs, match):
     kwargs = dict(kwargs)
     model = kwargs.pop("model", None)
     with pytest.raises((ValueError, TypeError), match=match):
-        factory(env, 1, model=model, **kwargs)
+        factory(env_spec(env), 1, model=model, **kwargs)
+
+
+@pytest.mark.parametrize(("name", "config"), [("fl-physics", {"gain": 1}),
+                                              ("fl-inverse", {"kc_scale": 1.2}),
+                                              ("fl-io", {"feedthrough": "sampled"})])
+def test_unknown_configuration_keys_are_listed(name, config):
+    with pytest.raises(ValueError, match=r"does not accept configuration key\(s\) \['"
+                       + next(iter(config)) + r"'\]; accepted: \["):
+        make_agent(name, NOISY, 1, **config)
 
 
 def test_predict_rejects_bad_observations():
-    ag = make_fl_physics(IDEAL, 2)
+    ag = make_fl_physics(SI, 2)
     with pytest.raises(ValueError, match="observation must have shape"):
         ag.predict(np.zeros((3, ag.spec.obs_dim)))
     obs = np.zeros((2, ag.spec.obs_dim))

@@ -13,6 +13,7 @@ from fblin_gym.ident import (
     table_b1_model,
     table_b2_model,
 )
+from fblin_gym.systems.basis import Basis
 
 
 def model():
@@ -34,8 +35,36 @@ def test_roundtrip_is_exact(tmp_path):
     assert m2.meta == {"fit": {"err_nl_pct": 1.25, "nfev": 12},
                        "data": {"seed": 3, "excited": [0, 1, 2]}, "source": "test"}
     d = json.loads(p.read_text())
-    assert d["format"] == "fblin_gym.pnlss" and d["version"] == 1
+    assert d["format"] == "fblin_gym.pnlss" and d["version"] == 2
+    assert d["basis"] == [{"kind": "pow", "p": 2}, {"kind": "pow", "p": 3}]
+    assert "exponents" not in d
     assert d["fit"] == {"err_nl_pct": 1.25, "nfev": 12} and "fit" not in d["meta"]
+
+
+def test_roundtrip_non_monomial_basis_and_env_overrides(tmp_path):
+    m = model().replace(basis=Basis.parse("y^2, y|y|, tanh(y/0.001)"), E=np.ones((3, 3)),
+                        meta={"env_overrides": {"kc": 2e8}, "source": "test"})
+    p = save_model(m, tmp_path / "m.json")
+    d = json.loads(p.read_text())
+    assert d["basis"] == [{"kind": "pow", "p": 2}, {"kind": "spow", "p": 2},
+                          {"kind": "tanh", "scale": 0.001}]
+    assert d["env_overrides"] == {"kc": 2e8} and "env_overrides" not in d["meta"]
+    m2 = load_model(p)
+    assert m2.basis == m.basis and m2.meta == m.meta
+    np.testing.assert_array_equal(m2.E, m.E)
+    y = np.linspace(-3e-3, 3e-3, 7)
+    np.testing.assert_array_equal(m2.zeta(y), m.zeta(y))
+
+
+def test_version_1_files_still_load(tmp_path):
+    """Format version 1 stored monomial exponents instead of a basis."""
+    d = json.loads(json.dumps(model_to_dict(model())))
+    d["version"] = 1
+    d["exponents"] = [2, 3]
+    del d["basis"], d["env_overrides"]
+    m = load_model(write(tmp_path, d))
+    assert m.exponents == (2, 3) and m.basis == Basis.powers(2, 3)
+    np.testing.assert_array_equal(m.E, model().E)
 
 
 def test_roundtrip_thesis_models_and_linear_model(tmp_path):
@@ -78,19 +107,42 @@ def write(tmp_path, obj_or_text):
     return p
 
 
+def _v1(d, exponents):
+    d["version"] = 1
+    del d["basis"]
+    d["exponents"] = exponents
+
+
 @pytest.mark.parametrize("mutate, match", [
     (lambda d: d.update(format="other"), "format tag"),
-    (lambda d: d.update(version=2), "unsupported version"),
+    (lambda d: d.update(version=3), "unsupported version"),
     (lambda d: d.update(version=True), "unsupported version"),
     (lambda d: d.pop("A"), "missing field 'A'"),
     (lambda d: d.update(A=[[1.0, 0.0], [0.0, 1.0]]), r"'A' must have shape \(3, 3\)"),
     (lambda d: d.update(E=[[1.0], [2.0], [3.0]]), r"'E' must have shape \(3, 2\)"),
-    (lambda d: d.update(B=[1.0, "x", 2.0]), "'B' is not numeric"),
-    (lambda d: d.update(D=[1.0]), r"'D' must have shape \(\)"),
+    (lambda d: d.update(E=[[1.0, 2.0], [2.0, 3.0]]), r"'E' must have shape \(3, 2\)"),
+    (lambda d: d.update(B=[1.0, "x", 2.0]), "'B' must be a number, got 'x'"),
+    (lambda d: d.update(B=[1.0, True, 2.0]), "'B' must be a number, got True"),
+    (lambda d: d.update(D="0.5"), "'D' must be a number"),
+    (lambda d: d.update(D=[1.0]), "'D' must be a number"),
+    (lambda d: d.update(C=[1e151, 0.0, 0.0]), "'C' has an entry of magnitude"),
+    (lambda d: d.update(C=[0.0, 0.0, 0.0]), "'C' is all zero"),
+    (lambda d: d.update(B=[0.0, 0.0, 0.0], E=[[0.0, 0.0]] * 3), "'B' and 'E' are all zero"),
+    (lambda d: d.update(A=[[1.5, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.1]]), "unstable"),
     (lambda d: d.update(dt=-1.0), "dt must be"),
+    (lambda d: d.update(dt="0.001"), "dt must be"),
     (lambda d: d.update(order=0), "order must be"),
-    (lambda d: d.update(exponents=[2, 0]), "exponents must be"),
-    (lambda d: d.update(meta=[1]), "'meta' must be"),
+    (lambda d: d.update(order=3.0), "order must be"),
+    (lambda d: _v1(d, [2, 0]), "exponents must be"),
+    (lambda d: _v1(d, [2, True]), "exponents must be"),
+    (lambda d: d.update(basis=[{"kind": "pow", "p": 2}, {"kind": "cos", "p": 3}]),
+     "'basis'.*kind must be"),
+    (lambda d: d.update(basis=[{"kind": "pow", "p": 2}, {"kind": "pow", "p": "3"}]),
+     "'basis'.*p must be an integer"),
+    (lambda d: d.update(basis=[{"kind": "pow", "p": 2}, {"kind": "pow", "p": 2}]),
+     r"duplicate basis term\(s\) \['y\^2'\]"),
+    (lambda d: d.update(meta=[1]), "'meta' and 'env_overrides' must be JSON objects"),
+    (lambda d: d.update(fit=3), "'fit', 'meta' and 'env_overrides' must be JSON objects"),
 ])
 def test_mismatched_file_raises_value_error(tmp_path, mutate, match):
     d = model_to_dict(model())
@@ -116,6 +168,23 @@ def test_corrupt_files_raise_value_error(tmp_path):
         load_model(p)
     with pytest.raises(FileNotFoundError):
         load_model(tmp_path / "missing.json")
+    with pytest.raises(ValueError, match="directory"):
+        load_model(tmp_path)
+    if os.path.exists("/dev/zero"):
+        with pytest.raises(ValueError, match="device"):
+            load_model("/dev/zero")
+    p = write(tmp_path, text)
+    with pytest.raises(ValueError, match="limit"):
+        load_model(p, max_bytes=len(text) // 2)
+
+
+def test_unstable_model_needs_allow_unstable(tmp_path):
+    m = model().replace(A=np.diag([1.01, 0.5, 0.2]))
+    p = save_model(m, tmp_path / "u.json")
+    with pytest.raises(ValueError, match=r"unstable \(spectral radius of 'A' = 1.01"):
+        load_model(p)
+    m2 = load_model(p, allow_unstable=True)
+    np.testing.assert_array_equal(m2.A, m.A)
 
 
 def test_table_b1_values_and_physics():

@@ -13,6 +13,7 @@ from fblin_gym.ident import (
     unpack,
 )
 from fblin_gym.signals import full_lines, multisine
+from fblin_gym.systems.basis import as_basis
 
 
 def true_model(D=0.05):
@@ -26,7 +27,9 @@ def ref_sim(model, u, x0=None):
     y = np.empty(u.shape[-1])
     for k, uk in enumerate(u):
         y[k] = model.C @ x + model.D * uk
-        x = model.A @ x + model.B * uk + model.E @ np.array([y[k] ** p for p in model.exponents])
+        z = (np.array([y[k] ** p for p in model.exponents]) if model.basis.is_monomial
+             else model.zeta(y[k]))  # numpy's own functions for the other terms
+        x = model.A @ x + model.B * uk + model.E @ z
     return y
 
 
@@ -35,9 +38,12 @@ def ms(rng, R, N, rms=0.5, fmax=0.4):
     return lines, multisine(lines, rms, rng, n_realisations=R)
 
 
-def test_simulate_matches_reference_and_is_batched():
+@pytest.mark.parametrize("basis", [(2, 3), "y|y|, tanh(y/0.2), y^3"])
+def test_simulate_matches_reference_and_is_batched(basis):
     rng = np.random.default_rng(0)
     m = true_model()
+    if basis != (2, 3):
+        m = m.replace(basis=as_basis(basis), E=np.c_[m.E, [-0.01, -0.01]])
     u = 0.5 * rng.standard_normal((3, 400))
     x0 = rng.standard_normal(2) * 0.1
     y, xe = simulate(m, u, x0=x0, return_state=True)
@@ -85,13 +91,13 @@ def test_pack_unpack_roundtrip_and_vec_order():
         unpack(th[:-1], m)
 
 
-@pytest.mark.parametrize("exponents", [(2, 3), (3,)])
+@pytest.mark.parametrize("exponents", [(2, 3), (3,), "y|y|, tanh(y/0.3)", "y^2, y|y|^2"])
 def test_jacobian_matches_finite_differences(exponents):
     rng = np.random.default_rng(2)
     m = PNLSSModel(A=[[0.8, 0.3, 0.0], [-0.3, 0.8, 0.1], [0.0, -0.1, 0.6]],
                    B=[1.0, 0.5, -0.2], C=[0.7, -0.3, 0.2], D=0.1,
-                   E=0.05 * rng.standard_normal((3, len(exponents))), exponents=exponents,
-                   dt=1.0)
+                   E=0.05 * rng.standard_normal((3, len(as_basis(exponents)))),
+                   basis=exponents, dt=1.0)
     _, u = ms(rng, 2, 256)
     Y, J = steady_state_jacobian(m, u, n_lead=300)
     np.testing.assert_allclose(Y, simulate_periodic(m, u, n_lead=300), rtol=1e-14, atol=1e-15)
@@ -169,21 +175,27 @@ def test_fit_never_worse_than_start_and_bad_arguments():
         fit_pnlss(truth, u, y, lines.excited, progress=3)
 
 
-def test_identify_chain_small(tmp_path):
-    # a heavily damped Duffing oscillator (settles within a period), 5 × 3 periods at 200 Hz,
-    # output noise 0.1 % of the output; the continuous plant is outside the model class
+def _damped_duffing_data(P, seed=6, R=5, N=1024, fs=200.0):
+    """A heavily damped Duffing oscillator (settles within a period), R × P periods at
+    200 Hz, output noise 0.1 % of the output; the continuous plant is outside the model
+    class."""
     from fblin_gym.systems import duffing
     from fblin_gym.systems import simulate as plant_simulate
 
-    rng = np.random.default_rng(6)
-    R, P, N, fs = 5, 3, 1024, 200.0
+    rng = np.random.default_rng(seed)
     lines = full_lines(N, fs, f_max=40.0)
     u = np.tile(multisine(lines, 0.8, rng, n_realisations=R)[:, None], (1, P, 1))
     y_clean = plant_simulate(duffing(c=10.0), u.reshape(R, -1), dt=1 / fs).reshape(R, P, N)
     y = y_clean + 1e-3 * np.std(y_clean) * rng.standard_normal(u.shape)
+    return lines, u, y, fs
+
+
+def test_identify_chain_small(tmp_path):
+    lines, u, y, fs = _damped_duffing_data(P=3)
+    N = u.shape[-1]
     calls = []
-    model, rep = identify(u[:-1], y[:-1], u[-1], y[-1], fs, lines.excited, order=2,
-                          exponents=(2, 3), r_range=range(3, 6),
+    model, rep = identify(u[:-1], y[:-1], fs, (2, 3), 2, u_val=u[-1], y_val=y[-1],
+                          excited=lines.excited, n_transient=1, r_range=range(3, 6),
                           progress=lambda stage, info: calls.append(stage),
                           meta={"seed": 6})
     assert rep["err_bla_pct"] > 10.0  # the test is meaningful: strong distortions
@@ -191,6 +203,10 @@ def test_identify_chain_small(tmp_path):
     assert model.dt == pytest.approx(1 / fs) and model.exponents == (2, 3)
     assert model.meta["fit"]["err_nl_pct"] == rep["err_nl_pct"]
     assert model.meta["data"]["seed"] == 6 and model.meta["data"]["n_realisations_est"] == 4
+    ch = rep["choices"]
+    assert ch["excited_from"] == "given" and ch["n_transient_from"] == "given"
+    assert ch["n_transient"] == 1 and ch["n_excited"] == lines.excited.size
+    assert model.meta["data"]["choices"]["n_lead"] == ch["n_lead"]
     assert {"bla", "subspace", "lm_linear", "pnlss", "validation", "total"} <= set(rep["timing"])
     F = lines.excited.size
     for k in ("freqs", "G_bla", "sigma_total", "sigma_noise", "G_param"):
@@ -210,7 +226,85 @@ def test_identify_chain_small(tmp_path):
     uv = u[-1].reshape(-1)
     np.testing.assert_array_equal(simulate(m2, uv), simulate(model, uv))
     with pytest.raises(ValueError, match="u_val"):
-        identify(u[:-1], y[:-1], u[-1, 0], y[-1, 0], fs, lines.excited, 2, (2, 3))
+        identify(u[:-1], y[:-1], fs, (2, 3), 2, u_val=u[-1, 0], y_val=y[-1, 0],
+                 excited=lines.excited, n_transient=1)
+    with pytest.raises(ValueError, match="give both u_val and y_val"):
+        identify(u[:-1], y[:-1], fs, (2, 3), 2, u_val=u[-1], excited=lines.excited,
+                 n_transient=1)
+    with pytest.raises(ValueError, match="R >= 3"):
+        identify(u[:2], y[:2], fs, (2, 3), 2, excited=lines.excited, n_transient=1)
+    # P = 3 leaves no period to verify a steady state after the transient of period 0
+    with pytest.raises(ValueError, match="never reaches steady state"):
+        identify(u, y, fs, (2, 3), 2, excited=lines.excited)
+
+
+def test_identify_chooses_lines_transient_validation_and_lead_from_data():
+    """With only (u, y, fs, basis, order): the excited lines are found in u, the transient
+    from the period-to-period change of y, the last realisation is held out and the lead
+    follows the slowest pole of the parametric BLA."""
+    from fblin_gym.ident import choose_lead
+
+    lines, u, y, fs = _damped_duffing_data(P=4)
+    N = u.shape[-1]
+    model, rep = identify(u, y, fs, (2, 3), 2, r_range=range(3, 6))
+    ch = rep["choices"]
+    assert ch["excited_from"] == "data" and ch["n_excited"] == lines.excited.size
+    assert ch["n_transient_from"] == "data" and ch["n_transient"] == 1  # rest → period 1
+    assert ch["steady_state"]["ratios_db"][0] > 20.0   # period 0 holds the start-up
+    assert ch["validation"] == "last realisation held out"
+    np.testing.assert_allclose(rep["validation"]["y"], y[-1, -1])
+    assert model.meta["data"]["n_realisations_est"] == 4
+    # the lead: ln(tol)/ln(ρ) samples of the parametric BLA's slowest pole, whole periods
+    A = np.array(model.meta["linear"]["A"])
+    rho = np.max(np.abs(np.linalg.eigvals(A)))
+    assert ch["lead"]["from"] == "model"
+    assert ch["lead"]["spectral_radius"] == pytest.approx(rho, rel=1e-12)
+    periods = max(1, int(np.ceil(np.log(1e-5) / np.log(rho) / N)))
+    assert ch["n_lead"] == periods * N == choose_lead(A, N)[0]
+    assert rep["err_bla_pct"] > 10.0 and rep["err_nl_pct"] < 0.25 * rep["err_bla_pct"]
+    # the same choices made explicitly give the same fit (to the LM's tolerance)
+    _, rep2 = identify(u[:-1], y[:-1], fs, (2, 3), 2, u_val=u[-1], y_val=y[-1],
+                       excited=lines.excited, n_transient=1, n_lead=ch["n_lead"],
+                       r_range=range(3, 6))
+    assert rep2["choices"]["lead"]["from"] == "given"
+    np.testing.assert_array_equal(rep2["G_bla"], rep["G_bla"])
+    assert rep2["err_bla_pct"] == rep["err_bla_pct"]
+    assert rep2["err_nl_pct"] == pytest.approx(rep["err_nl_pct"], rel=1e-3)
+
+
+def test_choose_lead_closed_form():
+    from fblin_gym.ident import choose_lead
+
+    # ρ = 0.9: ln(1e-5)/ln(0.9) = 109.27 samples → 11 periods of 10
+    n, info = choose_lead(np.diag([0.9, 0.5]), 10)
+    assert n == 110 and info["lead_periods"] == 11
+    assert info["decay_samples"] == pytest.approx(np.log(1e-5) / np.log(0.9), rel=1e-12)
+    assert choose_lead(np.diag([0.1, 0.0]), 1000)[0] == 1000  # at least one period
+    assert choose_lead(np.zeros((2, 2)), 64)[0] == 64
+    with pytest.raises(ValueError, match="not stable"):
+        choose_lead(np.diag([1.0, 0.5]), 10)
+    with pytest.raises(ValueError, match="more than"):
+        choose_lead(np.diag([0.9999, 0.5]), 10)
+
+
+def test_identify_with_a_non_monomial_basis():
+    """A y|y| plant identified with the basis ["y|y|"] fits better than its BLA."""
+    from fblin_gym.systems import LureSystem, duffing
+    from fblin_gym.systems import simulate as plant_simulate
+
+    rng = np.random.default_rng(8)
+    R, P, N, fs = 4, 3, 1024, 200.0
+    base = duffing(c=10.0)
+    plant = LureSystem(base.A, base.B, base.C, 0.0, [[0.0], [-1.5e5]], "y|y|")
+    lines = full_lines(N, fs, f_max=40.0)
+    u = np.tile(multisine(lines, 0.8, rng, n_realisations=R)[:, None], (1, P, 1))
+    y = plant_simulate(plant, u.reshape(R, -1), dt=1 / fs).reshape(R, P, N)
+    y = y + 1e-3 * np.std(y) * rng.standard_normal(y.shape)
+    model, rep = identify(u, y, fs, "y|y|", 2, excited=lines.excited, n_transient=1,
+                          r_range=range(3, 6))
+    assert model.basis.labels == ("y|y|",) and model.E.shape == (2, 1)
+    assert rep["err_bla_pct"] > 10.0
+    assert rep["err_nl_pct"] < 0.25 * rep["err_bla_pct"]
 
 
 @pytest.mark.slow
@@ -226,7 +320,8 @@ def test_identify_duffing_protocol():
     u = np.tile(multisine(lines, 0.12, rng, n_realisations=R)[:, None], (1, P, 1))
     y = plant_simulate(duffing(), u.reshape(R, -1), dt=1 / fs).reshape(R, P, N)
     y = y + 3.8e-6 * rng.standard_normal(y.shape)
-    model, rep = identify(u[:-1], y[:-1], u[-1], y[-1], fs, lines.excited, 2, (2, 3))
+    model, rep = identify(u[:-1], y[:-1], fs, (2, 3), 2, u_val=u[-1], y_val=y[-1],
+                          excited=lines.excited, n_transient=1)
     y_b1 = simulate(table_b1_model(), u[-1].reshape(-1))[-N:]
     err_b1 = 100 * np.std(y[-1, -1] - y_b1) / np.std(y[-1, -1])
     assert rep["err_nl_pct"] <= 6.64 and rep["err_nl_pct"] < err_b1

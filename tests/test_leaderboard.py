@@ -1,6 +1,6 @@
-"""Leaderboard rendering from result records, run_all, and reproduction of committed records."""
+"""Leaderboard rendering from result records, the entries, and reproduction of committed
+records."""
 
-import argparse
 import hashlib
 import json
 import random
@@ -10,48 +10,69 @@ from pathlib import Path
 
 import pytest
 
-from baselines.registry import AGENTS, make_agent
-from baselines.run_all import ENTRIES, REPO, Entry, record_path, run_all, training_info
+from baselines.run_all import ENTRIES_FILE, REPO, RESULTS_DIR
+from fblin_gym.agents import agent_names, make_agent
+from fblin_gym.benchmark.entries import (
+    Entry,
+    load_entries,
+    record_path,
+    run_entries,
+    run_entry,
+    skip_reason,
+    training_info,
+    write_entries,
+)
 from fblin_gym.benchmark.leaderboard import (
     LINEAR_DYNAMICS_TOLERANCE_DB,
+    MAX_CLIPPED_PCT,
+    MAX_EFFORT_RATIO,
     QUICK_CHECK_FIELDS,
     REQUIRED_FIELDS,
     compare_quick_check,
     get_field,
+    group_rows,
     load_records,
+    page_name,
     quick_check_values,
     render,
-    run_leaderboard,
     validate_record,
 )
 from fblin_gym.benchmark.protocol import Protocol, evaluate
 from fblin_gym.benchmark.results import write_json_atomic
-from fblin_gym.envs import BENCHMARK_ENVS
+from fblin_gym.cli import main
+from fblin_gym.envs import benchmark_ids
 
 ENV = "fblin_gym/Duffing-v0"
-RESULTS = REPO / "leaderboards" / "results"
+RESULTS = RESULTS_DIR
 
 
 def _rec(label, d_tot, ldd=0.5, env=ENV, agent="agent-x", group=None, seed=None,
-         config=None, protocol="thesis", steps=None):
-    """A complete synthetic record (every REQUIRED_FIELDS entry present)."""
+         config=None, protocol="thesis", steps=None, clipped=0.0, effort=1.01,
+         terminated=False):
+    """A complete synthetic version-2 record (every REQUIRED_FIELDS entry present)."""
     scoring = {"band": [0.0, 14.0], "d_tot": d_tot, "d_odd": d_tot + 1.0,
                "d_even": d_tot - 1.0, "dnr_tot": 3.0, "suppression_tot": -23.0 - d_tot,
+               "suppression_tot_dbmean": -20.0 - d_tot,
                "linear_dynamics_deviation_db": ldd}
     training = None if seed is None else {"algo": "ppo", "seed": seed,
                                           "total_timesteps": steps or 200_000}
-    rec = {"format": "fblin_gym.result", "version": 1, "env_id": env,
+    rec = {"format": "fblin_gym.result", "version": 2, "env_id": env,
            "agent": {"name": agent, "config": dict(config or {}), "model": None,
                      "label": label, "group": group},
            "protocol": {"name": protocol, "n_realisations": 10, "n_periods": 5,
                         "n_transient": 1, "seed": 0, "band": [0.0, 14.0], "n_points": None},
+           "env_overrides": {},
            "summary": {"scoring": scoring},
-           "metrics": {"linear_tracking_error_pct": 1.5, "effort_rms_ratio": 1.01,
-                       "agent_us_per_step": 12.0, "u_max_abs": 0.4, "output_rms_m": 3e-4},
+           "summary_periods": 5,
+           "metrics": {"linear_tracking_error_pct": 1.5, "effort_rms_ratio": effort,
+                       "agent_us_per_step": 12.0, "u_max_abs": 0.4, "output_rms_m": 3e-4,
+                       "clipped_pct": clipped, "terminated": terminated,
+                       "terminated_at_step": 1234 if terminated else None,
+                       "terminated_rows": [0] if terminated else []},
            "training": training,
            "provenance": {"git_commit": "0123456789abcdef", "git_dirty": False,
                           "date": "2026-01-02T03:04:05+00:00", "versions": {"numpy": "2"},
-                          "command": ["python", "baselines/run_all.py"]},
+                          "command": ["fblin-gym", "leaderboard", "--rerun"]},
            "quick_check": {"protocol": {"name": "quick"}, "values": {}},
            "wall_seconds": 1.0}
     return rec
@@ -73,7 +94,7 @@ def _table_rows(page: str, after: str = "## thesis protocol"):
 
 
 def _label(cell):
-    return re.match(r"\[([^\]]+)\]", cell).group(1)
+    return re.match(r"\[((?:\\.|[^\]\\])+)\]", cell).group(1)
 
 
 def test_ranked_by_d_tot_and_3db_flag_ranks_last():
@@ -88,11 +109,68 @@ def test_ranked_by_d_tot_and_3db_flag_ranks_last():
     assert rows[-1]["lin.-dyn. deviation [dB]"] == "3.01 ⚠"
     assert "⚠" not in rows[2]["lin.-dyn. deviation [dB]"]
     assert rows[0]["D_tot [dBc]"] == "-60.00" and rows[0]["D_odd [dBc]"] == "-59.00"
+    assert rows[0]["suppression, line-dB mean [dB]"] == "40.00"
     assert "does not preserve the target dynamics" in page
     # overview: same order, link into the env page
-    top = _table_rows(render(recs)["README.md"], after="## fblin_gym/Duffing-v0")
+    top = _table_rows(render(recs)["README.md"], after="## fblin\\_gym/Duffing-v0")
     assert [_label(r["agent"]) for r in top] == ["best", "mid", "edge", "worst", "gamed"]
     assert "(Duffing-v0.md#best-thesis)" in top[0]["agent"]
+
+
+def test_clipping_effort_and_unsafe_rules_flag_rows():
+    """> 1 % clipped, effort > 10 or an unsafe episode: flagged and listed unranked."""
+    recs = {"a.json": _rec("ok", -50.0),
+            "b.json": _rec("clip-edge", -55.0, clipped=MAX_CLIPPED_PCT),       # not > 1 %
+            "c.json": _rec("clips", -80.0, clipped=MAX_CLIPPED_PCT + 0.01),
+            "d.json": _rec("effort-edge", -52.0, effort=MAX_EFFORT_RATIO),      # not > 10
+            "e.json": _rec("chatters", -85.0, effort=MAX_EFFORT_RATIO + 0.5),
+            "f.json": _rec("unsafe", -99.0, terminated=True),
+            "g.json": _rec("everything", -70.0, ldd=9.0, clipped=50.0, terminated=True)}
+    rows = {r.label: r for r in group_rows(recs)}
+    assert rows["ok"].flags == () and not rows["ok"].flagged
+    assert rows["clip-edge"].flags == () and rows["effort-edge"].flags == ()
+    assert rows["clips"].flags == ("effort",) and rows["clips"].flagged
+    assert rows["chatters"].flags == ("effort",)
+    assert rows["unsafe"].flags == ("unsafe",)
+    assert rows["everything"].flags == ("lin.-dyn.", "effort", "unsafe")
+    page = render(recs)["Duffing-v0.md"]
+    table = _table_rows(page)
+    assert [_label(r["agent"]) for r in table] == [
+        "clip-edge", "effort-edge", "ok", "unsafe", "chatters", "clips", "everything"]
+    assert [r["rank"] for r in table] == ["1", "2", "3", "—", "—", "—", "—"]
+    by = {_label(r["agent"]): r for r in table}
+    assert by["clips"]["clipped [%]"].endswith("⚠")
+    assert by["chatters"]["effort"].endswith("⚠")
+    assert by["unsafe"]["D_tot [dBc]"].endswith("⚠ unsafe")
+    assert "left the safe range at agent sample 1234" in page
+    assert "not ranked: lin.-dyn., effort, unsafe" in page
+    readme = render(recs)["README.md"]
+    for rule in ("clipped at the action bound", "effort ratio", "left the safe range"):
+        assert rule in readme
+
+
+def test_unsafe_record_without_summary_validates_and_renders():
+    """An unsafe run too short for an analysis has ``summary: null``; it is not ranked."""
+    rec = _rec("diverged", -50.0, terminated=True)
+    rec["summary"] = None
+    rec["summary_periods"] = 0
+    validate_record(rec)
+    page = render({"x.json": rec, "y.json": _rec("ok", -40.0)})["Duffing-v0.md"]
+    rows = _table_rows(page)
+    assert [(_label(r["agent"]), r["rank"]) for r in rows] == [("ok", "1"), ("diverged", "—")]
+    assert rows[1]["D_tot [dBc]"].startswith("n/a")
+    # a safe record must have its summary
+    rec2 = _rec("safe", -50.0)
+    rec2["summary"] = None
+    with pytest.raises(ValueError, match=r"summary\.scoring\.d_tot"):
+        validate_record(rec2, "safe.json")
+
+
+def test_version_1_records_are_refused():
+    rec = _rec("old", -50.0)
+    rec["version"] = 1
+    with pytest.raises(ValueError, match=r"old\.json: unsupported record version 1"):
+        validate_record(rec, "old.json")
 
 
 def test_seed_group_shows_mean_and_sample_std():
@@ -127,7 +205,8 @@ def test_group_members_must_share_agent_and_configuration():
 
 
 def test_rendering_is_deterministic_and_separates_envs_and_protocols():
-    recs = {f"r{k}.json": _rec(f"r{k}", -40.0 - k, env=BENCHMARK_ENVS[k % 2],
+    envs = benchmark_ids()
+    recs = {f"r{k}.json": _rec(f"r{k}", -40.0 - k, env=envs[k % 2],
                                protocol=("thesis", "quick")[k % 3 == 0]) for k in range(9)}
     first = render(recs)
     items = list(recs.items())
@@ -141,10 +220,28 @@ def test_rendering_is_deterministic_and_separates_envs_and_protocols():
     assert thesis == {"r1", "r5", "r7"} and quick == {"r3"}
 
 
+def test_page_names_are_sanitised_and_values_escaped():
+    assert page_name("fblin_gym/Duffing-v0") == "Duffing-v0.md"
+    assert page_name("mypkg.envs:user/My Plant<1>-v0") == "My_Plant_1_-v0.md"
+    assert page_name("user/../../etc-v0") == "etc-v0.md"
+    assert page_name("user/..") == "env.md"
+    evil = "x|y</td><script>alert(1)</script>\n## injected"
+    rec = _rec(evil, -50.0, env="user/Ev|l<b>-v0", config={"k": "a|b"})
+    pages = render({"e.json": rec})
+    assert sorted(pages) == ["Ev_l_b_-v0.md", "README.md"]
+    for text in pages.values():
+        assert "<script>" not in text and "</td>" not in text
+        assert "\n## injected" not in text
+        assert "&lt;script&gt;" in text
+    row = _table_rows(pages["Ev_l_b_-v0.md"])[0]  # the pipes did not split the row
+    assert "k=a\\|b" in row["configuration"]
+
+
 def test_submission_guide_lists_every_required_field():
     readme = render({"a.json": _rec("a", -50.0)})["README.md"]
     assert "## How to submit your agent" in readme
     assert "predict(obs, state=None, episode_start=None" in readme
+    assert "register_agent" in readme and "entries.json" in readme
     for path in REQUIRED_FIELDS:
         assert f"`{path.rpartition('.')[2]}`" in readme
 
@@ -185,46 +282,99 @@ def test_compare_quick_check_detects_a_change():
 
 
 def test_entries_are_consistent():
-    keys = [(e.env_id, e.label) for e in ENTRIES]
+    entries = load_entries(ENTRIES_FILE)
+    keys = [(e.env_id, e.label) for e in entries]
     assert len(keys) == len(set(keys))
-    assert {e.env_id for e in ENTRIES} == set(BENCHMARK_ENVS)
-    for e in ENTRIES:
+    assert {e.env_id for e in entries} == set(benchmark_ids())
+    names = set(agent_names())
+    for e in entries:
+        assert e.agent in names, e
         assert e.model is None or not Path(e.model).is_absolute()
         assert re.fullmatch(r"[A-Za-z0-9._-]+", e.label), e.label
     groups = {}
-    for e in ENTRIES:
+    for e in entries:
         if e.group:
             groups.setdefault((e.env_id, e.group), set()).add(e.agent)
     assert all(len(agents) == 1 for agents in groups.values())
+    # every model-free, non-learned entry can be built now (nothing to skip)
+    for e in entries:
+        if e.agent != "sb3":
+            assert skip_reason(e, REPO) is None, (e, skip_reason(e, REPO))
 
 
-def test_run_all_skips_unavailable_entries_and_writes_a_valid_record(tmp_path, capsys):
+def test_entries_file_validation(tmp_path):
+    e = Entry(ENV, "open-loop", label="open-loop")
+    path = write_entries([e, e], tmp_path / "entries.json")
+    with pytest.raises(ValueError, match="duplicate"):
+        load_entries(path)
+    write_json_atomic({"format": "fblin_gym.entries", "version": 1,
+                       "entries": [{"env_id": ENV, "agent": "open-loop", "label": "x",
+                                    "bogus": 1}]}, path)
+    with pytest.raises(ValueError, match=r"entries\[0\] has unknown field\(s\) \['bogus'\]"):
+        load_entries(path)
+    write_entries([e], path)
+    assert load_entries(path) == (e,)
+    with pytest.raises(ValueError, match="needs a label"):
+        Entry(ENV, "open-loop")
+
+
+def test_run_all_is_a_thin_wrapper_over_the_entries(tmp_path, capsys):
+    from baselines import run_all
+
+    path = write_entries([Entry(ENV, "open-loop", label="open-loop"),
+                          Entry(ENV, "no-such-agent", label="ghost")], tmp_path / "e.json")
+    assert run_all.main(["--list", "--entries", str(path)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 2 and out[0].split()[-1] == "ready"
+    assert "agent 'no-such-agent' is not registered" in out[1]
+    (tmp_path / "bad.json").write_text('{"format": "fblin_gym.entries", "entries": 3}')
+    assert run_all.main(["--entries", str(tmp_path / "bad.json")]) == 2
+    assert "run_all: error:" in capsys.readouterr().err
+
+
+def test_run_entries_skips_unavailable_entries_and_writes_a_valid_record(tmp_path, capsys):
     entries = (Entry(ENV, "no-such-agent", label="missing-agent"),
-               Entry(ENV, "mpc-ukf", {}, "baselines/models/no_such_model.json",
+               Entry(ENV, "mpc-ukf", {}, "fblin_gym/data/models/no_such_model.json",
                      label="missing-model"),
                Entry(ENV, "open-loop", {"bogus": 1}, label="rejected"),
                Entry(ENV, "open-loop", label="open-loop"))
     with pytest.raises(ValueError, match="no entry matches"):
-        run_all(tmp_path, quick=True, only="zzz", entries=entries)
-    written = run_all(tmp_path, quick=True, entries=entries, command=["test"])
+        run_entries(entries, tmp_path, quick=True, only="zzz", root=REPO)
+    written = run_entries(entries, tmp_path, quick=True, command=["test"], root=REPO)
     out = capsys.readouterr().out
     assert "missing-agent: SKIP (agent 'no-such-agent' is not registered)" in out
     assert "missing-model: SKIP (model file" in out and "rejected: SKIP (agent rejected" in out
+    assert "1 record(s) written, 3 entries skipped" in out
     assert written == [record_path(entries[-1], tmp_path, quick=True)]
     assert written[0].name == "Duffing-v0__open-loop__quick.json"
     rec = load_records(tmp_path)[written[0].name]
+    assert rec["version"] == 2
     assert rec["agent"]["label"] == "open-loop" and rec["training"] is None
     # a quick record is its own quick check
     assert rec["quick_check"]["values"] == json.loads(json.dumps(quick_check_values(rec)))
     assert rec["reproduce"]["command"] == \
         "fblin-gym evaluate fblin_gym/Duffing-v0 --agent open-loop --quick"
-    # CLI entry point renders from that folder
-    run_leaderboard(argparse.Namespace(results=str(tmp_path), out=str(tmp_path / "lb"),
-                                       rerun=False, quick=False))
+    # the reproduction check used on the committed records passes on a fresh record
+    assert _reproduce(rec) == []
+    # the CLI renders from that folder
+    assert main(["leaderboard", "--results", str(tmp_path), "--out",
+                 str(tmp_path / "lb")]) == 0
     page = (tmp_path / "lb" / "Duffing-v0.md").read_text()
     assert f"{rec['summary']['scoring']['d_tot']:.2f}" in page
-    with pytest.raises(ValueError, match="duplicate"):
-        run_all(tmp_path, quick=True, entries=entries[-1:] * 2)
+
+
+def test_entry_environment_overrides_reach_the_record_and_the_command(tmp_path):
+    e = Entry(ENV, "fl-physics", {"kc_scale": 1.2}, label="stiff", env={"kc": 1.2e8})
+    path = run_entry(e, tmp_path, REPO, quick=True, command=["test"])
+    assert path.name == "Duffing-v0__stiff__quick.json"
+    rec = load_records(tmp_path)[path.name]
+    assert rec["env_overrides"] == {"kc": 1.2e8}
+    assert rec["agent"]["resolved_config"]["kc"] == pytest.approx(1.44e8)  # 1.2 × 1.2e8
+    assert rec["reproduce"]["command"] == ("fblin-gym evaluate fblin_gym/Duffing-v0 --agent "
+                                           "fl-physics --config kc_scale=1.2 --env "
+                                           "kc=120000000.0 --quick")
+    page = render({path.name: rec})["Duffing-v0.md"]
+    assert "env kc=120000000.0" in page
 
 
 def test_unfinished_training_is_skipped_and_training_info_is_read(tmp_path, capsys):
@@ -234,29 +384,49 @@ def test_unfinished_training_is_skipped_and_training_info_is_read(tmp_path, caps
     cfg = {"format": "fblin_gym.sb3/1", "algo": "ppo", "status": "training",
            "args": {"seed": 3, "total_timesteps": 12345}}
     write_json_atomic(cfg, run / "config.json")
-    entry = Entry(ENV, "sb3", {}, str(run / "model.zip"), label="ppo-s3", group="ppo")
-    assert run_all(tmp_path / "out", quick=True, entries=(entry,)) == []
+    entry = Entry(ENV, "sb3", {}, "ppo_duffing_s3/model.zip", label="ppo-s3", group="ppo")
+    assert run_entries((entry,), tmp_path / "out", quick=True, root=tmp_path) == []
     assert "not finished (status 'training')" in capsys.readouterr().out
 
     class Agent:
         config = {"agent": "sb3-ppo", "seed": 7}
 
-    info = training_info(Agent(), run / "model.zip")
+    info = training_info(Agent(), run / "model.zip", tmp_path)
     # the agent's own config wins; the run's config.json fills what it lacks
     assert info["seed"] == 7 and info["total_timesteps"] == 12345 and info["algo"] == "ppo"
     assert info["status"] == "training"
-    assert training_info(object(), None) is None
+    assert info["run_config"] == "ppo_duffing_s3/config.json"
+    assert training_info(object(), None, tmp_path) is None
 
 
 # -- committed records ------------------------------------------------------------------
 
+def _committed_versions() -> set:
+    versions = set()
+    for p in RESULTS.glob("*.json") if RESULTS.is_dir() else ():
+        try:
+            versions.add(json.loads(p.read_text()).get("version"))
+        except (OSError, ValueError):
+            versions.add(None)
+    return versions
+
+
+_VERSIONS = _committed_versions()
+needs_v2_records = pytest.mark.skipif(
+    _VERSIONS != {2},
+    reason=f"the committed records in leaderboards/results/ are version "
+           f"{sorted(map(str, _VERSIONS)) or 'none'}, not 2: regenerate them with "
+           "`fblin-gym leaderboard --rerun` (these tests run again once they are)")
+
+
 def _committed():
-    return load_records(RESULTS) if RESULTS.is_dir() and any(RESULTS.glob("*.json")) else {}
+    return load_records(RESULTS) if _VERSIONS == {2} else {}
 
 
 def _reproducible(rec):
     ag = rec["agent"]
-    return ag["name"] in AGENTS and (not ag.get("model") or (REPO / ag["model"]).is_file())
+    return ag["name"] in agent_names() and (not ag.get("model")
+                                            or (REPO / ag["model"]).is_file())
 
 
 def _reproduce(rec):
@@ -264,13 +434,11 @@ def _reproduce(rec):
     if ag.get("model_sha256"):
         sha = hashlib.sha256((REPO / ag["model"]).read_bytes()).hexdigest()
         assert sha == ag["model_sha256"], f"model {ag['model']} changed since the record"
-    p = dict(rec["quick_check"]["protocol"])
-    p["band"] = tuple(p["band"])
-    if p.get("extended_band") is not None:
-        p["extended_band"] = tuple(p["extended_band"])
+    proto = Protocol(**rec["quick_check"]["protocol"])
     model = str(REPO / ag["model"]) if ag.get("model") else None
-    new = evaluate(lambda n: make_agent(ag["name"], rec["env_id"], n, model=model,
-                                        **ag["config"]), rec["env_id"], Protocol(**p)).record
+    new = evaluate(lambda spec, n: make_agent(ag["name"], spec, n, model=model,
+                                              **ag["config"]),
+                   rec["env_id"], proto, env_kwargs=rec.get("env_overrides") or {}).record
     return compare_quick_check(rec["quick_check"]["values"], new)
 
 
@@ -278,10 +446,9 @@ def _reproduce(rec):
 _PREFERENCE = ("mpc-oracle", "open-loop")
 
 
+@needs_v2_records
 def test_committed_pages_are_rendered_from_the_committed_records():
     recs = _committed()
-    if not recs:
-        pytest.skip("no committed result records")
     for name, text in render(recs).items():
         path = REPO / "leaderboards" / name
         assert path.is_file() and path.read_text() == text, \
@@ -291,6 +458,14 @@ def test_committed_pages_are_rendered_from_the_committed_records():
         assert get_field(rec, "quick_check.protocol.name") == "quick"
 
 
+@needs_v2_records
+def test_every_entry_has_a_committed_record():
+    recs = _committed()
+    for e in load_entries(ENTRIES_FILE):
+        assert record_path(e, RESULTS).name in recs, e
+
+
+@needs_v2_records
 def test_one_committed_record_is_reproduced_by_the_quick_protocol():
     recs = [r for r in _committed().values() if _reproducible(r)]
     if not recs:
@@ -301,6 +476,7 @@ def test_one_committed_record_is_reproduced_by_the_quick_protocol():
 
 
 @pytest.mark.slow
+@needs_v2_records
 @pytest.mark.parametrize("fname", sorted(_committed()) or ["<none>"])
 def test_every_committed_record_is_reproduced(fname):
     rec = _committed().get(fname)

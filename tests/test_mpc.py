@@ -23,6 +23,7 @@ from fblin_gym.control import (
 from fblin_gym.ident.model import PNLSSModel
 from fblin_gym.signals.multisine import multisine, odd_lines
 from fblin_gym.systems import duffing, plant_arrays, rk4_hold_batch, zoh, zoh_input_matrix
+from fblin_gym.systems.basis import as_basis
 
 TABLE_B1 = PNLSSModel(
     A=[[0.9992, 0.02428], [-0.02070, 0.9994]], B=[-2.468e-3, 2.916e-4],
@@ -30,8 +31,12 @@ TABLE_B1 = PNLSSModel(
     exponents=(2, 3), dt=1e-3)
 
 
-def zeta(y, exps):
-    return np.array([y ** p for p in exps])
+def zeta(y, basis):
+    """ζ(y) in plain numpy (monomials y**p, or any built-in basis term)."""
+    bas = as_basis(basis)
+    if bas.is_monomial:
+        return np.array([y ** p for p in bas.exponents])
+    return bas.eval(y)
 
 
 def random_model(rng, n, exps, D=0.0, scale_e=0.3, min_phase=False):
@@ -49,8 +54,8 @@ def random_model(rng, n, exps, D=0.0, scale_e=0.3, min_phase=False):
             if np.max(np.abs(zeros)) > 0.9:
                 continue
         break
-    E = rng.normal(size=(n, len(exps))) * scale_e
-    return PNLSSModel(A=A, B=B, C=C, D=D, E=E, exponents=exps, dt=1.0)
+    E = rng.normal(size=(n, len(as_basis(exps)))) * scale_e
+    return PNLSSModel(A=A, B=B, C=C, D=D, E=E, basis=exps, dt=1.0)
 
 
 def duffing_pnlss(D=0.0, dt=1e-3):
@@ -90,7 +95,7 @@ def velocity_prediction(model, Np, dx0, ybar0, u_prev, dU, dz, feedthrough):
 def dense_mpc_input(model, Q, R, Np, x_hat, x_prev, y_hat, y_prev, u_prev, ref, feedthrough):
     """u(i) minimising (2.8) directly: dense least squares on the full cost."""
     n, s = model.order, model.n_monomials
-    dz = disturbance_estimate(model.exponents, Np, y_hat, y_prev, ref)
+    dz = disturbance_estimate(model.basis, Np, y_hat, y_prev, ref)
     dx0 = x_hat - x_prev
     ybar0 = y_hat - model.D * u_prev
     Y0 = velocity_prediction(model, Np, dx0, ybar0, u_prev, np.zeros(Np), dz, feedthrough)
@@ -127,10 +132,11 @@ def test_augmented_model_reproduces_original_model():
 
 
 @pytest.mark.parametrize("feedthrough", ["thesis", "sampled"])
-@pytest.mark.parametrize("n,exps", [(1, (3,)), (2, (2, 3)), (4, (3,)), (3, (2, 3, 5))])
+@pytest.mark.parametrize("n,exps", [(1, (3,)), (2, (2, 3)), (4, (3,)), (3, (2, 3, 5)),
+                                    (2, "y|y|, tanh(y/0.5)"), (3, "y^2, y|y|^2")])
 def test_prediction_matrices_match_original_model(n, exps, feedthrough):
     """(A.7) with the true ΔG equals a forward simulation of (2.1)."""
-    rng = np.random.default_rng(n + len(exps))
+    rng = np.random.default_rng(n + len(as_basis(exps)))
     m = random_model(rng, n, exps, D=0.7)
     Np = 6
     pm = prediction_matrices(m, Np, feedthrough)
@@ -160,16 +166,16 @@ def test_prediction_matrices_match_original_model(n, exps, feedthrough):
         ps = prediction_matrices(m, Np_s, feedthrough)
         np.testing.assert_array_equal(ps.Sx, pm.Sx[:Np_s])
         np.testing.assert_array_equal(ps.Su, pm.Su[:Np_s, :Np_s])
-        np.testing.assert_array_equal(ps.Sg, pm.Sg[:Np_s, :Np_s * len(exps)])
+        np.testing.assert_array_equal(ps.Sg, pm.Sg[:Np_s, :Np_s * len(m.basis)])
 
 
 @pytest.mark.parametrize("feedthrough", ["thesis", "sampled"])
 def test_gains_match_dense_solution_random_models(feedthrough):
     rng = np.random.default_rng(1)
     Np_max = 7
-    for trial in range(6):
+    for trial in range(8):
         n = 1 + trial % 4
-        exps = [(3,), (2, 3), (2, 3, 4)][trial % 3]
+        exps = [(3,), (2, 3), (2, 3, 4), "y|y|, tanh(y/0.5)"][trial % 4]
         m = random_model(rng, n, exps, D=rng.normal() * 0.5)
         Q, R = 10.0 ** rng.uniform(0, 6), 10.0 ** rng.uniform(-2, 1)
         g = mpc_gains(m, Q, R, Np_max, feedthrough)
@@ -230,7 +236,7 @@ def closed_loop_pnlss(plant, mpc, ref_model, v, Np_max, control=True):
             u = (mpc.step(x[None], np.array([y]), prev[None], i, np.array([u_prev]))[0]
                  if control else vk)
             x = plant.A @ x + plant.B * u + plant.E @ zeta(plant.C @ x + plant.D * u,
-                                                           plant.exponents)
+                                                           plant.basis)
             u_prev = u
         x_ref = x_ref_next
     return np.array(y_out), np.array(y_ref_out)

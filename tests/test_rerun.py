@@ -9,7 +9,7 @@ pytest.importorskip("rerun")
 
 from rerun.chunk import RrdReader
 
-from baselines.registry import make_agent
+from fblin_gym.agents import make_agent
 from fblin_gym.benchmark.protocol import evaluate, get_protocol
 from fblin_gym.envs import env_spec
 from fblin_gym.viz.rerun_log import (
@@ -28,7 +28,7 @@ def ev():
     # branch of the entity tree is logged.  Shorter than "quick": 3 × 3 periods of 4 s.
     proto = get_protocol(ENV, "quick", n_realisations=3, n_points=400, sine_seconds=1.0,
                          sine_transient_seconds=0.5)
-    return evaluate(lambda n: make_agent("mpc-oracle", ENV, n), ENV, proto)
+    return evaluate(lambda spec, n: make_agent("mpc-oracle", spec, n), ENV, proto)
 
 
 def _read(path):

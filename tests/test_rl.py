@@ -1,6 +1,9 @@
 """RL wrappers, the SB3 agent adapter and tiny training smoke runs (docs/rl.md)."""
 
+import base64
+import io
 import json
+import pickle
 import zipfile
 from pathlib import Path
 
@@ -11,8 +14,8 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 import fblin_gym.envs  # noqa: F401
-from baselines.registry import make_agent
 from baselines.rl import common, train_ppo, train_sac, train_td3
+from fblin_gym.agents import make_agent
 from fblin_gym.benchmark.rollout import rollout
 from fblin_gym.envs import env_spec
 from fblin_gym.envs.wrappers import LimitAction, ResidualAction, absolute_action, wrap_action
@@ -209,6 +212,10 @@ def test_sb3_agent_rejects_missing_and_corrupt_files(tmp_path):
         make_agent("sb3", REAL, 1, model=str(tmp_path / "nope.zip"))
     with pytest.raises(ValueError, match="observations of length"):
         make_agent("sb3", IDEAL, 1, model=str(path))
+    with pytest.raises(ValueError, match="torch_threads"):
+        make_agent("sb3", REAL, 1, model=str(path), torch_threads=0)
+    with pytest.raises(ValueError, match="does not accept configuration"):
+        make_agent("sb3", REAL, 1, model=str(path), threads=2)
     # truncated zip
     bad = tmp_path / "bad"
     bad.mkdir()
@@ -220,7 +227,16 @@ def test_sb3_agent_rejects_missing_and_corrupt_files(tmp_path):
     # a valid zip that is not an SB3 model
     with zipfile.ZipFile(bad / "model.zip", "w") as zf:
         zf.writestr("data", "{not json")
-    with pytest.raises(ValueError, match="could not load"):
+    with pytest.raises(ValueError, match=r"no policy\.pth \(not an SB3 model zip\)"):
+        make_agent("sb3", REAL, 1, model=str(bad / "model.zip"))
+    # weights of another architecture than config.json describes
+    import torch
+
+    buf = io.BytesIO()
+    torch.save({"mlp_extractor.policy_net.0.weight": torch.zeros(3, 3)}, buf)
+    with zipfile.ZipFile(bad / "model.zip", "w") as zf:
+        zf.writestr("policy.pth", buf.getvalue())
+    with pytest.raises(ValueError, match="do not fit the PPO policy"):
         make_agent("sb3", REAL, 1, model=str(bad / "model.zip"))
     # missing / corrupt statistics
     (bad / "model.zip").write_bytes(path.read_bytes())
@@ -230,6 +246,51 @@ def test_sb3_agent_rejects_missing_and_corrupt_files(tmp_path):
     (bad / "vecnormalize.json").unlink()
     with pytest.raises(ValueError, match="observation statistics not found"):
         make_agent("sb3", REAL, 1, model=str(bad))
+
+
+class _Touch:
+    """Unpickling this creates a file: proof that a loader ran code from the model file."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_sb3_agent_never_unpickles_the_model_file(tmp_path):
+    """Only ``policy.pth`` is read, with ``torch.load(weights_only=True)``: pickled objects in
+    the zip's ``data`` (SB3's ``:serialized:`` entries) or in ``policy.pth`` never run."""
+    import torch
+
+    _model, _venv, path = _tiny_model(tmp_path)
+    u_ref, _ = make_agent("sb3", REAL, 1, model=str(path)).predict(
+        np.zeros((1, env_spec(REAL).obs_dim)))
+    sentinel = tmp_path / "pwned"
+    payload = base64.b64encode(pickle.dumps(_Touch(sentinel))).decode()
+    with zipfile.ZipFile(path) as zf:
+        members = {n: zf.read(n) for n in zf.namelist()}
+    data = json.loads(members["data"])
+    data["policy_class"] = {":type:": "<class 'type'>", ":serialized:": payload}
+    data["observation_space"] = {":type:": "<class 'type'>", ":serialized:": payload}
+    members["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(path, "w") as zf:
+        for n, raw in members.items():
+            zf.writestr(n, raw)
+    agent = make_agent("sb3", REAL, 1, model=str(path))  # the weights are intact: it loads
+    u, _ = agent.predict(np.zeros((1, env_spec(REAL).obs_dim)))
+    np.testing.assert_array_equal(u, u_ref)
+    assert not sentinel.exists()
+    # a pickled object in place of the weights is refused, not executed
+    buf = io.BytesIO()
+    torch.save({"w": _Touch(sentinel)}, buf)
+    members["policy.pth"] = buf.getvalue()
+    with zipfile.ZipFile(path, "w") as zf:
+        for n, raw in members.items():
+            zf.writestr(n, raw)
+    with pytest.raises(ValueError, match="not a plain tensor state dict"):
+        make_agent("sb3", REAL, 1, model=str(path))
+    assert not sentinel.exists()
 
 
 def test_obs_normaliser_validates():

@@ -20,6 +20,7 @@ from fblin_gym.systems import (
     zoh,
     zoh_input_matrix,
 )
+from fblin_gym.systems.basis import Basis, Term
 
 DT = 1e-3
 
@@ -62,14 +63,72 @@ def test_lure_system_validation_and_immutability():
         sys_.A[0, 0] = 1.0
     with pytest.raises(ValueError, match="square"):
         LureSystem(np.zeros((2, 3)), [0, 1], [1, 0])
-    with pytest.raises(ValueError, match="exponents"):
+    with pytest.raises(ValueError, match="p >= 2"):
         LureSystem(sys_.A, sys_.B, sys_.C, 0.0, np.zeros((2, 1)), (1,))
+    with pytest.raises(ValueError, match="exponent of a 'pow' term"):
+        LureSystem(sys_.A, sys_.B, sys_.C, 0.0, np.zeros((2, 1)), (0,))
+    with pytest.raises(ValueError, match="duplicate basis term"):
+        LureSystem(sys_.A, sys_.B, sys_.C, 0.0, np.zeros((2, 2)), (3, 3))
+    with pytest.raises(TypeError, match="basis terms"):
+        LureSystem(sys_.A, sys_.B, sys_.C, 0.0, np.zeros((2, 1)), (True,))
     with pytest.raises(ValueError, match="E must have shape"):
         LureSystem(sys_.A, sys_.B, sys_.C, 0.0, np.zeros((2, 1)), (2, 3))
     with pytest.raises(ValueError, match="finite"):
         LureSystem([[0, 1], [np.nan, 0]], [0, 1], [1, 0])
     with pytest.raises(ValueError, match="k must be"):
         duffing(k=-1.0)
+
+
+def test_basis_forms_are_equivalent_and_non_monomials_have_no_exponents():
+    sys_ = duffing()
+    E = np.asarray(sys_.E)
+    for form in ((2, 3), "y^2, y^3", Basis.powers(2, 3), Basis([Term("pow", 2), 3])):
+        other = LureSystem(sys_.A, sys_.B, sys_.C, 0.0, E, form)
+        assert other.basis == sys_.basis and other.exponents == (2, 3)
+    assert LureSystem(sys_.A, sys_.B, sys_.C, 0.0, E, exponents=(2, 3)).basis == sys_.basis
+    odd = LureSystem(sys_.A, sys_.B, sys_.C, 0.0, E, "y|y|, tanh(y/0.001)")
+    assert odd.basis.labels == ("y|y|", "tanh(y/0.001)") and not odd.basis.is_monomial
+    with pytest.raises(ValueError, match="not made of monomials"):
+        odd.exponents  # noqa: B018
+    # ζ(y) in closed form
+    y = np.linspace(-2e-3, 2e-3, 9)
+    np.testing.assert_array_equal(odd.zeta(y), np.stack([y * np.abs(y), np.tanh(y / 1e-3)], -1))
+    x = np.c_[y, 0.1 * y]
+    dx = odd.rhs(x, 0.3)
+    np.testing.assert_allclose(
+        dx[:, 1], -500.0 * y - 0.1 * y + 0.3 + E[1, 0] * y * np.abs(y)
+        + E[1, 1] * np.tanh(y / 1e-3), rtol=1e-12)
+
+
+def test_simulate_non_monomial_basis_matches_dop853():
+    """Signed powers and tanh run in the compiled kernel; DOP853 on ``rhs`` is the truth."""
+    base = duffing()
+    # y|y| softening of 20 % of the linear spring at 1 mm, a saturating tanh stiffener
+    E = np.array([[0.0, 0.0, 0.0], [-0.2 * 500.0 / 1e-3, -50.0 * 1e-3, 1e8]])
+    sys_ = LureSystem(base.A, base.B, base.C, 0.0, E, "y|y|, tanh(y/0.001), y^3")
+    u = held_multisine(0.12, 4, seconds=5.0)
+    y_ref = reference_solution(sys_, u, DT, hold=10)
+    y = simulate(sys_, u, DT)
+    assert np.max(np.abs(y - y_ref)) < 1e-8 * np.sqrt(np.mean(y_ref ** 2))
+    # the nonlinear terms matter: the linear part alone differs by far more
+    y_lin = simulate(sys_.linear_part(), u, DT)
+    assert np.max(np.abs(y_lin - y_ref)) > 1e-3 * np.sqrt(np.mean(y_ref ** 2))
+
+
+def test_user_term_equals_builtin_power_bitwise():
+    """A compiled user function y·y·y is the built-in y^3, operation for operation."""
+    @njit
+    def cube(y):
+        return y * y * y
+
+    base = duffing()
+    E = np.asarray(base.E)
+    plant_pow = LureSystem(base.A, base.B, base.C, 0.0, E, (2, 3))
+    plant_user = LureSystem(base.A, base.B, base.C, 0.0, E,
+                            Basis([Term("pow", 2), Basis.user(cube, name="cube")]))
+    assert plant_user.basis.labels == ("y^2", "user:cube") and plant_user.basis.has_user
+    u = held_multisine(0.12, 5, seconds=2.0)
+    assert np.array_equal(simulate(plant_user, u, DT), simulate(plant_pow, u, DT))
 
 
 # ---------------------------------------------------------------------- ZOH

@@ -14,6 +14,7 @@ from numba import njit
 from fblin_gym.control import UKF, merwe_weights, ukf_filter, ukf_noise
 from fblin_gym.ident.model import PNLSSModel
 from fblin_gym.signals.multisine import full_lines, multisine
+from fblin_gym.systems.basis import Basis
 
 TABLE_B1 = PNLSSModel(
     A=[[0.9992, 0.02428], [-0.02070, 0.9994]], B=[-2.468e-3, 2.916e-4],
@@ -58,8 +59,9 @@ def filterpy_run(model, Q, R, u, y, x0, P0, alpha, beta=2.0, kappa=0.0):
 
     def fx(x, dt, u):
         ym = model.C @ x + model.D * u
-        return model.A @ x + model.B * u + model.E @ np.array(
-            [ym ** p for p in model.exponents])
+        z = (np.array([ym ** p for p in model.exponents]) if model.basis.is_monomial
+             else model.zeta(ym))  # numpy's own functions for the other terms
+        return model.A @ x + model.B * u + model.E @ z
 
     def hx(x, u):
         return np.array([model.C @ x + model.D * u])
@@ -127,6 +129,45 @@ def test_matches_filterpy_random_models(n, exps, kappa):
     for alpha in (1.0, 0.3):
         xf, _, Pf = ukf_filter(m, Q, R, u[None], y[None], x0, P0, alpha=alpha, kappa=kappa)
         xs, Ps = filterpy_run(m, Q, R, u, y, x0, P0, alpha, kappa=kappa)
+        assert rel_err(xf[0], xs) < 1e-9
+        assert rel_err(Pf[0], Ps) < 1e-9
+
+
+def simulate_numpy(model, u):
+    """PNLSS (1.3) record in plain numpy, env sampling, any built-in basis."""
+    x = np.zeros(model.order)
+    y = np.empty(u.size)
+    up = 0.0
+    for k in range(u.size):
+        y[k] = model.C @ x + model.D * up
+        ym = model.C @ x + model.D * u[k]
+        x = model.A @ x + model.B * u[k] + model.E @ model.zeta(ym)
+        up = u[k]
+    return y
+
+
+@pytest.mark.parametrize("basis", ["y|y|, tanh(y/0.5)", "y^2, y|y|^2, tanh(y/2)"])
+def test_matches_filterpy_non_monomial_basis(basis):
+    """Signed powers and tanh in the compiled UKF against filterpy on numpy's functions."""
+    n = 3
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(n, n))
+    A *= 0.9 / np.max(np.abs(np.linalg.eigvals(A)))
+    s = len(Basis.parse(basis))
+    m = PNLSSModel(A=A, B=rng.normal(size=n), C=rng.normal(size=n), D=0.3,
+                   E=0.05 * rng.normal(size=(n, s)), basis=basis, dt=1.0)
+    u = 0.3 * rng.standard_normal(400)
+    y = simulate_numpy(m, u)
+    assert np.all(np.isfinite(y)) and np.abs(y).max() < 10
+    # the nonlinearity is not negligible: the linear part alone gives another record
+    assert np.std(y - simulate_numpy(m.linear_part(), u)) > 0.01 * np.std(y)
+    y = y + 0.05 * rng.standard_normal(u.size)
+    Q = 1e-3 * np.eye(n) + 1e-4 * np.ones((n, n))
+    R = 0.05 ** 2
+    x0, P0 = 0.1 * rng.standard_normal(n), 0.1 * np.eye(n)
+    for alpha in (1.0, 0.3):
+        xf, _, Pf = ukf_filter(m, Q, R, u[None], y[None], x0, P0, alpha=alpha)
+        xs, Ps = filterpy_run(m, Q, R, u, y, x0, P0, alpha)
         assert rel_err(xf[0], xs) < 1e-9
         assert rel_err(Pf[0], Ps) < 1e-9
 
