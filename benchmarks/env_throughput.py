@@ -52,13 +52,14 @@ def vector_steps_per_s(env_id: str, n_envs: int, n: int, actions) -> float:
 
 
 def open_loop_protocol_seconds() -> float:
+    """One open-loop rollout of the thesis-size protocol (10 x 5 x 40000 samples)."""
     env_id = "fblin_gym/Duffing-v0"
     proto = get_protocol(env_id, "thesis")
     spec = env_spec(env_id)
     t = time.perf_counter()
     venv = make_vec(env_id, proto.n_realisations)
-    rollout(OpenLoopAgent(spec.observation_layout), env_id, proto.n_realisations, proto.seed,
-            options=proto.reset_options(), env=venv)
+    rollout(OpenLoopAgent(spec.observation_layout), venv, seed=proto.seed,
+            options=proto.reset_options())
     return time.perf_counter() - t
 
 

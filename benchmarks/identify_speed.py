@@ -62,8 +62,9 @@ def main():
     print(f"data: {R} x {P} x {N} samples generated in {t_data:.1f} s "
           f"(std y = {np.std(y[:, 1:]):.3e} m)")
 
-    model, rep = identify(u[:-1], y[:-1], u[-1], y[-1], FS, lines.excited, order=2,
-                          exponents=(2, 3), progress=True if args.progress else None)
+    model, rep = identify(u[:-1], y[:-1], FS, (2, 3), 2, u_val=u[-1], y_val=y[-1],
+                          excited=lines.excited, n_transient=1,
+                          progress=True if args.progress else None)
     print("\nstage timing [s]")
     for k, v in rep["timing"].items():
         print(f"  {k:<11} {v:8.2f}")
@@ -106,6 +107,27 @@ def main():
         print("0.22 N RMS multisine: the identified model BLOWS UP")
     print(f"\ntotal identify time {rep['timing']['total']:.1f} s "
           f"(budget 120 s; data generation excluded)")
+    quick()
+
+
+def quick():
+    """``fblin-gym identify fblin_gym/Duffing-v0 --quick``: compute time and fresh error."""
+    from fblin_gym.benchmark.identification import identify_task
+
+    identify_task("fblin_gym/Duffing-v0", quick=True)  # compiled kernels in place
+    t0 = time.perf_counter()
+    model, rep, spec = identify_task("fblin_gym/Duffing-v0", quick=True)
+    wall = time.perf_counter() - t0
+    N = 10000
+    lines = full_lines(N, FS, f_max=50.0)
+    u = np.tile(multisine(lines, 0.12, np.random.default_rng(7)), 4)
+    y = plant_simulate(spec.plant, u, dt=1 / FS)
+    err = 100 * np.std(y[-N:] - simulate(model, u)[-N:]) / np.std(y[-N:])
+    t = rep["timing"]
+    print(f"quick identification (6 x 3 x 10000 through Duffing-v0): {wall:.2f} s "
+          f"(collect {t['collect']:.2f} s, fit {t['pnlss']:.2f} s; target <= 3 s); "
+          f"validation error {rep['err_nl_pct']:.2f} % (held-out realisation), "
+          f"{err:.2f} % against a fresh noiseless multisine (target <= 3 %)")
 
 
 if __name__ == "__main__":

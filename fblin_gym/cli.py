@@ -103,6 +103,9 @@ def env_table_markdown() -> str:
             obs += f", true state ({s.plant.order})"
         d = getattr(s.plant, "D", 0.0)
         plant = f"{s.plant.name}" + (f", D = {d:g} m/{unit}" if d else "")
+        if s.perturbation is not None:
+            plant += ", drawn per reset: " + ", ".join(
+                f"{k} ±{100 * (hi - 1):.0f} %" for k, (lo, hi) in s.perturbation.ranges.items())
         rows.append(
             f"| `{env_id}` | {plant} | {obs} | {1 / s.dt:g} Hz / {t.fs_outer:g} Hz "
             f"(Np_max = {s.np_max}) | {s.noise_std:g} m | ±{s.u_max:g} {unit} | "
