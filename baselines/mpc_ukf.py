@@ -199,8 +199,8 @@ class MPCUKFAgent:
         return u[:, None], state
 
     def record(self) -> dict:
-        """Per-step values to record: the filtered output ŷ at the current sample."""
-        return {"y_filt": self._y_filt}
+        """Per-step values to record: the UKF's filtered output ŷ (nothing without a UKF)."""
+        return {"y_filt": self._y_filt} if self.ukf is not None else {}
 
     def closed_loop_state(self):
         """The compiled observer + law, for a rollout loop fused with the environment.

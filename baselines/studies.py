@@ -53,7 +53,9 @@ def table_3_3(quick: bool, out: Path) -> None:
                                   "case": name}, sine=False,
                       command=[sys.executable, "-m", "baselines.studies", *sys.argv[1:]])
         write_json_atomic(ev.record, out / f"table_3_3__{name}.json")
-        print(f"Table 3.3 {name}: {ev.record['metrics']['table_3_3']}")
+        t = ev.record["metrics"]["table_3_3"]
+        print(f"Table 3.3 {name:12s}: measured output RMS {t['measured_output_rms_m']:.3e} m, "
+              f"MPC error {t['mpc_error_pct']:.4f} %, UKF error {t['ukf_error_pct']:.2f} %")
 
 
 def feedthrough(quick: bool, out: Path) -> None:
@@ -75,7 +77,9 @@ def feedthrough(quick: bool, out: Path) -> None:
                     f"suppression_{k}": v for k, v in s5.items()}}
                 tag = f"{rate.replace(' ', '')}__{'D-ignored' if ignore else 'D-' + conv}"
                 write_json_atomic(ev.record, out / f"feedthrough__{tag}.json")
-                print(f"feedthrough {rate} {cfg}: (0,5] Hz {s5}")
+                print(f"feedthrough {rate}, D {'ignored' if ignore else 'included'}, "
+                      f"{conv} convention: suppression up to 5 Hz odd "
+                      f"{s5['odd']:.1f} dB, even {s5['even']:.1f} dB")
 
 
 def _f(x, spec):

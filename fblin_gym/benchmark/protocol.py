@@ -297,6 +297,7 @@ def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
         tr = round(proto.sine_transient_seconds / spec.dt)
         ro_s = run(agent_factory(spec, 1), s_opts, n_envs=1)
         record["sine"] = {"amplitude": spec.task.sine_amplitude,
+                          "amplitude_unit": spec.input_unit,
                           "frequency": spec.task.sine_frequency,
                           "seconds": proto.sine_seconds, **_sine_metrics(ro_s, tr)}
         if open_loop:

@@ -179,7 +179,8 @@ def rollout(agent, env, n_envs: int | None = None, seed: int = 0,
         if why == fused_mod.STOP_DONE and terminated.any() and stop_on_termination:
             stopped_at = t - 1
             T = t
-        extra["y_filt"] = ycol
+        if use_ukf:  # the filtered output, as the agent's record() reports it
+            extra["y_filt"] = ycol
         steps = ()
         if bar is not None:
             bar.close()
