@@ -12,12 +12,17 @@ from __future__ import annotations
 from fblin_gym.agents import AgentEntry
 
 __all__ = ["ALL", "FL_INVERSE", "FL_IO", "FL_PHYSICS", "FL_PHYSICS_UKF", "MPC_ORACLE",
-           "MPC_UKF", "SB3"]
+           "MPC_UKF", "MPC_UKF_ROBUST", "SB3"]
 
 MPC_UKF = AgentEntry(
     "mpc-ukf", "baselines.mpc_ukf:make_mpc_ukf",
     "linearising MPC + UKF on an identified PNLSS model (thesis baseline; default model: "
     "the task's)")
+MPC_UKF_ROBUST = AgentEntry(
+    "mpc-ukf-robust", "baselines.mpc_ukf_robust:make_mpc_ukf_robust",
+    "MPC + joint UKF estimating online the scale of each nonlinearity column and matched "
+    "corrections of the linear part (noise levels from the model's identification record; "
+    "default model: the task's)")
 MPC_ORACLE = AgentEntry(
     "mpc-oracle", "baselines.mpc_ukf:make_oracle",
     "MPC on the exact ZOH model with the true state (Ideal envs, thesis 3.1)")
@@ -42,4 +47,4 @@ FL_INVERSE = AgentEntry(
     "data-driven one-step inverse of the identified PNLSS model (relative degree 1, "
     "deadbeat; exact-ZOH model + true state on Ideal envs)")
 
-ALL = (MPC_UKF, MPC_ORACLE, SB3, FL_PHYSICS, FL_PHYSICS_UKF, FL_IO, FL_INVERSE)
+ALL = (MPC_UKF, MPC_UKF_ROBUST, MPC_ORACLE, SB3, FL_PHYSICS, FL_PHYSICS_UKF, FL_IO, FL_INVERSE)
