@@ -63,7 +63,13 @@ def atomic_output(path, mode: str = "w", make_parents: bool = True):
     path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
     if make_parents:
-        parent.mkdir(parents=True, exist_ok=True)
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+        except (FileExistsError, NotADirectoryError):
+            raise ValueError(f"cannot write {path}: {parent} is not a directory") from None
+        except OSError as exc:
+            raise ValueError(f"cannot write {path}: cannot create the directory {parent} "
+                             f"({exc.strerror or exc})") from None
     elif not parent.is_dir():
         raise ValueError(f"directory {parent} does not exist")
     _remove_stale(parent, path.name)

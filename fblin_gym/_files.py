@@ -3,16 +3,19 @@
 Every reader in the package (model files, data files, trained-policy files, result records)
 goes through :func:`read_limited`, so a path that is a device (``/dev/zero``), a FIFO, a
 directory, or a link to one of them is refused before anything is read, and no file is read
-beyond its cap (a link to a huge file cannot exhaust memory).
+beyond its cap (a link to a huge file cannot exhaust memory).  JSON read from such files goes
+through :func:`parse_json`: duplicate keys, deep nesting and (optionally) NaN/Infinity are
+refused with a ``ValueError`` naming the file.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import stat
 from pathlib import Path
 
-__all__ = ["MAX_JSON_BYTES", "check_regular_file", "read_limited"]
+__all__ = ["MAX_JSON_BYTES", "check_regular_file", "parse_json", "read_limited"]
 
 MAX_JSON_BYTES = 64 * 1024 * 1024
 """Cap on a JSON file (model file, record, configuration): 64 MiB."""
@@ -67,3 +70,35 @@ def read_limited(path, max_bytes: int = MAX_JSON_BYTES, what: str = "file") -> b
     if len(data) > max_bytes:
         raise ValueError(f"{what} {p} is larger than the limit of {max_bytes} bytes")
     return data
+
+
+def _reject_constant(name):
+    raise ValueError(f"non-finite number {name}")
+
+
+def _unique_keys(pairs):
+    """``object_pairs_hook`` refusing duplicate keys (JSON readers disagree on which wins)."""
+    d = {}
+    for k, v in pairs:
+        if k in d:
+            raise ValueError(f"duplicate key {k!r} in a JSON object (two values for one field "
+                             "are ambiguous)")
+        d[k] = v
+    return d
+
+
+def parse_json(text: str, where: str, constants: bool = True):
+    """Parse JSON ``text`` strictly; every failure is a ``ValueError`` naming ``where``.
+
+    Duplicate keys in an object and nesting too deep for the parser are refused, and so are
+    ``NaN``/``Infinity`` unless ``constants``.
+    """
+    kw = {} if constants else {"parse_constant": _reject_constant}
+    try:
+        return json.loads(text, object_pairs_hook=_unique_keys, **kw)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{where}: not valid JSON (truncated or corrupt): {exc}") from None
+    except RecursionError:
+        raise ValueError(f"{where}: not valid JSON here (nested too deeply)") from None
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None

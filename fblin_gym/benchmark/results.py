@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_output
-from .._files import MAX_JSON_BYTES, read_limited
+from .._files import MAX_JSON_BYTES, parse_json, read_limited
 
 __all__ = ["RESULT_FORMAT", "format_record", "provenance", "read_json", "to_jsonable",
            "write_json_atomic"]
@@ -96,11 +96,10 @@ def read_json(path, expect_format: str | None = None) -> dict:
     path = Path(path)
     raw = read_limited(path, MAX_JSON_BYTES, what="JSON file")
     try:
-        data = json.loads(raw.decode("utf-8"))
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise ValueError(f"{path}: not a UTF-8 text file ({e})") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    data = parse_json(text, str(path))
     if expect_format is not None and (not isinstance(data, dict)
                                       or data.get("format") != expect_format):
         raise ValueError(f"{path}: expected a {expect_format!r} file, found format "
@@ -173,6 +172,8 @@ def format_record(rec: dict) -> str:
         if s.get("filtered_tracking_error_pct") is not None:
             extra = f", filtered − ref {_pct(s['filtered_tracking_error_pct'])}"
         ol = s.get("open_loop", {}).get("tracking_error_pct")
-        lines.append(f"  sine test {s['amplitude']:g} @ {s['frequency']:g} Hz: tracking error "
+        unit = s.get("amplitude_unit", "")
+        lines.append(f"  sine test {s['amplitude']:g} {unit} @ {s['frequency']:g} Hz: "
+                     f"tracking error "
                      f"{_pct(s['tracking_error_pct'])}{extra} (open loop {_pct(ol)})")
     return "\n".join(lines)

@@ -44,8 +44,9 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from ..systems import LureSystem, rk4_substeps
 from . import _kernels as K
-from .spec import TaskSpec
+from .spec import MAX_SUBSTEPS, TaskSpec
 from .tasks import check_task_options, make_task
 
 __all__ = ["INFO_KEYS", "BatchSim", "LureEnv", "LureVectorEnv"]
@@ -179,13 +180,23 @@ class BatchSim:
                     self.spec.ideal, self.OBS)
 
     def check_x0(self, x0) -> np.ndarray:
-        """``options['x0']`` as a finite float64 array of the plant's order (or an error)."""
+        """``options['x0']`` as a finite float64 array of the plant's order (or an error).
+
+        The initial output ``C x0`` must lie in the safe range ``|y| <= y_max``: an episode
+        cannot start outside it.
+        """
         a = np.asarray(x0)
         n = self.spec.plant.order
         if a.dtype.kind not in "iuf" or a.shape != (n,) or not np.all(np.isfinite(a)):
             raise ValueError(f"options['x0'] must be a finite real array of shape ({n},), got "
                              f"{x0!r}")
-        return a.astype(np.float64)
+        a = a.astype(np.float64)
+        with np.errstate(over="ignore", invalid="ignore"):
+            y0 = float(np.dot(np.asarray(self.spec.plant.C, dtype=np.float64), a))
+        if not (np.isfinite(y0) and abs(y0) <= self.spec.y_max):
+            raise ValueError(f"options['x0'] gives the initial output y = C x0 = {y0:g}, outside "
+                             f"the safe range |y| <= y_max = {self.spec.y_max:g}")
+        return a
 
     @property
     def kernel_args(self) -> tuple:
@@ -224,6 +235,12 @@ class BatchSim:
             If an input is not finite (nothing is changed then).
         """
         if self._refill:
+            # the refill draws from the rows' generators: reject a bad input first, so a
+            # rejected step leaves the random streams (and everything else) as they were
+            if not np.all(np.isfinite(U)):
+                s = self.spec
+                raise ValueError(f"action must be finite (plant input in [-{s.u_max}, "
+                                 f"{s.u_max}]; larger values are clipped), got {U!r}")
             self._refill_noise()
             self._refill = False
         # One serial compiled call for the whole batch.  A prange split over the two
@@ -292,7 +309,15 @@ def _check_plant_option(spec: TaskSpec, options: dict) -> None:
     if bad:
         raise ValueError(f"options['plant_params'] has unknown parameter(s) {bad}; accepted: "
                          f"{sorted(spec.family.params)}")
-    spec.plant_for(params)  # validates the values (clear errors naming the parameter)
+    plant = spec.plant_for(params)  # validates the values (clear errors naming the parameter)
+    if isinstance(plant, LureSystem) and spec.n_sub == 0:
+        # the task integrates every row with the substeps its perturbation box needs: a plant
+        # outside the box that needs more would be integrated inaccurately, without a word
+        need, have = rk4_substeps(plant, spec.dt, max_substeps=MAX_SUBSTEPS), spec.substeps()
+        if need > have:
+            raise ValueError(f"options['plant_params'] {dict(params)} give a plant that needs "
+                             f"{need} RK4 substeps per sample; {spec.env_id or 'this task'} "
+                             f"integrates with {have} (enough for its perturbation box)")
 
 
 def _plant_info(sim, rows) -> dict:

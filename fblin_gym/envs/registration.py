@@ -57,8 +57,12 @@ def register_spec(spec: TaskSpec, overwrite: bool = False) -> str:
             raise ValueError(f"environment id {env_id!r} is already registered; choose another "
                              "id or pass overwrite=True")
         del gym.registry[env_id]
+    # No passive env checker: Gymnasium's PassiveEnvChecker marks its first reset/step as
+    # checked before running it, so when that first call is rejected (bad options or action)
+    # the wrapper is left without its reference data and the next step raises an unrelated
+    # TypeError.  The environments are checked with gymnasium's check_env in the tests.
     gym.register(id=env_id, entry_point=ENTRY_POINT, vector_entry_point=VECTOR_ENTRY_POINT,
-                 kwargs={"spec": spec}, disable_env_checker=False)
+                 kwargs={"spec": spec}, disable_env_checker=True)
     return env_id
 
 

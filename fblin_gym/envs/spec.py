@@ -35,10 +35,19 @@ from ..systems import LureSystem, rk4_substeps, zoh
 from ..systems.basis import Basis, as_basis
 from ..systems.beam import BeamPlant
 from ..systems.family import PlantFamily
-from .tasks import TaskDefaults
+from .tasks import MAX_TASK_GAIN, TaskDefaults
 
-__all__ = ["BaselineTuning", "IdentProtocol", "Perturbation", "Protocol", "RobustnessProtocol",
-           "TaskSpec", "plant_description"]
+__all__ = ["MAX_MAGNITUDE", "MAX_SUBSTEPS", "MIN_MAGNITUDE", "BaselineTuning", "IdentProtocol",
+           "Perturbation", "Protocol", "RobustnessProtocol", "TaskSpec", "plant_description"]
+
+MIN_MAGNITUDE = 1e-12
+MAX_MAGNITUDE = 1e12
+"""Range of the action bound ``u_max``, the safe range ``y_max`` and the reward scale
+``y_scale`` (in the plant's units): wide enough for any physical unit, narrow enough that
+rewards, penalties and targets cannot overflow."""
+
+MAX_SUBSTEPS = 10_000
+"""Most RK4 substeps per agent sample (``n_sub``, or the number the stiffness rule needs)."""
 
 
 def _band(name: str, band) -> tuple[float, float]:
@@ -446,11 +455,23 @@ class TaskSpec:
         object.__setattr__(self, "np_max", as_int("np_max", self.np_max, ge=1, le=10_000))
         object.__setattr__(self, "noise_std", as_float("noise_std", self.noise_std, ge=0))
         object.__setattr__(self, "ideal", as_bool("ideal", self.ideal))
+        # bounded magnitudes: the reward -((y - y_ref)/y_scale)², the unsafe penalty and the
+        # target driven by tasks up to MAX_TASK_GAIN·u_max all stay finite in float64
         for name in ("u_max", "y_max", "y_scale"):
-            object.__setattr__(self, name, as_float(name, getattr(self, name), gt=0))
-        object.__setattr__(self, "n_sub", as_int("n_sub", self.n_sub, ge=0, le=10_000))
+            object.__setattr__(self, name, as_float(name, getattr(self, name),
+                                                    ge=MIN_MAGNITUDE, le=MAX_MAGNITUDE))
+        if self.noise_std > self.y_max:
+            raise ValueError(f"noise_std must be <= y_max = {self.y_max:g} (noise larger than "
+                             f"the safe range), got {self.noise_std:g}")
+        object.__setattr__(self, "n_sub", as_int("n_sub", self.n_sub, ge=0, le=MAX_SUBSTEPS))
         if not isinstance(self.task, TaskDefaults):
             raise TypeError(f"task must be a TaskDefaults, got {type(self.task).__name__}")
+        v_max = MAX_TASK_GAIN * self.u_max
+        for name in ("rms", "sine_amplitude"):
+            if getattr(self.task, name) > v_max:
+                raise ValueError(f"{name} must be <= {v_max:g} ({MAX_TASK_GAIN:g} × the action "
+                                 f"bound u_max = {self.u_max:g}), got "
+                                 f"{getattr(self.task, name):g}")
         if self.family is not None and not isinstance(self.family, PlantFamily):
             raise TypeError(f"family must be a PlantFamily, got {type(self.family).__name__}")
         for name in ("plant_params", "protocols", "ident", "overrides", "reference"):
@@ -472,6 +493,7 @@ class TaskSpec:
             if bad:
                 raise ValueError(f"perturbed parameter(s) {bad} are not parameters of the "
                                  f"{self.family.name} family: {sorted(self.family.params)}")
+        self.substeps()  # a plant too stiff for dt is refused here, not at the first step
 
     # immutable: copies are the object itself (gym.make deep-copies its kwargs)
     def __copy__(self):
@@ -526,11 +548,11 @@ class TaskSpec:
             return 0
         if self.n_sub > 0:
             return self.n_sub
-        n = rk4_substeps(self.plant, self.dt)
+        n = rk4_substeps(self.plant, self.dt, max_substeps=MAX_SUBSTEPS)
         if self.perturbation is not None:
             for c in self.perturbation.corners(self.plant_params):
                 n = max(n, rk4_substeps(self.family.make(**{**self.plant_params, **c}),
-                                        self.dt))
+                                        self.dt, max_substeps=MAX_SUBSTEPS))
         return n
 
     def plant_for(self, params: Mapping | None):

@@ -5,6 +5,7 @@ Pure wiring of :mod:`fblin_gym.signals`; every random draw uses the generator pa
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -14,7 +15,7 @@ from .._validate import as_float, as_int
 from ..signals import MultisineLines, multisine, odd_lines, sine
 
 __all__ = ["MAX_TASK_GAIN", "MAX_TASK_SAMPLES", "TASK_OPTION_KEYS", "TaskDefaults",
-           "check_task_options", "make_task", "task_kind"]
+           "check_band", "check_task_options", "make_task", "task_kind"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,7 @@ class TaskDefaults:
         if self.n_points * self.n_periods > MAX_TASK_SAMPLES:
             raise ValueError(f"n_points × n_periods must be <= {MAX_TASK_SAMPLES} outer samples, "
                              f"got {self.n_points} × {self.n_periods}")
+        check_band(self.n_points, self.fs_outer, 0.0, self.f_max, "")
         set_(self, "lines_seed", as_int("lines_seed", self.lines_seed, ge=0))
         set_(self, "sine_amplitude", as_float("sine_amplitude", self.sine_amplitude, gt=0))
         set_(self, "sine_frequency", as_float("sine_frequency", self.sine_frequency, gt=0,
@@ -93,6 +95,31 @@ _OPTIONS_BY_TASK = {
     "sine": {"amplitude", "frequency", "n_samples"},
     "array": set(),
 }
+
+
+def check_band(n_points: int, fs: float, f_min: float, f_max: float | None,
+               where: str = "options") -> None:
+    """Raise ``ValueError`` unless the band ``(f_min, f_max]`` holds an odd multisine line.
+
+    The same rule as :func:`fblin_gym.signals.odd_lines` (bins ``1 … ceil(N/2) − 1``, band
+    edges compared on bin indices with a relative tolerance of 1e-9), computed without
+    building the line sets, so a task that could not be generated is refused before any
+    state changes.  ``where`` prefixes the option names in the message (``"options"`` for
+    ``reset`` options, ``""`` for the environment's defaults).
+    """
+    name = (lambda k: f"{where}[{k!r}]") if where else (lambda k: k)
+    hi = fs / 2 if f_max is None else f_max
+    if not f_min < hi:
+        raise ValueError(f"{name('f_min')} must be below {name('f_max')} (the band (f_min, "
+                         f"f_max] of the multisine), got f_min={f_min:g}, f_max={hi:g} Hz")
+    q_lo, q_hi = f_min * n_points / fs, hi * n_points / fs
+    tol = 1e-9 * max(1.0, q_hi)
+    q0 = math.floor(q_lo + tol) + 1  # the lowest bin above f_min …
+    q0 += 1 - q0 % 2  # … that is odd
+    if q0 > min(q_hi + tol, (n_points + 1) // 2 - 1):
+        raise ValueError(f"{name('f_min')}, {name('f_max')}: the band ({f_min:g}, {hi:g}] Hz "
+                         f"holds no odd line of a multisine of {n_points} points at "
+                         f"{fs:g} Hz (lines every {fs / n_points:g} Hz, below Nyquist)")
 
 
 def _check_options(options) -> dict:
@@ -142,9 +169,11 @@ def check_task_options(defaults: TaskDefaults, options, u_max: float) -> dict:
             raise ValueError(f"options n_points × n_periods must be <= {MAX_TASK_SAMPLES}, "
                              f"got {n_points} × {n_periods}")
         as_float("options['rms']", opts.get("rms", defaults.rms), gt=0, le=v_max)
-        if opts.get("f_max", defaults.f_max) is not None:
-            as_float("options['f_max']", opts.get("f_max", defaults.f_max), gt=0)
-        as_float("options['f_min']", opts.get("f_min", 0.0), ge=0)
+        f_max = opts.get("f_max", defaults.f_max)
+        if f_max is not None:
+            f_max = as_float("options['f_max']", f_max, gt=0)
+        f_min = as_float("options['f_min']", opts.get("f_min", 0.0), ge=0)
+        check_band(n_points, defaults.fs_outer, f_min, f_max)
         as_int("options['n_f']", opts.get("n_f", defaults.n_f), ge=2)
         as_int("options['lines_seed']", opts.get("lines_seed", defaults.lines_seed), ge=0)
     elif kind == "sine":

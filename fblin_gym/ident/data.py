@@ -53,7 +53,6 @@ compressed file cannot expand into a huge array.
 
 from __future__ import annotations
 
-import contextlib
 import io
 import math
 import numbers
@@ -582,6 +581,37 @@ def _scalar_fs(value, where: str) -> float:
     return _check_fs(a.reshape(())[()], f"{where}: fs")
 
 
+def _npy_header_bytes(zf: zipfile.ZipFile, member: str, key: str, path: Path) -> int:
+    """Bytes the ``.npy`` header of ``member`` declares (dtype × shape), read without the data.
+
+    Raises ``TypeError`` for object (pickled) arrays and ``ValueError`` for a damaged header or
+    one declaring more data than the member holds.
+    """
+    fmt = np.lib.format
+    try:
+        with zf.open(member) as f:
+            version = fmt.read_magic(f)
+            if version == (1, 0):
+                shape, _, dtype = fmt.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, _, dtype = fmt.read_array_header_2_0(f)
+            else:
+                raise ValueError(f"unsupported .npy format version {version}")
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise ValueError(f"{path}: cannot read key {key!r} (not a valid .npy array: "
+                         f"{exc})") from None
+    if dtype.hasobject:
+        raise TypeError(f"{path}: {key} holds Python objects (dtype {dtype}), which cannot be "
+                        "loaded without unpickling (allow_pickle=False); store numeric arrays")
+    n = math.prod(shape) * dtype.itemsize
+    size = zf.getinfo(member).file_size
+    if n > size:
+        raise ValueError(f"{path}: cannot read key {key!r}: its .npy header declares shape "
+                         f"{shape} ({n} bytes) but the member holds only {size} bytes "
+                         "(truncated or forged)")
+    return n
+
+
 def _load_npz(fh, path: Path, max_bytes: int) -> dict:
     try:
         npz = np.load(fh, allow_pickle=False)
@@ -598,21 +628,24 @@ def _load_npz(fh, path: Path, max_bytes: int) -> dict:
                                  "file needs u and y of shape (R, P, N), fs, and optionally "
                                  "u_val, y_val")
         wanted = [k for k in ("u", "y", "fs", "u_val", "y_val") if k in keys]
-        declared = 0
-        for k in wanted:
-            with contextlib.suppress(KeyError):
-                declared += npz.zip.getinfo(f"{k}.npy").file_size
+        names = set(npz.zip.namelist())
+        members = {k: f"{k}.npy" if f"{k}.npy" in names else k for k in wanted}
+        declared = sum(npz.zip.getinfo(members[k]).file_size for k in wanted)
         if declared > max_bytes:
             raise ValueError(f"{path}: the arrays {wanted} expand to {declared} bytes, more than "
                              f"max_bytes = {max_bytes}; pass a larger max_bytes to load them")
+        # the .npy headers declare dtype and shape: check them before numpy allocates the array
+        declared = sum(_npy_header_bytes(npz.zip, members[k], k, path) for k in wanted
+                       if members[k].endswith(".npy"))
+        if declared > max_bytes:
+            raise ValueError(f"{path}: the .npy headers of {wanted} declare {declared} bytes, "
+                             f"more than max_bytes = {max_bytes}; pass a larger max_bytes to "
+                             "load them")
         out = {}
         for k in wanted:
             try:
                 out[k] = npz[k]
-            except ValueError as exc:  # object arrays refused with allow_pickle=False
-                raise TypeError(f"{path}: {k} cannot be loaded without unpickling ({exc}); "
-                                "store numeric arrays") from None
-            except (OSError, zipfile.BadZipFile, EOFError) as exc:
+            except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
                 raise ValueError(f"{path}: cannot read key {k!r} ({exc})") from None
     return out
 

@@ -31,8 +31,9 @@ JSON-serialisable; numpy scalars and arrays in them are converted to numbers and
 partial file.  :func:`load_model` reads at most :data:`~fblin_gym._files.MAX_JSON_BYTES` of a
 regular file (never a device), and validates the tag, the version, every field's type
 (numbers, not strings or booleans), shape and finiteness, the uniqueness of the basis terms
-and — unless ``allow_unstable=True`` — that the linear part is stable (spectral radius of
-``A`` below 1); it raises a :class:`ValueError` naming the file, the field and the value.
+and of the keys of every JSON object, and — unless ``allow_unstable=True`` — that the linear
+part is stable (spectral radius of ``A`` below 1); it raises a :class:`ValueError` naming
+the file, the field and the value.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_output
-from .._files import MAX_JSON_BYTES, read_limited
+from .._files import MAX_JSON_BYTES, parse_json, read_limited
 from ..systems.basis import Basis
 from .model import PNLSSModel
 
@@ -158,7 +159,7 @@ def model_from_dict(d: dict, where: str = "model", allow_unstable: bool = False)
     if d.get("format") != FORMAT:
         raise ValueError(f"{where}: format tag must be {FORMAT!r}, got {d.get('format')!r}")
     version = d.get("version")
-    if isinstance(version, bool) or version not in _READABLE:
+    if not isinstance(version, int) or isinstance(version, bool) or version not in _READABLE:
         raise ValueError(f"{where}: unsupported version {version!r} "
                          f"(this reader supports {list(_READABLE)})")
     n = d.get("order")
@@ -170,8 +171,9 @@ def model_from_dict(d: dict, where: str = "model", allow_unstable: bool = False)
         msg = str(exc)
         raise ValueError(msg if msg.startswith(where) else f"{where}: {msg}") from None
     dt = d.get("dt")
-    if not _is_number(dt) or not math.isfinite(dt) or dt <= 0:
-        raise ValueError(f"{where}: dt must be a finite number > 0, got {dt!r}")
+    if not _is_number(dt) or not math.isfinite(dt) or not 1e-12 <= dt <= 1e6:
+        raise ValueError(f"{where}: dt must be a number in [1e-12, 1e6] s (the sample time), "
+                         f"got {dt!r}")
     s = len(basis)
     A = _matrix(d, "A", (n, n), where)
     B = _matrix(d, "B", (n,), where)
@@ -237,10 +239,6 @@ def save_model(model: PNLSSModel, path) -> Path:
     return path
 
 
-def _reject_constant(name):
-    raise ValueError(f"non-finite number {name}")
-
-
 def load_model(path, allow_unstable: bool = False,
                max_bytes: int = MAX_JSON_BYTES) -> PNLSSModel:
     """Read and validate a model file written by :func:`save_model`.
@@ -271,10 +269,5 @@ def load_model(path, allow_unstable: bool = False,
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ValueError(f"{path}: not a UTF-8 text file: {exc}") from None
-    try:
-        d = json.loads(text, parse_constant=_reject_constant)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON (truncated or corrupt): {exc}") from None
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+    d = parse_json(text, str(path), constants=False)
     return model_from_dict(d, where=str(path), allow_unstable=allow_unstable)

@@ -21,20 +21,18 @@ import numpy as np
 
 from .._validate import as_float
 from ..systems.basis import Basis, as_basis
+from ..systems.lure import _as_matrix, _real_array
 
 __all__ = ["PNLSSModel"]
 
 
 def _arr(name, value, shape):
-    a = np.array(value, dtype=np.float64)
-    if a.size == int(np.prod(shape)):
-        a = a.reshape(shape)
-    if a.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {np.shape(value)}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite")
-    a.setflags(write=False)
-    return a
+    """A finite, read-only float64 array of exactly ``shape``.
+
+    Only singleton axes may be added or dropped; strings, complex, bools and objects are a
+    ``TypeError``.
+    """
+    return _as_matrix(name, value, shape)
 
 
 @dataclass(frozen=True, eq=False, init=False)
@@ -72,7 +70,7 @@ class PNLSSModel:
     def __init__(self, A, B, C, D, E, basis=(), dt=None, meta=None, *, exponents=None):
         if exponents is not None:
             basis = exponents
-        A = np.array(A, dtype=np.float64)
+        A = _real_array("A", A)
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
             raise ValueError(f"A must be square, got shape {A.shape}")
         n = A.shape[0]
@@ -85,13 +83,7 @@ class PNLSSModel:
         object.__setattr__(self, "B", _arr("B", B, (n,)))
         object.__setattr__(self, "C", _arr("C", C, (n,)))
         object.__setattr__(self, "E", _arr("E", E, (n, len(bas))))
-        try:
-            d = float(D)
-        except (TypeError, ValueError):
-            raise TypeError(f"D must be a number, got {D!r}") from None
-        if not np.isfinite(d):
-            raise ValueError("D must be finite")
-        object.__setattr__(self, "D", d)
+        object.__setattr__(self, "D", as_float("D", D))
         if dt is None:
             raise TypeError("dt (the sample time) is required")
         object.__setattr__(self, "dt", as_float("dt", dt, gt=0))

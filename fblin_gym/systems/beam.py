@@ -35,11 +35,13 @@ feedback it diverges within 2 s at 0.015 V RMS (docs/protocol.md).
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
+from .._validate import as_float
 from .discretise import zoh
 from .lure import LureSystem
 
@@ -57,6 +59,8 @@ BEAM_MODES = ((3.565, 0.1606, 10.32), (38.68, 0.01554, 8.455))
 fitted to the linear part of the thesis' identified beam model (docs/protocol.md)."""
 
 SUPPORTED_DELAYS = (0, 1)
+MAX_MODE_HZ = 1e9  # ω² stays far from overflow
+MAX_DAMPING = 1e3
 
 
 def modal_state_space(modes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -84,10 +88,11 @@ def modal_state_space(modes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     B = np.zeros(n)
     C = np.zeros(n)
     for i, (f, zeta, r) in enumerate(modes):
-        if not (math.isfinite(f) and f > 0):
-            raise ValueError(f"mode {i}: frequency must be finite and > 0 Hz, got {f}")
-        if not (math.isfinite(zeta) and zeta > 0):
-            raise ValueError(f"mode {i}: damping ratio must be finite and > 0, got {zeta}")
+        if not (math.isfinite(f) and 0 < f <= MAX_MODE_HZ):
+            raise ValueError(f"mode {i}: frequency must be in (0, {MAX_MODE_HZ:g}] Hz, got {f}")
+        if not (math.isfinite(zeta) and 0 < zeta <= MAX_DAMPING):
+            raise ValueError(f"mode {i}: damping ratio must be in (0, {MAX_DAMPING:g}], got "
+                             f"{zeta}")
         if not math.isfinite(r) or r == 0:
             raise ValueError(f"mode {i}: residue must be finite and nonzero, got {r}")
         w = 2 * math.pi * f
@@ -276,6 +281,15 @@ def beam(f1: float = BEAM_MODES[0][0], zeta1: float = BEAM_MODES[0][1],
     >>> round(p.dc_gain, 4)
     0.0207
     """
+    # types here (real numbers, not strings or bools: a TypeError naming the parameter);
+    # ranges in modal_state_space and BeamPlant
+    f1, zeta1, r1, f2, zeta2, r2, kc, fs_sensor, sensor_noise = (
+        as_float(k, v) for k, v in (("f1", f1), ("zeta1", zeta1), ("r1", r1), ("f2", f2),
+                                    ("zeta2", zeta2), ("r2", r2), ("kc", kc),
+                                    ("fs_sensor", fs_sensor), ("sensor_noise", sensor_noise)))
+    if isinstance(delay, bool | np.bool_) or not isinstance(delay, numbers.Real):
+        raise TypeError(f"delay must be an integer number of sensor samples (0 or 1), got "
+                        f"{delay!r} ({type(delay).__name__})")
     modes = ((f1, zeta1, r1), (f2, zeta2, r2))
     A, B, C = modal_state_space(modes)
     return BeamPlant(A, B, C, kc=kc, delay=delay, fs_sensor=fs_sensor,

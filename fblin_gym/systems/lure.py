@@ -24,10 +24,24 @@ from .basis import Basis, as_basis
 __all__ = ["LureSystem", "duffing", "linear_natural_frequency"]
 
 
+def _real_array(name: str, value) -> np.ndarray:
+    """``value`` as a float64 array; ``TypeError`` for strings, complex, bools, objects."""
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:  # ragged nested sequences
+        raise TypeError(f"{name} must be a real numeric array ({exc})") from None
+    if arr.dtype.kind not in "iuf":
+        raise TypeError(f"{name} must be a real numeric array, got dtype {arr.dtype}"
+                        + (" (complex values are not cast to real)" if arr.dtype.kind == "c"
+                           else ""))
+    return np.array(arr, dtype=np.float64)
+
+
 def _as_matrix(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
-    arr = np.array(value, dtype=np.float64)
-    if arr.shape != shape:
-        arr = arr.reshape(shape) if arr.size == int(np.prod(shape)) else arr
+    arr = _real_array(name, value)
+    # only singleton axes may be added or dropped ((n, 1) for (n,)): never a reshuffle
+    if arr.shape != shape and [d for d in arr.shape if d != 1] == [d for d in shape if d != 1]:
+        arr = arr.reshape(shape)
     if arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {np.shape(value)}")
     if not np.all(np.isfinite(arr)):
@@ -83,7 +97,7 @@ class LureSystem:
                  input_unit: str = "N", output_unit: str = "m", *, exponents=None):
         if exponents is not None:
             basis = exponents
-        A = np.array(A, dtype=np.float64)
+        A = _real_array("A", A)
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
             raise ValueError(f"A must be square, got shape {A.shape}")
         n = A.shape[0]
@@ -99,13 +113,7 @@ class LureSystem:
         object.__setattr__(self, "C", _as_matrix("C", C, (n,)))
         object.__setattr__(self, "E", _as_matrix("E", E, (n, s)))
         object.__setattr__(self, "basis", bas)
-        try:
-            d = float(D)
-        except (TypeError, ValueError):
-            raise TypeError(f"D must be a number, got {D!r}") from None
-        if not np.isfinite(d):
-            raise ValueError(f"D must be finite, got {D!r}")
-        object.__setattr__(self, "D", d)
+        object.__setattr__(self, "D", as_float("D", D))
         object.__setattr__(self, "name", str(name))
         object.__setattr__(self, "input_unit", str(input_unit))
         object.__setattr__(self, "output_unit", str(output_unit))

@@ -75,7 +75,7 @@ def plant_arrays(sys: LureSystem):
 
 
 def rk4_substeps(sys: LureSystem, dt: float, amplitude: float = 0.0,
-                 omega_h: float = OMEGA_H_MAX) -> int:
+                 omega_h: float = OMEGA_H_MAX, max_substeps: int | None = None) -> int:
     """Number of RK4 substeps per sample of length ``dt`` (the rule of the module doc).
 
     Parameters
@@ -87,17 +87,35 @@ def rk4_substeps(sys: LureSystem, dt: float, amplitude: float = 0.0,
         Output amplitude at which the Jacobian is evaluated (0 → linear part).
     omega_h : float
         Largest admitted ``ω·h``.
+    max_substeps : int, optional
+        Refuse a plant that needs more substeps than this.
 
     Returns
     -------
     int
         At least 1.
+
+    Raises
+    ------
+    ValueError
+        The plant's eigenvalues are not finite (overflowing parameters), or it needs more
+        than ``max_substeps`` substeps (too stiff for ``dt``).
     """
     J = sys.A.copy()
     if len(sys.basis) and amplitude:
         J = J + np.outer(sys.E @ sys.basis.deriv(amplitude), sys.C)
-    omega = float(np.max(np.abs(np.linalg.eigvals(J))))
-    return max(1, math.ceil(omega * dt / omega_h - 1e-12))
+    with np.errstate(over="ignore", invalid="ignore"):
+        omega = float(np.max(np.abs(np.linalg.eigvals(J)))) if np.all(np.isfinite(J)) \
+            else math.inf
+    steps = omega * dt / omega_h - 1e-12
+    if not math.isfinite(steps) or (max_substeps is not None and steps > max_substeps):
+        raise ValueError(f"the plant {sys.name!r} is too stiff for the sample time dt = {dt:g} s: "
+                         f"its fastest eigenvalue |λ| = {omega:.3g} rad/s needs "
+                         f"{'infinitely many' if not math.isfinite(steps) else f'{steps:.3g}'}"
+                         f" RK4 substeps per sample"
+                         + (f" (at most {max_substeps})" if max_substeps is not None else "")
+                         + "; check the plant parameters or lower dt")
+    return max(1, math.ceil(steps))
 
 
 @njit(cache=True, fastmath=False)
