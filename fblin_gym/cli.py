@@ -170,9 +170,12 @@ def _load_model_arg(model: str | None, allow_unstable: bool):
 def _settings(spec, agent, config, model_path, proto) -> dict:
     from .benchmark.outputs import file_sha256
 
+    mp = Path(model_path) if model_path else None
+    if mp is not None and mp.is_dir():  # a trained policy's run folder: its model.zip
+        mp = mp / "model.zip"
     return {"env_id": spec.env_id, "env_overrides": spec.overrides_json(), "agent": agent,
             "config": config, "protocol": proto.to_dict(),
-            "model_sha256": file_sha256(model_path) if model_path else None}
+            "model_sha256": file_sha256(mp) if mp is not None and mp.exists() else None}
 
 
 def _check_rerun_path(path: str | None):
@@ -213,6 +216,11 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
                                       _settings(spec_o, args.agent, config, model_path, proto))
     out_path, is_file = prepare_output(out, force=args.force)
     rerun = _check_rerun_path(getattr(args, "rerun", None))
+    if rerun is not None and args.rerun_stride < 1:
+        raise UserError(f"--rerun-stride must be an integer >= 1, got {args.rerun_stride}")
+    if getattr(args, "robustness", False) and spec_o.robustness is None:
+        raise UserError(f"--robustness: {spec.env_id} is not a perturbed task (try "
+                        "fblin_gym/DuffingPerturbed-v0 or fblin_gym/BeamPerturbed-v0)")
     info = {"name": args.agent, "model": str(model_path) if model_path else None,
             "config": config}
 
@@ -353,6 +361,10 @@ def _identify_from_data(args, basis):
         raise UserError(f"--data: {e}") from None
     except (TypeError, ValueError) as e:
         raise UserError(f"--data: {e}") from None
+    if args.order is not None:
+        from ._validate import as_int
+
+        as_int("--order", args.order, ge=1, le=64)
     order = args.order if args.order is not None else (spec.plant.order if spec else None)
     if basis is None and spec is not None:
         basis = spec.model_basis()
@@ -401,7 +413,6 @@ def _identify_from_data(args, basis):
 def cmd_identify(args) -> int:
     """``fblin-gym identify``: from an environment or from a data file."""
     from .benchmark.outputs import default_run_dir, prepare_output
-    from .ident.io import save_model
 
     if args.env_id is None and args.data is None:
         raise UserError("give an environment id or --data FILE")
@@ -456,14 +467,31 @@ def cmd_identify(args) -> int:
         stats = model.meta["report"]
         vdesc = f"realisation {proto.n_realisations - 1}"
         fs, title = 1.0 / spec_used.dt, spec.env_id
-    save_model(model, out_path)
+    # the model file and the figures beside it are one set: staged, the model written last
+    from .benchmark.outputs import RunOutput
+    from .ident.io import model_to_dict
+    from .viz.report import save_identification_plots
+
+    run = RunOutput(out_path, True, force=args.force)
+    try:
+        plots = []
+        if not args.no_plots and not args.plots:
+            for kind, p in zip(("bla", "validation"),
+                               save_identification_plots(rep, fs, run.stage, out_path.stem,
+                                                         title), strict=True):
+                run.add_artefact(kind, p)
+                plots.append(run.final_artefact_path(kind))
+        text = json.dumps(model_to_dict(model), indent=1, allow_nan=False) + "\n"
+        run.commit(text)
+    except BaseException:
+        run.abort()
+        raise
     _print_identification(stats, rep, vdesc)
     print(f"model: {out_path}")
-    if not args.no_plots:
-        from .viz.report import save_identification_plots
-
-        for p in save_identification_plots(rep, fs, plot_dir, out_path.stem, title):
-            print(f"plot:  {p}")
+    if not args.no_plots and args.plots:
+        plots = save_identification_plots(rep, fs, plot_dir, out_path.stem, title)
+    for p in ([] if args.no_plots else plots):
+        print(f"plot:  {p}")
     return 0
 
 

@@ -1543,14 +1543,13 @@ PAGE_CASES = [
     ("protocol.n_points", _put("protocol.n_points", EVIL), None, "&lt;script&gt;"),
     ("metrics.terminated_at_step", _put("metrics.terminated_at_step", EVIL), None,
      "&lt;script&gt;"),
-    xfail(("agent.name", _put("agent.name", EVIL), None, "&lt;script&gt;"), _CODE_SPAN),
-    xfail(("agent.resolved_config.agent", _put("agent.resolved_config", {"agent": EVIL}), None,
-           "&lt;script&gt;"), _CODE_SPAN),
-    xfail(("agent.model", _put("agent.model", EVIL), None, "&lt;script&gt;"), _CODE_SPAN),
-    xfail(("reproduce.command", _put("reproduce", {"command": EVIL}), None, "&lt;script&gt;"),
-          _CODE_SPAN),
-    xfail(("provenance.command", _put("provenance.command", ["fblin-gym", EVIL]), None,
-           "&lt;script&gt;"), _CODE_SPAN),
+    ("agent.name", _put("agent.name", EVIL), None, "&lt;script&gt;"),
+    ("agent.resolved_config.agent", _put("agent.resolved_config", {"agent": EVIL}), None,
+           "&lt;script&gt;"),
+    ("agent.model", _put("agent.model", EVIL), None, "&lt;script&gt;"),
+    ("reproduce.command", _put("reproduce", {"command": EVIL}), None, "&lt;script&gt;"),
+    ("provenance.command", _put("provenance.command", ["fblin-gym", EVIL]), None,
+           "&lt;script&gt;"),
 ]
 
 
@@ -1567,11 +1566,11 @@ def test_pages_escape_record_fields(case, mutate, exc, fragment):
 
 
 FILE_NAME_CASES = [
-    ("plain", "plain.json", None, "`plain.json`"),
+    ("plain", "plain.json", None, "<code>plain.json</code>"),
     ("pipe", "a|b.json", None, "(results/a%7Cb.json)"),
     ("newline", "a\n# INJECTED HEADING.json", None, "(results/a%0A%23%20INJECTED"),
-    xfail(("script", "x<script>alert(1)</script>.json", None, "&lt;script&gt;"), _CODE_SPAN),
-    xfail(("backticks", "``` <script>.json", None, "&lt;script&gt;"), _CODE_SPAN),
+    ("script", "x<script>alert(1)</script>.json", None, "&lt;script&gt;"),
+    ("backticks", "``` <script>.json", None, "&lt;script&gt;"),
 ]
 
 
@@ -1636,13 +1635,12 @@ RECORD_CASES = [
     ("env_id-int", lambda r: {**r, "env_id": 5}, ValueError, "env_id must be a string"),
     ("protocol-seed-null", lambda r: (r["protocol"].__setitem__("seed", None), r)[1],
      ValueError, "missing required field(s) ['protocol.seed']"),
-    xfail(("protocol-band-str", lambda r: (r["protocol"].__setitem__("band", "ab"), r)[1],
-           ValueError, "protocol.band"), _VALIDATE_TYPES),
-    xfail(("protocol-R-str", lambda r: (r["protocol"].__setitem__("n_realisations",
+    ("protocol-band-str", lambda r: (r["protocol"].__setitem__("band", "ab"), r)[1],
+           ValueError, "protocol.band"),
+    ("protocol-R-str", lambda r: (r["protocol"].__setitem__("n_realisations",
                                                                   "<script>"), r)[1],
-           ValueError, "protocol.n_realisations"), _VALIDATE_TYPES),
-    xfail(("wall_seconds-str", lambda r: {**r, "wall_seconds": "x"}, ValueError, "wall_seconds"),
-          _VALIDATE_TYPES),
+           ValueError, "protocol.n_realisations"),
+    ("wall_seconds-str", lambda r: {**r, "wall_seconds": "x"}, ValueError, "wall_seconds"),
 ]
 
 
@@ -2071,10 +2069,6 @@ def test_failed_commit_puts_the_previous_json_run_back(tmp_path, monkeypatch):
     assert _snapshot(tmp_path) == before
 
 
-@pytest.mark.xfail(strict=True, reason="cli.py: cmd_identify writes the model first and the "
-                   "plots after it, straight to their final names; it must stage them like "
-                   "evaluate does (benchmark.outputs.RunOutput: plots as artefacts, the model "
-                   "committed last) so a failing plot keeps the previous model and plots")
 def test_interrupted_identify_keeps_the_previous_model(tmp_path, monkeypatch):
     import fblin_gym.benchmark.identification as ident_mod
     import fblin_gym.viz.report as report_mod
@@ -2337,12 +2331,12 @@ CLI_CASES = [
     ("robustness-out-dev-null", lambda d: ["evaluate", PERT, "--agent", "open-loop",
                                            "--robustness", "--quick", "--out", "/dev/null"], 2,
      "--out /dev/null is a device"),
-    xfail(("rerun-stride-zero", _ev_out("--agent", "open-loop", "--quick", "--rerun",
+    ("rerun-stride-zero", _ev_out("--agent", "open-loop", "--quick", "--rerun",
                                         lambda d: d / "x.rrd", "--rerun-stride", "0"), 2,
-           "--rerun-stride"), _RERUN_STRIDE),
-    xfail(("robustness-on-a-fixed-plant", _ev_out("--agent", "open-loop", "--robustness",
+           "--rerun-stride"),
+    ("robustness-on-a-fixed-plant", _ev_out("--agent", "open-loop", "--robustness",
                                                   "--quick"), 2,
-           "--robustness: fblin_gym/Duffing-v0 is not a perturbed task"), _ROBUSTNESS),
+           "--robustness: fblin_gym/Duffing-v0 is not a perturbed task"),
     # identify: data files
     ("data-missing", _id("--data", "/nonexistent.npz", "--order", "2", "--basis", "y^3"), 2,
      "--data /nonexistent.npz: the file does not exist"),
@@ -2385,8 +2379,8 @@ CLI_CASES = [
      "identify --data needs --order N and --basis"),
     ("data-with-env", _id("--data", _f("valid.npz"), "--env", "kc=1"), 2,
      "--env applies to identification through an environment, not to --data"),
-    xfail(("data-order-100", _id_out("--data", _f("valid.npz"), "--order", "100", "--basis",
-                                     "y^3"), 2, "--order"), _ORDER),
+    ("data-order-100", _id_out("--data", _f("valid.npz"), "--order", "100", "--basis",
+                                     "y^3"), 2, "--order"),
     # identify: structure and outputs
     ("identify-nothing", _id(), 2, "give an environment id or --data FILE"),
     ("basis-exponent-huge", _id_out("--data", _f("valid.npz"), "--order", "2", "--basis",

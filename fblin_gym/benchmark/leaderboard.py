@@ -155,13 +155,12 @@ def _esc(text) -> str:
 
 
 def _code(text) -> str:
-    """A record value as an inline code span (CommonMark shows its content literally)."""
-    t = " ".join(str(text).split())
-    n = 1
-    while "`" * n in t:  # a fence longer than any backtick run inside
-        n += 1
-    fence = "`" * n
-    return f"{fence} {t} {fence}" if n > 1 else f"`{t}`"
+    """A record value in code type: ``<code>`` around the escaped text.
+
+    Not a Markdown code span: its content is literal, so a ``|`` would split a table cell
+    and ``<script`` would stay on the page.
+    """
+    return f"<code>{_esc(text)}</code>"
 
 
 def get_field(record: Mapping, path: str, default=_MISSING):
@@ -212,6 +211,19 @@ def validate_record(record, where: str = "record") -> None:
             raise ValueError(f"{where}: {p} must be a finite number, got {v!r}")
     if not isinstance(record.get("env_id"), str):
         raise ValueError(f"{where}: env_id must be a string")
+    proto = record["protocol"]
+    for k in ("n_realisations", "n_periods", "seed"):
+        v = proto.get(k)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ValueError(f"{where}: protocol.{k} must be an integer, got {v!r}")
+    band = proto.get("band")
+    if not (isinstance(band, list | tuple) and len(band) == 2
+            and all(isinstance(b, int | float) and not isinstance(b, bool)
+                    and math.isfinite(b) for b in band)):
+        raise ValueError(f"{where}: protocol.band must be two numbers, got {band!r}")
+    w = record.get("wall_seconds")
+    if w is not None and (isinstance(w, bool) or not isinstance(w, int | float)):
+        raise ValueError(f"{where}: wall_seconds must be a number, got {w!r}")
 
 
 def load_records(folder) -> dict[str, dict]:
@@ -808,8 +820,36 @@ def render(records: Mapping[str, Mapping]) -> dict[str, str]:
     return pages
 
 
+CURVES_DIR = "curves"
+"""Folder beside the pages holding the RL learning curves (``fblin_gym.viz.curves``)."""
+
+
+def curve_link(page: str, name: str, out_dir) -> str:
+    """``page`` with a link to ``curves/<page stem>.png`` under its tables, if that exists.
+
+    The learning curves (validation D_tot and tracking error against training steps) are
+    written by ``python -m fblin_gym.viz.curves``; a page without them is unchanged.
+    """
+    stem = Path(name).stem
+    png = Path(out_dir) / CURVES_DIR / f"{stem}.png"
+    if name == "README.md" or not png.is_file():
+        return page
+    csv_ = png.with_suffix(".csv")
+    data = f" (data: [`{CURVES_DIR}/{stem}.csv`]({CURVES_DIR}/{stem}.csv))" \
+        if csv_.is_file() else ""
+    block = (f"Learning curves of the RL entries (validation D_tot and linear tracking "
+             f"error against training steps, per algorithm and seed): "
+             f"[`{CURVES_DIR}/{stem}.png`]({CURVES_DIR}/{stem}.png){data}.\n\n")
+    marker = "## Provenance"
+    return page.replace(marker, block + marker, 1) if marker in page else page + "\n" + block
+
+
 def write_pages(pages: Mapping[str, str], out_dir) -> list[Path]:
-    """Write rendered pages into ``out_dir`` (each atomically); returns the paths."""
+    """Write rendered pages into ``out_dir`` (each atomically); returns the paths.
+
+    An environment page links its learning curves (:func:`curve_link`) when
+    ``out_dir/curves/<page stem>.png`` exists.
+    """
     out_dir = Path(out_dir)
     paths = []
     for name in sorted(pages):
@@ -817,6 +857,6 @@ def write_pages(pages: Mapping[str, str], out_dir) -> list[Path]:
             raise ValueError(f"page name {name!r} must be a plain file name")
         path = out_dir / name
         with atomic_output(path, "w") as fh:
-            fh.write(pages[name])
+            fh.write(curve_link(pages[name], name, out_dir))
         paths.append(path)
     return paths
