@@ -579,10 +579,18 @@ def _table(header: list[str], body: list[list[str]]) -> list[str]:
 
 
 def _protocol_heading(row: Row) -> str:
-    p = row.records[0]["protocol"]
+    rec = row.records[0]
+    p = rec["protocol"]
     lo, hi = p["band"]
-    return (f"{_esc(p['name'])} protocol: R = {int(p['n_realisations'])} realisations × "
+    text = (f"{_esc(p['name'])} protocol: R = {int(p['n_realisations'])} realisations × "
             f"P = {int(p['n_periods'])} periods, scoring band ({lo:g}, {hi:g}] Hz")
+    if rec.get("kind") == "robustness":
+        rp = p.get("robustness") or {}
+        n = len(rec.get("plants") or [])
+        text = (f"robustness protocol ({n} perturbed plants: {_esc(rp.get('n_random', '?'))} "
+                f"drawn with seed {_esc(rp.get('seed', '?'))} and the corners; every figure "
+                f"is the worst case over the plants), each plant on the " + text)
+    return text
 
 
 def _flag_note() -> str:
@@ -647,6 +655,13 @@ def _provenance(row: Row) -> list[str]:
         if seed is not None:
             head += f" (training seed {_esc(seed)})"
         out.append(head)
+        if r.get("kind") == "robustness":
+            per = ", ".join(
+                f"{_esc(pl.get('name'))} "
+                f"{_num((pl.get('scoring') or {}).get('d_tot'), None, '.1f')}"
+                for pl in r.get("plants") or [])
+            out.append(f"  - D_tot per plant [dBc]: {per}; worst: "
+                       f"{_esc((r.get('summary') or {}).get('worst_plant'))}")
         m = r.get("metrics") or {}
         if m.get("terminated"):
             out.append(f"  - unsafe: left the safe range at agent sample "
