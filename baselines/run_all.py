@@ -3,10 +3,13 @@
 Usage::
 
     python -m baselines.run_all [--quick] [--only SUBSTRING] [--results DIR] [--list]
+                                [--ray [--address ADDR] [--max-parallel N]]
 
 The entries are ``leaderboards/entries.json`` (data, not code: documented in
 :mod:`fblin_gym.benchmark.entries`); every entry is evaluated with the thesis protocol
-(``--quick``: the quick one) through :func:`fblin_gym.benchmark.entries.run_entries`.
+(``--quick``: the quick one) through :func:`fblin_gym.benchmark.entries.run_entries`:
+one after another by default, or as Ray tasks with ``--ray`` (``pip install -e ".[scale]"``;
+``--address`` joins a running cluster, ``--max-parallel`` caps the entries in flight).
 """
 
 from __future__ import annotations
@@ -35,16 +38,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="protocol base seed")
     p.add_argument("--progress", action="store_true", help="progress bars")
     p.add_argument("--list", action="store_true", help="list the entries and exit")
+    p.add_argument("--ray", action="store_true",
+                   help="run the entries as Ray tasks (local Ray with all cores, or --address)")
+    p.add_argument("--address", metavar="ADDR",
+                   help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
+    p.add_argument("--max-parallel", type=int, metavar="N",
+                   help="with --ray: at most N entries at once")
     args = p.parse_args(argv)
+    if (args.address or args.max_parallel is not None) and not args.ray:
+        p.error("--address and --max-parallel need --ray")
     try:
         entries = load_entries(args.entries)
         if args.list:
             for e in entries:
                 print(f"{e.env_id:28s} {e.label:32s} {skip_reason(e, REPO) or 'ready'}")
             return 0
+        if args.ray:
+            from fblin_gym.benchmark.executor import RAY_INSTALL_HINT, ray_available
+
+            if not ray_available():
+                raise ValueError(f"--ray needs Ray: {RAY_INSTALL_HINT}")
         run_entries(entries, args.results, quick=args.quick, only=args.only, seed=args.seed,
                     progress=args.progress, root=REPO,
-                    command=["python", "-m", "baselines.run_all", *(argv or sys.argv[1:])])
+                    command=["python", "-m", "baselines.run_all", *(argv or sys.argv[1:])],
+                    parallel=args.ray, address=args.address, max_parallel=args.max_parallel)
     except ValueError as e:
         print(f"run_all: error: {e}", file=sys.stderr)
         return 2

@@ -34,6 +34,7 @@ Besides the :func:`~fblin_gym.benchmark.protocol.evaluate` record, each file hol
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 import time
@@ -218,9 +219,9 @@ def entry_settings(entry: Entry, quick: bool, seed: int, root: Path) -> dict:
             else None}
 
 
-def run_entry(entry: Entry, results, root: Path, quick: bool = False, seed: int = 0,
-              progress: bool = False, command: list[str] | None = None) -> Path:
-    """Evaluate one entry and write its record; returns the record path."""
+def _entry_record(entry: Entry, root: Path, quick: bool = False, seed: int = 0,
+                  progress: bool = False, command: list[str] | None = None) -> dict:
+    """Evaluate one entry; its record (not written)."""
     from .leaderboard import quick_check_values
     from .protocol import evaluate
 
@@ -256,13 +257,42 @@ def run_entry(entry: Entry, results, root: Path, quick: bool = False, seed: int 
         qrec = evaluate(factory, spec, qproto, agent_info=info, progress=progress,
                         command=cmd, env_kwargs=dict(entry.env)).record
     rec["quick_check"] = {"protocol": qrec["protocol"], "values": quick_check_values(qrec)}
+    return rec
+
+
+def run_entry(entry: Entry, results, root: Path, quick: bool = False, seed: int = 0,
+              progress: bool = False, command: list[str] | None = None) -> Path:
+    """Evaluate one entry and write its record; returns the record path."""
+    rec = _entry_record(entry, root, quick=quick, seed=seed, progress=progress,
+                        command=command)
     return write_json_atomic(rec, record_path(entry, results, quick))
+
+
+def _entry_task(entry: dict, root: Path, quick: bool, seed: int, progress: bool,
+                command: list[str] | None, on_ray: bool) -> dict:
+    """One task of :func:`run_entries`: ``{"skip": reason}`` or ``{"record", "seconds"}``."""
+    from .executor import executor_info
+
+    e = Entry(**entry)
+    reason = skip_reason(e, root)
+    if reason:
+        return {"skip": reason}
+    t0 = time.perf_counter()
+    rec = _entry_record(e, root, quick=quick, seed=seed, progress=progress, command=command)
+    rec["provenance"]["executor"] = executor_info() if on_ray else {"kind": "local"}
+    return {"record": to_jsonable(rec), "seconds": time.perf_counter() - t0}
 
 
 def run_entries(entries, results, quick: bool = False, only: str | None = None,
                 seed: int = 0, progress: bool = False, command: list[str] | None = None,
-                root=None) -> list[Path]:
-    """Evaluate every (matching) entry in sequence; skip unavailable ones with a note.
+                root=None, parallel: bool = False, address: str | None = None,
+                max_parallel: int | None = None) -> list[Path]:
+    """Evaluate every (matching) entry; skip unavailable ones with a note.
+
+    The entries run through :func:`fblin_gym.benchmark.executor.run_tasks`: one after
+    another in this process by default (an error stops the run), or as Ray tasks with
+    ``parallel`` (the others go on; the first error is raised once they are done).  The
+    records are written by this process as the entries finish.
 
     Parameters
     ----------
@@ -276,36 +306,55 @@ def run_entries(entries, results, quick: bool = False, only: str | None = None,
     seed : int
         Protocol base seed.
     progress : bool
+        Progress bars of each evaluation (not on Ray).
     command : list of str, optional
         Command line for the provenance.
     root : Path, optional
         Folder the entries' model paths are relative to (default: the current directory).
+    parallel : bool
+        Run the entries on Ray (local with all cores, or the cluster at ``address``).
+    address : str, optional
+        Ray cluster to join (``"auto"``, ``"HOST:PORT"``).
+    max_parallel : int, optional
+        At most this many entries at once.
 
     Returns
     -------
     list of Path
         Records written.
     """
-    root = Path.cwd() if root is None else Path(root)
+    from .executor import run_tasks
+
+    root = (Path.cwd() if root is None else Path(root)).resolve()
     chosen = [e for e in entries if not only
               or any(only in s for s in (e.env_id, e.agent, e.label))]
     if not chosen:
         raise ValueError(f"no entry matches --only {only!r}")
-    written, skipped = [], 0
-    for k, e in enumerate(chosen, 1):
-        head = f"[{k}/{len(chosen)}] {e.env_id} {e.label}"
-        reason = skip_reason(e, root)
-        if reason:
-            print(f"{head}: SKIP ({reason})", flush=True)
+    cmd = list(sys.argv if command is None else command)
+    fn = functools.partial(_entry_task, root=root, quick=quick, seed=seed,
+                           progress=progress and not parallel, command=cmd, on_ray=parallel)
+    written, skipped, errors = [], 0, []
+    for out in run_tasks(fn, [e.to_dict() for e in chosen], parallel=parallel,
+                         address=address, max_parallel=max_parallel):
+        e = chosen[out.index]
+        head = f"[{out.index + 1}/{len(chosen)}] {e.env_id} {e.label}"
+        if not out.ok:
+            if not parallel:
+                raise out.error
+            print(f"{head}: FAILED ({out.error_type}: {out.error_message})", flush=True)
+            errors.append(out.error)
+            continue
+        if "skip" in out.value:
+            print(f"{head}: SKIP ({out.value['skip']})", flush=True)
             skipped += 1
             continue
-        t0 = time.perf_counter()
-        path = run_entry(e, results, root, quick=quick, seed=seed, progress=progress,
-                         command=command)
-        print(f"{head}: {_rel(path, root)} ({time.perf_counter() - t0:.0f} s)", flush=True)
+        path = write_json_atomic(out.value["record"], record_path(e, results, quick))
+        print(f"{head}: {_rel(path, root)} ({out.value['seconds']:.0f} s)", flush=True)
         written.append(path)
     print(f"{len(written)} record(s) written, {skipped} entr{'y' if skipped == 1 else 'ies'} "
-          "skipped", flush=True)
+          "skipped" + (f", {len(errors)} failed" if errors else ""), flush=True)
+    if errors:
+        raise errors[0]
     return written
 
 

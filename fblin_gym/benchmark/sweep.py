@@ -1,0 +1,716 @@
+"""Parameter sweeps: every (env × agent × env-grid point × seed) cell evaluated once.
+
+A sweep file (JSON, or YAML when PyYAML is installed; documented in ``docs/sweeps.md``)::
+
+    {"format": "fblin_gym.sweep", "version": 1,
+     "protocol": "quick",
+     "envs": ["fblin_gym/Duffing-v0"],
+     "agents": [{"agent": "fl-physics", "model": null, "config": {}}],
+     "env": {},
+     "env_grid": {"kc": [8e7, 1e8, 1.2e8], "noise_std": [1e-6, 3.8e-6]},
+     "seeds": [0]}
+
+names the cells: the Cartesian product of ``envs``, ``agents``, the ``env_grid`` values
+(environment keywords, ``gym.make``/``--env`` overrides, on top of the fixed ``env``
+overrides) and ``seeds`` (the protocol's base seed).  :func:`load_sweep` validates the whole
+file before anything runs: unknown keys, unknown ids or agents, configuration keys the agent
+does not take, and every cell's overrides (``env_spec(id).with_overrides(**cell)``); each
+agent is built once per (env, agent) on the first cell's spec.
+
+:func:`run_sweep` evaluates every cell with :func:`fblin_gym.benchmark.protocol.evaluate`,
+exactly as ``fblin-gym evaluate ENV --agent A --env K=V … --seed S [--quick] --no-plots``
+(:func:`run_cell`; the record is that command's record, with the provenance saying where it
+ran), through :func:`fblin_gym.benchmark.executor.run_tasks` (Ray, or one after another).
+Results land in the output folder as they arrive:
+
+``<env>_<agent>_<hash>.json``
+    The result record of a cell.  ``hash`` is :func:`~fblin_gym.benchmark.outputs.config_hash`
+    of the cell's settings (env id, overrides, agent, config, model file SHA-256, protocol
+    with its seed): the name ``fblin-gym evaluate`` gives the same run's default folder.
+    ``provenance.sweep.config_hash`` holds the full hash; a cell whose record exists with it
+    is skipped (resume).
+``<env>_<agent>_<hash>.failed.json``
+    A cell that raised: ``status: "failed"``, the error's type, message and traceback.
+    Failed cells are retried by the next run (unless ``retry_failed=False``); a success
+    removes the failure file.
+``summary.csv``, ``summary_<figure>.png``, ``sweep.json``
+    One row per cell (settings, status, the main figures), a plot of the main figure over
+    the grid, and the validated sweep.
+
+The records are written by the process that runs the sweep, not by the workers, so a Ray
+cluster needs no shared file system (model files must exist at the same path on every node).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+import json
+import math
+import os
+import re
+import shlex
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .executor import RAY_INSTALL_HINT, executor_info, ray_available, run_tasks
+from .outputs import config_hash, default_run_dir, file_sha256
+from .protocol import PROTOCOL_NAMES
+from .results import provenance, read_json, to_jsonable, write_json_atomic
+
+__all__ = ["FAILURE_FORMAT", "SUMMARY_COLUMNS", "SWEEP_FORMAT", "Cell", "Sweep", "SweepResult",
+           "cell_settings", "load_sweep", "parse_sweep", "prepare_sweep_dir", "run_cell",
+           "run_sweep", "summary_rows", "write_summary"]
+
+SWEEP_FORMAT = "fblin_gym.sweep"
+FAILURE_FORMAT = "fblin_gym.sweep_failure"
+MAX_CELLS = 100_000
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+_KEYS = ("format", "version", "description", "protocol", "envs", "agents", "env", "env_grid",
+         "seeds")
+_REQUIRED = ("protocol", "envs", "agents")
+_AGENT_KEYS = ("agent", "model", "config")
+
+SUMMARY_COLUMNS = ("d_tot_db", "d_tot_open_loop_db", "suppression_odd_db",
+                   "suppression_even_db", "suppression_tot_db", "linear_tracking_error_pct",
+                   "effort_rms_ratio", "clipped_pct", "terminated", "wall_seconds")
+"""The figures of ``summary.csv`` (scoring band; dB, %; see ``docs/sweeps.md``)."""
+
+_FIGURE_PATHS = {
+    "d_tot_db": ("summary", "scoring", "d_tot"),
+    "d_tot_open_loop_db": ("summary", "scoring", "open_loop", "d_tot"),
+    "suppression_odd_db": ("summary", "scoring", "suppression_odd"),
+    "suppression_even_db": ("summary", "scoring", "suppression_even"),
+    "suppression_tot_db": ("summary", "scoring", "suppression_tot"),
+    "linear_tracking_error_pct": ("metrics", "linear_tracking_error_pct"),
+    "effort_rms_ratio": ("metrics", "effort_rms_ratio"),
+    "clipped_pct": ("metrics", "clipped_pct"),
+    "terminated": ("metrics", "terminated"),
+    "wall_seconds": ("wall_seconds",),
+}
+
+
+# -- cells -------------------------------------------------------------------------------
+
+
+def cell_settings(spec_o, agent: str, config: dict, model_sha256: str | None, proto) -> dict:
+    """What determines a cell's record (its configuration hash input).
+
+    The same dictionary ``fblin-gym evaluate`` hashes for its default run folder:
+    ``spec_o`` is the overridden spec, ``proto`` the protocol with its seed.
+    """
+    return {"env_id": spec_o.env_id, "env_overrides": spec_o.overrides_json(), "agent": agent,
+            "config": config, "protocol": proto.to_dict(), "model_sha256": model_sha256}
+
+
+def _kv(k, v) -> str:
+    if isinstance(v, str):
+        try:
+            json.loads(v)
+        except json.JSONDecodeError:
+            return f"{k}={v}"  # plain text stays text for the CLI
+    return f"{k}={json.dumps(v)}"
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One cell of a sweep (all plain data: it is sent to the workers).
+
+    Attributes
+    ----------
+    index : int
+        Position in the sweep (env, agent, grid point, seed order).
+    env_id, agent : str
+    model : str or None
+        The model as written in the sweep file; ``model_path`` is the resolved file.
+    config : dict
+        Agent configuration.
+    env : dict
+        Every environment override of the cell (the fixed ``env`` and the grid point).
+    grid : dict
+        The grid point alone.
+    seed : int
+    protocol : str
+    settings : dict
+        :func:`cell_settings` (hash input).
+    """
+
+    index: int
+    env_id: str
+    agent: str
+    model: str | None
+    model_path: str | None
+    model_sha256: str | None
+    config: dict
+    env: dict
+    grid: dict
+    seed: int
+    protocol: str
+    settings: dict = field(repr=False)
+
+    @property
+    def hash(self) -> str:
+        """Short configuration hash (10 hex digits, as in file names)."""
+        return config_hash(self.settings)
+
+    @property
+    def full_hash(self) -> str:
+        """Full SHA-256 configuration hash (stored in the record)."""
+        return config_hash(self.settings, n=64)
+
+    @property
+    def name(self) -> str:
+        """``<env>_<agent>_<hash>``: the default run name of the same ``evaluate``."""
+        return default_run_dir("evaluate", self.env_id, self.agent, self.settings, root="").name
+
+    @property
+    def record_name(self) -> str:
+        """File name of the cell's result record."""
+        return f"{self.name}.json"
+
+    @property
+    def failure_name(self) -> str:
+        """File name of the cell's failure record."""
+        return f"{self.name}.failed.json"
+
+    def reproduce_command(self) -> str:
+        """The ``fblin-gym evaluate`` command giving the same record."""
+        parts = ["fblin-gym", "evaluate", self.env_id, "--agent", self.agent]
+        if self.model_path:
+            parts += ["--model", self.model_path]
+        if self.config:
+            parts += ["--config", *[_kv(k, v) for k, v in self.config.items()]]
+        if self.env:
+            parts += ["--env", *[_kv(k, v) for k, v in self.env.items()]]
+        parts += ["--seed", str(self.seed)]
+        if self.protocol == "quick":
+            parts.append("--quick")
+        parts.append("--no-plots")
+        return " ".join(shlex.quote(p) for p in parts)
+
+    def describe(self) -> dict:
+        """JSON-ready description (failure records, provenance)."""
+        return {"index": self.index, "env_id": self.env_id, "agent": self.agent,
+                "model": self.model, "model_sha256": self.model_sha256,
+                "config": self.config, "env": self.env, "grid": self.grid, "seed": self.seed,
+                "protocol": self.protocol, "config_hash": self.full_hash}
+
+
+@dataclass
+class Sweep:
+    """A validated sweep file (:func:`load_sweep`)."""
+
+    path: Path | None
+    protocol: str
+    envs: list
+    agents: list
+    env: dict
+    grid: dict
+    seeds: list
+    description: str
+    cells: list
+
+    def to_dict(self) -> dict:
+        """The normalised sweep file (written as ``sweep.json`` beside the results)."""
+        return {"format": SWEEP_FORMAT, "version": 1, "description": self.description,
+                "protocol": self.protocol, "envs": list(self.envs),
+                "agents": [dict(a) for a in self.agents], "env": dict(self.env),
+                "env_grid": {k: list(v) for k, v in self.grid.items()},
+                "seeds": list(self.seeds)}
+
+
+# -- loading and validation ---------------------------------------------------------------
+
+
+def _read_sweep_file(path: Path):
+    from .._files import MAX_JSON_BYTES, read_limited
+
+    if not path.exists():
+        raise ValueError(f"sweep file {path} does not exist")
+    if path.suffix.lower() in (".yaml", ".yml"):
+        try:
+            import yaml
+        except ImportError:
+            raise ValueError(f"sweep file {path}: reading YAML needs PyYAML (pip install "
+                             "pyyaml); or write the sweep as JSON") from None
+        raw = read_limited(path, MAX_JSON_BYTES, what="sweep file")
+        try:
+            return yaml.safe_load(raw.decode("utf-8"))
+        except (UnicodeDecodeError, yaml.YAMLError) as e:
+            raise ValueError(f"sweep file {path}: not valid YAML ({e})") from None
+    return read_json(path)
+
+
+def load_sweep(path) -> Sweep:
+    """Read and validate a sweep file (JSON, or YAML with PyYAML); see :func:`parse_sweep`."""
+    path = Path(path)
+    return parse_sweep(_read_sweep_file(path), path=path)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _scalar(v) -> bool:
+    return isinstance(v, str | bool) or (_is_number(v) and math.isfinite(v))
+
+
+def _yaml_hint(values) -> str:
+    for v in values:
+        if isinstance(v, str):
+            try:
+                float(v)
+            except ValueError:
+                continue
+            return " (a number written as text: PyYAML reads 1e8 as text, write 1.0e+8)"
+    return ""
+
+
+def _model_sha256(path: Path) -> str | None:
+    """SHA-256 of a model, hashed as ``fblin-gym evaluate`` does.
+
+    A trained policy's run folder is hashed by its ``model.zip``.
+    """
+    mp = path / "model.zip" if path.is_dir() else path
+    return file_sha256(mp) if mp.exists() else None
+
+
+def _load_agent_model(model_path: Path | None):
+    """The model argument ``fblin-gym evaluate --model`` would pass (PNLSS files loaded)."""
+    if model_path is None:
+        return None
+    if model_path.suffix.lower() == ".json":
+        from ..ident.io import load_model
+
+        return load_model(model_path)
+    return str(model_path)
+
+
+def parse_sweep(data, path=None) -> Sweep:
+    """Validate a sweep (the parsed file) and build its cells.
+
+    Parameters
+    ----------
+    data : dict
+        The sweep file's content.
+    path : Path, optional
+        The file (for messages; relative model paths are resolved against its folder,
+        else against the current directory).
+
+    Raises
+    ------
+    ValueError
+        Anything wrong, named in the message (unknown key, env id or agent, bad value, an
+        override an env rejects, an agent that rejects its env or configuration).
+    """
+    from ..agents import check_config, get_agent, make_agent
+    from ..envs import env_spec
+
+    where = f"sweep file {path}" if path is not None else "sweep"
+
+    def fail(msg):
+        raise ValueError(f"{where}: {msg}")
+
+    if not isinstance(data, dict):
+        fail(f"must be an object with keys {list(_KEYS)}, got {type(data).__name__}")
+    bad = sorted(set(data) - set(_KEYS))
+    if bad:
+        fail(f"unknown key(s) {bad}; accepted: {list(_KEYS)}")
+    missing = [k for k in _REQUIRED if k not in data]
+    if missing:
+        fail(f"missing key(s) {missing}")
+    if data.get("format", SWEEP_FORMAT) != SWEEP_FORMAT:
+        fail(f"format must be {SWEEP_FORMAT!r}, got {data['format']!r}")
+    if data.get("version", 1) != 1:
+        fail(f"version must be 1, got {data['version']!r}")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        fail("description must be text")
+    protocol = data["protocol"]
+    if protocol not in PROTOCOL_NAMES:
+        fail(f"protocol must be one of {list(PROTOCOL_NAMES)}, got {protocol!r}")
+
+    envs = data["envs"]
+    if not isinstance(envs, list) or not envs or not all(isinstance(e, str) for e in envs):
+        fail(f"envs must be a non-empty list of environment ids, got {envs!r}")
+    if len(set(envs)) != len(envs):
+        fail(f"envs lists an id twice: {envs}")
+    specs = {}
+    for env_id in envs:
+        try:
+            specs[env_id] = env_spec(env_id)
+        except (ValueError, TypeError, ModuleNotFoundError) as e:
+            fail(f"envs: {e}")
+
+    fixed = data.get("env", {})
+    if not isinstance(fixed, dict):
+        fail(f"env must be an object of environment overrides, got {fixed!r}")
+    grid = data.get("env_grid", {})
+    if not isinstance(grid, dict):
+        fail(f"env_grid must be an object (keyword -> list of values), got {grid!r}")
+    for k, values in grid.items():
+        if not isinstance(values, list) or not values:
+            fail(f"env_grid[{k!r}] must be a non-empty list of values, got {values!r}")
+        if not all(_scalar(v) for v in values):
+            fail(f"env_grid[{k!r}]: values must be finite numbers, text or booleans, got "
+                 f"{values!r}")
+        if len({json.dumps(v) for v in values}) != len(values):
+            fail(f"env_grid[{k!r}] lists a value twice: {values!r}")
+        if k in fixed:
+            fail(f"{k!r} is both in env and in env_grid")
+
+    seeds = data.get("seeds", [0])
+    if (not isinstance(seeds, list) or not seeds
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
+                       for s in seeds)):
+        fail(f"seeds must be a non-empty list of integers >= 0, got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        fail(f"seeds lists a seed twice: {seeds}")
+
+    base = path.parent if path is not None else Path.cwd()
+    agents_in = data["agents"]
+    if not isinstance(agents_in, list) or not agents_in:
+        fail("agents must be a non-empty list of {\"agent\", \"model\", \"config\"} objects")
+    agents = []
+    for j, a in enumerate(agents_in):
+        tag = f"agents[{j}]"
+        if isinstance(a, str):
+            a = {"agent": a}
+        if not isinstance(a, dict):
+            fail(f"{tag} must be an object {{\"agent\", \"model\", \"config\"}}, got {a!r}")
+        bad = sorted(set(a) - set(_AGENT_KEYS))
+        if bad:
+            fail(f"{tag} has unknown key(s) {bad}; accepted: {list(_AGENT_KEYS)}")
+        name = a.get("agent")
+        if not isinstance(name, str):
+            fail(f"{tag} needs \"agent\": a registered agent name")
+        config = a.get("config") or {}
+        if not isinstance(config, dict):
+            fail(f"{tag} ({name}): config must be an object, got {config!r}")
+        model = a.get("model")
+        if model is not None and not isinstance(model, str):
+            fail(f"{tag} ({name}): model must be a file path or null, got {model!r}")
+        try:
+            entry = get_agent(name)
+            check_config(name, config)
+        except (ValueError, ImportError) as e:
+            fail(f"{tag}: {e}")
+        if entry.needs_model and model is None:
+            fail(f"{tag}: agent {name!r} needs a model file (\"model\": \"FILE\")")
+        model_path = None
+        if model is not None:
+            model_path = Path(model) if Path(model).is_absolute() else base / model
+            if not model_path.exists():
+                fail(f"{tag} ({name}): model file {model} does not exist (looked for "
+                     f"{model_path})")
+            model_path = model_path.resolve()
+        agents.append({"agent": name, "model": model, "config": dict(config),
+                       "_path": model_path,
+                       "_sha": _model_sha256(model_path) if model_path else None})
+    keys = list(grid)
+    points = [dict(zip(keys, combo, strict=True))
+              for combo in itertools.product(*(grid[k] for k in keys))]
+    n_cells = len(envs) * len(agents) * len(points) * len(seeds)
+    if n_cells > MAX_CELLS:
+        fail(f"{n_cells} cells is more than {MAX_CELLS}; split the sweep")
+
+    cells, seen = [], {}
+    for env_id in envs:
+        spec = specs[env_id]
+        overridden = []
+        for point in points:
+            kw = {**fixed, **point}
+            try:
+                overridden.append((point, kw, spec.with_overrides(**kw)))
+            except (TypeError, ValueError) as e:
+                hint = _yaml_hint(kw.values())
+                what = f"env_grid point {point}" if point else "env"
+                fail(f"{what} on {env_id}: {e}{hint}")
+        for j, a in enumerate(agents):
+            model_obj = None
+            try:  # validate the agent once per (env, agent), on the first cell's spec
+                model_obj = _load_agent_model(a["_path"])
+                make_agent(a["agent"], overridden[0][2], 1, model=model_obj, **a["config"])
+            except (TypeError, ValueError, ImportError) as e:
+                fail(f"agents[{j}] ({a['agent']}) on {env_id}: {e}")
+            for point, kw, spec_o in overridden:
+                for seed in seeds:
+                    proto = spec_o.protocol(protocol, seed=seed)
+                    settings = cell_settings(spec_o, a["agent"], a["config"], a["_sha"], proto)
+                    cell = Cell(len(cells), env_id, a["agent"], a["model"],
+                                str(a["_path"]) if a["_path"] else None, a["_sha"],
+                                a["config"], kw, point, seed, protocol,
+                                json.loads(json.dumps(to_jsonable(settings))))
+                    if cell.full_hash in seen:
+                        fail(f"cells {seen[cell.full_hash]} and {cell.index} have the same "
+                             f"settings ({cell.reproduce_command()}); remove the duplicate")
+                    seen[cell.full_hash] = cell.index
+                    cells.append(cell)
+    return Sweep(path, protocol, list(envs),
+                 [{k: a[k] for k in _AGENT_KEYS} for a in agents], dict(fixed),
+                 {k: list(v) for k, v in grid.items()}, list(seeds), description, cells)
+
+
+def prepare_sweep_dir(out) -> Path:
+    """Validate (and create) the output folder of a sweep; returns it, absolute.
+
+    An existing folder is fine (finished cells in it are skipped); a file, a device or a
+    folder in which files cannot be created is refused with ``ValueError``.
+    """
+    import tempfile
+
+    p = Path(out).expanduser()
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"--out {p} exists and is not a folder")
+    anc = p
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise ValueError(f"--out: {anc} is not a directory")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".fblin_gym-probe-", dir=p)
+    except OSError as exc:
+        raise ValueError(f"--out: cannot create files in {p} ({exc.strerror})") from None
+    os.close(fd)
+    os.unlink(tmp)
+    return p.resolve()
+
+
+# -- running -------------------------------------------------------------------------------
+
+
+def run_cell(task: dict) -> dict:
+    """Evaluate one cell (a :meth:`Cell.describe`-like dict plus ``command``); the record.
+
+    Runs exactly what ``fblin-gym evaluate`` runs for the same settings (``--no-plots``):
+    the record differs from that command's only in timings and provenance, which says
+    where it ran (``provenance.executor``) and which cell it is (``provenance.sweep``).
+    """
+    from ..agents import make_agent
+    from ..envs import env_spec
+    from .protocol import evaluate
+
+    model_path = Path(task["model_path"]) if task["model_path"] else None
+    if model_path is not None:
+        if not model_path.exists():
+            raise FileNotFoundError(f"model file {model_path} not found on this node")
+        if _model_sha256(model_path) != task["model_sha256"]:
+            raise ValueError(f"model file {model_path} differs from the one the sweep "
+                             "was validated with (SHA-256 mismatch)")
+    model = _load_agent_model(model_path)
+    agent, config, env_kw = task["agent"], dict(task["config"]), dict(task["env"])
+    spec = env_spec(task["env_id"])
+    proto = spec.with_overrides(**env_kw).protocol(task["protocol"], seed=task["seed"])
+    info = {"name": agent, "model": str(Path(task["model"])) if task["model"] else None,
+            "config": config}
+
+    def factory(spec_, n):
+        return make_agent(agent, spec_, n, model=model, **config)
+
+    ev = evaluate(factory, spec, proto, agent_info=info, open_loop=True, sine=True,
+                  progress=False, command=task["command"], env_kwargs=env_kw)
+    rec = ev.record
+    rec["provenance"]["executor"] = (executor_info() if task.get("executor") == "ray"
+                                     else {"kind": "local"})
+    rec["provenance"]["sweep"] = {"config_hash": task["config_hash"], "cell": task["index"],
+                                  "grid": task["grid"], "sweep_file": task.get("sweep_file"),
+                                  "reproduce": task["reproduce"]}
+    rec["artefacts"] = {}  # what `fblin-gym evaluate --no-plots` writes
+    return to_jsonable(rec)
+
+
+def _existing_status(cell: Cell, out: Path) -> str | None:
+    """``"ok"`` (a record of this cell exists), ``"failed"`` or None."""
+    rec = out / cell.record_name
+    if rec.is_file():
+        try:
+            data = read_json(rec)
+        except ValueError:
+            data = None
+        if (isinstance(data, dict)
+                and ((data.get("provenance") or {}).get("sweep") or {}).get("config_hash")
+                == cell.full_hash):
+            return "ok"
+    if (out / cell.failure_name).is_file():
+        return "failed"
+    return None
+
+
+def _failure_record(cell: Cell, error_type: str, message: str, tb: str | None,
+                    command, parallel: bool, seconds: float) -> dict:
+    tb = _ANSI.sub("", tb or "")
+    if len(tb) > 8000:
+        tb = "…" + tb[-8000:]
+    prov = provenance(command)
+    prov["executor"] = executor_info() if parallel else {"kind": "local"}
+    return {"format": FAILURE_FORMAT, "version": 1, "status": "failed",
+            "error": {"type": error_type, "message": message, "traceback": tb},
+            "cell": cell.describe(), "reproduce": {"command": cell.reproduce_command()},
+            "wall_seconds": seconds, "provenance": prov}
+
+
+def _get(d, keys):
+    for k in keys:
+        if not isinstance(d, dict):
+            return None
+        d = d.get(k)
+    return d
+
+
+def summary_rows(sweep: Sweep, out) -> list[dict]:
+    """One row per cell from what the output folder holds (``status``: ok/failed/pending)."""
+    out = Path(out)
+    rows = []
+    for c in sweep.cells:
+        row = {"cell": c.index, "env_id": c.env_id, "agent": c.agent, "model": c.model or "",
+               "config": json.dumps(c.config, sort_keys=True) if c.config else "",
+               **{k: c.grid.get(k) for k in sweep.grid}, "seed": c.seed}
+        status, rec, err = _existing_status(c, out), None, ""
+        if status == "ok":
+            rec = read_json(out / c.record_name)
+        elif status == "failed":
+            try:
+                f = read_json(out / c.failure_name)
+                err = f"{f['error']['type']}: {f['error']['message']}"
+            except (ValueError, KeyError, TypeError):
+                err = "unreadable failure record"
+        row["status"] = status or "pending"
+        for col in SUMMARY_COLUMNS:
+            row[col] = _get(rec, _FIGURE_PATHS[col]) if rec is not None else None
+        row["record"] = c.record_name if status == "ok" else (
+            c.failure_name if status == "failed" else "")
+        row["error"] = err
+        rows.append(row)
+    return rows
+
+
+def write_summary(rows: list[dict], path) -> Path:
+    """Write ``rows`` as CSV (atomically); empty cells for missing values."""
+    from .._atomic import atomic_output
+
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: "" if v is None else v for k, v in r.items()})
+    with atomic_output(path, "w") as fh:
+        fh.write(buf.getvalue())
+    return Path(path)
+
+
+@dataclass
+class SweepResult:
+    """What :func:`run_sweep` did."""
+
+    out: Path
+    rows: list
+    evaluated: int
+    skipped: int
+    failed: int
+    summary: Path
+    plot: Path | None
+    seconds: float
+    executor: dict
+
+
+def run_sweep(sweep: Sweep, out, parallel: bool = True, address: str | None = None,
+              max_parallel: int | None = None, progress: bool = True, force: bool = False,
+              retry_failed: bool = True, command: list[str] | None = None,
+              plot: bool = True, log=None) -> SweepResult:
+    """Evaluate every cell of ``sweep`` not finished in ``out``; write records and summary.
+
+    Parameters
+    ----------
+    sweep : Sweep
+        From :func:`load_sweep`.
+    out : str or Path
+        Output folder (validated with :func:`prepare_sweep_dir`).
+    parallel : bool
+        On Ray (local with all cores, or the cluster at ``address``); False: in this
+        process, one after another.
+    address : str, optional
+        Ray cluster to join (``"auto"``, ``"HOST:PORT"``).
+    max_parallel : int, optional
+        At most this many cells at once.
+    progress : bool
+        A progress bar over the cells.
+    force : bool
+        Evaluate every cell again, replacing existing records.
+    retry_failed : bool
+        Evaluate cells recorded as failed again (default); False skips them too.
+    command : list of str, optional
+        The command line for the provenance.
+    plot : bool
+        Write the plot of the main figure over the grid.
+    log : callable, optional
+        Receives one line per notable event (default: nothing).
+
+    Returns
+    -------
+    SweepResult
+    """
+    if parallel and not ray_available():
+        raise ValueError(f"running a sweep on Ray needs Ray: {RAY_INSTALL_HINT}; or pass "
+                         "--no-ray to run the cells one after another in this process")
+    t0 = time.perf_counter()
+    out = prepare_sweep_dir(out)
+    command = list(sys.argv if command is None else command)
+    log = log or (lambda _msg: None)
+    todo = []
+    for c in sweep.cells:
+        status = None if force else _existing_status(c, out)
+        if status is None or (status == "failed" and retry_failed):
+            todo.append(c)
+    skipped = len(sweep.cells) - len(todo)
+    write_json_atomic(sweep.to_dict(), out / "sweep.json")
+    tasks = [{**c.describe(), "model_path": c.model_path, "command": command,
+              "executor": "ray" if parallel else "local", "reproduce": c.reproduce_command(),
+              "sweep_file": str(sweep.path) if sweep.path else None} for c in todo]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(sweep.cells), initial=skipped, desc="sweep", unit="cell",
+                   dynamic_ncols=True)
+    n_failed = 0
+    executor = {"kind": "local"}
+    try:
+        for o in run_tasks(run_cell, tasks, parallel=parallel, address=address,
+                           max_parallel=max_parallel, progress=bar):
+            cell = todo[o.index]
+            if parallel and executor["kind"] == "local":
+                executor = executor_info()
+            if o.ok:
+                write_json_atomic(o.value, out / cell.record_name)
+                (out / cell.failure_name).unlink(missing_ok=True)
+            else:
+                n_failed += 1
+                write_json_atomic(_failure_record(cell, o.error_type, o.error_message,
+                                                  o.traceback or "".join(
+                                                      traceback.format_exception(o.error)),
+                                                  command, parallel, o.seconds),
+                                  out / cell.failure_name)
+                log(f"cell {cell.index} ({cell.env_id} {cell.agent} {cell.grid} seed "
+                    f"{cell.seed}) failed: {o.error_type}: {o.error_message}")
+                if bar is not None:
+                    bar.set_postfix(failed=n_failed)
+    finally:
+        if bar is not None:
+            bar.close()
+        rows = summary_rows(sweep, out)
+        summary = write_summary(rows, out / "summary.csv")
+    plot_path = None
+    if plot:
+        from ..viz.sweep import save_sweep_plot
+
+        plot_path = save_sweep_plot(rows, list(sweep.grid), out / "summary_d_tot.png",
+                                    title=sweep.description or None)
+    return SweepResult(out, rows, len(todo), skipped, n_failed, summary, plot_path,
+                       time.perf_counter() - t0, executor)

@@ -1,0 +1,125 @@
+"""Plot of a sweep's main figure (D_tot) over its environment grid.
+
+The x axis is the first ``env_grid`` keyword; every other combination (environment, agent,
+configuration, the other grid keywords) is one line; several seeds are averaged (each seed
+a small marker).  Open loop's D_tot on the same cells is drawn dashed in grey, so the
+distance between a line and its dashed twin is the suppression.  Failed or pending cells
+are left out.
+"""
+
+from __future__ import annotations
+
+import math
+import textwrap
+from pathlib import Path
+
+import numpy as np
+
+from .distortion import save_figure
+from .style import COLORS, new_figure, style_context
+
+__all__ = ["plot_sweep", "save_sweep_plot"]
+
+_LABELS = {"d_tot_db": "D_tot [dBc] (scoring band)",
+           "suppression_tot_db": "suppression of D_tot [dB]",
+           "linear_tracking_error_pct": "linear tracking error [%]"}
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _series_key(row, keys) -> tuple:
+    cfg = f" {row['config']}" if row.get("config") else ""
+    model = f" ({row['model']})" if row.get("model") else ""
+    rest = tuple((k, row.get(k)) for k in keys)
+    return (row["env_id"], f"{row['agent']}{model}{cfg}", rest)
+
+
+def plot_sweep(rows: list[dict], grid_keys: list[str], value: str = "d_tot_db",
+               reference: str | None = "d_tot_open_loop_db", title: str | None = None):
+    """Figure of ``value`` over the grid (see the module docstring).
+
+    Parameters
+    ----------
+    rows : list of dict
+        The rows of ``summary.csv`` (:func:`fblin_gym.benchmark.sweep.summary_rows`).
+    grid_keys : list of str
+        The ``env_grid`` keywords, in the sweep file's order (the first is the x axis).
+    value : str
+        The column to plot.
+    reference : str or None
+        A column drawn dashed in grey beside each line (open loop's D_tot by default).
+    title : str, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    envs = list(dict.fromkeys(r["env_id"] for r in rows)) or ["(no cells)"]
+    fig, axes = new_figure(ncols=len(envs), size=(5.6 * len(envs) + 0.8, 4.2), sharey=True)
+    axes = np.atleast_1d(axes)
+    xkey = grid_keys[0] if grid_keys else None
+    others = list(grid_keys[1:])
+    xs_all = [r.get(xkey) for r in rows] if xkey else []
+    numeric = bool(xs_all) and all(_is_num(x) for x in xs_all)
+    cats = list(dict.fromkeys(
+        (r.get(xkey) if xkey else f"{r['agent']}") for r in rows))
+
+    def xpos(r):
+        if xkey is None:
+            return float(cats.index(r["agent"]))
+        return float(r[xkey]) if numeric else float(cats.index(r.get(xkey)))
+
+    with style_context():
+        for ax, env in zip(axes, envs, strict=True):
+            ok = [r for r in rows if r["env_id"] == env and r.get("status") == "ok"
+                  and _is_num(r.get(value))]
+            series: dict = {}
+            for r in ok:
+                series.setdefault(_series_key(r, others), []).append(r)
+            for i, (key, rs) in enumerate(series.items()):
+                color = f"C{i % 10}"
+                by_x: dict = {}
+                for r in rs:
+                    by_x.setdefault(xpos(r), []).append(r)
+                xs = sorted(by_x)
+                ys = [float(np.mean([r[value] for r in by_x[x]])) for x in xs]
+                rest = ", ".join(f"{k}={v:g}" if _is_num(v) else f"{k}={v}"
+                                 for k, v in key[2])
+                label = key[1] + (f", {rest}" if rest else "")
+                ax.plot(xs, ys, marker="o", color=color, label=label)
+                if any(len(v) > 1 for v in by_x.values()):
+                    for x in xs:
+                        ax.plot([x] * len(by_x[x]), [r[value] for r in by_x[x]],
+                                linestyle="none", marker=".", color=color, alpha=0.5)
+                if reference is not None:
+                    ref = [(x, float(np.mean([r[reference] for r in by_x[x]])))
+                           for x in xs if all(_is_num(r.get(reference)) for r in by_x[x])]
+                    if ref:
+                        ax.plot(*zip(*ref, strict=True), linestyle="--",
+                                color=COLORS["noise"], alpha=0.8,
+                                label="open loop" if i == 0 else None)
+            if not numeric:
+                ax.set_xticks(range(len(cats)), [str(c) for c in cats])
+            elif xs_all:
+                pos = [float(x) for x in xs_all]
+                if min(pos) > 0 and max(pos) / min(pos) >= 20:
+                    ax.set_xscale("log")
+            ax.set_xlabel(xkey if xkey else "agent")
+            ax.set_title(env)
+            if not ok:
+                ax.text(0.5, 0.5, "no finished cell", transform=ax.transAxes, ha="center")
+            elif series:
+                ax.legend(loc="best")
+        axes[0].set_ylabel(_LABELS.get(value, value))
+        if title:
+            width = max(40, int(14 * (5.6 * len(envs) + 0.8)))
+            fig.suptitle(textwrap.fill(title, width), fontsize=10)
+    return fig
+
+
+def save_sweep_plot(rows: list[dict], grid_keys: list[str], path, value: str = "d_tot_db",
+                    title: str | None = None) -> Path:
+    """Draw :func:`plot_sweep` and write it (PNG, atomically); returns the path."""
+    return save_figure(plot_sweep(rows, grid_keys, value=value, title=title), path)
