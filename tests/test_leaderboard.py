@@ -16,6 +16,7 @@ from fblin_gym.benchmark.entries import (
     Entry,
     load_entries,
     record_path,
+    reproduce_command,
     run_entries,
     run_entry,
     skip_reason,
@@ -39,8 +40,9 @@ from fblin_gym.benchmark.leaderboard import (
 )
 from fblin_gym.benchmark.protocol import Protocol, evaluate
 from fblin_gym.benchmark.results import write_json_atomic
+from fblin_gym.benchmark.robustness import evaluate_robustness
 from fblin_gym.cli import main
-from fblin_gym.envs import benchmark_ids
+from fblin_gym.envs import benchmark_ids, registered_ids
 
 ENV = "fblin_gym/Duffing-v0"
 RESULTS = RESULTS_DIR
@@ -285,7 +287,11 @@ def test_entries_are_consistent():
     entries = load_entries(ENTRIES_FILE)
     keys = [(e.env_id, e.label) for e in entries]
     assert len(keys) == len(set(keys))
-    assert {e.env_id for e in entries} == set(benchmark_ids())
+    robust_ids = set(registered_ids("robustness"))
+    assert {e.env_id for e in entries} == set(benchmark_ids()) | robust_ids
+    for e in entries:
+        # a perturbed task is scored by its robustness protocol, and only a perturbed one
+        assert e.robustness == (e.env_id in robust_ids), e
     names = set(agent_names())
     for e in entries:
         assert e.agent in names, e
@@ -316,6 +322,19 @@ def test_entries_file_validation(tmp_path):
     assert load_entries(path) == (e,)
     with pytest.raises(ValueError, match="needs a label"):
         Entry(ENV, "open-loop")
+
+
+def test_robustness_entries_round_trip_and_reproduce_with_robustness(tmp_path):
+    e = Entry("fblin_gym/DuffingPerturbed-v0", "fl-physics", label="fl", robustness=True)
+    assert e.to_dict()["robustness"] is True
+    assert "robustness" not in Entry(ENV, "open-loop", label="o").to_dict()
+    assert load_entries(write_entries([e], tmp_path / "e.json")) == (e,)
+    assert reproduce_command(e, quick=False, seed=0) == \
+        "fblin-gym evaluate fblin_gym/DuffingPerturbed-v0 --agent fl-physics --robustness"
+    bad = Entry("fblin_gym/DuffingPerturbed-v0", "open-loop", label="o", robustness=True,
+                env={"kc": 1.0e8})
+    with pytest.raises(ValueError, match="robustness entry takes no env overrides"):
+        run_entry(bad, tmp_path, REPO, quick=True)
 
 
 def test_run_all_is_a_thin_wrapper_over_the_entries(tmp_path, capsys):
@@ -434,11 +453,19 @@ def _reproduce(rec):
     if ag.get("model_sha256"):
         sha = hashlib.sha256((REPO / ag["model"]).read_bytes()).hexdigest()
         assert sha == ag["model_sha256"], f"model {ag['model']} changed since the record"
-    proto = Protocol(**rec["quick_check"]["protocol"])
     model = str(REPO / ag["model"]) if ag.get("model") else None
-    new = evaluate(lambda spec, n: make_agent(ag["name"], spec, n, model=model,
-                                              **ag["config"]),
-                   rec["env_id"], proto, env_kwargs=rec.get("env_overrides") or {}).record
+
+    def factory(spec, n):
+        return make_agent(ag["name"], spec, n, model=model, **ag["config"])
+
+    qproto = dict(rec["quick_check"]["protocol"])
+    if rec.get("kind") == "robustness":
+        # the quick check of a robustness record is the robustness protocol on the quick
+        # distortion protocol (same plants)
+        new = evaluate_robustness(factory, rec["env_id"], base=qproto["name"])
+    else:
+        new = evaluate(factory, rec["env_id"], Protocol(**qproto),
+                       env_kwargs=rec.get("env_overrides") or {}).record
     return compare_quick_check(rec["quick_check"]["values"], new)
 
 

@@ -3,8 +3,11 @@
 The list of entries is data, ``leaderboards/entries.json``: one object per row or training
 seed with ``env_id``, ``agent`` (a registered agent, :mod:`fblin_gym.agents`), ``config``,
 ``model`` (repository-relative file, or null for the agent's default), ``env`` (environment
-overrides), ``label`` (unique per environment; names the record file) and ``group`` (training
-seeds of one configuration share a leaderboard row).  Each entry is evaluated with the thesis
+overrides), ``label`` (unique per environment; names the record file), ``group`` (training
+seeds of one configuration share a leaderboard row) and ``robustness`` (true: score the entry
+on a perturbed task's fixed set of plants with
+:func:`fblin_gym.benchmark.robustness.evaluate_robustness`; such an entry takes no ``env``
+overrides).  Each entry is evaluated with the thesis
 protocol (``--quick``: the quick one) by :func:`fblin_gym.benchmark.protocol.evaluate` and
 written atomically to ``<results>/<env-short>__<label>.json`` (``…__quick.json`` with
 ``--quick``, so quick runs never overwrite thesis records).
@@ -28,8 +31,9 @@ Besides the :func:`~fblin_gym.benchmark.protocol.evaluate` record, each file hol
     The equivalent ``fblin-gym evaluate`` command.
 ``quick_check``
     ``protocol`` and ``values`` (:func:`fblin_gym.benchmark.leaderboard.quick_check_values`)
-    of a quick-protocol evaluation of the same agent and seed, re-run by the tests to check
-    that the record is reproduced.
+    of a quick-protocol evaluation of the same agent and seed (for a robustness entry: the
+    robustness protocol with the quick protocol on every plant), re-run by the tests to
+    check that the record is reproduced.
 """
 
 from __future__ import annotations
@@ -68,6 +72,7 @@ class Entry:
     label: str = ""
     group: str | None = None
     env: Mapping = field(default_factory=dict)
+    robustness: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "config", MappingProxyType(dict(self.config)))
@@ -86,6 +91,8 @@ class Entry:
             d["group"] = self.group
         if self.env:
             d["env"] = dict(self.env)
+        if self.robustness:
+            d["robustness"] = True
         return d
 
 
@@ -99,7 +106,8 @@ def load_entries(path) -> tuple[Entry, ...]:
     for i, it in enumerate(items):
         if not isinstance(it, dict):
             raise ValueError(f"{path}: entries[{i}] must be an object")
-        bad = set(it) - {"env_id", "agent", "config", "model", "label", "group", "env"}
+        bad = set(it) - {"env_id", "agent", "config", "model", "label", "group", "env",
+                         "robustness"}
         if bad:
             raise ValueError(f"{path}: entries[{i}] has unknown field(s) {sorted(bad)}")
         try:
@@ -171,6 +179,8 @@ def reproduce_command(entry: Entry, quick: bool, seed: int) -> str:
         parts += ["--env", *[_kv(k, v) for k, v in sorted(entry.env.items())]]
     if seed:
         parts += ["--seed", str(seed)]
+    if entry.robustness:
+        parts.append("--robustness")
     if quick:
         parts.append("--quick")
     return " ".join(parts)
@@ -222,7 +232,6 @@ def entry_settings(entry: Entry, quick: bool, seed: int, root: Path) -> dict:
 def _entry_record(entry: Entry, root: Path, quick: bool = False, seed: int = 0,
                   progress: bool = False, command: list[str] | None = None) -> dict:
     """Evaluate one entry; its record (not written)."""
-    from .leaderboard import quick_check_values
     from .protocol import evaluate
 
     built = []
@@ -240,22 +249,42 @@ def _entry_record(entry: Entry, root: Path, quick: bool = False, seed: int = 0,
     from ..envs import env_spec
 
     spec = env_spec(entry.env_id)
+    if entry.robustness:
+        from .robustness import evaluate_robustness
+
+        if entry.env or seed:
+            raise ValueError(f"entry {entry.label}: a robustness entry takes no env overrides "
+                             "or seed (its plant set and seeds are the task's)")
+
+        def robust(base):
+            return evaluate_robustness(factory, spec, base=base, agent_info=info,
+                                       progress=progress, command=cmd)
+        rec = robust(name)
+        qrec = rec if quick else robust("quick")
+        return _finish_entry_record(rec, qrec, entry, root, built, quick, seed)
     proto = spec.with_overrides(**entry.env).protocol(name, seed=seed)
     ev = evaluate(factory, spec, proto, agent_info=info, progress=progress, command=cmd,
                   env_kwargs=dict(entry.env))
     rec = ev.record
-    model_path = root / entry.model if entry.model else None
-    if model_path is not None:
-        rec["agent"]["model_sha256"] = file_sha256(model_path)
-    rec["agent"]["resolved_config"] = _jsonable_config(getattr(built[0], "config", None))
-    rec["training"] = training_info(built[0], model_path, root)
-    rec["reproduce"] = {"command": reproduce_command(entry, quick, seed)}
     if quick:
         qrec = rec
     else:
         qproto = spec.with_overrides(**entry.env).protocol("quick", seed=seed)
         qrec = evaluate(factory, spec, qproto, agent_info=info, progress=progress,
                         command=cmd, env_kwargs=dict(entry.env)).record
+    return _finish_entry_record(rec, qrec, entry, root, built, quick, seed)
+
+
+def _finish_entry_record(rec, qrec, entry, root, built, quick, seed) -> dict:
+    """The leaderboard fields of an entry's record (model hash, training, reproduce, check)."""
+    from .leaderboard import quick_check_values
+
+    model_path = root / entry.model if entry.model else None
+    if model_path is not None:
+        rec["agent"]["model_sha256"] = file_sha256(model_path)
+    rec["agent"]["resolved_config"] = _jsonable_config(getattr(built[0], "config", None))
+    rec["training"] = training_info(built[0], model_path, root)
+    rec["reproduce"] = {"command": reproduce_command(entry, quick, seed)}
     rec["quick_check"] = {"protocol": qrec["protocol"], "values": quick_check_values(qrec)}
     return rec
 
