@@ -517,12 +517,22 @@ def cmd_leaderboard(args) -> int:
     """``fblin-gym leaderboard``: optionally re-evaluate every entry, then render the pages."""
     from .benchmark.leaderboard import load_records, render, write_pages
 
+    if (args.ray or args.address or args.max_parallel is not None) and not args.rerun:
+        raise UserError("--ray, --address and --max-parallel only apply with --rerun")
+    if (args.address or args.max_parallel is not None) and not args.ray:
+        raise UserError("--address and --max-parallel need --ray")
+    if args.max_parallel is not None and args.max_parallel < 1:
+        raise UserError(f"--max-parallel must be >= 1, got {args.max_parallel}")
     if args.rerun:
         from .benchmark.entries import load_entries, run_entries
+        from .benchmark.executor import RAY_INSTALL_HINT, ray_available
 
+        if args.ray and not ray_available():
+            raise UserError(f"--ray: Ray is not installed: {RAY_INSTALL_HINT}")
         entries = load_entries(args.entries)
         run_entries(entries, results=args.results, quick=args.quick, only=args.only,
-                    command=["fblin-gym", *sys.argv[1:]], progress=not args.no_progress)
+                    command=["fblin-gym", *sys.argv[1:]], progress=not args.no_progress,
+                    parallel=args.ray, address=args.address, max_parallel=args.max_parallel)
     records = load_records(args.results)
     for path in write_pages(render(records), args.out):
         print(f"wrote {path}")
@@ -727,6 +737,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --rerun: only entries whose id, agent or label contains it")
     sl.add_argument("--quick", action="store_true", help="with --rerun: quick protocol")
     sl.add_argument("--no-progress", action="store_true", help="no progress bars")
+    sl.add_argument("--ray", action="store_true",
+                    help="with --rerun: run the entries as Ray tasks (local Ray with all "
+                         "cores, or the cluster at --address; needs the scale extra)")
+    sl.add_argument("--address", metavar="ADDR",
+                    help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
+    sl.add_argument("--max-parallel", type=int, metavar="N",
+                    help="with --ray: at most N entries at once")
     sl.set_defaults(func=cmd_leaderboard)
 
     sw = sub.add_parser(

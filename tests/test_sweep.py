@@ -281,3 +281,28 @@ def test_sweep_cell_equals_a_direct_evaluate(ray_sweep, tmp_path):
     ref = json.loads(direct.read_text())
     assert _results_only(rec) == _results_only(ref)  # bitwise: JSON floats round-trip
     assert rec["metrics"]["n_clipped"] == ref["metrics"]["n_clipped"]
+
+
+def test_leaderboard_rerun_on_ray_matches_the_sequential_record(ray_session, tmp_path, capsys):
+    from fblin_gym.benchmark.entries import Entry, write_entries
+
+    entries = write_entries([Entry(ENV, "open-loop", label="open-loop")], tmp_path / "e.json")
+    base = ["leaderboard", "--entries", str(entries), "--results", str(tmp_path / "x"),
+            "--out", str(tmp_path / "x")]
+    for args, msg in ((["--ray"], "only apply with --rerun"),
+                      (["--rerun", "--max-parallel", "2"], "need --ray"),
+                      (["--rerun", "--ray", "--max-parallel", "0"], "must be >= 1, got 0")):
+        assert cli.main([*base, *args]) == 2
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+    capsys.readouterr()
+    runs = {}
+    for name, extra in (("seq", []), ("ray", ["--ray", "--max-parallel", "1"])):
+        assert cli.main(["leaderboard", "--rerun", "--quick", "--no-progress", "--entries",
+                         str(entries), "--results", str(tmp_path / name), "--out",
+                         str(tmp_path / name / "pages"), *extra]) == 0
+        (p,) = (tmp_path / name).glob("*.json")
+        runs[name] = json.loads(p.read_text())
+    assert runs["ray"]["provenance"]["executor"]["kind"] == "ray"
+    assert runs["seq"]["provenance"]["executor"]["kind"] == "local"
+    assert _results_only(runs["ray"]) == _results_only(runs["seq"])
