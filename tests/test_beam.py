@@ -31,7 +31,8 @@ from fblin_gym.systems import (
 )
 
 FS, FS_AGENT, N_FAST, NP_MAX = 4096.0, 512.0, 8, 5
-MODES = [(3.565, 0.1606, 10.32), (38.68, 0.01554, 8.455)]  # SPEC.md 1.2
+# two-mode fit of Table B.2's linear part (fblin_gym/systems/beam.py)
+MODES = [(3.565, 0.1606, 10.32), (38.68, 0.01554, 8.455)]
 SIGMA = 1e-6
 
 

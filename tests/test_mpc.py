@@ -3,7 +3,8 @@
 Independent truths: forward simulation of the original model (2.1) and of the
 velocity form written as a plain recursion, a dense least-squares solution of the
 cost (2.8), exact tracking of a reachable reference, and the spec's measured ideal
-Duffing sine figure (SPEC.md section 7).
+Duffing sine figure of the thesis (section 3.1), as re-measured by an independent
+implementation of the same experiment.
 """
 
 import numpy as np
@@ -271,8 +272,8 @@ def test_nonlinear_pnlss_plant_tracks_linear_reference():
 def test_duffing_sine_matches_spec_ideal_figure():
     """Continuous Duffing plant (RK4), ZOH model, true state, 0.5 N 2 Hz sine.
 
-    SPEC.md section 7: std(y − y_ref)/std(y) = 3.9e-4 % measured by an independent
-    implementation (thesis 2.16e-4 %).
+    An independent implementation of this experiment measured std(y − y_ref)/std(y) =
+    3.9e-4 % (thesis section 3.1: 2.16e-4 %).
     """
     d = duffing()
     model = duffing_pnlss()
@@ -297,13 +298,13 @@ def test_duffing_sine_matches_spec_ideal_figure():
         x_ref = x_ref_next
     y, y_ref = np.array(y)[3000:], np.array(y_ref)[3000:]
     ratio = np.std(y - y_ref) / np.std(y)
-    assert 1e-6 < ratio < 8e-6                    # 3.9e-6 in SPEC.md section 7
+    assert 1e-6 < ratio < 8e-6                    # 3.9e-6 independently measured
 
 
 def test_realistic_duffing_with_ukf_matches_spec_figures():
     """Continuous Duffing + noise, Table B.1 model, UKF + MPC (thesis section 3.2).
 
-    SPEC.md section 7, independent implementation: output RMS 3.93e-4 m, MPC error
+    An independent implementation measured: output RMS 3.93e-4 m, MPC error
     (filtered − ref) 0.029 %, UKF error (filtered − true) 3.05 % of the output RMS.
     """
     rng = np.random.default_rng(0)

@@ -48,7 +48,8 @@ def simulate(model, u):
 
 
 def duffing_input(rng, n_samples):
-    """0.12 N RMS full random-phase multisine up to 50 Hz at 1 kHz (SPEC.md section 5)."""
+    """0.12 N RMS full random-phase multisine up to 50 Hz at 1 kHz (the thesis'
+    identification input, section 3.2.1)."""
     period = multisine(full_lines(10_000, 1000.0, f_max=50.0), 0.12, rng)
     return np.tile(period, -(-n_samples // period.size))[:n_samples]
 
