@@ -49,10 +49,11 @@ def provenance(command: list[str] | None = None) -> dict:
         except metadata.PackageNotFoundError:
             continue
     commit = _git("rev-parse", "HEAD")
-    # generated outputs (records, rendered pages, run folders) do not make the code dirty:
+    # the whole work tree (not only this package: baselines/ holds agents); generated
+    # outputs (records, rendered pages, run folders) do not make the code dirty:
     # regenerating the leaderboard rewrites tracked records while it runs
-    dirty = _git("status", "--porcelain", "--untracked-files=no", "--", ".",
-                 ":(exclude)leaderboards", ":(exclude)runs")
+    dirty = _git("status", "--porcelain", "--untracked-files=no", "--", ":(top)",
+                 ":(top,exclude)leaderboards", ":(top,exclude)runs")
     return {
         "command": list(sys.argv if command is None else command),
         "git_commit": commit,
