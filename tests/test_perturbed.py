@@ -142,3 +142,29 @@ def test_robustness_protocol_record():
         fblin_gym.env_spec("fblin_gym/DuffingPerturbed-v0").plant_params,
         fblin_gym.env_spec("fblin_gym/DuffingPerturbed-v0").perturbation)
     assert again[0][1] == pytest.approx(rec["plants"][0]["params"])
+
+
+@pytest.mark.parametrize("env_id", PERTURBED)
+def test_a_fixed_draw_is_scored_as_the_nominal_task_on_that_plant(env_id):
+    """A drawn plant scored on the perturbed task (reset option) and the same plant as
+    overrides of the nominal task: the same figures, the linear-dynamics deviation included
+    (its target is the drawn plant's own linear part, not the nominal one)."""
+    from fblin_gym.benchmark.protocol import evaluate
+
+    spec = fblin_gym.env_spec(env_id)
+    (_, params), = spec.robustness.replace(n_random=1, corners=()).plants(
+        spec.plant_params, spec.perturbation)
+    proto = spec.protocol("quick", n_realisations=2)
+
+    def ol(s, n):
+        return make_agent("open-loop", s, n)
+
+    a = evaluate(ol, env_id, proto, sine=False, reset_options={"plant_params": params}).record
+    b = evaluate(ol, NOMINAL[env_id], proto, sine=False, env_kwargs=params).record
+    sa, sb = a["summary"]["scoring"], b["summary"]["scoring"]
+    for k in ("d_tot", "d_odd", "d_even", "linear_dynamics_deviation_db"):
+        assert sa[k] == pytest.approx(sb[k], rel=1e-9, abs=1e-9), k
+    # the drawn plant is far enough from the nominal one for the target to matter
+    nominal = evaluate(ol, NOMINAL[env_id], proto, sine=False).record["summary"]["scoring"]
+    assert abs(nominal["linear_dynamics_deviation_db"]
+               - sa["linear_dynamics_deviation_db"]) > 0.1

@@ -170,8 +170,10 @@ def _complete_periods(ro: Rollout, N: int, P: int) -> int:
     return min(P, ro.n_steps // N)
 
 
-def _target_frf(spec: TaskSpec, an, lines) -> np.ndarray:
-    Ad, Bd, Cr = spec.target()
+def _target_frf(spec: TaskSpec, an, lines, plant_params=None) -> np.ndarray:
+    # the target of a fixed drawn plant (reset option plant_params) is its own linear part,
+    # as the environment's y_ref
+    Ad, Bd, Cr = spec.target(plant_params)
     f = an.freqs[lines.excited]
     return np.exp(2j * np.pi * f * spec.dt) * state_space_frf(Ad, Bd, Cr, 0.0, spec.dt, f)
 
@@ -260,7 +262,7 @@ def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
         an = _analyse(ro, lines, P_used, N, proto.n_transient)
         if ro_ol is not None:
             an_ol = _analyse(ro_ol, lines, P_used, N, proto.n_transient)
-        target = _target_frf(spec, an, lines)
+        target = _target_frf(spec, an, lines, extra.get("plant_params"))
         summary = {k: _summary_block(an, b, an_ol, target) for k, b in bands.items()}
     metrics = _signal_metrics(ro, proto.n_transient * N)
     n_steps = ro.n_steps * R

@@ -534,10 +534,16 @@ class TaskSpec:
         """Unit of the plant input (N, V)."""
         return self.plant.input_unit
 
-    def target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Target linear dynamics ``(Ad, Bd, C)`` at the agent rate (no D)."""
-        Ad, Bd = zoh(self.plant.A, self.plant.B, self.dt)
-        return Ad, Bd, np.array(self.plant.C)
+    def target(self, params: Mapping | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                               np.ndarray]:
+        """Target linear dynamics ``(Ad, Bd, C)`` at the agent rate (no D).
+
+        ``params``: family parameters of the plant actually run (a perturbed task's draw,
+        :meth:`plant_for`); its own linear part is the target.
+        """
+        plant = self.plant_for(params)
+        Ad, Bd = zoh(plant.A, plant.B, self.dt)
+        return Ad, Bd, np.array(plant.C)
 
     def substeps(self) -> int:
         """RK4 substeps used per agent sample (continuous plants).
