@@ -510,3 +510,12 @@ def test_every_committed_record_is_reproduced(fname):
     if rec is None or not _reproducible(rec):
         pytest.skip(f"{fname}: no record or agent/model unavailable")
     assert _reproduce(rec) == []
+
+
+@needs_v2_records
+def test_readme_results_and_versions_are_rendered_from_the_committed_files():
+    from baselines import readme
+
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    assert readme.updated(text, readme.render(REPO)) == text, \
+        "README results/versions are stale: run `python -m baselines.readme --update`"

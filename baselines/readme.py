@@ -1,0 +1,244 @@
+"""The README's "What the baseline reaches" table, rendered from committed files.
+
+``python -m baselines.readme`` prints the blocks; ``--update`` rewrites them in ``README.md``
+(between ``<!-- results:start -->`` and ``<!-- results:end -->``, and the same for
+``versions``: the package versions that made the committed records); ``--check`` exits with
+status 1 if a block differs from a fresh rendering (a test runs the check).
+
+Every figure is read from a file a command of this repository wrote: the leaderboard
+records (``fblin-gym leaderboard --rerun``), the study records (``python -m
+baselines.studies --update``) and the identification report inside the committed model
+files (``fblin-gym identify``).  The thesis' figures beside them are quoted from the thesis
+(section, figure or table named in each row).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from fblin_gym._atomic import atomic_output
+from fblin_gym.benchmark.leaderboard import get_field, group_rows, load_records
+from fblin_gym.benchmark.results import read_json
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+BLOCKS = ("results", "versions")  # <!-- NAME:start --> … <!-- NAME:end --> in README.md
+
+_RESULTS = "leaderboards/results"
+_STUDIES = "leaderboards/studies"
+_MODELS = "fblin_gym/data/models"
+
+
+def _f(x, spec: str) -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def _link(path: str) -> str:
+    return f"[`{Path(path).name}`]({path})"
+
+
+def _pair(rec, a: str, b: str, spec: str = ".1f") -> str:
+    return f"{_f(get_field(rec, a, None), spec)} / {_f(get_field(rec, b, None), spec)}"
+
+
+def _sci(x) -> str:
+    """``2.16·10⁻⁴`` style for small percentages."""
+    if x is None:
+        return "n/a"
+    m, e = f"{x:.2e}".split("e")
+    sup = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+    return f"{m}·10{str(int(e)).translate(sup)}"
+
+
+def _identification_rows(root: Path) -> list[str]:
+    rows = []
+    for name, plant in (("duffing_pnlss.json", "Duffing"), ("beam_pnlss.json", "Beam")):
+        path = f"{_MODELS}/{name}"
+        model = read_json(root / path)
+        rep = model["meta"]["report"]
+        err, th = rep["validation_error_pct"], rep["thesis_validation_error_pct"]
+        extra = ("" if err.get("table_b1") is None else
+                 f" (the thesis' Table B.1 model on the same data: {err['table_b1']:.1f} %)")
+        rows.append(f"| {plant}: identification, validation error BLA → PNLSS (thesis "
+                    f"{'3.2.1' if plant == 'Duffing' else '4.1'}) | {th['bla']} % → "
+                    f"{th['pnlss']} % | {err['bla']:.1f} % → {err['pnlss']:.2f} %{extra} | "
+                    f"{_link(path)} |")
+    return rows
+
+
+def _best_learned(records: dict, env_id: str):
+    rows = [r for r in group_rows(records) if r.env_id == env_id and r.protocol == "thesis"]
+    learned = [r for r in rows if any(rec.get("training") for rec in r.records)]
+    return (rows, learned[0]) if learned else (rows, None)
+
+
+def render_results(root: Path = ROOT) -> str:
+    """The results table (without the markers)."""
+    root = Path(root)
+    recs = load_records(root / _RESULTS)
+
+    def rec(name: str) -> dict:
+        if name not in recs:
+            raise FileNotFoundError(f"{_RESULTS}/{name} is missing: run `fblin-gym "
+                                    "leaderboard --rerun`")
+        return recs[name]
+
+    def src(name: str) -> str:
+        return _link(f"{_RESULTS}/{name}")
+
+    sc = "summary.scoring"
+    lines = ["| experiment | thesis | here | record |", "|---|---|---|---|",
+             *_identification_rows(root)]
+
+    o = rec("DuffingIdeal-v0__mpc-oracle.json")
+    lines += [
+        f"| Ideal Duffing, exact model and true state (`mpc-oracle`): odd / even distortion "
+        f"suppression, (0, 14] Hz, line-dB mean (power mean) (thesis 3.1.1, Fig. 3.3) | "
+        f"≈ 100 dB | {_pair(o, f'{sc}.suppression_odd_dbmean', f'{sc}.suppression_even_dbmean')}"
+        f" dB ({_pair(o, f'{sc}.suppression_odd', f'{sc}.suppression_even')} dB) | "
+        f"{src('DuffingIdeal-v0__mpc-oracle.json')} |",
+        f"| the same, 0.5 N / 2 Hz sine: std(y − y_ref) / std(y) (thesis 3.1.1, Fig. 3.4) | "
+        f"2.16·10⁻⁴ % | {_sci(get_field(o, 'sine.tracking_error_pct', None))} % | "
+        f"{src('DuffingIdeal-v0__mpc-oracle.json')} |"]
+
+    m = rec("Duffing-v0__mpc-ukf.json")
+    lines.append(
+        f"| Realistic Duffing, identified model + UKF (`mpc-ukf`): odd / even suppression, "
+        f"line-dB mean (power mean); distortions above the noise floor, line-dB mean "
+        f"(thesis 3.2.3, Fig. 3.13) | \"pushed to the noise floor\", residuals ≥ 50 dB below "
+        f"the output | {_pair(m, f'{sc}.suppression_odd_dbmean', f'{sc}.suppression_even_dbmean')}"
+        f" dB ({_pair(m, f'{sc}.suppression_odd', f'{sc}.suppression_even')} dB); "
+        f"{_f(get_field(m, f'{sc}.dnr_tot_dbmean', None), '.1f')} dB above the noise, "
+        f"{_f(-get_field(m, f'{sc}.d_tot_dbmean'), '.1f')} dB below the output | "
+        f"{src('Duffing-v0__mpc-ukf.json')} |")
+    st = root / _STUDIES / "table_3_3__complete.json"
+    if st.is_file():
+        t = read_json(st, "fblin_gym.result")["metrics"]["table_3_3"]
+        lines.append(
+            f"| the same: MPC error (filtered − reference) / UKF error (filtered − true), "
+            f"% of the output RMS (thesis Table 3.3) | 0.0581 % / 2.98 % | "
+            f"{t['mpc_error_pct']:.4f} % / {t['ukf_error_pct']:.2f} % | "
+            f"{_link(f'{_STUDIES}/table_3_3__complete.json')} |")
+
+    b = rec("Beam-v0__mpc-ukf.json")
+    res = "summary.resonance"
+    band = get_field(b, f"{res}.band", None)
+    band_txt = "" if band is None else f" ({band[0]:g}, {band[1]:g}] Hz"
+    lines.append(
+        f"| Beam, identified model + UKF (`mpc-ukf`): odd suppression around the first "
+        f"resonance{band_txt}, line-dB mean; distortions above the noise floor, "
+        f"({get_field(b, f'{sc}.band')[0]:g}, {get_field(b, f'{sc}.band')[1]:g}] Hz "
+        f"(thesis 4.3, Fig. 4.11) | > 30 dB; within 10 dB of the noise floor | "
+        f"{_f(get_field(b, f'{res}.suppression_odd_dbmean', None), '.1f')} dB; "
+        f"{_f(get_field(b, f'{sc}.dnr_tot_dbmean', None), '.1f')} dB | "
+        f"{src('Beam-v0__mpc-ukf.json')} |")
+
+    for env in ("DuffingPerturbed-v0", "BeamPerturbed-v0"):
+        fixed, robust = f"{env}__mpc-ukf.json", f"{env}__mpc-ukf-robust.json"
+        if fixed in recs and robust in recs:
+            n = len(recs[fixed].get("plants", ()))
+            lines.append(
+                f"| `{env}`, worst of {n} perturbed plants: odd suppression, line-dB mean "
+                f"(power mean), `mpc-ukf` → `mpc-ukf-robust` (not in the thesis) | — | "
+                f"{_f(get_field(recs[fixed], f'{sc}.suppression_odd_dbmean', None), '.1f')} → "
+                f"{_f(get_field(recs[robust], f'{sc}.suppression_odd_dbmean', None), '.1f')}"
+                f" dB ({_f(get_field(recs[fixed], f'{sc}.suppression_odd', None), '.1f')} → "
+                f"{_f(get_field(recs[robust], f'{sc}.suppression_odd', None), '.1f')} dB) | "
+                f"{src(fixed)}, {src(robust)} |")
+
+    for env in ("fblin_gym/Duffing-v0", "fblin_gym/DuffingIdeal-v0", "fblin_gym/Beam-v0"):
+        rows, best = _best_learned(recs, env)
+        if best is None:
+            continue
+        ranked = [r for r in rows if not r.flagged]
+        place = (f"rank {ranked.index(best) + 1} of {len(ranked)}" if best in ranked
+                 else f"not ranked ({', '.join(best.flags)})")
+        top = ranked[0] if ranked else None
+        d = best.stats["summary.scoring.d_tot"][0]
+        n = best.stats["summary.scoring.d_tot"][2]
+        short = env.split("/")[-1]
+        lines.append(
+            f"| `{short}`, best learned agent (`{best.label}`, mean of {n} training "
+            f"seed(s)): D_tot, and the leaderboard's top entry (not in the thesis) | — | "
+            f"{_f(d, '.1f')} dBc, {place}; top: `{top.label}` "
+            f"{_f(top.stats['summary.scoring.d_tot'][0], '.1f')} dBc | "
+            f"[{short}.md](leaderboards/{short}.md) |")
+    return "\n".join(lines) + "\n"
+
+
+def render_versions(root: Path = ROOT) -> str:
+    """The versions of Python and the packages the committed records were made with."""
+    recs = list(load_records(Path(root) / _RESULTS).values())
+    if not recs:
+        raise FileNotFoundError(f"no records in {_RESULTS}: run `fblin-gym leaderboard "
+                                "--rerun`")
+    combos = {}
+    for r in recs:
+        prov = r["provenance"]
+        key = (prov["python"], tuple(sorted(prov["versions"].items())),
+               prov["machine"]["platform"], prov["machine"]["cpu_count"])
+        combos[key] = combos.get(key, 0) + 1
+    lines = []
+    for (py, versions, plat, ncpu), n in sorted(combos.items(), key=lambda kv: -kv[1]):
+        pkgs = ", ".join(f"{k} {v}" for k, v in versions)
+        lines.append(f"- {n} of the {len(recs)} committed leaderboard records: Python {py}, "
+                     f"{pkgs}; {plat}, {ncpu} CPU(s).")
+    return "\n".join(lines) + "\n"
+
+
+RENDER = {"results": render_results, "versions": render_versions}
+
+
+def render(root: Path = ROOT) -> dict:
+    """Every block: name → Markdown (without the markers)."""
+    return {name: RENDER[name](root) for name in BLOCKS}
+
+
+def block_span(text: str, name: str) -> tuple[int, int]:
+    """Start and end offsets of block ``name``'s content in the README text."""
+    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+    i, j = text.find(start), text.find(end)
+    if i < 0 or j < i:
+        raise ValueError(f"{README}: no {start} … {end} block")
+    return i + len(start), j
+
+
+def updated(text: str, blocks: dict) -> str:
+    """The README text with every block replaced."""
+    for name, content in blocks.items():
+        i, j = block_span(text, name)
+        text = f"{text[:i]}\n{content}{text[j:]}"
+    return text
+
+
+def main(argv=None) -> int:
+    """Command line: print, ``--update`` or ``--check`` the README blocks."""
+    p = argparse.ArgumentParser(prog="python -m baselines.readme", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--update", action="store_true", help="rewrite the README blocks")
+    g.add_argument("--check", action="store_true", help="exit 1 if a README block is stale")
+    args = p.parse_args(argv)
+    blocks = render()
+    if not (args.update or args.check):
+        for name, content in blocks.items():
+            sys.stdout.write(f"<!-- {name} -->\n{content}")
+        return 0
+    text = README.read_text(encoding="utf-8")
+    new = updated(text, blocks)
+    if args.check:
+        if new != text:
+            print(f"{README}: a generated block is stale: run `python -m baselines.readme "
+                  "--update`", file=sys.stderr)
+            return 1
+        return 0
+    with atomic_output(README, "w") as f:
+        f.write(new)
+    print(f"wrote {README}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
