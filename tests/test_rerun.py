@@ -19,16 +19,16 @@ from fblin_gym.viz.rerun_log import (
     open_viewer,
 )
 
-ENV = "fblin_gym/DuffingIdeal-v0"
+ENV = "fblin_gym/Duffing-v0"
 
 
 @pytest.fixture(scope="module")
 def ev():
-    # the oracle records a filtered output (y_filt); with open loop and the sine test every
+    # MPC + UKF records its filtered output (y_filt); with open loop and the sine test every
     # branch of the entity tree is logged.  Shorter than "quick": 3 × 3 periods of 4 s.
     proto = get_protocol(ENV, "quick", n_realisations=3, n_points=400, sine_seconds=1.0,
                          sine_transient_seconds=0.5)
-    return evaluate(lambda spec, n: make_agent("mpc-oracle", spec, n), ENV, proto)
+    return evaluate(lambda spec, n: make_agent("mpc-ukf", spec, n), ENV, proto)
 
 
 def _read(path):
