@@ -28,7 +28,8 @@ MPC_ORACLE = AgentEntry(
     "MPC on the exact ZOH model with the true state (Ideal envs, thesis 3.1)")
 SB3 = AgentEntry(
     "sb3", "baselines.rl.common:make_sb3",
-    "stable-baselines3 policy (PPO/SAC/TD3) trained by baselines/rl (docs/rl.md)",
+    "stable-baselines3 policy (PPO/SAC/TD3; residual on a base law, observer-fed) trained by "
+    "baselines/rl (docs/rl.md)",
     needs_model=True)
 FL_PHYSICS = AgentEntry(
     "fl-physics", "baselines.fl_agents:make_fl_physics",

@@ -22,9 +22,6 @@ Categories
 ``files``      the shared readers/writers (size caps, special files, atomic writes)
 ``cli``        the command line: exit status 2, exactly one line on stderr, no traceback,
                and no work started
-
-Cases that fail because of a file this work may not change are marked
-``xfail(strict=True)`` with the file and the fix in the reason.
 """
 
 from __future__ import annotations
@@ -87,11 +84,6 @@ _NEEDS_PROC = pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs 
 def _params(cases):
     """Cases ``(id, ...)`` as pytest params with their ids (marked params pass through)."""
     return [c if isinstance(c, ParameterSet) else pytest.param(*c, id=c[0]) for c in cases]
-
-
-def xfail(case, reason):
-    """A case that fails because of a file this work may not change: ``reason`` says the fix."""
-    return pytest.param(*case, id=case[0], marks=pytest.mark.xfail(strict=True, reason=reason))
 
 
 def _expect(call, exc, fragment, *args):
@@ -1291,9 +1283,6 @@ def _nan_weights(run, m):
     return _torch_bytes(state)
 
 
-_ARCH_LIMIT = "baselines/rl/common.py: _build_policy must bound the number of layers " \
-    "(e.g. len(net_arch) <= 8) or the parameter count before building the policy"
-
 POLICY_CASES = [
     ("pth-pickled-object", _replace_member("policy.pth", lambda run, m: _torch_bytes(
         {"w": _Touch(run / "PWNED")})), ValueError, "policy.pth is not a plain tensor state dict"),
@@ -1329,11 +1318,11 @@ POLICY_CASES = [
     ("config-policy-kwargs", _policy_cfg(activation_fn="os.system"), ValueError,
      "policy_kwargs may hold net_arch"),
     ("config-net_arch-huge-layer", _policy_cfg(net_arch=[10**9]), ValueError,
-     "net_arch must be a list of layer sizes in [1, 4096]"),
+     "layer sizes in [1, 4096]"),
     ("config-net_arch-str", _policy_cfg(net_arch="64,64"), ValueError,
-     "net_arch must be a list of layer sizes"),
+     "net_arch must be a list of 1 to 8 layer sizes"),
     ("config-not-json", lambda run, z: (run / "config.json").write_text("{"), ValueError,
-     "is not valid JSON"),
+     "not valid JSON"),
     ("config-link-to-dev-zero", lambda run, z: ((run / "config.json").unlink(),
                                                 (run / "config.json").symlink_to("/dev/zero")),
      ValueError, "is a device"),
@@ -1348,22 +1337,14 @@ POLICY_CASES = [
      ValueError, "observation statistics need mean, var, clip_obs, epsilon"),
     ("stats-missing", lambda run, z: (run / "vecnormalize.json").unlink(), ValueError,
      "observation statistics not found"),
-    xfail(("config-deep-nesting", lambda run, z: (run / "config.json").write_text(
+    ("config-deep-nesting", lambda run, z: (run / "config.json").write_text(
         "[" * 100_000 + "]" * 100_000), ValueError, "nested too deeply"),
-        "baselines/rl/common.py: _read_json must parse with fblin_gym._files.parse_json "
-        "(a RecursionError escapes today and the CLI prints a traceback)"),
-    xfail(("stats-clip_obs-str", _edit_json("vecnormalize.json", lambda d: d.__setitem__(
+    ("stats-clip_obs-str", _edit_json("vecnormalize.json", lambda d: d.__setitem__(
         "clip_obs", "abc")), ValueError, "clip_obs"),
-        "baselines/rl/common.py: ObsNormaliser.from_dict must catch ValueError too and name "
-        "the field (today: Python's 'could not convert string to float')"),
-    xfail(("pth-nan-weights", _replace_member("policy.pth", _nan_weights), ValueError,
-           "non-finite"),
-          "baselines/rl/common.py: _policy_weights must refuse tensors with NaN/inf entries "
-          "(they load and every action is NaN, rejected only at the first step)"),
-    xfail(("config-action-scale-inf", _edit_json("config.json", lambda d: d["action"].__setitem__(
+    ("pth-nan-weights", _replace_member("policy.pth", _nan_weights), ValueError,
+     "non-finite"),
+    ("config-action-scale-inf", _edit_json("config.json", lambda d: d["action"].__setitem__(
         "scale", 1e309)), ValueError, "scale"),
-        "baselines/rl/common.py: load_sb3_agent must check action.scale with "
-        "fblin_gym._validate.as_float('action.scale', ..., gt=0) (Infinity is accepted)"),
 ]
 
 
@@ -1423,7 +1404,6 @@ def test_policy_zip_bomb_in_an_unread_member_is_harmless(tmp_path):
 
 
 @needs_sb3
-@pytest.mark.xfail(strict=True, reason=_ARCH_LIMIT)
 def test_policy_config_with_a_huge_architecture_is_refused_before_building(tmp_path,
                                                                           monkeypatch):
     """64 layers of 4096 units (≈ 1 billion parameters, 4 GiB) pass today's check."""
@@ -1904,9 +1884,6 @@ def test_atomic_writers_share_permissions(tmp_path):
 
 
 @needs_sb3
-@pytest.mark.xfail(strict=True, reason="baselines/rl/common.py: _atomic_write_text must use "
-                   "fblin_gym._atomic.atomic_output (it forces 0644 whatever the umask, and its "
-                   "temporary files are never cleaned up after a kill)")
 def test_rl_artefact_writer_follows_the_umask_like_the_package(tmp_path):
     from baselines.rl.common import _atomic_write_text
 

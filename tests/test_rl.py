@@ -157,7 +157,7 @@ def test_tiny_learn_saves_loadable_agent(algo, tmp_path):
                     "--log-dir", str(tmp_path / "log"), "--action-mode", "residual"])
     assert cfg["status"] == "done" and cfg["algo"] == algo
     steps = [e["step"] for e in cfg["evaluations"]]
-    assert steps[0] == 128 and steps[-1] == 256 and steps == sorted(steps)
+    assert steps == [0, 128, 256]  # eval_at_start: the untrained policy is validated too
     assert all(np.isfinite(e["d_tot"]) for e in cfg["evaluations"])
     run = tmp_path / "run"
     assert {p.name for p in run.iterdir()} == {"config.json", "model.zip", "vecnormalize.json"}
@@ -311,3 +311,22 @@ def test_committed_models_load_and_act(run: Path):
     agent = make_agent("sb3", cfg["env_id"], 3, model=str(run / "model.zip"))
     ro = rollout(agent, cfg["env_id"], 3, seed=0, options={"task": "sine", "n_samples": 5})
     assert np.all(np.isfinite(ro.u)) and np.all(np.abs(ro.u) <= 20.0)
+
+
+@pytest.mark.slow
+def test_residual_ppo_end_to_end_keeps_at_least_the_base_law(tmp_path):
+    """A short residual PPO on the perturbed Duffing track, through the native vector env:
+    the selected policy's validation is never worse than step 0 (its base law), it is
+    rebuilt from config.json, and its quick-protocol score is what config.json says."""
+    cfg = train_ppo.main(["--env-id", "fblin_gym/DuffingPerturbed-v0", "--base-agent",
+                          "fl-physics-ukf", "--observer", "ukf-err", "--action-scale", "0.05",
+                          "--n-envs", "8", "--total-timesteps", "40000", "--eval-freq",
+                          "20000", "--eval-plants", "2", "--progress", "false",
+                          "--out-dir", str(tmp_path / "run"), "--log-dir", str(tmp_path)])
+    first = cfg["evaluations"][0]
+    assert first["step"] == 0 and cfg["selected"]["d_tot"] <= first["d_tot"]
+    from fblin_gym.benchmark.protocol import evaluate
+
+    ev = evaluate(lambda spec, n: make_agent("sb3", spec, n, model=str(tmp_path / "run")),
+                  "fblin_gym/DuffingPerturbed-v0", "quick")
+    assert ev.record["summary"]["scoring"]["d_tot"] == cfg["final_eval_quick"]["d_tot"]

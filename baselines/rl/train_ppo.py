@@ -1,4 +1,4 @@
-"""PPO (stable-baselines3) on an fblin_gym Duffing environment, cleanrl-style.
+"""PPO (stable-baselines3) on an fblin_gym environment, cleanrl-style.
 
 Usage::
 
@@ -6,7 +6,8 @@ Usage::
 
 Every field of :class:`Args` is a command-line option (``--help`` lists them with their
 defaults); ``--config`` loads a JSON file of field values first.  Artefacts go to
-``baselines/trained/ppo_{env}_s{seed}/`` (see :mod:`baselines.rl.common`).
+``runs/rl/{run}/`` unless ``--out-dir`` says otherwise (``baselines/trained/{run}`` to
+commit a run; see :mod:`baselines.rl.common`).
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ class Args(CommonArgs):
     vf_coef: float = _help("value-loss coefficient", 0.5)
     max_grad_norm: float = _help("gradient clipping norm", 0.5)
     log_std_init: float = _help("initial log standard deviation of the Gaussian policy", -1.0)
+    use_sde: bool = _help("generalised state-dependent exploration (gSDE): smooth noise, "
+                          "resampled every sde_sample_freq steps", False)
+    sde_sample_freq: int = _help("steps between gSDE noise draws (-1: once per rollout)", -1)
 
 
 def build(args: Args):
@@ -42,7 +46,8 @@ def build(args: Args):
                    batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
                    gae_lambda=args.gae_lambda, clip_range=args.clip_range,
                    ent_coef=args.ent_coef, vf_coef=args.vf_coef,
-                   max_grad_norm=args.max_grad_norm,
+                   max_grad_norm=args.max_grad_norm, use_sde=args.use_sde,
+                   sde_sample_freq=args.sde_sample_freq,
                    policy_kwargs={"net_arch": list(args.net_arch),
                                   "log_std_init": args.log_std_init},
                    seed=args.seed, device="cpu", verbose=args.verbose)

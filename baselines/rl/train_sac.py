@@ -1,10 +1,11 @@
-"""SAC (stable-baselines3) on an fblin_gym Duffing environment, cleanrl-style.
+"""SAC (stable-baselines3) on an fblin_gym environment, cleanrl-style.
 
 Usage::
 
     python -m baselines.rl.train_sac --config baselines/configs/rl_sac.json --seed 0
 
-Every field of :class:`Args` is a command-line option (``--help``).  Off-policy updates
+Every field of :class:`Args` is a command-line option (``--help``).  Artefacts go to
+``runs/rl/{run}/`` unless ``--out-dir`` says otherwise.  Off-policy updates
 dominate the cost on CPU: ``train_freq`` environment steps are collected between
 ``gradient_steps`` updates (default 1 update per 4 steps, see docs/rl.md).
 """
@@ -30,6 +31,10 @@ class Args(CommonArgs):
     ent_coef: str = _help("entropy coefficient ('auto' or 'auto_0.1' learns it, or a number)",
                           "auto")
     target_entropy: str = _help("target entropy ('auto' → -dim(action), or a number)", "auto")
+    log_std_init: float = _help("initial log std of the policy (with zero_init: "
+                                "state-independent at the start)", -1.0)
+    use_sde: bool = _help("generalised state-dependent exploration (gSDE)", False)
+    sde_sample_freq: int = _help("steps between gSDE noise draws (-1: once per rollout)", -1)
 
 
 def build(args: Args):
@@ -44,7 +49,8 @@ def build(args: Args):
                    buffer_size=args.buffer_size, learning_starts=args.learning_starts,
                    batch_size=args.batch_size, tau=args.tau, gamma=args.gamma,
                    train_freq=args.train_freq, gradient_steps=args.gradient_steps,
-                   ent_coef=ent, target_entropy=tgt,
+                   ent_coef=ent, target_entropy=tgt, use_sde=args.use_sde,
+                   sde_sample_freq=args.sde_sample_freq,
                    policy_kwargs={"net_arch": list(args.net_arch)},
                    seed=args.seed, device="cpu", verbose=args.verbose)
 
@@ -54,7 +60,7 @@ def build(args: Args):
 def main(argv: list[str] | None = None) -> dict:
     """Train SAC as configured on the command line; returns the saved config."""
     args = parse_args(Args, argv)
-    return train("sac", args, build(args))
+    return train("sac", args, build(args), log_std_init=args.log_std_init)
 
 
 if __name__ == "__main__":

@@ -1,10 +1,11 @@
-"""TD3 (stable-baselines3) on an fblin_gym Duffing environment, cleanrl-style.
+"""TD3 (stable-baselines3) on an fblin_gym environment, cleanrl-style.
 
 Usage::
 
     python -m baselines.rl.train_td3 --config baselines/configs/rl_td3.json --seed 0
 
-Every field of :class:`Args` is a command-line option (``--help``).  Exploration:
+Every field of :class:`Args` is a command-line option (``--help``).  Artefacts go to
+``runs/rl/{run}/`` unless ``--out-dir`` says otherwise.  Exploration:
 Gaussian action noise of standard deviation ``action_noise`` (in units of the
 normalised action).
 """

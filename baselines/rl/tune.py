@@ -1,0 +1,234 @@
+"""Hyperparameter search with Optuna, as the RL Zoo does it.
+
+One study per (algorithm, training configuration): ``n_trials`` trials of
+``trial_timesteps`` environment steps each, a TPE sampler with a fixed seed and a median
+pruner that prunes on the benchmark's own validation ``D_tot`` — the figure
+:class:`baselines.rl.common.DistortionEvalCallback` computes every ``eval_freq`` steps
+(the worst case over the validation plants on a perturbed task) and reports to the trial
+as its intermediate value.  The objective is the best validation ``D_tot`` of the trial
+(the policy ``keep_best`` would keep; lower is better).
+
+Usage::
+
+    python -m baselines.rl.tune --algo ppo --env-id fblin_gym/DuffingPerturbed-v0
+        --n-trials 16 --trial-timesteps 300000 --final-timesteps 2000000
+        --out baselines/configs/rl_ppo_perturbed.json -- --base-agent mpc-ukf --observer ukf
+
+(one command line).
+
+``--config`` (and any further ``--KEY VALUE`` options after ``--``) fix the training fields
+that are not searched.  The chosen configuration (the best trial's fields, with
+``total_timesteps = --final-timesteps``) is written to ``--out``, and the search record —
+budget, sampler, pruner, search space and the table of every trial (parameters,
+intermediate validations, value, state, wall time) — to ``--record`` (default: beside
+``--out``, ``rl_X.json`` → ``tune_X.json``, a name the ``rl_*.json`` configs do not
+match).  Trials train in ``runs/rl/tune/{study}/``; the study is kept in
+``runs/rl/tune/{study}.db`` (SQLite), so an interrupted search resumes with the same
+command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+from baselines.rl import common, train_ppo, train_sac, train_td3
+
+SCRIPTS = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}
+NETS = {"small": [64, 64], "medium": [128, 128], "large": [256, 256]}
+PENALTY = 100.0
+"""Intermediate value reported for a validation whose episode left the safe range [dB]."""
+
+
+def search_space(algo: str, scale0: float) -> dict:
+    """The searched fields: name → ``(kind, args)``; ``scale0`` centres the action scale."""
+    common_space = {
+        "learning_rate": ("log", (1e-5, 1e-3)),
+        "gamma": ("cat", (0.98, 0.99, 0.995, 0.999)),
+        "action_scale": ("log", (scale0 / 4, scale0 * 2)),
+        "net_arch": ("cat", tuple(NETS)),
+    }
+    if algo == "ppo":
+        return {**common_space,
+                "n_steps": ("cat", (256, 512, 1024, 2048)),
+                "batch_size": ("cat", (64, 128, 256, 512)),
+                "n_epochs": ("cat", (3, 5, 10)),
+                "gae_lambda": ("cat", (0.9, 0.95, 0.98)),
+                "clip_range": ("cat", (0.1, 0.2, 0.3)),
+                "log_std_init": ("float", (-3.0, -0.5)),
+                "use_sde": ("cat", (False, True)),
+                "sde_sample_freq": ("cat", (4, 16, 64))}
+    off = {"tau": ("cat", (0.005, 0.01, 0.02)),
+           "batch_size": ("cat", (128, 256, 512)),
+           "gradient_steps": ("cat", (1, 2, 4)),
+           "learning_starts": ("cat", (1000, 5000, 10000))}
+    if algo == "sac":
+        return {**common_space, **off, "log_std_init": ("float", (-3.0, -0.5)),
+                "use_sde": ("cat", (False, True))}
+    return {**common_space, **off, "action_noise": ("log", (0.02, 0.3)),
+            "target_policy_noise": ("cat", (0.05, 0.1, 0.2))}
+
+
+def _suggest(trial, space: dict) -> dict:
+    out = {}
+    for name, (kind, a) in space.items():
+        if kind == "log":
+            out[name] = trial.suggest_float(name, a[0], a[1], log=True)
+        elif kind == "float":
+            out[name] = trial.suggest_float(name, a[0], a[1])
+        else:
+            out[name] = trial.suggest_categorical(name, list(a))
+    return out
+
+
+def _fields(params: dict) -> dict:
+    """Sampled parameters as training fields (``net_arch`` names → layer sizes)."""
+    out = dict(params)
+    if "net_arch" in out:
+        out["net_arch"] = list(NETS[out["net_arch"]])
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run (or resume) a study and write the chosen configuration and the search record."""
+    import optuna
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--algo", choices=sorted(SCRIPTS), required=True)
+    ap.add_argument("--config", help="JSON of fixed training fields (a baselines/configs file)")
+    ap.add_argument("--env-id", help="environment (overrides the config's)")
+    ap.add_argument("--n-trials", type=int, default=16, help="trial budget of the study")
+    ap.add_argument("--trial-timesteps", type=int, default=300_000,
+                    help="environment steps of one trial")
+    ap.add_argument("--eval-freq", type=int, default=50_000,
+                    help="steps between the validations reported to the pruner")
+    ap.add_argument("--final-timesteps", type=int, default=2_000_000,
+                    help="total_timesteps of the chosen configuration")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the TPE sampler and trials")
+    ap.add_argument("--startup-trials", type=int, default=5,
+                    help="random trials before TPE models the space (and before pruning)")
+    ap.add_argument("--study", help="study name (default: from --out)")
+    ap.add_argument("--out", required=True, help="chosen configuration (JSON) to write")
+    ap.add_argument("--record", help="search record (default: tune_X.json beside rl_X.json)")
+    ap.add_argument("--description", default="", help="description of the chosen config")
+    ap.add_argument("--only", default="", help="comma-separated subset of the search space "
+                    "to search (the other fields stay as --config/-- give them)")
+    ap.add_argument("--scale-centre", type=float, default=None,
+                    help="centre of the action_scale range (default: the config's scale)")
+    a, rest = ap.parse_known_args(argv)
+    if rest and rest[0] == "--":
+        rest = rest[1:]
+    mod = SCRIPTS[a.algo]
+    fixed = ["--config", a.config] if a.config else []
+    fixed += ["--env-id", a.env_id] if a.env_id else []
+    base = common.parse_args(mod.Args, fixed + list(rest))
+    out = Path(a.out)
+    record_path = Path(a.record) if a.record else out.with_name(
+        "tune_" + out.name.removeprefix("rl_"))
+    study_name = a.study or out.stem
+    work = common.RUNS_DIR / "tune" / study_name
+    work.mkdir(parents=True, exist_ok=True)
+    space = search_space(a.algo, float(a.scale_centre or base.action_scale))
+    if a.only:
+        keep = [k.strip() for k in a.only.split(",") if k.strip()]
+        unknown = sorted(set(keep) - set(space))
+        if unknown:
+            raise SystemExit(f"--only: {unknown} not in the search space {sorted(space)}")
+        space = {k: v for k, v in space.items() if k in keep}
+    sampler = optuna.samplers.TPESampler(seed=a.seed, n_startup_trials=a.startup_trials)
+    # no pruning at the first two validations (step 0 is the base law for every trial, and
+    # the first updates often make things worse before better), nor within the random
+    # start-up trials
+    warmup = 2 * a.eval_freq
+    pruner = optuna.pruners.MedianPruner(n_startup_trials=a.startup_trials,
+                                         n_warmup_steps=warmup, interval_steps=1)
+    study = optuna.create_study(study_name=study_name, direction="minimize", sampler=sampler,
+                                pruner=pruner, load_if_exists=True,
+                                storage=f"sqlite:///{work.parent / (study_name + '.db')}")
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    t_start = time.time()
+
+    def objective(trial):
+        params = _suggest(trial, space)
+        args = dataclasses.replace(
+            base, **_fields(params), total_timesteps=int(a.trial_timesteps),
+            eval_freq=int(a.eval_freq), seed=int(a.seed), final_eval=False, progress=False,
+            keep_best=True, out_dir=str(work / f"trial_{trial.number:03d}"),
+            log_dir=str(work / f"trial_{trial.number:03d}"))
+        if a.algo == "ppo" and args.batch_size > args.n_steps * args.n_envs:
+            raise optuna.TrialPruned("batch_size > n_steps · n_envs")
+
+        def on_eval(sc):
+            value = sc["d_tot"] if math.isfinite(sc["d_tot"]) else PENALTY
+            trial.report(value, sc["step"])
+            trial.set_user_attr(f"tracking@{sc['step']}", sc["linear_tracking_error_pct"])
+            if trial.should_prune():
+                raise optuna.TrialPruned(f"validation D_tot {value:.2f} dB at step {sc['step']}")
+
+        cfg = common.train(a.algo, args, mod.build(args), on_eval=on_eval,
+                           log_std_init=getattr(args, "log_std_init", None))
+        best = cfg["selected"]
+        trial.set_user_attr("selected_step", best.get("step"))
+        trial.set_user_attr("train_seconds", cfg["train_seconds"])
+        return float(best["d_tot"]) if math.isfinite(best.get("d_tot", math.inf)) else PENALTY
+
+    remaining = a.n_trials - len([t for t in study.trials if t.state.is_finished()])
+    if remaining > 0:
+        study.optimize(objective, n_trials=remaining, catch=(ValueError,))
+    trials = []
+    for t in study.trials:
+        trials.append({
+            "number": t.number, "state": t.state.name, "value": t.value,
+            "params": t.params,
+            "validations": {str(k): v for k, v in sorted(t.intermediate_values.items())},
+            "user_attrs": t.user_attrs,
+            "seconds": (t.datetime_complete - t.datetime_start).total_seconds()
+            if t.datetime_complete and t.datetime_start else None})
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    if not done:
+        raise SystemExit("no trial completed")
+    best = study.best_trial
+    chosen = {**{k: v for k, v in dataclasses.asdict(base).items()
+                 if k not in ("out_dir", "log_dir", "progress", "final_eval", "verbose")},
+              **_fields(best.params), "total_timesteps": int(a.final_timesteps),
+              "seed": 0}
+    desc = a.description or (
+        f"{a.algo.upper()} on {base.env_id}: best of an Optuna search "
+        f"({len(study.trials)} trials × {a.trial_timesteps} steps, TPE seed {a.seed}, median "
+        f"pruner on the validation D_tot; record {record_path.name}); "
+        f"total_timesteps {a.final_timesteps}. Pass --seed.")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"description": desc, "args": chosen}, indent=1) + "\n")
+    record = {
+        "format": "fblin_gym.tune/1", "study": study_name, "algo": a.algo,
+        "env_id": base.env_id, "chosen_config": out.name,
+        "budget": {"n_trials": a.n_trials, "trial_timesteps": a.trial_timesteps,
+                   "eval_freq": a.eval_freq, "final_timesteps": a.final_timesteps},
+        "sampler": {"name": "TPESampler", "seed": a.seed,
+                    "n_startup_trials": a.startup_trials},
+        "pruner": {"name": "MedianPruner", "n_startup_trials": a.startup_trials,
+                   "n_warmup_steps": warmup, "interval_steps": 1,
+                   "reported": "validation D_tot [dB] (worst case over the validation "
+                               "plants on perturbed tasks)"},
+        "objective": "best validation D_tot of the trial [dB], minimised",
+        "search_space": {k: {"kind": kind, "values": list(v)} for k, (kind, v) in
+                         space.items()},
+        "fixed": {k: v for k, v in dataclasses.asdict(base).items() if k not in space},
+        "best": {"number": best.number, "value": best.value, "params": best.params},
+        "wall_seconds_this_session": time.time() - t_start,
+        "trials": trials}
+    record_path.write_text(json.dumps(record, indent=1) + "\n")
+    n_pruned = sum(t["state"] == "PRUNED" for t in trials)
+    print(f"study {study_name}: {len(trials)} trials ({len(done)} complete, {n_pruned} pruned); "
+          f"best #{best.number}: validation D_tot {best.value:.2f} dB, {best.params}")
+    print(f"chosen configuration: {out}\nsearch record:        {record_path}")
+    return record
+
+
+if __name__ == "__main__":
+    main()

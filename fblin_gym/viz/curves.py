@@ -1,0 +1,202 @@
+"""Learning curves of RL runs: validation D_tot and linear tracking error against steps.
+
+A trained run (``fblin_gym.sb3`` format, ``baselines/rl``) stores every validation of its
+training in ``config.json["evaluations"]``: the step, the validation ``D_tot`` [dBc]
+(worst case over the validation plants on a perturbed task), the linear tracking error
+[%] and the wall time since the start of training.  This module reads those files (JSON
+only, nothing is unpickled), writes them as one CSV per environment and plots one PNG per
+environment: one colour per group (algorithm and mode, e.g. ``ppo res-mpc-ukf obs-ukf``),
+one line per training seed, the training budget and wall time in the legend.  Step 0 of a
+zero-initialised residual run is its base law, so the curves start at the base law's own
+validation figure.
+
+Usage::
+
+    python -m fblin_gym.viz.curves baselines/trained/*/ --out leaderboards/curves
+
+writes ``leaderboards/curves/<page stem>.csv`` and ``.png`` for every environment, the
+stem of the environment's leaderboard page (``Duffing-v0``), which then links its curves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+from ..benchmark.leaderboard import page_name
+from .distortion import save_figure
+from .style import new_figure, style_context
+
+__all__ = ["CSV_FIELDS", "curve_rows", "load_run", "main", "plot_curves", "run_group",
+           "save_curves", "write_curves_csv"]
+
+CSV_FIELDS = ("env_id", "group", "run", "algo", "seed", "step", "d_tot_db",
+              "linear_tracking_error_pct", "wall_seconds", "total_timesteps",
+              "train_seconds")
+"""Columns of the curve CSV (one row per validation of a run)."""
+
+_MAX_CONFIG_BYTES = 16 * 1024 * 1024
+
+
+def run_group(cfg: dict) -> str:
+    """Group label of a run: algorithm and mode (``ppo res-mpc-ukf obs-ukf``)."""
+    algo = str(cfg.get("algo", "?"))
+    action = cfg.get("action") or {}
+    base = cfg.get("base") or {}
+    obs = cfg.get("observer") or {}
+    if action.get("mode") == "absolute":
+        mode = "abs"
+    elif base.get("agent"):
+        mode = f"res-{base['agent']}"
+    else:
+        mode = "res-v"
+    parts = [algo, mode] + ([f"obs-{obs['kind']}"] if obs.get("kind") else [])
+    return " ".join(parts)
+
+
+def load_run(folder) -> dict | None:
+    """The learning-curve data of a run folder (``config.json``), or None if not a run."""
+    path = Path(folder)
+    if path.is_file():
+        path = path.parent
+    cfg_path = path / "config.json"
+    if not cfg_path.is_file() or cfg_path.stat().st_size > _MAX_CONFIG_BYTES:
+        return None
+    try:
+        cfg = json.loads(cfg_path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    if not str(cfg.get("format", "")).startswith("fblin_gym.sb3") or not cfg.get(
+            "evaluations"):
+        return None
+    args = cfg.get("args") or {}
+    return {"env_id": cfg.get("env_id"), "run": path.name, "algo": cfg.get("algo"),
+            "group": run_group(cfg), "seed": args.get("seed"),
+            "total_timesteps": cfg.get("timesteps", args.get("total_timesteps")),
+            "train_seconds": cfg.get("train_seconds"),
+            "evaluations": list(cfg["evaluations"])}
+
+
+def _num(x):
+    return float(x) if isinstance(x, int | float) and math.isfinite(x) else None
+
+
+def curve_rows(runs: list[dict]) -> list[dict]:
+    """One row per validation of every run (fields :data:`CSV_FIELDS`), sorted."""
+    rows = []
+    for r in runs:
+        for e in r["evaluations"]:
+            rows.append({"env_id": r["env_id"], "group": r["group"], "run": r["run"],
+                         "algo": r["algo"], "seed": r["seed"], "step": int(e["step"]),
+                         "d_tot_db": _num(e.get("d_tot")),
+                         "linear_tracking_error_pct": _num(e.get("linear_tracking_error_pct")),
+                         "wall_seconds": _num(e.get("wall_seconds")),
+                         "total_timesteps": r["total_timesteps"],
+                         "train_seconds": _num(r["train_seconds"])})
+    rows.sort(key=lambda x: (x["env_id"], x["group"], str(x["seed"]), x["run"], x["step"]))
+    return rows
+
+
+def write_curves_csv(rows: list[dict], path) -> Path:
+    """Write curve rows as CSV (atomically)."""
+    from .._atomic import atomic_output
+
+    path = Path(path)
+    with atomic_output(path, "w") as fh:
+        w = csv.DictWriter(fh, fieldnames=CSV_FIELDS, lineterminator="\n")
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: ("" if row.get(k) is None else
+                            (f"{row[k]:.6g}" if isinstance(row[k], float) else row[k]))
+                        for k in CSV_FIELDS})
+    return path
+
+
+def _steps(n) -> str:
+    n = float(n)
+    return f"{n / 1e6:g}M" if n >= 1e6 else f"{n / 1e3:g}k"
+
+
+def plot_curves(rows: list[dict], title: str | None = None):
+    """Two panels: validation D_tot and linear tracking error against environment steps.
+
+    Parameters
+    ----------
+    rows : list of dict
+        :func:`curve_rows` of one environment.
+    title : str, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    by_group: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    for r in rows:
+        by_group[r["group"]][r["run"]].append(r)
+    with style_context():
+        fig, (ax_d, ax_e) = new_figure(2, 1, size="double")
+        colors = [f"C{i}" for i in range(10)]
+        for gi, (group, runs) in enumerate(sorted(by_group.items())):
+            col = colors[gi % len(colors)]
+            budgets = sorted({r[0]["total_timesteps"] for r in runs.values()
+                              if r[0]["total_timesteps"]})
+            walls = [r[0]["train_seconds"] for r in runs.values() if r[0]["train_seconds"]]
+            label = (f"{group} ({len(runs)} seed{'s' if len(runs) > 1 else ''}, "
+                     f"{'/'.join(_steps(b) for b in budgets)} steps, "
+                     f"{sum(walls) / len(walls) / 60:.0f} min/seed)" if walls else group)
+            for k, (_run, pts) in enumerate(sorted(runs.items())):
+                pts = sorted(pts, key=lambda p: p["step"])
+                x = [p["step"] for p in pts]
+                d = [p["d_tot_db"] if p["d_tot_db"] is not None else math.nan for p in pts]
+                e = [p["linear_tracking_error_pct"] if p["linear_tracking_error_pct"]
+                     is not None else math.nan for p in pts]
+                kw = {"color": col, "lw": 1.0, "alpha": 0.85, "marker": "o", "ms": 2.5}
+                ax_d.plot(x, d, label=label if k == 0 else None, **kw)
+                ax_e.plot(x, e, **kw)
+        ax_d.set_xlabel("environment steps")
+        ax_e.set_xlabel("environment steps")
+        ax_d.set_ylabel("validation D_tot [dBc] (lower is better)")
+        ax_e.set_ylabel("validation linear tracking error [%]")
+        ax_e.set_yscale("log")
+        if by_group:
+            ax_d.legend(loc="best", fontsize=7)
+        if title:
+            fig.suptitle(title)
+    return fig
+
+
+def save_curves(run_folders, out_dir) -> list[Path]:
+    """CSV and PNG of every environment's runs under ``out_dir``; returns the paths."""
+    runs = [r for r in (load_run(f) for f in run_folders) if r is not None]
+    rows = curve_rows(runs)
+    by_env: dict[str, list[dict]] = defaultdict(list)
+    for r in rows:
+        by_env[r["env_id"]].append(r)
+    out = []
+    out_dir = Path(out_dir)
+    for env_id, env_rows in sorted(by_env.items()):
+        stem = page_name(env_id)[: -len(".md")]
+        out.append(write_curves_csv(env_rows, out_dir / f"{stem}.csv"))
+        fig = plot_curves(env_rows, title=f"{env_id}: learning curves (validation during "
+                                          "training; step 0 = the untrained policy)")
+        out.append(save_figure(fig, out_dir / f"{stem}.png"))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m fblin_gym.viz.curves RUN_DIR… --out DIR``."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", help="run folders (holding config.json)")
+    ap.add_argument("--out", default="leaderboards/curves", help="output folder")
+    a = ap.parse_args(argv)
+    for p in save_curves(a.runs, a.out):
+        print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
