@@ -2,8 +2,9 @@
 
 ``python -m baselines.readme`` prints the blocks; ``--update`` rewrites them in ``README.md``
 (between ``<!-- results:start -->`` and ``<!-- results:end -->``, and the same for
-``versions``: the package versions that made the committed records); ``--check`` exits with
-status 1 if a block differs from a fresh rendering (a test runs the check).
+``versions``: the package versions that made the committed records) and in ``docs/rl.md``
+(``rl-runs``: one row per committed trained policy, from its ``config.json``); ``--check``
+exits with status 1 if a block differs from a fresh rendering (a test runs the check).
 
 Every figure is read from a file a command of this repository wrote: the leaderboard
 records (``fblin-gym leaderboard --rerun``), the study records (``python -m
@@ -25,6 +26,9 @@ from fblin_gym.benchmark.results import read_json
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 BLOCKS = ("results", "versions")  # <!-- NAME:start --> … <!-- NAME:end --> in README.md
+FILE_BLOCKS = {"README.md": BLOCKS, "docs/rl.md": ("rl-runs",)}
+"""Which generated blocks each file holds (paths relative to the repository root)."""
+_TRAINED = "baselines/trained"
 
 _RESULTS = "leaderboards/results"
 _STUDIES = "leaderboards/studies"
@@ -188,12 +192,46 @@ def render_versions(root: Path = ROOT) -> str:
     return "\n".join(lines) + "\n"
 
 
-RENDER = {"results": render_results, "versions": render_versions}
+def render_rl_runs(root: Path = ROOT) -> str:
+    """One row per committed trained policy (``baselines/trained/*/config.json``).
+
+    The budget and wall time of the training, the validation that selected the saved
+    policy (``keep_best``) against step 0 (the base law of a zero-initialised residual
+    run), and the quick-protocol score of the saved policy (``final_eval_quick``).
+    """
+    rows = ["| run | env | base law | observer | steps | train wall [min] | steps/s | "
+            "selected at step | validation D_tot, step 0 → selected [dBc] | "
+            "quick D_tot [dBc] | quick lin. tracking error [%] | quick lin.-dyn. "
+            "deviation [dB] |",
+            "|---|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|"]
+    for cfg_path in sorted((Path(root) / _TRAINED).glob("*/config.json")):
+        cfg = read_json(cfg_path)
+        args = cfg.get("args") or {}
+        evals = cfg.get("evaluations") or []
+        first = next((e for e in evals if e.get("step") == 0), None)
+        sel = cfg.get("selected") or {}
+        q = cfg.get("final_eval_quick") or {}
+        base = (cfg.get("base") or {}).get("agent") or "— (u = v + scale·a)"
+        obs = (cfg.get("observer") or {}).get("kind") or "—"
+        steps = max((e.get("step", 0) for e in evals), default=args.get("total_timesteps"))
+        val = (f"{_f(first['d_tot'], '.2f')} → " if first else "") + _f(sel.get("d_tot"),
+                                                                        ".2f")
+        rows.append(
+            f"| `{cfg_path.parent.name}` | {cfg['env_id'].split('/')[-1]} | {base} | {obs} | "
+            f"{steps:,} | {_f((cfg.get('train_seconds') or float('nan')) / 60, '.1f')} | "
+            f"{_f(cfg.get('steps_per_second'), ',.0f')} | {sel.get('step', '—')} | {val} | "
+            f"{_f(q.get('d_tot'), '.2f')} | {_f(q.get('linear_tracking_error_pct'), '.2f')} | "
+            f"{_f(q.get('linear_dynamics_deviation_db'), '.2f')} |")
+    return "\n".join(rows) + "\n"
 
 
-def render(root: Path = ROOT) -> dict:
-    """Every block: name → Markdown (without the markers)."""
-    return {name: RENDER[name](root) for name in BLOCKS}
+RENDER = {"results": render_results, "versions": render_versions,
+          "rl-runs": render_rl_runs}
+
+
+def render(root: Path = ROOT, names=BLOCKS) -> dict:
+    """Blocks ``names``: name → Markdown (without the markers)."""
+    return {name: RENDER[name](root) for name in names}
 
 
 def block_span(text: str, name: str) -> tuple[int, int]:
@@ -201,7 +239,7 @@ def block_span(text: str, name: str) -> tuple[int, int]:
     start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
     i, j = text.find(start), text.find(end)
     if i < 0 or j < i:
-        raise ValueError(f"{README}: no {start} … {end} block")
+        raise ValueError(f"no {start} … {end} block in the file")
     return i + len(start), j
 
 
@@ -214,30 +252,34 @@ def updated(text: str, blocks: dict) -> str:
 
 
 def main(argv=None) -> int:
-    """Command line: print, ``--update`` or ``--check`` the README blocks."""
+    """Command line: print, ``--update`` or ``--check`` the generated blocks."""
     p = argparse.ArgumentParser(prog="python -m baselines.readme", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--update", action="store_true", help="rewrite the README blocks")
-    g.add_argument("--check", action="store_true", help="exit 1 if a README block is stale")
+    g.add_argument("--update", action="store_true", help="rewrite the generated blocks")
+    g.add_argument("--check", action="store_true", help="exit 1 if a generated block is stale")
     args = p.parse_args(argv)
-    blocks = render()
-    if not (args.update or args.check):
-        for name, content in blocks.items():
-            sys.stdout.write(f"<!-- {name} -->\n{content}")
-        return 0
-    text = README.read_text(encoding="utf-8")
-    new = updated(text, blocks)
-    if args.check:
+    status = 0
+    for rel, names in FILE_BLOCKS.items():
+        path = ROOT / rel
+        blocks = render(ROOT, names)
+        if not (args.update or args.check):
+            for name, content in blocks.items():
+                sys.stdout.write(f"<!-- {name} ({rel}) -->\n{content}")
+            continue
+        text = path.read_text(encoding="utf-8")
+        new = updated(text, blocks)
+        if args.check:
+            if new != text:
+                print(f"{path}: a generated block is stale: run `python -m baselines.readme "
+                      "--update`", file=sys.stderr)
+                status = 1
+            continue
         if new != text:
-            print(f"{README}: a generated block is stale: run `python -m baselines.readme "
-                  "--update`", file=sys.stderr)
-            return 1
-        return 0
-    with atomic_output(README, "w") as f:
-        f.write(new)
-    print(f"wrote {README}")
-    return 0
+            with atomic_output(path, "w") as f:
+                f.write(new)
+            print(f"wrote {path}")
+    return status
 
 
 if __name__ == "__main__":

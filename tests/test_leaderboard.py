@@ -516,6 +516,23 @@ def test_every_committed_record_is_reproduced(fname):
 def test_readme_results_and_versions_are_rendered_from_the_committed_files():
     from baselines import readme
 
-    text = (REPO / "README.md").read_text(encoding="utf-8")
-    assert readme.updated(text, readme.render(REPO)) == text, \
-        "README results/versions are stale: run `python -m baselines.readme --update`"
+    for rel, names in readme.FILE_BLOCKS.items():
+        text = (REPO / rel).read_text(encoding="utf-8")
+        assert readme.updated(text, readme.render(REPO, names)) == text, \
+            f"{rel}: a generated block is stale: run `python -m baselines.readme --update`"
+
+
+def test_rl_runs_table_has_one_row_per_committed_policy_with_its_own_figures():
+    """The docs/rl.md table is read from each run's config.json, not typed in."""
+    import json
+
+    from baselines import readme
+
+    table = readme.render_rl_runs(REPO)
+    runs = sorted((REPO / "baselines" / "trained").glob("*/config.json"))
+    assert table.count("\n") == len(runs) + 2
+    for cfg_path in runs:
+        cfg = json.loads(cfg_path.read_text())
+        row = next(r for r in table.splitlines() if f"`{cfg_path.parent.name}`" in r)
+        assert f"{cfg['final_eval_quick']['d_tot']:.2f}" in row
+        assert f"| {cfg['selected']['step']} |" in row

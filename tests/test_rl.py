@@ -330,3 +330,53 @@ def test_residual_ppo_end_to_end_keeps_at_least_the_base_law(tmp_path):
     ev = evaluate(lambda spec, n: make_agent("sb3", spec, n, model=str(tmp_path / "run")),
                   "fblin_gym/DuffingPerturbed-v0", "quick")
     assert ev.record["summary"]["scoring"]["d_tot"] == cfg["final_eval_quick"]["d_tot"]
+
+
+# -- several seeds through the executor ---------------------------------------------
+
+
+def _tiny_config(tmp_path) -> Path:
+    fields = {"env_id": IDEAL, "n_points": 20, "eval_freq": 128, "eval_points": 20,
+              "final_eval": False, "net_arch": [16, 16], "total_timesteps": 256,
+              "n_envs": 2, "n_steps": 64, "batch_size": 32, "n_epochs": 2}
+    path = tmp_path / "rl_tiny.json"
+    path.write_text(json.dumps({"description": "tiny", "args": fields}))
+    return path
+
+
+def test_train_many_runs_each_seed_as_the_one_run_command_does(tmp_path, capsys):
+    from baselines.rl import train_many
+
+    cfg = _tiny_config(tmp_path)
+    rc = train_many.main(["--algo", "ppo", "--config", str(cfg), "--seeds", "0", "1",
+                          "--out-root", str(tmp_path / "many"), "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "2 of 2 run(s) done" in out
+    runs = sorted(p.name for p in (tmp_path / "many").iterdir())
+    assert runs == ["ppo_duffingideal_s0", "ppo_duffingideal_s1"]
+    direct = train_ppo.main(["--config", str(cfg), "--seed", "1", "--progress", "false",
+                             "--out-dir", str(tmp_path / "direct"),
+                             "--log-dir", str(tmp_path / "direct")])
+    many = json.loads((tmp_path / "many" / "ppo_duffingideal_s1" / "config.json").read_text())
+    # the same validations, to the bit (the wall times differ)
+    assert [(e["step"], e["d_tot"], e["linear_tracking_error_pct"])
+            for e in many["evaluations"]] == \
+        [(e["step"], e["d_tot"], e["linear_tracking_error_pct"])
+         for e in direct["evaluations"]]
+
+
+def test_train_many_reports_a_failed_run_and_keeps_the_others(tmp_path, capsys):
+    from baselines.rl import train_many
+
+    good = _tiny_config(tmp_path)
+    bad = tmp_path / "rl_bad.json"
+    bad.write_text(json.dumps({"args": {**json.loads(good.read_text())["args"],
+                                        "env_id": "fblin_gym/Duffing-v0",
+                                        "base_agent": "mpc-ukf",
+                                        "base_model": str(tmp_path / "missing.json")}}))
+    rc = train_many.main(["--algo", "ppo", "--config", str(good), "--config", str(bad),
+                          "--seeds", "0", "--out-root", str(tmp_path / "many"),
+                          "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 1 and "FAILED" in out and "1 of 2 run(s) done, 1 failed" in out
+    assert (tmp_path / "many" / "ppo_duffingideal_s0" / "config.json").exists()

@@ -306,3 +306,33 @@ def test_leaderboard_rerun_on_ray_matches_the_sequential_record(ray_session, tmp
     assert runs["ray"]["provenance"]["executor"]["kind"] == "ray"
     assert runs["seq"]["provenance"]["executor"]["kind"] == "local"
     assert _results_only(runs["ray"]) == _results_only(runs["seq"])
+
+
+@pytest.mark.slow  # Ray workers import torch and SB3: about a minute
+@needs_ray
+def test_rl_training_seeds_run_as_ray_tasks_with_the_same_numbers(ray_session, tmp_path,
+                                                                   capsys):
+    """``baselines.rl.train_many --ray``: each seed is a Ray task of the same executor and
+    its validations equal those of the sequential run, to the bit."""
+    pytest.importorskip("stable_baselines3")
+    import json
+
+    from baselines.rl import train_many
+
+    fields = {"env_id": "fblin_gym/DuffingIdeal-v0", "n_points": 20, "eval_freq": 128,
+              "eval_points": 20, "final_eval": False, "net_arch": [16, 16],
+              "total_timesteps": 256, "n_envs": 2, "n_steps": 64, "batch_size": 32,
+              "n_epochs": 2}
+    cfg = tmp_path / "rl_tiny.json"
+    cfg.write_text(json.dumps({"args": fields}))
+    common = ["--algo", "ppo", "--config", str(cfg), "--seeds", "0", "1", "--no-progress"]
+    assert train_many.main([*common, "--out-root", str(tmp_path / "ray"), "--ray",
+                            "--max-parallel", "2"]) == 0
+    assert "(Ray)" in capsys.readouterr().out
+    assert train_many.main([*common, "--out-root", str(tmp_path / "seq")]) == 0
+    for seed in (0, 1):
+        run = f"ppo_duffingideal_s{seed}"
+        a, b = (json.loads((tmp_path / k / run / "config.json").read_text())
+                for k in ("ray", "seq"))
+        assert [(e["step"], e["d_tot"]) for e in a["evaluations"]] == \
+            [(e["step"], e["d_tot"]) for e in b["evaluations"]]
