@@ -380,3 +380,32 @@ def test_train_many_reports_a_failed_run_and_keeps_the_others(tmp_path, capsys):
     out = capsys.readouterr().out
     assert rc == 1 and "FAILED" in out and "1 of 2 run(s) done, 1 failed" in out
     assert (tmp_path / "many" / "ppo_duffingideal_s0" / "config.json").exists()
+
+
+# -- hyperparameter search ------------------------------------------------------------
+
+
+def test_optuna_search_with_two_workers_stops_at_the_trial_budget_and_resumes(tmp_path,
+                                                                              monkeypatch):
+    """Two workers share one study (SQLite under runs/rl/tune); together they run exactly
+    --n-trials trials; the chosen config is the best trial's fields; a second call adds no
+    trial (resume); the record lists every trial with its validations."""
+    pytest.importorskip("optuna")
+    from baselines.rl import tune
+
+    cfg = _tiny_config(tmp_path).resolve()
+    monkeypatch.chdir(tmp_path)
+    argv = ["--algo", "ppo", "--config", str(cfg), "--n-trials", "3", "--trial-timesteps",
+            "128", "--eval-freq", "128", "--startup-trials", "1", "--workers", "2",
+            "--only", "learning_rate,gamma", "--out", "rl_tiny_tuned.json"]
+    rec = tune.main(argv)
+    assert len(rec["trials"]) == 3 and rec["sampler"]["worker_seeds"] == [0, 1]
+    assert all(t["state"] == "COMPLETE" and "0" in t["validations"] for t in rec["trials"])
+    best = min(rec["trials"], key=lambda t: t["value"])
+    chosen = json.loads((tmp_path / "rl_tiny_tuned.json").read_text())["args"]
+    assert chosen["learning_rate"] == best["params"]["learning_rate"]
+    assert chosen["gamma"] == best["params"]["gamma"]
+    assert json.loads((tmp_path / "tune_tiny_tuned.json").read_text())["best"]["number"] == \
+        best["number"]
+    again = tune.main(argv)
+    assert len(again["trials"]) == 3

@@ -16,6 +16,16 @@ Usage::
 
 (one command line).
 
+Parallel and distributed search: ``--workers N`` runs N workers on one study (Optuna's own
+scheme: every worker samples, trains and reports into the shared storage), as tasks of the
+suite's executor (:func:`fblin_gym.benchmark.executor.run_tasks`): one after another in this
+process, or at once with ``--ray`` (a local Ray with all cores; ``--address`` joins a
+cluster, whose workers must reach ``--storage``: an RDB URL such as
+``postgresql://…``, or a SQLite file on a shared file system).  The study stops at
+``--n-trials`` finished trials in total (``optuna.study.MaxTrialsCallback``).  Worker ``i``
+seeds its TPE sampler with ``seed + i``, so each worker's proposals are reproducible; which
+worker finishes first, and so what the others' samplers have seen, depends on timing.
+
 ``--config`` (and any further ``--KEY VALUE`` options after ``--``) fix the training fields
 that are not searched.  The chosen configuration (the best trial's fields, with
 ``total_timesteps = --final-timesteps``) is written to ``--out``, and the search record —
@@ -33,10 +43,13 @@ import argparse
 import dataclasses
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
 from baselines.rl import common, train_ppo, train_sac, train_td3
+from fblin_gym._atomic import atomic_output
+from fblin_gym.benchmark.executor import run_tasks
 
 SCRIPTS = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}
 NETS = {"small": [64, 64], "medium": [128, 128], "large": [256, 256]}
@@ -120,7 +133,27 @@ def main(argv: list[str] | None = None) -> dict:
                     "to search (the other fields stay as --config/-- give them)")
     ap.add_argument("--scale-centre", type=float, default=None,
                     help="centre of the action_scale range (default: the config's scale)")
+    ap.add_argument("--storage", help="Optuna storage URL shared by the workers (default: "
+                    "sqlite:///runs/rl/tune/{study}.db)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="workers on the study (sequential, or at once with --ray)")
+    ap.add_argument("--ray", action="store_true", help="run the workers as Ray tasks")
+    ap.add_argument("--address", help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
+    ap.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
     a, rest = ap.parse_known_args(argv)
+    if a.workers < 1:
+        ap.error(f"--workers must be >= 1, got {a.workers}")
+    if a.address and not a.ray:
+        ap.error("--address needs --ray")
+    if a.worker_index is None and (a.workers > 1 or a.ray):
+        # the driver: N workers optimise, then this process writes the config and record
+        base_argv = list(argv if argv is not None else sys.argv[1:])
+        tasks = [["--worker-index", str(i), *base_argv] for i in range(a.workers)]
+        for oc in run_tasks(_worker, tasks, parallel=a.ray, address=a.address,
+                            max_parallel=a.workers if a.ray else None, desc="workers"):
+            if not oc.ok:
+                print(f"worker {oc.index} failed: {oc.error_type}: {oc.error_message}",
+                      flush=True)
     if rest and rest[0] == "--":
         rest = rest[1:]
     mod = SCRIPTS[a.algo]
@@ -140,7 +173,8 @@ def main(argv: list[str] | None = None) -> dict:
         if unknown:
             raise SystemExit(f"--only: {unknown} not in the search space {sorted(space)}")
         space = {k: v for k, v in space.items() if k in keep}
-    sampler = optuna.samplers.TPESampler(seed=a.seed, n_startup_trials=a.startup_trials)
+    sampler = optuna.samplers.TPESampler(seed=a.seed + (a.worker_index or 0),
+                                         n_startup_trials=a.startup_trials)
     # no pruning at the first two validations (step 0 is the base law for every trial, and
     # the first updates often make things worse before better), nor within the random
     # start-up trials
@@ -149,7 +183,8 @@ def main(argv: list[str] | None = None) -> dict:
                                          n_warmup_steps=warmup, interval_steps=1)
     study = optuna.create_study(study_name=study_name, direction="minimize", sampler=sampler,
                                 pruner=pruner, load_if_exists=True,
-                                storage=f"sqlite:///{work.parent / (study_name + '.db')}")
+                                storage=a.storage or
+                                f"sqlite:///{work.parent / (study_name + '.db')}")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     t_start = time.time()
 
@@ -177,9 +212,14 @@ def main(argv: list[str] | None = None) -> dict:
         trial.set_user_attr("train_seconds", cfg["train_seconds"])
         return float(best["d_tot"]) if math.isfinite(best.get("d_tot", math.inf)) else PENALTY
 
+    finished = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED,
+                optuna.trial.TrialState.FAIL)
     remaining = a.n_trials - len([t for t in study.trials if t.state.is_finished()])
-    if remaining > 0:
-        study.optimize(objective, n_trials=remaining, catch=(ValueError,))
+    if remaining > 0 and (a.worker_index is not None or not (a.workers > 1 or a.ray)):
+        study.optimize(objective, n_trials=remaining, catch=(ValueError,),
+                       callbacks=[optuna.study.MaxTrialsCallback(a.n_trials, states=finished)])
+    if a.worker_index is not None:
+        return {"worker": a.worker_index}
     trials = []
     for t in study.trials:
         trials.append({
@@ -202,15 +242,16 @@ def main(argv: list[str] | None = None) -> dict:
         f"({len(study.trials)} trials × {a.trial_timesteps} steps, TPE seed {a.seed}, median "
         f"pruner on the validation D_tot; record {record_path.name}); "
         f"total_timesteps {a.final_timesteps}. Pass --seed.")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"description": desc, "args": chosen}, indent=1) + "\n")
+    with atomic_output(out, "w") as fh:
+        fh.write(json.dumps({"description": desc, "args": chosen}, indent=1) + "\n")
     record = {
         "format": "fblin_gym.tune/1", "study": study_name, "algo": a.algo,
         "env_id": base.env_id, "chosen_config": out.name,
         "budget": {"n_trials": a.n_trials, "trial_timesteps": a.trial_timesteps,
                    "eval_freq": a.eval_freq, "final_timesteps": a.final_timesteps},
         "sampler": {"name": "TPESampler", "seed": a.seed,
-                    "n_startup_trials": a.startup_trials},
+                    "n_startup_trials": a.startup_trials, "workers": a.workers,
+                    "worker_seeds": [a.seed + i for i in range(a.workers)]},
         "pruner": {"name": "MedianPruner", "n_startup_trials": a.startup_trials,
                    "n_warmup_steps": warmup, "interval_steps": 1,
                    "reported": "validation D_tot [dB] (worst case over the validation "
@@ -222,12 +263,18 @@ def main(argv: list[str] | None = None) -> dict:
         "best": {"number": best.number, "value": best.value, "params": best.params},
         "wall_seconds_this_session": time.time() - t_start,
         "trials": trials}
-    record_path.write_text(json.dumps(record, indent=1) + "\n")
+    with atomic_output(record_path, "w") as fh:
+        fh.write(json.dumps(record, indent=1) + "\n")
     n_pruned = sum(t["state"] == "PRUNED" for t in trials)
     print(f"study {study_name}: {len(trials)} trials ({len(done)} complete, {n_pruned} pruned); "
           f"best #{best.number}: validation D_tot {best.value:.2f} dB, {best.params}")
     print(f"chosen configuration: {out}\nsearch record:        {record_path}")
     return record
+
+
+def _worker(argv: list) -> dict:
+    """Executor task: one worker of the study (``main`` with ``--worker-index``)."""
+    return main(list(argv))
 
 
 if __name__ == "__main__":
