@@ -734,7 +734,8 @@ def build_parser() -> argparse.ArgumentParser:
     sl.add_argument("--rerun", action="store_true",
                     help="re-evaluate every entry first (thesis protocol, minutes each)")
     sl.add_argument("--only", metavar="SUBSTRING",
-                    help="with --rerun: only entries whose id, agent or label contains it")
+                    help="with --rerun: only entries whose id, agent, label or record name "
+                    "(e.g. Duffing-v0__mpc-ukf) contains it")
     sl.add_argument("--quick", action="store_true", help="with --rerun: quick protocol")
     sl.add_argument("--no-progress", action="store_true", help="no progress bars")
     sl.add_argument("--ray", action="store_true",

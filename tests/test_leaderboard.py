@@ -359,6 +359,11 @@ def test_run_entries_skips_unavailable_entries_and_writes_a_valid_record(tmp_pat
                Entry(ENV, "open-loop", label="open-loop"))
     with pytest.raises(ValueError, match="no entry matches"):
         run_entries(entries, tmp_path, quick=True, only="zzz", root=REPO)
+    # --only also matches the record name: one entry of one env
+    assert [p.name for p in run_entries(entries, tmp_path / "one", quick=True,
+                                        only="Duffing-v0__open-loop", root=REPO)] == \
+        ["Duffing-v0__open-loop__quick.json"]
+    capsys.readouterr()
     written = run_entries(entries, tmp_path, quick=True, command=["test"], root=REPO)
     out = capsys.readouterr().out
     assert "missing-agent: SKIP (agent 'no-such-agent' is not registered)" in out

@@ -331,7 +331,8 @@ def run_entries(entries, results, quick: bool = False, only: str | None = None,
     quick : bool
         Quick protocol (records ``…__quick.json``).
     only : str, optional
-        Run only entries whose ``env_id``, agent or label contains this substring.
+        Run only entries whose ``env_id``, agent, label or record name
+        (``Duffing-v0__mpc-ukf``) contains this substring.
     seed : int
         Protocol base seed.
     progress : bool
@@ -356,7 +357,8 @@ def run_entries(entries, results, quick: bool = False, only: str | None = None,
 
     root = (Path.cwd() if root is None else Path(root)).resolve()
     chosen = [e for e in entries if not only
-              or any(only in s for s in (e.env_id, e.agent, e.label))]
+              or any(only in s for s in (e.env_id, e.agent, e.label,
+                                         record_path(e, "", quick).stem))]
     if not chosen:
         raise ValueError(f"no entry matches --only {only!r}")
     cmd = list(sys.argv if command is None else command)
