@@ -26,7 +26,7 @@ from fblin_gym.benchmark.results import read_json
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 BLOCKS = ("results", "versions")  # <!-- NAME:start --> … <!-- NAME:end --> in README.md
-FILE_BLOCKS = {"README.md": BLOCKS, "docs/rl.md": ("rl-runs",)}
+FILE_BLOCKS = {"README.md": BLOCKS, "docs/rl.md": ("rl-results", "rl-runs")}
 """Which generated blocks each file holds (paths relative to the repository root)."""
 _TRAINED = "baselines/trained"
 
@@ -152,7 +152,8 @@ def render_results(root: Path = ROOT) -> str:
                 f"{_f(get_field(recs[robust], f'{sc}.suppression_odd', None), '.1f')} dB) | "
                 f"{src(fixed)}, {src(robust)} |")
 
-    for env in ("fblin_gym/Duffing-v0", "fblin_gym/DuffingIdeal-v0", "fblin_gym/Beam-v0"):
+    for env in ("fblin_gym/Duffing-v0", "fblin_gym/DuffingIdeal-v0", "fblin_gym/Beam-v0",
+                "fblin_gym/DuffingPerturbed-v0", "fblin_gym/BeamPerturbed-v0"):
         rows, best = _best_learned(recs, env)
         if best is None:
             continue
@@ -163,9 +164,11 @@ def render_results(root: Path = ROOT) -> str:
         d = best.stats["summary.scoring.d_tot"][0]
         n = best.stats["summary.scoring.d_tot"][2]
         short = env.split("/")[-1]
+        what = ("D_tot, worst case over the perturbed plants"
+                if best.records[0].get("kind") == "robustness" else "D_tot")
         lines.append(
             f"| `{short}`, best learned agent (`{best.label}`, mean of {n} training "
-            f"seed(s)): D_tot, and the leaderboard's top entry (not in the thesis) | — | "
+            f"seed(s)): {what}, and the leaderboard's top entry (not in the thesis) | — | "
             f"{_f(d, '.1f')} dBc, {place}; top: `{top.label}` "
             f"{_f(top.stats['summary.scoring.d_tot'][0], '.1f')} dBc | "
             f"[{short}.md](leaderboards/{short}.md) |")
@@ -225,8 +228,58 @@ def render_rl_runs(root: Path = ROOT) -> str:
     return "\n".join(rows) + "\n"
 
 
+def _base_agent(root: Path, rec: dict) -> str | None:
+    """The base law of a learned record's policy (from its run's ``config.json``)."""
+    run_cfg = (rec.get("training") or {}).get("run_config")
+    path = Path(root) / run_cfg if run_cfg else None
+    if path is None or not path.is_file():
+        return None
+    return ((read_json(path).get("base") or {}).get("agent")) or None
+
+
+def render_rl_results(root: Path = ROOT) -> str:
+    """Each learned leaderboard row (thesis protocol) against its own base law.
+
+    On a perturbed id the figures are the worst case over the drawn plants (the page's
+    ranking key).  "gain" is the base law's ``D_tot`` minus the learned one's (positive:
+    the learned policy distorts less), for the seeds' mean and for the best seed.
+    """
+    recs = load_records(Path(root) / _RESULTS)
+    rows = [r for r in group_rows(recs) if r.protocol == "thesis"]
+    out = ["| env | learned agent | seeds × steps | D_tot [dBc], mean ± std (best seed) | "
+           "base law | base law D_tot [dBc] | gain over the base law, mean (best seed) "
+           "[dB] | ranked |",
+           "|---|---|---|---|---|---:|---|---|"]
+    key = "summary.scoring.d_tot"
+    for r in rows:
+        members = [recs[f] for f in r.files]
+        if not any(m.get("training") for m in members):
+            continue
+        mean, std, n = r.stats[key]
+        vals = [get_field(m, key, None) for m in members]
+        best = min(v for v in vals if v is not None)
+        steps = (members[0].get("training") or {}).get("total_timesteps")
+        base = _base_agent(root, members[0]) or "open-loop"  # residual on v: u = v + s·a
+        base_row = next((b for b in rows if b.env_id == r.env_id and b.label == base
+                         and not any(recs[f].get("training") for f in b.files)), None)
+        if base_row is not None:
+            bd = base_row.stats[key][0]
+            gain = f"{_f(bd - mean, '+.1f')} ({_f(bd - best, '+.1f')})"
+            bd_txt = _f(bd, ".2f")
+        else:
+            gain, bd_txt = "—", "—"
+        std_txt = "" if std is None else f" ± {std:.2f}"
+        ranked = "no (" + ", ".join(r.flags) + ")" if r.flagged else "yes"
+        out.append(f"| {r.env_id.split('/')[-1]} | `{r.label}` | {n} × "
+                   f"{_f(steps, ',d') if isinstance(steps, int) else '—'} | "
+                   f"{_f(mean, '.2f')}{std_txt} ({_f(best, '.2f')}) | "
+                   f"`{base}` | {bd_txt} | {gain} | "
+                   f"{ranked} |")
+    return "\n".join(out) + "\n"
+
+
 RENDER = {"results": render_results, "versions": render_versions,
-          "rl-runs": render_rl_runs}
+          "rl-runs": render_rl_runs, "rl-results": render_rl_results}
 
 
 def render(root: Path = ROOT, names=BLOCKS) -> dict:
