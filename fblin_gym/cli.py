@@ -221,6 +221,19 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
     if getattr(args, "robustness", False) and spec_o.robustness is None:
         raise UserError(f"--robustness: {spec.env_id} is not a perturbed task (try "
                         "fblin_gym/DuffingPerturbed-v0 or fblin_gym/BeamPerturbed-v0)")
+    if not getattr(args, "robustness", False) and (
+            getattr(args, "ray", False) or getattr(args, "address", None)
+            or getattr(args, "max_parallel", None) is not None):
+        raise UserError("--ray, --address and --max-parallel only apply with --robustness")
+    if getattr(args, "address", None) and not args.ray:
+        raise UserError("--address needs --ray")
+    if getattr(args, "ray", False):
+        from .benchmark.executor import RAY_INSTALL_HINT, ray_available
+
+        if not ray_available():
+            raise UserError(f"--ray needs the 'ray' package: {RAY_INSTALL_HINT}")
+    if getattr(args, "max_parallel", None) is not None and args.max_parallel < 1:
+        raise UserError(f"--max-parallel must be an integer >= 1, got {args.max_parallel}")
     info = {"name": args.agent, "model": str(model_path) if model_path else None,
             "config": config}
 
@@ -281,7 +294,8 @@ def _robustness(args, spec, factory, info, out_path, is_file) -> int:
           f"{len(rp.corners)} corners, {base} protocol each …", flush=True)
     rec = evaluate_robustness(factory, spec, base=base, agent_info=info,
                               progress=not args.no_progress,
-                              command=["fblin-gym", *sys.argv[1:]])
+                              command=["fblin-gym", *sys.argv[1:]], parallel=args.ray,
+                              address=args.address, max_parallel=args.max_parallel)
     run = RunOutput(out_path, is_file, force=args.force)
     try:
         path = run.commit(json.dumps(to_jsonable(rec), indent=1, allow_nan=False) + "\n")
@@ -660,6 +674,13 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--robustness", action="store_true",
                     help="perturbed tasks: score on the task's fixed set of perturbed plants "
                          "(8 drawn + 2 corners; worst case and mean in the record)")
+    se.add_argument("--ray", action="store_true",
+                    help="with --robustness: score the plants as Ray tasks (a local Ray with "
+                         "all cores, or the cluster at --address; needs the scale extra)")
+    se.add_argument("--address", metavar="ADDR",
+                    help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
+    se.add_argument("--max-parallel", type=int, metavar="N",
+                    help="with --ray: at most N plants at once")
     se.add_argument("--rerun", metavar="FILE.rrd", help="also log the run to a rerun file "
                                                         "(open it with: rerun FILE.rrd)")
     se.add_argument("--spawn", action="store_true", help="open the rerun viewer afterwards")

@@ -336,3 +336,27 @@ def test_rl_training_seeds_run_as_ray_tasks_with_the_same_numbers(ray_session, t
                 for k in ("ray", "seq"))
         assert [(e["step"], e["d_tot"]) for e in a["evaluations"]] == \
             [(e["step"], e["d_tot"]) for e in b["evaluations"]]
+
+
+@needs_ray
+def test_robustness_plants_on_ray_equal_the_sequential_ones(ray_session):
+    """``evaluate --robustness --ray``: the plants run as tasks of the same executor and
+    every per-plant figure equals the in-process run's."""
+    from fblin_gym.agents import make_agent
+    from fblin_gym.benchmark.robustness import evaluate_robustness
+
+    def factory(spec, n):
+        return make_agent("fl-physics", spec, n)
+
+    kw = {"base": "quick", "n_random": 1}
+    seq = evaluate_robustness(factory, "fblin_gym/DuffingPerturbed-v0", **kw)
+    par = evaluate_robustness(factory, "fblin_gym/DuffingPerturbed-v0", parallel=True,
+                              max_parallel=2, **kw)
+    assert [p["name"] for p in par["plants"]] == [p["name"] for p in seq["plants"]]
+    for a, b in zip(seq["plants"], par["plants"], strict=True):
+        assert a["scoring"] == b["scoring"] and a["params"] == b["params"]
+        assert {k: v for k, v in a["metrics"].items() if k != "agent_us_per_step"} == \
+            {k: v for k, v in b["metrics"].items() if k != "agent_us_per_step"}
+    assert par["summary"]["scoring"] == seq["summary"]["scoring"]
+    assert par["provenance"]["executor"]["kind"] == "ray"
+    assert seq["provenance"]["executor"] == {"kind": "local"}

@@ -17,6 +17,7 @@ means are under ``summary.mean``.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -47,10 +48,32 @@ def _mean(values):
     return math.fsum(vals) / len(vals) if vals else None
 
 
+def _plant_task(task, agent_factory, spec, proto, agent_info, sine: bool,
+                progress: bool) -> dict:
+    """Executor task: the distortion protocol on one plant ``(name, params)``."""
+    from .protocol import evaluate
+
+    name, params = task
+    ev = evaluate(agent_factory, spec, proto, agent_info=agent_info, sine=sine,
+                  progress=progress, reset_options={"plant_params": params})
+    rec = ev.record
+    sc = (rec["summary"] or {}).get("scoring") or {}
+    return {"name": name, "params": params,
+            "scoring": {k: sc.get(k) for k in _WORST},
+            "open_loop_d_tot": (sc.get("open_loop") or {}).get("d_tot"),
+            "metrics": {k: rec["metrics"].get(k) for k in
+                        (*_METRICS_WORST, "terminated", "terminated_at_step",
+                         "agent_us_per_step")},
+            **({"sine": {"tracking_error_pct": rec["sine"]["tracking_error_pct"]}}
+               if sine else {})}
+
+
 def evaluate_robustness(agent_factory, env, base: str | None = None,
                         agent_info: dict | None = None, progress: bool = False,
                         command: list[str] | None = None, sine: bool = False,
-                        n_random: int | None = None) -> dict:
+                        n_random: int | None = None, parallel: bool = False,
+                        address: str | None = None,
+                        max_parallel: int | None = None) -> dict:
     """Score an agent on every plant of a perturbed task's robustness protocol.
 
     Parameters
@@ -68,13 +91,18 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
         Also run the sine test on every plant.
     n_random : int, optional
         Override the number of random plants (e.g. fewer for a smoke test).
+    parallel, address, max_parallel
+        Run the plants as tasks of :func:`fblin_gym.benchmark.executor.run_tasks`: one
+        after another in this process (default), or on Ray (a local Ray with all cores, or
+        the cluster at ``address``; at most ``max_parallel`` plants at once).  Every plant
+        is seeded the same way on either path, so the per-plant figures are identical.
 
     Returns
     -------
     dict
         The robustness record.
     """
-    from .protocol import evaluate
+    from .executor import executor_info, run_tasks
 
     t0 = time.perf_counter()
     spec = env_spec(env)
@@ -87,20 +115,17 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
         rp = rp.replace(n_random=n_random)
     base = base or rp.base
     proto = spec.protocol(base)
-    plants = []
-    for name, params in rp.plants(spec.plant_params, spec.perturbation):
-        ev = evaluate(agent_factory, spec, proto, agent_info=agent_info, sine=sine,
-                      progress=progress, reset_options={"plant_params": params})
-        rec = ev.record
-        sc = (rec["summary"] or {}).get("scoring") or {}
-        plants.append({"name": name, "params": params,
-                       "scoring": {k: sc.get(k) for k in _WORST},
-                       "open_loop_d_tot": (sc.get("open_loop") or {}).get("d_tot"),
-                       "metrics": {k: rec["metrics"].get(k) for k in
-                                   (*_METRICS_WORST, "terminated", "terminated_at_step",
-                                    "agent_us_per_step")},
-                       **({"sine": {"tracking_error_pct": rec["sine"]["tracking_error_pct"]}}
-                          if sine else {})})
+    tasks = list(rp.plants(spec.plant_params, spec.perturbation))
+    fn = functools.partial(_plant_task, agent_factory=agent_factory, spec=spec, proto=proto,
+                           agent_info=agent_info, sine=sine,
+                           progress=progress and not parallel)
+    plants = [None] * len(tasks)
+    for out in run_tasks(fn, tasks, parallel=parallel, address=address,
+                         max_parallel=max_parallel, progress=progress and parallel,
+                         desc="plants"):
+        if not out.ok:
+            raise out.error
+        plants[out.index] = out.value
     worst = {k: _worst([p["scoring"][k] for p in plants], lw) for k, lw in _WORST.items()}
     mean = {k: _mean([p["scoring"][k] for p in plants]) for k in _WORST}
     worst["band"] = list(proto.band)
@@ -118,4 +143,6 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
         "env_overrides": spec.overrides_json(),
         "summary": {"scoring": worst, "mean": mean, "worst_plant": worst_plant},
         "metrics": mworst, "plants": plants,
-        "wall_seconds": time.perf_counter() - t0, "provenance": provenance(command)}
+        "wall_seconds": time.perf_counter() - t0,
+        "provenance": {**provenance(command),
+                       "executor": executor_info() if parallel else {"kind": "local"}}}
