@@ -481,8 +481,11 @@ _PREFERENCE = ("mpc-oracle", "open-loop")
 @needs_v2_records
 def test_committed_pages_are_rendered_from_the_committed_records():
     recs = _committed()
+    from fblin_gym.benchmark.leaderboard import curve_link
+
     for name, text in render(recs).items():
         path = REPO / "leaderboards" / name
+        text = curve_link(text, name, REPO / "leaderboards")  # as write_pages does
         assert path.is_file() and path.read_text() == text, \
             f"{path} is stale: run `fblin-gym leaderboard`"
     for rec in recs.values():
