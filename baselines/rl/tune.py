@@ -21,8 +21,9 @@ scheme: every worker samples, trains and reports into the shared storage), as ta
 suite's executor (:func:`fblin_gym.benchmark.executor.run_tasks`): one after another in this
 process, or at once with ``--ray`` (a local Ray with all cores; ``--address`` joins a
 cluster, whose workers must reach ``--storage``: an RDB URL such as
-``postgresql://…``, or a SQLite file on a shared file system).  The study stops at
-``--n-trials`` finished trials in total (``optuna.study.MaxTrialsCallback``).  Worker ``i``
+``postgresql://…``, or a SQLite file on a shared file system).  The study stops once
+``--n-trials`` trials have finished in total (``optuna.study.MaxTrialsCallback``); trials
+already running in other workers then finish too, so up to ``workers - 1`` more are run.  Worker ``i``
 seeds its TPE sampler with ``seed + i``, so each worker's proposals are reproducible; which
 worker finishes first, and so what the others' samplers have seen, depends on timing.
 
