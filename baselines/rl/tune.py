@@ -23,8 +23,8 @@ process, or at once with ``--ray`` (a local Ray with all cores; ``--address`` jo
 cluster, whose workers must reach ``--storage``: an RDB URL such as
 ``postgresql://…``, or a SQLite file on a shared file system).  The study stops once
 ``--n-trials`` trials have finished in total (``optuna.study.MaxTrialsCallback``); trials
-already running in other workers then finish too, so up to ``workers - 1`` more are run.  Worker ``i``
-seeds its TPE sampler with ``seed + i``, so each worker's proposals are reproducible; which
+already running in other workers then finish too, so up to ``workers - 1`` more are run.
+Worker ``i`` seeds its TPE sampler with ``seed + i``, so each worker's proposals are reproducible; which
 worker finishes first, and so what the others' samplers have seen, depends on timing.
 
 ``--config`` (and any further ``--KEY VALUE`` options after ``--``) fix the training fields
