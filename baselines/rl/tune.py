@@ -24,8 +24,9 @@ cluster, whose workers must reach ``--storage``: an RDB URL such as
 ``postgresql://…``, or a SQLite file on a shared file system).  The study stops once
 ``--n-trials`` trials have finished in total (``optuna.study.MaxTrialsCallback``); trials
 already running in other workers then finish too, so up to ``workers - 1`` more are run.
-Worker ``i`` seeds its TPE sampler with ``seed + i``, so each worker's proposals are reproducible; which
-worker finishes first, and so what the others' samplers have seen, depends on timing.
+Worker ``i`` seeds its TPE sampler with ``seed + i``, so each worker's proposals are
+reproducible; which worker finishes first, and so what the others' samplers have seen,
+depends on timing.
 
 ``--config`` (and any further ``--KEY VALUE`` options after ``--``) fix the training fields
 that are not searched.  The chosen configuration (the best trial's fields, with
