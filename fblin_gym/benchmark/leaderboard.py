@@ -835,6 +835,8 @@ def render(records: Mapping[str, Mapping]) -> dict[str, str]:
     return pages
 
 
+RL_DOC = "../docs/rl.md#results"
+"""Link, relative to the pages, to the RL results, budgets and missed targets."""
 CURVES_DIR = "curves"
 """Folder beside the pages holding the RL learning curves (``fblin_gym.viz.curves``)."""
 
@@ -852,9 +854,13 @@ def curve_link(page: str, name: str, out_dir) -> str:
     csv_ = png.with_suffix(".csv")
     data = f" (data: [`{CURVES_DIR}/{stem}.csv`]({CURVES_DIR}/{stem}.csv))" \
         if csv_.is_file() else ""
-    block = (f"Learning curves of the RL entries (validation D_tot and linear tracking "
-             f"error against training steps, per algorithm and seed): "
-             f"[`{CURVES_DIR}/{stem}.png`]({CURVES_DIR}/{stem}.png){data}.\n\n")
+    block = (f"Learning curves of the RL runs on this environment (validation D_tot and "
+             f"linear tracking error against training steps, per algorithm and seed; the "
+             f"legend gives each group's budget and wall time): "
+             f"[`{CURVES_DIR}/{stem}.png`]({CURVES_DIR}/{stem}.png){data}. They include "
+             f"committed runs that are not entries here (a residual run whose best validated "
+             f"policy was its own base law). The budgets tried, the targets missed and each "
+             f"learned entry against its base law are in [docs/rl.md]({RL_DOC}).\n\n")
     marker = "## Provenance"
     return page.replace(marker, block + marker, 1) if marker in page else page + "\n" + block
 
