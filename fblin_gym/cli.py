@@ -190,6 +190,32 @@ def _check_rerun_path(path: str | None):
     return p
 
 
+def _add_ray_options(sp, gate: str, what: str) -> None:
+    """``--ray``, ``--address`` and ``--max-parallel`` for work that runs ``what`` as tasks."""
+    sp.add_argument("--ray", action="store_true",
+                    help=f"with {gate}: run the {what} as Ray tasks (a local Ray with all "
+                         "cores, or the cluster at --address; needs the scale extra)")
+    sp.add_argument("--address", metavar="ADDR",
+                    help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
+    sp.add_argument("--max-parallel", type=int, metavar="N",
+                    help=f"with --ray: at most N {what} at once")
+
+
+def _check_ray_options(args, gated: bool, gate: str) -> None:
+    """The checks of :func:`_add_ray_options`' flags, before any work starts."""
+    if (args.ray or args.address or args.max_parallel is not None) and not gated:
+        raise UserError(f"--ray, --address and --max-parallel only apply with {gate}")
+    if (args.address or args.max_parallel is not None) and not args.ray:
+        raise UserError("--address and --max-parallel need --ray")
+    if args.max_parallel is not None and args.max_parallel < 1:
+        raise UserError(f"--max-parallel must be >= 1, got {args.max_parallel}")
+    if args.ray:
+        from .benchmark.executor import RAY_INSTALL_HINT, ray_available
+
+        if not ray_available():
+            raise UserError(f"--ray: Ray is not installed: {RAY_INSTALL_HINT}")
+
+
 def cmd_evaluate(args, analyse_only: bool = False) -> int:
     """``fblin-gym evaluate`` and ``fblin-gym analyse``."""
     from .agents import check_config, get_agent, make_agent
@@ -221,19 +247,8 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
     if getattr(args, "robustness", False) and spec_o.robustness is None:
         raise UserError(f"--robustness: {spec.env_id} is not a perturbed task (try "
                         "fblin_gym/DuffingPerturbed-v0 or fblin_gym/BeamPerturbed-v0)")
-    if not getattr(args, "robustness", False) and (
-            getattr(args, "ray", False) or getattr(args, "address", None)
-            or getattr(args, "max_parallel", None) is not None):
-        raise UserError("--ray, --address and --max-parallel only apply with --robustness")
-    if getattr(args, "address", None) and not args.ray:
-        raise UserError("--address needs --ray")
-    if getattr(args, "ray", False):
-        from .benchmark.executor import RAY_INSTALL_HINT, ray_available
-
-        if not ray_available():
-            raise UserError(f"--ray needs the 'ray' package: {RAY_INSTALL_HINT}")
-    if getattr(args, "max_parallel", None) is not None and args.max_parallel < 1:
-        raise UserError(f"--max-parallel must be an integer >= 1, got {args.max_parallel}")
+    if not analyse_only:
+        _check_ray_options(args, args.robustness, "--robustness")
     info = {"name": args.agent, "model": str(model_path) if model_path else None,
             "config": config}
 
@@ -531,18 +546,9 @@ def cmd_leaderboard(args) -> int:
     """``fblin-gym leaderboard``: optionally re-evaluate every entry, then render the pages."""
     from .benchmark.leaderboard import load_records, render, write_pages
 
-    if (args.ray or args.address or args.max_parallel is not None) and not args.rerun:
-        raise UserError("--ray, --address and --max-parallel only apply with --rerun")
-    if (args.address or args.max_parallel is not None) and not args.ray:
-        raise UserError("--address and --max-parallel need --ray")
-    if args.max_parallel is not None and args.max_parallel < 1:
-        raise UserError(f"--max-parallel must be >= 1, got {args.max_parallel}")
+    _check_ray_options(args, args.rerun, "--rerun")
     if args.rerun:
         from .benchmark.entries import load_entries, run_entries
-        from .benchmark.executor import RAY_INSTALL_HINT, ray_available
-
-        if args.ray and not ray_available():
-            raise UserError(f"--ray: Ray is not installed: {RAY_INSTALL_HINT}")
         entries = load_entries(args.entries)
         run_entries(entries, results=args.results, quick=args.quick, only=args.only,
                     command=["fblin-gym", *sys.argv[1:]], progress=not args.no_progress,
@@ -674,13 +680,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--robustness", action="store_true",
                     help="perturbed tasks: score on the task's fixed set of perturbed plants "
                          "(8 drawn + 2 corners; worst case and mean in the record)")
-    se.add_argument("--ray", action="store_true",
-                    help="with --robustness: score the plants as Ray tasks (a local Ray with "
-                         "all cores, or the cluster at --address; needs the scale extra)")
-    se.add_argument("--address", metavar="ADDR",
-                    help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
-    se.add_argument("--max-parallel", type=int, metavar="N",
-                    help="with --ray: at most N plants at once")
+    _add_ray_options(se, "--robustness", "plants")
     se.add_argument("--rerun", metavar="FILE.rrd", help="also log the run to a rerun file "
                                                         "(open it with: rerun FILE.rrd)")
     se.add_argument("--spawn", action="store_true", help="open the rerun viewer afterwards")
@@ -759,13 +759,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "(e.g. Duffing-v0__mpc-ukf) contains it")
     sl.add_argument("--quick", action="store_true", help="with --rerun: quick protocol")
     sl.add_argument("--no-progress", action="store_true", help="no progress bars")
-    sl.add_argument("--ray", action="store_true",
-                    help="with --rerun: run the entries as Ray tasks (local Ray with all "
-                         "cores, or the cluster at --address; needs the scale extra)")
-    sl.add_argument("--address", metavar="ADDR",
-                    help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
-    sl.add_argument("--max-parallel", type=int, metavar="N",
-                    help="with --ray: at most N entries at once")
+    _add_ray_options(sl, "--rerun", "entries")
     sl.set_defaults(func=cmd_leaderboard)
 
     sw = sub.add_parser(

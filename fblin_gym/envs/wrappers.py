@@ -220,6 +220,14 @@ def _check_n(n_envs) -> int:
     return int(n_envs)
 
 
+def _check_obs(obs, n: int) -> np.ndarray:
+    """A batch of raw observations as a float array of shape ``(n, obs_dim)``."""
+    obs = np.asarray(obs, dtype=np.float64)
+    if obs.ndim != 2 or obs.shape[0] != n:
+        raise ValueError(f"observation must have shape ({n}, obs_dim), got {obs.shape}")
+    return obs
+
+
 def _flags(episode_start, n: int) -> np.ndarray:
     if episode_start is None:
         return np.zeros(n, dtype=bool)
@@ -461,10 +469,7 @@ class UKFObserver:
 
     def observe(self, obs, episode_start=None) -> np.ndarray:
         """Advance the filter with a batch of raw observations; features (n_envs, dim)."""
-        obs = np.asarray(obs, dtype=np.float64)
-        if obs.ndim != 2 or obs.shape[0] != self.n_envs:
-            raise ValueError(f"observation must have shape ({self.n_envs}, obs_dim), got "
-                             f"{obs.shape}")
+        obs = _check_obs(obs, self.n_envs)
         flags = _flags(episode_start, self.n_envs)
         if flags.any():
             rows = np.flatnonzero(flags)
@@ -535,10 +540,7 @@ class TrueStateErrors:
 
     def observe(self, obs, episode_start=None) -> np.ndarray:
         """Errors at this observation (the previous preview remembered); (n_envs, 2)."""
-        obs = np.asarray(obs, dtype=np.float64)
-        if obs.ndim != 2 or obs.shape[0] != self.n_envs:
-            raise ValueError(f"observation must have shape ({self.n_envs}, obs_dim), got "
-                             f"{obs.shape}")
+        obs = _check_obs(obs, self.n_envs)
         x = obs[:, self._x]
         return self._err(obs, x, x @ self._C, _flags(episode_start, self.n_envs))
 
@@ -577,10 +579,7 @@ class MeasurementHistory:
 
     def observe(self, obs, episode_start=None) -> np.ndarray:
         """Features before this observation, then push it into the history."""
-        obs = np.asarray(obs, dtype=np.float64)
-        if obs.ndim != 2 or obs.shape[0] != self.n_envs:
-            raise ValueError(f"observation must have shape ({self.n_envs}, obs_dim), got "
-                             f"{obs.shape}")
+        obs = _check_obs(obs, self.n_envs)
         flags = _flags(episode_start, self.n_envs)
         if flags.any():
             self._hy[flags] = 0.0
