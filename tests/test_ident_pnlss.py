@@ -268,7 +268,10 @@ def test_identify_chooses_lines_transient_validation_and_lead_from_data():
                        r_range=range(3, 6))
     assert rep2["choices"]["lead"]["from"] == "given"
     np.testing.assert_array_equal(rep2["G_bla"], rep["G_bla"])
-    assert rep2["err_bla_pct"] == rep["err_bla_pct"]
+    # The BLA's parametric fit is itself a Levenberg–Marquardt run: the same data in another
+    # memory layout (a slice against a copy) can change SIMD summation order and so the
+    # iterates in the last digits. CI measured 3.7e-8 relative on another CPU.
+    assert rep2["err_bla_pct"] == pytest.approx(rep["err_bla_pct"], rel=1e-6)
     assert rep2["err_nl_pct"] == pytest.approx(rep["err_nl_pct"], rel=1e-3)
 
 
