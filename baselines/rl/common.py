@@ -270,8 +270,28 @@ def env_short(env_id: str) -> str:
     return env_id.split("/")[-1].split("-")[0].lower()
 
 
+def _config_tag(cfg: dict) -> list[str]:
+    """Name parts of a base agent's configuration, as the leaderboard labels them.
+
+    ``{"kc_scale": 0.8, "kq_scale": 0.8}`` → ``["kc0.8", "kq0.8"]``.
+    """
+    tags = []
+    for key in sorted(cfg):
+        value = cfg[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+            value = json.dumps(value, sort_keys=True)
+        elif isinstance(value, float):
+            value = f"{value:g}"
+        tag = f"{key.removesuffix('_scale').replace('_', '')}{value}"
+        tags.append("".join(c if c.isalnum() or c in ".+" else "" for c in tag))
+    return tags
+
+
 def run_name(algo: str, args: CommonArgs) -> str:
-    """``{algo}[_abs|_res-{base}][_obs-{observer}]_{env}_s{seed}``.
+    """``{algo}[_abs|_res-{base}[-{config}]][_obs-{observer}]_{env}_s{seed}``.
+
+    A base agent's configuration is part of the name (``res-fl-physics-kc0.8-kq0.8``), so
+    runs on differently configured base laws never share a directory.
 
     Runs of the original configuration (residual on ``v``, no observer) keep the name
     ``{algo}_{env}_s{seed}``.
@@ -280,7 +300,8 @@ def run_name(algo: str, args: CommonArgs) -> str:
     if args.action_mode == "absolute":
         parts.append("abs")
     elif args.base_agent:
-        parts.append(f"res-{args.base_agent}")
+        cfg = args.base_spec()["config"]
+        parts.append("-".join([f"res-{args.base_agent}", *_config_tag(cfg)]))
     if args.observer:
         parts.append(f"obs-{args.observer.replace('+', '-')}")
     return "_".join([*parts, env_short(args.env_id), f"s{args.seed}"])
