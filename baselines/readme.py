@@ -215,6 +215,9 @@ def render_rl_runs(root: Path = ROOT) -> str:
         sel = cfg.get("selected") or {}
         q = cfg.get("final_eval_quick") or {}
         base = (cfg.get("base") or {}).get("agent") or "— (u = v + scale·a)"
+        base_cfg = (cfg.get("base") or {}).get("config") or {}
+        if base_cfg:
+            base += " (" + ", ".join(f"{k}={v}" for k, v in sorted(base_cfg.items())) + ")"
         obs = (cfg.get("observer") or {}).get("kind") or "—"
         steps = max((e.get("step", 0) for e in evals), default=args.get("total_timesteps"))
         val = (f"{_f(first['d_tot'], '.2f')} → " if first else "") + _f(sel.get("d_tot"),
@@ -228,13 +231,30 @@ def render_rl_runs(root: Path = ROOT) -> str:
     return "\n".join(rows) + "\n"
 
 
-def _base_agent(root: Path, rec: dict) -> str | None:
-    """The base law of a learned record's policy (from its run's ``config.json``)."""
+def _base_agent(root: Path, rec: dict) -> dict | None:
+    """The base law of a learned record's policy, from its run's ``config.json``.
+
+    ``{"agent", "model", "config"}``, or None for a residual on ``v``.
+    """
     run_cfg = (rec.get("training") or {}).get("run_config")
     path = Path(root) / run_cfg if run_cfg else None
     if path is None or not path.is_file():
         return None
-    return ((read_json(path).get("base") or {}).get("agent")) or None
+    base = read_json(path).get("base") or {}
+    return base if base.get("agent") else None
+
+
+def is_base_record(rec: dict, base: dict) -> bool:
+    """Whether a (non-learned) record scores ``base``.
+
+    The same agent, configuration and, where the base names one, model file.
+    """
+    agent = rec.get("agent") or {}
+    if agent.get("name") != base["agent"] or (agent.get("config") or {}) != (
+            base.get("config") or {}):
+        return False
+    model = base.get("model")
+    return not model or Path(str(agent.get("model") or "")).name == Path(model).name
 
 
 def render_rl_results(root: Path = ROOT) -> str:
@@ -259,9 +279,11 @@ def render_rl_results(root: Path = ROOT) -> str:
         vals = [get_field(m, key, None) for m in members]
         best = min(v for v in vals if v is not None)
         steps = (members[0].get("training") or {}).get("total_timesteps")
-        base = _base_agent(root, members[0]) or "open-loop"  # residual on v: u = v + s·a
-        base_row = next((b for b in rows if b.env_id == r.env_id and b.label == base
-                         and not any(recs[f].get("training") for f in b.files)), None)
+        # a residual on v (u = v + s·a) has the open loop as its base law
+        base = _base_agent(root, members[0]) or {"agent": "open-loop", "config": {}}
+        base_row = next((b for b in rows if b.env_id == r.env_id and not any(
+            recs[f].get("training") for f in b.files) and all(
+            is_base_record(recs[f], base) for f in b.files)), None)
         if base_row is not None:
             bd = base_row.stats[key][0]
             gain = f"{_f(bd - mean, '+.1f')} ({_f(bd - best, '+.1f')})"
@@ -273,7 +295,8 @@ def render_rl_results(root: Path = ROOT) -> str:
         out.append(f"| {r.env_id.split('/')[-1]} | `{r.label}` | {n} × "
                    f"{_f(steps, ',d') if isinstance(steps, int) else '—'} | "
                    f"{_f(mean, '.2f')}{std_txt} ({_f(best, '.2f')}) | "
-                   f"`{base}` | {bd_txt} | {gain} | "
+                   f"`{base_row.label if base_row is not None else base['agent']}` | "
+                   f"{bd_txt} | {gain} | "
                    f"{ranked} |")
     return "\n".join(out) + "\n"
 

@@ -544,3 +544,22 @@ def test_rl_runs_table_has_one_row_per_committed_policy_with_its_own_figures():
         row = next(r for r in table.splitlines() if f"`{cfg_path.parent.name}`" in r)
         assert f"{cfg['final_eval_quick']['d_tot']:.2f}" in row
         assert f"| {cfg['selected']['step']} |" in row
+
+
+def test_a_learned_entry_is_paired_with_the_record_of_its_own_configured_base_law():
+    """A residual on ``fl-physics-ukf`` with kc_scale = kq_scale = 0.8 is compared with that
+    configuration's record, not with the exact law's (same agent name, other config)."""
+    from baselines import readme
+
+    mis = {"kq_scale": 0.8, "kc_scale": 0.8}
+    base = {"agent": "fl-physics-ukf", "model": None, "config": dict(mis)}
+    rec = {"agent": {"name": "fl-physics-ukf", "model": None, "config": dict(mis)}}
+    assert readme.is_base_record(rec, base)
+    assert not readme.is_base_record({"agent": {"name": "fl-physics-ukf", "config": {}}}, base)
+    assert not readme.is_base_record({"agent": {"name": "fl-physics", "config": mis}}, base)
+    mpc = {"agent": "mpc-ukf", "model": "fblin_gym/data/models/beam_pnlss.json", "config": {}}
+    assert readme.is_base_record(
+        {"agent": {"name": "mpc-ukf", "model": "fblin_gym/data/models/beam_pnlss.json"}}, mpc)
+    assert not readme.is_base_record(
+        {"agent": {"name": "mpc-ukf", "model": "fblin_gym/data/models/duffing_pnlss.json"}},
+        mpc)

@@ -129,6 +129,19 @@ def test_parse_args_reads_config_and_cli_overrides(tmp_path):
         common.parse_args(train_sac.Args, ["--config", str(cfg)])
 
 
+def test_run_name_carries_the_base_configuration():
+    """Runs on differently configured base laws never share a directory."""
+    base = ["--env-id", REAL, "--base-agent", "fl-physics-ukf", "--observer", "ukf-err"]
+    plain = common.parse_args(train_ppo.Args, base)
+    assert common.run_name("ppo", plain) == "ppo_res-fl-physics-ukf_obs-ukf-err_duffing_s0"
+    mis = common.parse_args(train_ppo.Args, [*base, "--seed", "2", "--base-config",
+                                             '{"kq_scale": 0.8, "kc_scale": 1.25}'])
+    assert (common.run_name("ppo", mis)
+            == "ppo_res-fl-physics-ukf-kc1.25-kq0.8_obs-ukf-err_duffing_s2")
+    odd = common.parse_args(train_ppo.Args, [*base, "--base-config", '{"a/b": "../x"}'])
+    assert "/" not in common.run_name("ppo", odd)  # never a path outside the run root
+
+
 def test_committed_configs_parse():
     cfgs = sorted((common.TRAINED_DIR.parent / "configs").glob("rl_*.json"))
     scripts = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}
