@@ -98,8 +98,10 @@ class BatchSim:
             self._plant_args = self.rows.plant_args
             self._ref = self.rows.ref_args
             self.generic_kernel = None
+            self.row_kernel = self._kernel
             return
         self.rows = None
+        self.row_kernel = None
         (self._kernel, self._plant_args, self._noise_per_step,
          self.generic_kernel) = K.kernel_for(spec)
         self._cp = np.ascontiguousarray(spec.plant.C)
@@ -111,7 +113,7 @@ class BatchSim:
     # dispatcher, not picklable) are rebuilt from the spec after unpickling.
     def __getstate__(self):
         d = self.__dict__.copy()
-        for k in ("_kernel", "_plant_args", "_args", "generic_kernel"):
+        for k in ("_kernel", "_plant_args", "_args", "generic_kernel", "row_kernel"):
             d.pop(k, None)
         return d
 
@@ -122,9 +124,11 @@ class BatchSim:
             self._plant_args = self.rows.plant_args
             self._ref = self.rows.ref_args
             self.generic_kernel = None
+            self.row_kernel = self._kernel
         else:
             (self._kernel, self._plant_args, self._noise_per_step,
              self.generic_kernel) = K.kernel_for(self.spec)
+            self.row_kernel = None
         self._build_args()
 
     def _build_args(self) -> None:

@@ -14,9 +14,11 @@ agent's own state arrays, so a fused rollout and a ``predict`` rollout record th
 numbers.  A loop returns early whenever Python has work to do: the noise buffer of some row
 needs a refill (every 4096 samples), or an episode ended.
 
-The two loops differ only in the environment kernel they call (numba compiles a call to a
-global function statically; passing the kernel as an argument would recompile the loop in
-every process): change them together.
+The four loops differ only in the environment kernel they call: the nominal Lur'e and beam
+kernels, and their per-row variants of a perturbed task (a plant drawn per row).  Numba
+compiles a call to a global function statically; passing the kernel as an argument, or
+closing over it, would recompile the loop in every process (a closure over a dispatcher is
+not cached on disk).  Change them together.
 """
 
 from __future__ import annotations
@@ -26,16 +28,17 @@ from numba import njit
 
 from ..control.closed_loop import closed_loop_kernel
 from . import _kernels as K
-from .beam import step_beam
+from .beam import step_beam, step_beam_rows
 
 __all__ = ["STOP_AGENT", "STOP_DONE", "STOP_END", "STOP_INPUT", "STOP_REFILL", "run_beam",
-           "run_lure", "supports"]
+           "run_beam_rows", "run_lure", "run_lure_rows", "supports"]
 
 STOP_END, STOP_REFILL, STOP_DONE, STOP_INPUT, STOP_AGENT = 0, 1, 2, -1, -2
 """Why a loop returned: end reached, noise refill needed, an episode ended, a non-finite
 input, the agent's kernel failed."""
 
 step_lure = K.step_lure
+step_lure_rows = K.step_lure_rows
 
 
 @njit(cache=True)
@@ -132,12 +135,82 @@ def run_beam(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_ma
     return t_end, STOP_END
 
 
+@njit(cache=True)
+def run_lure_rows(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max, ideal,
+             n_state, BLOCK, REWARD, YFILT):
+    """:func:`run_lure` for a perturbed Lur'e task (the loop around ``step_lure_rows``)."""
+    B = OBS.shape[0]
+    y_meas = np.empty(B)
+    u_prev = np.empty(B)
+    i_sub = np.empty(B, dtype=np.int64)
+    preview = np.empty((B, np_max))
+    x_true = np.empty((B, n_state)) if ideal else np.zeros((1, 1))
+    (X, P, fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, Kg, Sx, Sg, Dm,
+     x_prev, y_prev, fresh_m) = agent_state
+    for t in range(t0, t_end):
+        _agent_inputs(OBS, np_max, ideal, n_state, y_meas, u_prev, i_sub, preview, x_true)
+        if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, X, P,
+                                  fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
+                                  y_hat, Kg, Sx, Sg, Dm, x_prev, y_prev, fresh_m, U):
+            return t, STOP_AGENT
+        for b in range(B):
+            YFILT[t, b] = y_hat[b]
+        code = step_lure_rows(*env_args)
+        if code < 0:
+            return t, STOP_INPUT
+        for r in range(INFO.shape[0]):
+            for b in range(B):
+                BLOCK[t, r, b] = INFO[r, b]
+        for b in range(B):
+            REWARD[t, b] = REW[b]
+        if code & K.CODE_DONE:
+            return t + 1, STOP_DONE
+        if code & K.CODE_REFILL:
+            return t + 1, STOP_REFILL
+    return t_end, STOP_END
+
+
+@njit(cache=True)
+def run_beam_rows(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max, ideal,
+             n_state, BLOCK, REWARD, YFILT):
+    """:func:`run_lure` for a perturbed beam task (the loop around ``step_beam_rows``)."""
+    B = OBS.shape[0]
+    y_meas = np.empty(B)
+    u_prev = np.empty(B)
+    i_sub = np.empty(B, dtype=np.int64)
+    preview = np.empty((B, np_max))
+    x_true = np.empty((B, n_state)) if ideal else np.zeros((1, 1))
+    (X, P, fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, Kg, Sx, Sg, Dm,
+     x_prev, y_prev, fresh_m) = agent_state
+    for t in range(t0, t_end):
+        _agent_inputs(OBS, np_max, ideal, n_state, y_meas, u_prev, i_sub, preview, x_true)
+        if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, X, P,
+                                  fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
+                                  y_hat, Kg, Sx, Sg, Dm, x_prev, y_prev, fresh_m, U):
+            return t, STOP_AGENT
+        for b in range(B):
+            YFILT[t, b] = y_hat[b]
+        code = step_beam_rows(*env_args)
+        if code < 0:
+            return t, STOP_INPUT
+        for r in range(INFO.shape[0]):
+            for b in range(B):
+                BLOCK[t, r, b] = INFO[r, b]
+        for b in range(B):
+            REWARD[t, b] = REW[b]
+        if code & K.CODE_DONE:
+            return t + 1, STOP_DONE
+        if code & K.CODE_REFILL:
+            return t + 1, STOP_REFILL
+    return t_end, STOP_END
+
+
 def supports(sim) -> object | None:
     """The loop for a :class:`~fblin_gym.envs.core.BatchSim`, or None (Python path)."""
-    if sim.rows is not None:
-        return None
-    if sim.generic_kernel is K.step_lure:
-        return run_lure
-    if sim.generic_kernel is step_beam:
-        return run_beam
-    return None
+    kernel = sim.generic_kernel if sim.rows is None else sim.row_kernel
+    return _LOOPS.get(kernel)
+
+
+_LOOPS = {K.step_lure: run_lure, step_beam: run_beam, K.step_lure_rows: run_lure_rows,
+          step_beam_rows: run_beam_rows}
+"""The compiled loop of each environment kernel (a user plant's kernel runs in Python)."""
