@@ -314,6 +314,49 @@ def test_soa_kernels_equal_scalar_rk4_bitwise(exps):
     assert np.abs(Xs).max() > 1e-5 and fin.all()  # a real, finite trajectory
 
 
+@pytest.mark.parametrize("exps", [(), (2, 3), (-3,), (0, 3)])
+def test_per_row_soa_kernel_equals_scalar_rk4_per_plant_bitwise(exps):
+    """Perturbed tasks: a different plant in every column, the same operations per plant
+    as rk4_hold on that plant alone (monomials, y|y|^p and tanh terms)."""
+    from fblin_gym.systems.simulate import rk4_hold, rk4_hold_soa_rows
+
+    rng = np.random.default_rng(11 + len(exps))
+    n_pl, T, n = 23, 50, 2
+    PA = np.zeros((n_pl, n, n))
+    PA[:, 0, 1] = 1.0
+    PA[:, 1, 0] = -500.0 * rng.uniform(0.7, 1.3, n_pl)
+    PA[:, 1, 1] = -rng.uniform(0.5, 2.0, n_pl)
+    PB = np.tile([0.0, 1.0], (n_pl, 1))
+    PC = np.tile([1.0, 0.0], (n_pl, 1))
+    PD = rng.uniform(0.0, 1e-3, n_pl)
+    scale = [0.05 / 1e-3 ** max(abs(p), 1) if p else 0.05 for p in exps]
+    PE = rng.normal(0, 1, (n_pl, n, len(exps))) * np.array(scale)
+    PE[:, 0] *= 0.01  # the position equation: ≈ 1 % of the force equation's terms
+    # the kernels' basis encoding (fblin_gym.systems.basis): p > 0 y**p, p < 0 y|y|^(-p-1),
+    # p == 0 tanh(y / zsc)
+    exps_a = np.array(exps, dtype=np.int64)
+    zsc = np.array([1e-3 if p == 0 else 0.0 for p in exps])
+    U = 0.1 * rng.standard_normal((T, n_pl))
+    Xr = 1e-4 * rng.standard_normal((n_pl, n))
+    Xs = np.ascontiguousarray(Xr.T)
+    upd = rng.random(n_pl) < 0.8
+    fin = np.zeros(n_pl, dtype=bool)
+    work = [np.empty(n) for _ in range(5)]
+    for t in range(T):
+        for b in np.flatnonzero(upd):
+            rk4_hold(PA[b], PB[b], PC[b], PD[b], PE[b], exps_a, zsc, Xr[b], U[t, b], DT, 4,
+                     *work)
+        rk4_hold_soa_rows(PA, PB, PC, PD, PE, exps_a, zsc, Xs, U[t], DT, 4, upd, fin)
+        assert fin.all()
+        assert np.array_equal(Xs, Xr.T)
+    assert np.abs(Xs).max() > 1e-5  # a real trajectory
+    X_bad = Xs.copy()
+    X_bad[:, 3] = 1e308  # A·x overflows
+    before = X_bad[:, 3].copy()
+    rk4_hold_soa_rows(PA, PB, PC, PD, PE, exps_a, zsc, X_bad, U[0], DT, 4, upd | True, fin)
+    assert not fin[3] and np.array_equal(X_bad[:, 3], before)  # kept, never inf/NaN
+
+
 def test_soa_kernels_keep_last_finite_state():
     sys_ = duffing()
     arrs = plant_arrays(sys_)

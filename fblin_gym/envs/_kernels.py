@@ -30,9 +30,9 @@ from numba import njit
 from ..systems.simulate import (
     N2_MAX_EXPONENT,
     N2_MAX_MONOMIALS,
-    rk4_hold,
     rk4_hold_soa,
     rk4_hold_soa_n2,
+    rk4_hold_soa_rows,
 )
 
 # Rows of the info array INFO (N_INFO, B) (see envs/core.py INFO_KEYS).
@@ -468,29 +468,13 @@ def step_lure_rows(PA, PB, PC, PD, PE, exps, zsc, dt, n_sub, RA, RB, RC, np_max,
         return -1
     B = XS.shape[1]
     n = XS.shape[0]
-    x = np.empty(n)
-    k1 = np.empty(n)
-    k2 = np.empty(n)
-    k3 = np.empty(n)
-    k4 = np.empty(n)
-    tmp = np.empty(n)
     Y = np.empty(B)
     YM = np.empty(B)
+    # a row whose new state is not finite keeps its last finite state (FIN[b] False)
+    rk4_hold_soa_rows(PA, PB, PC, PD, PE, exps, zsc, XS, UE, dt, n_sub, active, FIN)
     for b in range(B):
         if not active[b]:
             continue
-        for a in range(n):
-            x[a] = XS[a, b]
-        rk4_hold(PA[b], PB[b], PC[b], PD[b], PE[b], exps, zsc, x, UE[b], dt,
-                 n_sub, k1, k2, k3, k4, tmp)
-        ok = True
-        for a in range(n):
-            if not np.isfinite(x[a]):
-                ok = False
-        FIN[b] = ok
-        if ok:  # a row whose new state is not finite keeps its last finite state
-            for a in range(n):
-                XS[a, b] = x[a]
         y = PD[b] * UE[b]
         for a in range(n):
             y += PC[b, a] * XS[a, b]

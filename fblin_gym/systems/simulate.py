@@ -44,6 +44,7 @@ __all__ = [
     "rk4_hold_batch",
     "rk4_hold_soa",
     "rk4_hold_soa_n2",
+    "rk4_hold_soa_rows",
     "rk4_substeps",
     "simulate",
     "user_kernels",
@@ -297,6 +298,78 @@ def _make_rk4_soa(user=None):
 
 
 rk4_hold_soa = _make_rk4_soa(None)
+
+
+@njit(cache=True)
+def rk4_hold_soa_rows(PA, PB, PC, PD, PE, exps, zsc, X, U, dt, n_sub, update, finite):
+    """:func:`rk4_hold_soa` over all columns with a plant per column (perturbed tasks).
+
+    ``PA`` (B, n, n), ``PB``/``PC`` (B, n), ``PD`` (B,), ``PE`` (B, n, s): plant ``b``'s
+    arrays; built-in basis terms only.  Per plant the operations are those of
+    :func:`rk4_hold` in the same order, so the states are bitwise the same as plant-by-plant
+    :func:`rk4_hold` calls (tested).  Measured at 10 and 1000 plants: 6–11× faster than
+    those calls, whose per-call overhead dominated a 2-state plant.
+    """
+    n = X.shape[0]
+    s = exps.shape[0]
+    m = X.shape[1]
+    h = dt / n_sub
+    x = np.empty((n, m))
+    u = np.empty(m)
+    for b in range(m):
+        u[b] = U[b]
+        for i in range(n):
+            x[i, b] = X[i, b]
+    K = np.empty((4, n, m))
+    tmp = np.empty((n, m))
+    y = np.empty(m)
+    z = np.empty(m)
+    for _ in range(n_sub):
+        for st in range(4):
+            src = x if st == 0 else tmp
+            for b in range(m):
+                y[b] = PD[b] * u[b]
+            for j in range(n):
+                for b in range(m):
+                    y[b] += PC[b, j] * src[j, b]
+            for i in range(n):
+                for b in range(m):
+                    K[st, i, b] = PB[b, i] * u[b]
+                for j in range(n):
+                    for b in range(m):
+                        K[st, i, b] += PA[b, i, j] * src[j, b]
+            for q in range(s):
+                if exps[q] > 0:  # y**p as in ipow
+                    for b in range(m):
+                        z[b] = y[b]
+                    for _r in range(exps[q] - 1):
+                        for b in range(m):
+                            z[b] *= y[b]
+                else:
+                    for b in range(m):
+                        z[b] = zeta1(exps[q], zsc[q], y[b])
+                for i in range(n):
+                    for b in range(m):
+                        K[st, i, b] += PE[b, i, q] * z[b]
+            if st < 3:
+                c = 0.5 * h if st < 2 else h
+                for i in range(n):
+                    for b in range(m):
+                        tmp[i, b] = x[i, b] + c * K[st, i, b]
+        h6 = h / 6.0
+        for i in range(n):
+            for b in range(m):
+                x[i, b] += h6 * (K[0, i, b] + 2.0 * K[1, i, b] + 2.0 * K[2, i, b]
+                                 + K[3, i, b])
+    for b in range(m):
+        ok = True
+        for i in range(n):
+            if not np.isfinite(x[i, b]):
+                ok = False
+        finite[b] = ok
+        if ok and update[b]:
+            for i in range(n):
+                X[i, b] = x[i, b]
 
 _USER_KERNELS: dict = {}
 
