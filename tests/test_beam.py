@@ -168,6 +168,39 @@ def test_linear_part_lure_approximation_and_fast_matrices():
         p.n_fast(600.0)
 
 
+@pytest.mark.parametrize("delay", [0, 1])
+def test_per_row_fast_step_equals_one_call_per_beam_bitwise(delay):
+    """Perturbed beams: a different beam in every column, the same operations per beam as
+    beam_fast_soa on that column alone."""
+    from fblin_gym.systems.beam import beam_fast_soa, beam_fast_soa_rows
+
+    rng = np.random.default_rng(5 + delay)
+    nb = 13
+    plants = [beam(f1=MODES[0][0] * rng.uniform(0.9, 1.1), zeta2=0.01554 * rng.uniform(0.8, 1.2),
+                   kc=2e9 * rng.uniform(0.8, 1.2), delay=delay) for _ in range(nb)]
+    mats = [p.fast_matrices() for p in plants]
+    PAf = np.array([m[0] for m in mats])
+    PBf = np.array([m[1] for m in mats])
+    PC = np.array([p.C for p in plants])
+    PKC = np.array([p.kc for p in plants])
+    n = PAf.shape[1]
+    X_rows = 1e-4 * rng.standard_normal((n, nb))
+    X_cols = X_rows.copy()
+    YFB_r, YM_r = 1e-4 * rng.standard_normal(nb), 1e-4 * rng.standard_normal(nb)
+    YFB_c, YM_c = YFB_r.copy(), YM_r.copy()
+    for _ in range(40):
+        U = 0.2 * rng.standard_normal(nb)
+        W = rng.standard_normal((N_FAST, nb))
+        beam_fast_soa_rows(PAf, PBf, PC, PKC, delay, 1e-6, X_rows, YFB_r, YM_r, U, W)
+        for b in range(nb):
+            beam_fast_soa(PAf[b], PBf[b], PC[b], PKC[b], delay, 1e-6, X_cols, YFB_c, YM_c, U,
+                          W, b, b + 1)
+        np.testing.assert_array_equal(X_rows, X_cols)
+        np.testing.assert_array_equal(YM_r, YM_c)
+        np.testing.assert_array_equal(YFB_r, YFB_c)
+    assert np.std(YM_r) > 1e-6  # a real response, above the sensor noise
+
+
 @pytest.mark.parametrize(("kwargs", "match"), [
     ({"delay": 2}, "delay"), ({"delay": 0.5}, "delay"), ({"kc": np.nan}, "kc"),
     ({"f1": -1.0}, "frequency"), ({"zeta2": 0.0}, "damping"), ({"r1": 0.0}, "residue"),

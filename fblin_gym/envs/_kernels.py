@@ -385,7 +385,7 @@ def reset_rows_per_row(rows, XS, XR, ST, IT, V, YR, NB, PC, PD, RA, RB, RC, nois
         _preview_row(RA, RB, RC, b, XR[b], YR[b], v0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def bookkeep_rows(Y, YM, YFB, noise_inc, RA, RB, RC, np_max, y_max, y_scale, ideal, XS, XR,
                   ST, IT, V, YR, NB, active, OBS, REW, TERM, TRUNC, INFO, UE, FIN,
                   noise_per_step):

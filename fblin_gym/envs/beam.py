@@ -56,7 +56,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..systems.beam import BeamPlant, beam, beam_fast_soa
+from ..systems.beam import BeamPlant, beam, beam_fast_soa, beam_fast_soa_rows
 from ..systems.family import BEAM_FAMILY
 from ._kernels import (
     I_CLIP,
@@ -240,15 +240,17 @@ def step_beam_rows(PAf, PBf, PC, PKC, delay, n_fast, RA, RB, RC, np_max, u_max, 
     for b in range(nb):
         YFB[b] = ST[b, 2]
         YM[b] = ST[b, 1]
-        if not active[b]:
-            continue
         for a in range(n):
             XSAVE[a, b] = XS[a, b]
-        if noisy:
+        if noisy and active[b]:
             for s_ in range(n_fast):
                 W[s_, b] = NB[IT[b, 2] + s_, b]
-        beam_fast_soa(PAf[b], PBf[b], PC[b], PKC[b], delay, noise_std, XS, YFB, YM, UE, W,
-                      b, b + 1)
+    beam_fast_soa_rows(PAf, PBf, PC, PKC, delay, noise_std, XS, YFB, YM, UE, W)
+    for b in range(nb):
+        if not active[b]:  # every column was advanced: inactive rows keep their state
+            for a in range(n):
+                XS[a, b] = XSAVE[a, b]
+            continue
         finite = np.isfinite(YM[b]) and np.isfinite(YFB[b])
         for a in range(n):
             if not np.isfinite(XS[a, b]):

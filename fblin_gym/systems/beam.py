@@ -50,6 +50,7 @@ __all__ = [
     "BeamPlant",
     "beam",
     "beam_fast_soa",
+    "beam_fast_soa_rows",
     "modal_state_space",
     "simulate_beam",
 ]
@@ -373,6 +374,61 @@ def beam_fast_soa(Af, Bf, C, kc, delay, sigma, X, YFB, YM, U, W, lo, hi):
         YM[lo + b] = ym[b]
         for i in range(n):
             X[i, lo + b] = x[i, b]
+
+
+@njit(cache=True)
+def beam_fast_soa_rows(PAf, PBf, PC, PKC, delay, sigma, X, YFB, YM, U, W):
+    """:func:`beam_fast_soa` over all columns with a beam per column (perturbed tasks).
+
+    ``PAf`` (B, n, n), ``PBf``/``PC`` (B, n), ``PKC`` (B,): beam ``b``'s sensor-rate
+    matrices, output vector and cubic gain.  Per beam the operations are those of
+    :func:`beam_fast_soa` in the same order, so the results are bitwise the same as one
+    call per column (tested), without the per-call overhead.
+    """
+    n = X.shape[0]
+    n_fast = W.shape[0]
+    m = X.shape[1]
+    x = np.empty((n, m))
+    xn = np.empty((n, m))
+    ua = np.empty(m)
+    yfb = np.empty(m)
+    ym = np.empty(m)
+    u = np.empty(m)
+    for b in range(m):
+        u[b] = U[b]
+        yfb[b] = YFB[b]
+        ym[b] = YM[b]
+        for i in range(n):
+            x[i, b] = X[i, b]
+    for s in range(n_fast):
+        if delay == 0:
+            for b in range(m):
+                f = ym[b]
+                ua[b] = u[b] - PKC[b] * (f * f * f)
+        else:
+            for b in range(m):
+                f = yfb[b]
+                ua[b] = u[b] - PKC[b] * (f * f * f)
+        for i in range(n):
+            for b in range(m):
+                xn[i, b] = PBf[b, i] * ua[b]
+            for j in range(n):
+                for b in range(m):
+                    xn[i, b] += PAf[b, i, j] * x[j, b]
+        for i in range(n):
+            for b in range(m):
+                x[i, b] = xn[i, b]
+        for b in range(m):
+            yfb[b] = ym[b]
+            ym[b] = sigma * W[s, b]
+        for j in range(n):
+            for b in range(m):
+                ym[b] += PC[b, j] * x[j, b]
+    for b in range(m):
+        YFB[b] = yfb[b]
+        YM[b] = ym[b]
+        for i in range(n):
+            X[i, b] = x[i, b]
 
 
 @njit(cache=True)
