@@ -18,7 +18,8 @@ The four loops differ only in the environment kernel they call: the nominal Lur'
 kernels, and their per-row variants of a perturbed task (a plant drawn per row).  Numba
 compiles a call to a global function statically; passing the kernel as an argument, or
 closing over it, would recompile the loop in every process (a closure over a dispatcher is
-not cached on disk).  Change them together.
+not cached on disk).  What they share, the agent's step and the recording of a sample, is
+in inline helpers (``_agent_step``, ``_record``); each loop only names its kernel.
 """
 
 from __future__ import annotations
@@ -41,8 +42,25 @@ step_lure = K.step_lure
 step_lure_rows = K.step_lure_rows
 
 
-@njit(cache=True)
-def _agent_inputs(OBS, np_max, ideal, n_state, y_meas, u_prev, i_sub, preview, x_true):
+_GO = 3
+"""Internal: the sample ran, go on (never returned by a loop)."""
+
+
+@njit(cache=True, inline="always")
+def _work(B, np_max, ideal, n_state):
+    """Scratch arrays of the agent's inputs, one row per sub-environment."""
+    x_true = np.empty((B, n_state)) if ideal else np.zeros((1, 1))
+    return (np.empty(B), np.empty(B), np.empty(B, dtype=np.int64), np.empty((B, np_max)),
+            x_true)
+
+
+@njit(cache=True, inline="always")
+def _agent_step(t, use_ukf, agent_state, work, OBS, U, np_max, ideal, n_state, YFILT):
+    """The agent's observer and law on the current observations, writing ``U``.
+
+    Returns False if the agent's kernel failed.
+    """
+    y_meas, u_prev, i_sub, preview, x_true = work
     for b in range(OBS.shape[0]):
         y_meas[b] = OBS[b, 0]
         u_prev[b] = OBS[b, 1]
@@ -52,6 +70,35 @@ def _agent_inputs(OBS, np_max, ideal, n_state, y_meas, u_prev, i_sub, preview, x
         if ideal:
             for j in range(n_state):
                 x_true[b, j] = OBS[b, 4 + np_max + j]
+    (X, P, fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, Kg, Sx, Sg, Dm,
+     x_prev, y_prev, fresh_m) = agent_state
+    if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, X, P,
+                              fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
+                              y_hat, Kg, Sx, Sg, Dm, x_prev, y_prev, fresh_m, U):
+        return False
+    for b in range(OBS.shape[0]):
+        YFILT[t, b] = y_hat[b]
+    return True
+
+
+@njit(cache=True, inline="always")
+def _record(t, code, INFO, REW, BLOCK, REWARD):
+    """Record sample ``t`` after the environment kernel returned ``code``.
+
+    Returns ``(next sample, STOP_* or _GO)``.
+    """
+    if code < 0:
+        return t, STOP_INPUT
+    for r in range(INFO.shape[0]):
+        for b in range(INFO.shape[1]):
+            BLOCK[t, r, b] = INFO[r, b]
+    for b in range(REW.shape[0]):
+        REWARD[t, b] = REW[b]
+    if code & K.CODE_DONE:
+        return t + 1, STOP_DONE
+    if code & K.CODE_REFILL:
+        return t + 1, STOP_REFILL
+    return t + 1, _GO
 
 
 @njit(cache=True)
@@ -69,34 +116,14 @@ def run_lure(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_ma
     (t, why)
         The next sample to run and the reason the loop stopped (``STOP_*``).
     """
-    B = OBS.shape[0]
-    y_meas = np.empty(B)
-    u_prev = np.empty(B)
-    i_sub = np.empty(B, dtype=np.int64)
-    preview = np.empty((B, np_max))
-    x_true = np.empty((B, n_state)) if ideal else np.zeros((1, 1))
-    (X, P, fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, Kg, Sx, Sg, Dm,
-     x_prev, y_prev, fresh_m) = agent_state
+    work = _work(OBS.shape[0], np_max, ideal, n_state)
     for t in range(t0, t_end):
-        _agent_inputs(OBS, np_max, ideal, n_state, y_meas, u_prev, i_sub, preview, x_true)
-        if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, X, P,
-                                  fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
-                                  y_hat, Kg, Sx, Sg, Dm, x_prev, y_prev, fresh_m, U):
+        if not _agent_step(t, use_ukf, agent_state, work, OBS, U, np_max, ideal, n_state,
+                           YFILT):
             return t, STOP_AGENT
-        for b in range(B):
-            YFILT[t, b] = y_hat[b]
-        code = step_lure(*env_args)
-        if code < 0:
-            return t, STOP_INPUT
-        for r in range(INFO.shape[0]):
-            for b in range(B):
-                BLOCK[t, r, b] = INFO[r, b]
-        for b in range(B):
-            REWARD[t, b] = REW[b]
-        if code & K.CODE_DONE:
-            return t + 1, STOP_DONE
-        if code & K.CODE_REFILL:
-            return t + 1, STOP_REFILL
+        nxt, why = _record(t, step_lure(*env_args), INFO, REW, BLOCK, REWARD)
+        if why != _GO:
+            return nxt, why
     return t_end, STOP_END
 
 
@@ -104,104 +131,44 @@ def run_lure(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_ma
 def run_beam(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max, ideal,
              n_state, BLOCK, REWARD, YFILT):
     """:func:`run_lure` for beam environments (the same loop around ``step_beam``)."""
-    B = OBS.shape[0]
-    y_meas = np.empty(B)
-    u_prev = np.empty(B)
-    i_sub = np.empty(B, dtype=np.int64)
-    preview = np.empty((B, np_max))
-    x_true = np.empty((B, n_state)) if ideal else np.zeros((1, 1))
-    (X, P, fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, Kg, Sx, Sg, Dm,
-     x_prev, y_prev, fresh_m) = agent_state
+    work = _work(OBS.shape[0], np_max, ideal, n_state)
     for t in range(t0, t_end):
-        _agent_inputs(OBS, np_max, ideal, n_state, y_meas, u_prev, i_sub, preview, x_true)
-        if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, X, P,
-                                  fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
-                                  y_hat, Kg, Sx, Sg, Dm, x_prev, y_prev, fresh_m, U):
+        if not _agent_step(t, use_ukf, agent_state, work, OBS, U, np_max, ideal, n_state,
+                           YFILT):
             return t, STOP_AGENT
-        for b in range(B):
-            YFILT[t, b] = y_hat[b]
-        code = step_beam(*env_args)
-        if code < 0:
-            return t, STOP_INPUT
-        for r in range(INFO.shape[0]):
-            for b in range(B):
-                BLOCK[t, r, b] = INFO[r, b]
-        for b in range(B):
-            REWARD[t, b] = REW[b]
-        if code & K.CODE_DONE:
-            return t + 1, STOP_DONE
-        if code & K.CODE_REFILL:
-            return t + 1, STOP_REFILL
+        nxt, why = _record(t, step_beam(*env_args), INFO, REW, BLOCK, REWARD)
+        if why != _GO:
+            return nxt, why
     return t_end, STOP_END
 
 
 @njit(cache=True)
-def run_lure_rows(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max, ideal,
-             n_state, BLOCK, REWARD, YFILT):
+def run_lure_rows(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max,
+                  ideal, n_state, BLOCK, REWARD, YFILT):
     """:func:`run_lure` for a perturbed Lur'e task (the loop around ``step_lure_rows``)."""
-    B = OBS.shape[0]
-    y_meas = np.empty(B)
-    u_prev = np.empty(B)
-    i_sub = np.empty(B, dtype=np.int64)
-    preview = np.empty((B, np_max))
-    x_true = np.empty((B, n_state)) if ideal else np.zeros((1, 1))
-    (X, P, fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, Kg, Sx, Sg, Dm,
-     x_prev, y_prev, fresh_m) = agent_state
+    work = _work(OBS.shape[0], np_max, ideal, n_state)
     for t in range(t0, t_end):
-        _agent_inputs(OBS, np_max, ideal, n_state, y_meas, u_prev, i_sub, preview, x_true)
-        if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, X, P,
-                                  fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
-                                  y_hat, Kg, Sx, Sg, Dm, x_prev, y_prev, fresh_m, U):
+        if not _agent_step(t, use_ukf, agent_state, work, OBS, U, np_max, ideal, n_state,
+                           YFILT):
             return t, STOP_AGENT
-        for b in range(B):
-            YFILT[t, b] = y_hat[b]
-        code = step_lure_rows(*env_args)
-        if code < 0:
-            return t, STOP_INPUT
-        for r in range(INFO.shape[0]):
-            for b in range(B):
-                BLOCK[t, r, b] = INFO[r, b]
-        for b in range(B):
-            REWARD[t, b] = REW[b]
-        if code & K.CODE_DONE:
-            return t + 1, STOP_DONE
-        if code & K.CODE_REFILL:
-            return t + 1, STOP_REFILL
+        nxt, why = _record(t, step_lure_rows(*env_args), INFO, REW, BLOCK, REWARD)
+        if why != _GO:
+            return nxt, why
     return t_end, STOP_END
 
 
 @njit(cache=True)
-def run_beam_rows(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max, ideal,
-             n_state, BLOCK, REWARD, YFILT):
+def run_beam_rows(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max,
+                  ideal, n_state, BLOCK, REWARD, YFILT):
     """:func:`run_lure` for a perturbed beam task (the loop around ``step_beam_rows``)."""
-    B = OBS.shape[0]
-    y_meas = np.empty(B)
-    u_prev = np.empty(B)
-    i_sub = np.empty(B, dtype=np.int64)
-    preview = np.empty((B, np_max))
-    x_true = np.empty((B, n_state)) if ideal else np.zeros((1, 1))
-    (X, P, fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, Kg, Sx, Sg, Dm,
-     x_prev, y_prev, fresh_m) = agent_state
+    work = _work(OBS.shape[0], np_max, ideal, n_state)
     for t in range(t0, t_end):
-        _agent_inputs(OBS, np_max, ideal, n_state, y_meas, u_prev, i_sub, preview, x_true)
-        if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, X, P,
-                                  fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
-                                  y_hat, Kg, Sx, Sg, Dm, x_prev, y_prev, fresh_m, U):
+        if not _agent_step(t, use_ukf, agent_state, work, OBS, U, np_max, ideal, n_state,
+                           YFILT):
             return t, STOP_AGENT
-        for b in range(B):
-            YFILT[t, b] = y_hat[b]
-        code = step_beam_rows(*env_args)
-        if code < 0:
-            return t, STOP_INPUT
-        for r in range(INFO.shape[0]):
-            for b in range(B):
-                BLOCK[t, r, b] = INFO[r, b]
-        for b in range(B):
-            REWARD[t, b] = REW[b]
-        if code & K.CODE_DONE:
-            return t + 1, STOP_DONE
-        if code & K.CODE_REFILL:
-            return t + 1, STOP_REFILL
+        nxt, why = _record(t, step_beam_rows(*env_args), INFO, REW, BLOCK, REWARD)
+        if why != _GO:
+            return nxt, why
     return t_end, STOP_END
 
 
