@@ -176,6 +176,52 @@ def rk4_hold_batch(A, B, C, D, E, exps, zsc, X, U, dt, n_sub):
                  tmp)
 
 
+# Layout-independent parts of the structure-of-arrays RK4 step, shared by rk4_hold_soa and
+# rk4_hold_soa_rows (inlined: the loops compile as if written in place).
+
+@njit(cache=True, inline="always")
+def _soa_pow(z, y, p):
+    """``z = y**p`` column-wise as :func:`ipow` (``1.0*y == y`` exactly, then p − 1 products)."""
+    for b in range(y.shape[0]):
+        z[b] = y[b]
+    for _r in range(p - 1):
+        for b in range(y.shape[0]):
+            z[b] *= y[b]
+
+
+@njit(cache=True, inline="always")
+def _soa_stage_end(st, h, x, tmp, K):
+    """The next stage's argument ``tmp = x + c·K[st]`` after stage ``st`` < 3."""
+    if st < 3:
+        c = 0.5 * h if st < 2 else h
+        for i in range(x.shape[0]):
+            for b in range(x.shape[1]):
+                tmp[i, b] = x[i, b] + c * K[st, i, b]
+
+
+@njit(cache=True, inline="always")
+def _soa_combine(h, x, K):
+    """``x += h/6·(K1 + 2 K2 + 2 K3 + K4)``."""
+    h6 = h / 6.0
+    for i in range(x.shape[0]):
+        for b in range(x.shape[1]):
+            x[i, b] += h6 * (K[0, i, b] + 2.0 * K[1, i, b] + 2.0 * K[2, i, b] + K[3, i, b])
+
+
+@njit(cache=True, inline="always")
+def _soa_store(x, X, lo, update, finite):
+    """Write the finite new states back to columns ``lo…`` of ``X``; flag the others."""
+    for b in range(x.shape[1]):
+        ok = True
+        for i in range(x.shape[0]):
+            if not np.isfinite(x[i, b]):
+                ok = False
+        finite[lo + b] = ok
+        if ok and update[lo + b]:
+            for i in range(x.shape[0]):
+                X[i, lo + b] = x[i, b]
+
+
 def _make_rk4_soa(user=None):
     """:func:`rk4_hold_soa`, or its variant for a plant with user basis terms.
 
@@ -261,12 +307,7 @@ def _make_rk4_soa(user=None):
                         for b in range(m):
                             z[b] = call(SLOTS[q], y[b])
                     elif exps[q] > 0:
-                        # z = y**p as in ipow (1.0*y == y exactly, then p-1 products)
-                        for b in range(m):
-                            z[b] = y[b]
-                        for _r in range(exps[q] - 1):
-                            for b in range(m):
-                                z[b] *= y[b]
+                        _soa_pow(z, y, exps[q])
                     else:
                         for b in range(m):
                             z[b] = zeta1(exps[q], zsc[q], y[b])
@@ -274,25 +315,9 @@ def _make_rk4_soa(user=None):
                         eiq = E[i, q]
                         for b in range(m):
                             K[st, i, b] += eiq * z[b]
-                if st < 3:
-                    c = 0.5 * h if st < 2 else h
-                    for i in range(n):
-                        for b in range(m):
-                            tmp[i, b] = x[i, b] + c * K[st, i, b]
-            h6 = h / 6.0
-            for i in range(n):
-                for b in range(m):
-                    x[i, b] += h6 * (K[0, i, b] + 2.0 * K[1, i, b] + 2.0 * K[2, i, b]
-                                     + K[3, i, b])
-        for b in range(m):
-            ok = True
-            for i in range(n):
-                if not np.isfinite(x[i, b]):
-                    ok = False
-            finite[lo + b] = ok
-            if ok and update[lo + b]:
-                for i in range(n):
-                    X[i, lo + b] = x[i, b]
+                _soa_stage_end(st, h, x, tmp, K)
+            _soa_combine(h, x, K)
+        _soa_store(x, X, lo, update, finite)
 
     return rk4_hold_soa
 
@@ -339,37 +364,17 @@ def rk4_hold_soa_rows(PA, PB, PC, PD, PE, exps, zsc, X, U, dt, n_sub, update, fi
                     for b in range(m):
                         K[st, i, b] += PA[b, i, j] * src[j, b]
             for q in range(s):
-                if exps[q] > 0:  # y**p as in ipow
-                    for b in range(m):
-                        z[b] = y[b]
-                    for _r in range(exps[q] - 1):
-                        for b in range(m):
-                            z[b] *= y[b]
+                if exps[q] > 0:
+                    _soa_pow(z, y, exps[q])
                 else:
                     for b in range(m):
                         z[b] = zeta1(exps[q], zsc[q], y[b])
                 for i in range(n):
                     for b in range(m):
                         K[st, i, b] += PE[b, i, q] * z[b]
-            if st < 3:
-                c = 0.5 * h if st < 2 else h
-                for i in range(n):
-                    for b in range(m):
-                        tmp[i, b] = x[i, b] + c * K[st, i, b]
-        h6 = h / 6.0
-        for i in range(n):
-            for b in range(m):
-                x[i, b] += h6 * (K[0, i, b] + 2.0 * K[1, i, b] + 2.0 * K[2, i, b]
-                                 + K[3, i, b])
-    for b in range(m):
-        ok = True
-        for i in range(n):
-            if not np.isfinite(x[i, b]):
-                ok = False
-        finite[b] = ok
-        if ok and update[b]:
-            for i in range(n):
-                X[i, b] = x[i, b]
+            _soa_stage_end(st, h, x, tmp, K)
+        _soa_combine(h, x, K)
+    _soa_store(x, X, 0, update, finite)
 
 _USER_KERNELS: dict = {}
 
