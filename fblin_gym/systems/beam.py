@@ -297,6 +297,27 @@ def beam(f1: float = BEAM_MODES[0][0], zeta1: float = BEAM_MODES[0][1],
                      sensor_noise=sensor_noise, modes=modes, name="beam")
 
 
+@njit(cache=True, inline="always")
+def _cols_in(X, YFB, YM, U, lo, x, yfb, ym, u):
+    """Copy columns ``lo…lo+m`` of the batch into the local work arrays (m = ``u.size``)."""
+    for b in range(u.shape[0]):
+        u[b] = U[lo + b]
+        yfb[b] = YFB[lo + b]
+        ym[b] = YM[lo + b]
+        for i in range(x.shape[0]):
+            x[i, b] = X[i, lo + b]
+
+
+@njit(cache=True, inline="always")
+def _cols_out(x, yfb, ym, lo, X, YFB, YM):
+    """Copy the work arrays back to columns ``lo…`` of the batch."""
+    for b in range(yfb.shape[0]):
+        YFB[lo + b] = yfb[b]
+        YM[lo + b] = ym[b]
+        for i in range(x.shape[0]):
+            X[i, lo + b] = x[i, b]
+
+
 @njit(cache=True)
 def beam_fast_soa(Af, Bf, C, kc, delay, sigma, X, YFB, YM, U, W, lo, hi):
     """Advance columns ``lo:hi`` of a batch over one agent sample of ``W.shape[0]`` sensor samples.
@@ -335,12 +356,7 @@ def beam_fast_soa(Af, Bf, C, kc, delay, sigma, X, YFB, YM, U, W, lo, hi):
     yfb = np.empty(m)
     ym = np.empty(m)
     u = np.empty(m)
-    for b in range(m):
-        u[b] = U[lo + b]
-        yfb[b] = YFB[lo + b]
-        ym[b] = YM[lo + b]
-        for i in range(n):
-            x[i, b] = X[i, lo + b]
+    _cols_in(X, YFB, YM, U, lo, x, yfb, ym, u)
     for s in range(n_fast):
         # plant index innermost (stride 1): LLVM vectorises across plants
         if delay == 0:
@@ -369,11 +385,7 @@ def beam_fast_soa(Af, Bf, C, kc, delay, sigma, X, YFB, YM, U, W, lo, hi):
             cj = C[j]
             for b in range(m):
                 ym[b] += cj * x[j, b]
-    for b in range(m):
-        YFB[lo + b] = yfb[b]
-        YM[lo + b] = ym[b]
-        for i in range(n):
-            X[i, lo + b] = x[i, b]
+    _cols_out(x, yfb, ym, lo, X, YFB, YM)
 
 
 @njit(cache=True)
@@ -394,12 +406,7 @@ def beam_fast_soa_rows(PAf, PBf, PC, PKC, delay, sigma, X, YFB, YM, U, W):
     yfb = np.empty(m)
     ym = np.empty(m)
     u = np.empty(m)
-    for b in range(m):
-        u[b] = U[b]
-        yfb[b] = YFB[b]
-        ym[b] = YM[b]
-        for i in range(n):
-            x[i, b] = X[i, b]
+    _cols_in(X, YFB, YM, U, 0, x, yfb, ym, u)
     for s in range(n_fast):
         if delay == 0:
             for b in range(m):
@@ -424,11 +431,7 @@ def beam_fast_soa_rows(PAf, PBf, PC, PKC, delay, sigma, X, YFB, YM, U, W):
         for j in range(n):
             for b in range(m):
                 ym[b] += PC[b, j] * x[j, b]
-    for b in range(m):
-        YFB[b] = yfb[b]
-        YM[b] = ym[b]
-        for i in range(n):
-            X[i, b] = x[i, b]
+    _cols_out(x, yfb, ym, 0, X, YFB, YM)
 
 
 @njit(cache=True)
