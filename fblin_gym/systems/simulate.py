@@ -209,6 +209,15 @@ def _soa_combine(h, x, K):
 
 
 @njit(cache=True, inline="always")
+def _soa_load(X, U, lo, x, u):
+    """Copy columns ``lo…`` of the states ``X`` and inputs ``U`` into the work arrays."""
+    for b in range(x.shape[1]):
+        u[b] = U[lo + b]
+        for i in range(x.shape[0]):
+            x[i, b] = X[i, lo + b]
+
+
+@njit(cache=True, inline="always")
 def _soa_store(x, X, lo, update, finite):
     """Write the finite new states back to columns ``lo…`` of ``X``; flag the others."""
     for b in range(x.shape[1]):
@@ -275,10 +284,7 @@ def _make_rk4_soa(user=None):
         h = dt / n_sub
         x = np.empty((n, m))
         u = np.empty(m)
-        for b in range(m):
-            u[b] = U[lo + b]
-            for i in range(n):
-                x[i, b] = X[i, lo + b]
+        _soa_load(X, U, lo, x, u)
         K = np.empty((4, n, m))
         tmp = np.empty((n, m))
         y = np.empty(m)
@@ -341,10 +347,7 @@ def rk4_hold_soa_rows(PA, PB, PC, PD, PE, exps, zsc, X, U, dt, n_sub, update, fi
     h = dt / n_sub
     x = np.empty((n, m))
     u = np.empty(m)
-    for b in range(m):
-        u[b] = U[b]
-        for i in range(n):
-            x[i, b] = X[i, b]
+    _soa_load(X, U, 0, x, u)
     K = np.empty((4, n, m))
     tmp = np.empty((n, m))
     y = np.empty(m)
