@@ -140,6 +140,12 @@ def test_run_name_carries_the_base_configuration():
             == "ppo_res-fl-physics-ukf-kc1.25-kq0.8_obs-ukf-err_duffing_s2")
     odd = common.parse_args(train_ppo.Args, [*base, "--base-config", '{"a/b": "../x"}'])
     assert "/" not in common.run_name("ppo", odd)  # never a path outside the run root
+    tagged = common.parse_args(train_ppo.Args, [*base, "--tag", "tuned"])
+    assert common.run_name("ppo", tagged) == \
+        "ppo-tuned_res-fl-physics-ukf_obs-ukf-err_duffing_s0"
+    for bad in ("../x", "Tuned", "a_b", "-x"):
+        with pytest.raises(ValueError, match="tag must be"):
+            common.parse_args(train_ppo.Args, [*base, f"--tag={bad}"])
 
 
 def test_committed_configs_parse():
@@ -422,3 +428,25 @@ def test_optuna_search_with_two_workers_stops_at_the_trial_budget_and_resumes(tm
         best["number"]
     again = tune.main(argv)
     assert len(again["trials"]) == 3
+
+
+def test_optuna_trials_can_leave_out_the_step_0_validation(tmp_path, monkeypatch):
+    """--trial-eval-at-start false: no trial validates at step 0 (a residual trial's
+    objective is then what it learned, not its base law), while the chosen configuration
+    keeps the configuration's own eval_at_start and the record states the trials' setting."""
+    pytest.importorskip("optuna")
+    from baselines.rl import tune
+
+    cfg = _tiny_config(tmp_path).resolve()
+    data = json.loads(cfg.read_text())
+    data["args"]["eval_at_start"] = True
+    cfg.write_text(json.dumps(data))
+    monkeypatch.chdir(tmp_path)
+    rec = tune.main(["--algo", "ppo", "--config", str(cfg), "--n-trials", "2",
+                     "--trial-timesteps", "256", "--eval-freq", "128", "--startup-trials", "1",
+                     "--only", "learning_rate", "--trial-eval-at-start", "false",
+                     "--out", "rl_tiny_nostart.json"])
+    assert all(sorted(t["validations"]) == ["128", "256"] for t in rec["trials"])
+    assert rec["budget"]["trial_eval_at_start"] is False
+    chosen = json.loads((tmp_path / "rl_tiny_nostart.json").read_text())["args"]
+    assert chosen["eval_at_start"] is True

@@ -34,6 +34,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import time
 import typing
 import zipfile
@@ -94,6 +95,9 @@ class CommonArgs:
     env_id: str = _help("environment id (fblin_gym/Duffing-v0 or fblin_gym/DuffingIdeal-v0)",
                         "fblin_gym/Duffing-v0")
     seed: int = _help("seed of torch, numpy and the training episodes", 0)
+    tag: str = _help("name tag of the run, after the algorithm in its folder name "
+                     "('tuned' → td3-tuned_res-…; '' → none): keeps runs of another "
+                     "configuration of the same algorithm, base law and env apart", "")
     total_timesteps: int = _help("environment steps (agent samples) to train", 200_000)
     action_mode: str = _help("'residual' (u = v + scale·a) or 'absolute' (u = scale·a)",
                              "residual")
@@ -188,6 +192,9 @@ class CommonArgs:
                      "history", "eval_realisations", "eval_plants"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.tag and not re.fullmatch(r"[a-z0-9][a-z0-9.-]*", self.tag):
+            raise ValueError(f"tag must be lower-case letters, digits, '.' and '-' (a "
+                             f"folder-name part), got {self.tag!r}")
         if self.vec_env not in VEC_ENVS:
             raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {self.vec_env!r}")
         if self.observer not in OBSERVERS:
@@ -288,7 +295,7 @@ def _config_tag(cfg: dict) -> list[str]:
 
 
 def run_name(algo: str, args: CommonArgs) -> str:
-    """``{algo}[_abs|_res-{base}[-{config}]][_obs-{observer}]_{env}_s{seed}``.
+    """``{algo}[-{tag}][_abs|_res-{base}[-{config}]][_obs-{observer}]_{env}_s{seed}``.
 
     A base agent's configuration is part of the name (``res-fl-physics-kc0.8-kq0.8``), so
     runs on differently configured base laws never share a directory.
@@ -296,7 +303,7 @@ def run_name(algo: str, args: CommonArgs) -> str:
     Runs of the original configuration (residual on ``v``, no observer) keep the name
     ``{algo}_{env}_s{seed}``.
     """
-    parts = [algo]
+    parts = [f"{algo}-{args.tag}" if args.tag else algo]
     if args.action_mode == "absolute":
         parts.append("abs")
     elif args.base_agent:

@@ -135,6 +135,12 @@ def main(argv: list[str] | None = None) -> dict:
                     "to search (the other fields stay as --config/-- give them)")
     ap.add_argument("--scale-centre", type=float, default=None,
                     help="centre of the action_scale range (default: the config's scale)")
+    ap.add_argument("--trial-eval-at-start", choices=["true", "false"], default=None,
+                    help="validate the trials at step 0 (default: as the configuration says). "
+                    "'false' leaves the base law out of a residual trial's objective, so "
+                    "trials that never beat their base law still rank by how close they "
+                    "came instead of all tying at the base law's D_tot; the chosen "
+                    "configuration keeps the configuration's own eval_at_start")
     ap.add_argument("--storage", help="Optuna storage URL shared by the workers (default: "
                     "sqlite:///runs/rl/tune/{study}.db)")
     ap.add_argument("--workers", type=int, default=1,
@@ -197,6 +203,8 @@ def main(argv: list[str] | None = None) -> dict:
             eval_freq=int(a.eval_freq), seed=int(a.seed), final_eval=False, progress=False,
             keep_best=True, out_dir=str(work / f"trial_{trial.number:03d}"),
             log_dir=str(work / f"trial_{trial.number:03d}"))
+        if a.trial_eval_at_start is not None:
+            args = dataclasses.replace(args, eval_at_start=a.trial_eval_at_start == "true")
         if a.algo == "ppo" and args.batch_size > args.n_steps * args.n_envs:
             raise optuna.TrialPruned("batch_size > n_steps · n_envs")
 
@@ -250,7 +258,9 @@ def main(argv: list[str] | None = None) -> dict:
         "format": "fblin_gym.tune/1", "study": study_name, "algo": a.algo,
         "env_id": base.env_id, "chosen_config": out.name,
         "budget": {"n_trials": a.n_trials, "trial_timesteps": a.trial_timesteps,
-                   "eval_freq": a.eval_freq, "final_timesteps": a.final_timesteps},
+                   "eval_freq": a.eval_freq, "final_timesteps": a.final_timesteps,
+                   "trial_eval_at_start": base.eval_at_start if a.trial_eval_at_start is None
+                   else a.trial_eval_at_start == "true"},
         "sampler": {"name": "TPESampler", "seed": a.seed,
                     "n_startup_trials": a.startup_trials, "workers": a.workers,
                     "worker_seeds": [a.seed + i for i in range(a.workers)]},
