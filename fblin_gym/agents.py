@@ -26,12 +26,13 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import metadata
 
-__all__ = ["ENTRY_POINT_GROUP", "AgentEntry", "agent_names", "check_config", "get_agent",
-           "make_agent", "register_agent"]
+__all__ = ["ENTRY_POINT_GROUP", "AgentEntry", "agent_names", "check_config", "config_tags",
+           "get_agent", "make_agent", "register_agent"]
 
 ENTRY_POINT_GROUP = "fblin_gym.agents"
 
@@ -171,3 +172,22 @@ def _register_builtin() -> None:
 
 
 _register_builtin()
+
+
+def config_tags(config: dict) -> list[str]:
+    """Name parts of an agent configuration, as labels and run folders carry them.
+
+    ``{"kc_scale": 0.8, "kq_scale": 0.8}`` → ``["kc0.8", "kq0.8"]`` (sorted keys, a
+    ``_scale`` suffix and underscores dropped, floats in ``%g``; characters other than
+    letters, digits, ``.`` and ``+`` removed, so a part never makes a path).
+    """
+    tags = []
+    for key in sorted(config):
+        value = config[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+            value = json.dumps(value, sort_keys=True)
+        elif isinstance(value, float):
+            value = f"{value:g}"
+        tag = f"{key.removesuffix('_scale').replace('_', '')}{value}"
+        tags.append("".join(c if c.isalnum() or c in ".+" else "" for c in tag))
+    return tags

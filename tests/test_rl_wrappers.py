@@ -484,3 +484,21 @@ def test_true_state_errors_on_ideal_tasks():
         obs, *_ = env.step(np.array([obs[lay["v"]][0]]))
     with pytest.raises(TypeError, match="true state"):
         common.build_observer({"kind": "err"}, env_spec(REAL), 1)
+
+
+def test_learning_curve_groups_keep_configurations_apart():
+    """Runs on the exact and on a mis-modelled base law, and tagged (searched) runs, are
+    different groups; seeds of one configuration share theirs."""
+    from fblin_gym.viz.curves import run_group
+
+    def cfg(config=None, tag="", seed=0):
+        return {"algo": "td3", "action": {"mode": "residual"},
+                "base": {"agent": "fl-physics-ukf", "config": config or {}},
+                "observer": {"kind": "ukf-err"}, "args": {"seed": seed, "tag": tag}}
+
+    exact = run_group(cfg())
+    assert exact == "td3 res-fl-physics-ukf obs-ukf-err" == run_group(cfg(seed=2))
+    assert run_group(cfg({"kq_scale": 0.8, "kc_scale": 0.8})) == \
+        "td3 res-fl-physics-ukf-kc0.8-kq0.8 obs-ukf-err"
+    assert run_group(cfg(tag="tuned")) == "td3-tuned res-fl-physics-ukf obs-ukf-err"
+    assert run_group({"algo": "ppo", "action": {"mode": "absolute"}}) == "ppo abs"

@@ -47,6 +47,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 import fblin_gym.envs  # noqa: F401  (registers the environments)
 from fblin_gym._validate import as_float
+from fblin_gym.agents import config_tags
 from fblin_gym.envs import env_spec
 from fblin_gym.envs.wrappers import (
     ACTION_MODES,
@@ -277,23 +278,6 @@ def env_short(env_id: str) -> str:
     return env_id.split("/")[-1].split("-")[0].lower()
 
 
-def _config_tag(cfg: dict) -> list[str]:
-    """Name parts of a base agent's configuration, as the leaderboard labels them.
-
-    ``{"kc_scale": 0.8, "kq_scale": 0.8}`` → ``["kc0.8", "kq0.8"]``.
-    """
-    tags = []
-    for key in sorted(cfg):
-        value = cfg[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
-            value = json.dumps(value, sort_keys=True)
-        elif isinstance(value, float):
-            value = f"{value:g}"
-        tag = f"{key.removesuffix('_scale').replace('_', '')}{value}"
-        tags.append("".join(c if c.isalnum() or c in ".+" else "" for c in tag))
-    return tags
-
-
 def run_name(algo: str, args: CommonArgs) -> str:
     """``{algo}[-{tag}][_abs|_res-{base}[-{config}]][_obs-{observer}]_{env}_s{seed}``.
 
@@ -308,7 +292,7 @@ def run_name(algo: str, args: CommonArgs) -> str:
         parts.append("abs")
     elif args.base_agent:
         cfg = args.base_spec()["config"]
-        parts.append("-".join([f"res-{args.base_agent}", *_config_tag(cfg)]))
+        parts.append("-".join([f"res-{args.base_agent}", *config_tags(cfg)]))
     if args.observer:
         parts.append(f"obs-{args.observer.replace('+', '-')}")
     return "_".join([*parts, env_short(args.env_id), f"s{args.seed}"])

@@ -5,7 +5,9 @@ training in ``config.json["evaluations"]``: the step, the validation ``D_tot`` [
 (worst case over the validation plants on a perturbed task), the linear tracking error
 [%] and the wall time since the start of training.  This module reads those files (JSON
 only, nothing is unpickled), writes them as one CSV per environment and plots one PNG per
-environment: one colour per group (algorithm and mode, e.g. ``ppo res-mpc-ukf obs-ukf``),
+environment: one colour per group (algorithm, run tag and mode, e.g. ``ppo res-mpc-ukf
+obs-ukf`` or ``td3-tuned res-fl-physics-ukf-kc0.8-kq0.8 obs-ukf-err``: runs of different
+configurations never share a group),
 one line per training seed, the training budget and wall time in the legend.  Step 0 of a
 zero-initialised residual run is its base law, so the curves start at the base law's own
 validation figure.
@@ -27,6 +29,7 @@ import math
 from collections import defaultdict
 from pathlib import Path
 
+from ..agents import config_tags
 from ..benchmark.leaderboard import page_name
 from .distortion import save_figure
 from .style import new_figure, style_context
@@ -43,15 +46,23 @@ _MAX_CONFIG_BYTES = 16 * 1024 * 1024
 
 
 def run_group(cfg: dict) -> str:
-    """Group label of a run: algorithm and mode (``ppo res-mpc-ukf obs-ukf``)."""
+    """Group label of a run: algorithm, run tag and mode (``ppo res-mpc-ukf obs-ukf``).
+
+    The base law's configuration is part of the mode (``res-fl-physics-ukf-kc0.8-kq0.8``)
+    and the run's tag part of the algorithm (``td3-tuned``), as in the run folder's name, so
+    seeds of one configuration share a group and different configurations never do.
+    """
     algo = str(cfg.get("algo", "?"))
+    tag = (cfg.get("args") or {}).get("tag")
+    if tag:
+        algo = f"{algo}-{tag}"
     action = cfg.get("action") or {}
     base = cfg.get("base") or {}
     obs = cfg.get("observer") or {}
     if action.get("mode") == "absolute":
         mode = "abs"
     elif base.get("agent"):
-        mode = f"res-{base['agent']}"
+        mode = "-".join([f"res-{base['agent']}", *config_tags(base.get("config") or {})])
     else:
         mode = "res-v"
     parts = [algo, mode] + ([f"obs-{obs['kind']}"] if obs.get("kind") else [])
