@@ -200,7 +200,9 @@ def render_rl_runs(root: Path = ROOT) -> str:
 
     The budget and wall time of the training, the validation that selected the saved
     policy (``keep_best``) against step 0 (the base law of a zero-initialised residual
-    run), and the quick-protocol score of the saved policy (``final_eval_quick``).
+    run), and the quick-protocol score of the saved policy (``final_eval_quick``).  A run
+    still being trained (``status`` not ``"done"``) is left out, as the leaderboard leaves
+    out its entries, so rendering during a training never writes a half-filled row.
     """
     rows = ["| run | env | base law | observer | steps | train wall [min] | steps/s | "
             "selected at step | validation D_tot, step 0 → selected [dBc] | "
@@ -209,6 +211,8 @@ def render_rl_runs(root: Path = ROOT) -> str:
             "|---|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|"]
     for cfg_path in sorted((Path(root) / _TRAINED).glob("*/config.json")):
         cfg = read_json(cfg_path)
+        if cfg.get("status") != "done":
+            continue
         args = cfg.get("args") or {}
         evals = cfg.get("evaluations") or []
         first = next((e for e in evals if e.get("step") == 0), None)

@@ -537,13 +537,31 @@ def test_rl_runs_table_has_one_row_per_committed_policy_with_its_own_figures():
     from baselines import readme
 
     table = readme.render_rl_runs(REPO)
-    runs = sorted((REPO / "baselines" / "trained").glob("*/config.json"))
+    runs = [p for p in sorted((REPO / "baselines" / "trained").glob("*/config.json"))
+            if json.loads(p.read_text()).get("status") == "done"]  # not runs in training
     assert table.count("\n") == len(runs) + 2
     for cfg_path in runs:
         cfg = json.loads(cfg_path.read_text())
         row = next(r for r in table.splitlines() if f"`{cfg_path.parent.name}`" in r)
         assert f"{cfg['final_eval_quick']['d_tot']:.2f}" in row
         assert f"| {cfg['selected']['step']} |" in row
+
+
+def test_rl_runs_table_leaves_out_runs_still_in_training(tmp_path):
+    import json
+
+    from baselines import readme
+
+    for name, status in (("ppo_duffing_s0", "done"), ("ppo_duffing_s1", "training")):
+        d = tmp_path / "baselines" / "trained" / name
+        d.mkdir(parents=True)
+        d.joinpath("config.json").write_text(json.dumps({
+            "env_id": "fblin_gym/Duffing-v0", "status": status, "args": {},
+            "evaluations": [{"step": 0, "d_tot": -30.0}], "selected": {"step": 0,
+                                                                     "d_tot": -30.0}}))
+    table = readme.render_rl_runs(tmp_path)
+    assert "`ppo_duffing_s0`" in table and "ppo_duffing_s1" not in table
+    assert table.count("\n") == 3
 
 
 def test_a_learned_entry_is_paired_with_the_record_of_its_own_configured_base_law():
