@@ -149,6 +149,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--address", help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
     ap.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
     a, rest = ap.parse_known_args(argv)
+    trial_start = None if a.trial_eval_at_start is None else a.trial_eval_at_start == "true"
     if a.workers < 1:
         ap.error(f"--workers must be >= 1, got {a.workers}")
     if a.address and not a.ray:
@@ -203,8 +204,8 @@ def main(argv: list[str] | None = None) -> dict:
             eval_freq=int(a.eval_freq), seed=int(a.seed), final_eval=False, progress=False,
             keep_best=True, out_dir=str(work / f"trial_{trial.number:03d}"),
             log_dir=str(work / f"trial_{trial.number:03d}"))
-        if a.trial_eval_at_start is not None:
-            args = dataclasses.replace(args, eval_at_start=a.trial_eval_at_start == "true")
+        if trial_start is not None:
+            args = dataclasses.replace(args, eval_at_start=trial_start)
         if a.algo == "ppo" and args.batch_size > args.n_steps * args.n_envs:
             raise optuna.TrialPruned("batch_size > n_steps · n_envs")
 
@@ -259,8 +260,8 @@ def main(argv: list[str] | None = None) -> dict:
         "env_id": base.env_id, "chosen_config": out.name,
         "budget": {"n_trials": a.n_trials, "trial_timesteps": a.trial_timesteps,
                    "eval_freq": a.eval_freq, "final_timesteps": a.final_timesteps,
-                   "trial_eval_at_start": base.eval_at_start if a.trial_eval_at_start is None
-                   else a.trial_eval_at_start == "true"},
+                   "trial_eval_at_start": base.eval_at_start if trial_start is None
+                   else trial_start},
         "sampler": {"name": "TPESampler", "seed": a.seed,
                     "n_startup_trials": a.startup_trials, "workers": a.workers,
                     "worker_seeds": [a.seed + i for i in range(a.workers)]},
