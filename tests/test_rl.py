@@ -426,6 +426,10 @@ def test_optuna_search_with_two_workers_stops_at_the_trial_budget_and_resumes(tm
     assert chosen["gamma"] == best["params"]["gamma"]
     assert json.loads((tmp_path / "tune_tiny_tuned.json").read_text())["best"]["number"] == \
         best["number"]
+    # the workers ran one after another inside this call, so its wall time covers every
+    # trial's (the driver's clock starts before it dispatches the workers)
+    assert rec["trial_seconds_total"] == pytest.approx(sum(t["seconds"] for t in rec["trials"]))
+    assert rec["wall_seconds_this_session"] >= rec["trial_seconds_total"] > 0
     again = tune.main(argv)
     assert len(again["trials"]) == 3
 

@@ -149,6 +149,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--address", help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
     ap.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
     a, rest = ap.parse_known_args(argv)
+    # from the start of the call: with --workers/--ray the trials run in the workers
+    # before this (driver) process writes the record
+    t_start = time.time()
     trial_start = None if a.trial_eval_at_start is None else a.trial_eval_at_start == "true"
     if a.workers < 1:
         ap.error(f"--workers must be >= 1, got {a.workers}")
@@ -195,7 +198,6 @@ def main(argv: list[str] | None = None) -> dict:
                                 storage=a.storage or
                                 f"sqlite:///{work.parent / (study_name + '.db')}")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    t_start = time.time()
 
     def objective(trial):
         params = _suggest(trial, space)
@@ -275,6 +277,7 @@ def main(argv: list[str] | None = None) -> dict:
         "fixed": {k: v for k, v in dataclasses.asdict(base).items() if k not in space},
         "best": {"number": best.number, "value": best.value, "params": best.params},
         "wall_seconds_this_session": time.time() - t_start,
+        "trial_seconds_total": sum(t["seconds"] or 0.0 for t in trials),
         "trials": trials}
     with atomic_output(record_path, "w") as fh:
         fh.write(json.dumps(record, indent=1) + "\n")
