@@ -326,7 +326,9 @@ def test_obs_normaliser_validates():
 def test_committed_models_load_and_act(run: Path):
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["status"] == "done"
-    assert (run / "model.zip").stat().st_size < 1_000_000
+    # the full SB3 artifact (policy, critics, target nets, Adam states: training can go on);
+    # the largest, a 256 × 256 SAC, is 3.2 MB
+    assert (run / "model.zip").stat().st_size < 5_000_000
     agent = make_agent("sb3", cfg["env_id"], 3, model=str(run / "model.zip"))
     ro = rollout(agent, cfg["env_id"], 3, seed=0, options={"task": "sine", "n_samples": 5})
     assert np.all(np.isfinite(ro.u)) and np.all(np.abs(ro.u) <= 20.0)
@@ -454,3 +456,37 @@ def test_optuna_trials_can_leave_out_the_step_0_validation(tmp_path, monkeypatch
     assert rec["budget"]["trial_eval_at_start"] is False
     chosen = json.loads((tmp_path / "rl_tiny_nostart.json").read_text())["args"]
     assert chosen["eval_at_start"] is True
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage")
+@pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
+def test_optuna_search_retries_a_trial_whose_worker_died(tmp_path, monkeypatch):
+    """A trial left RUNNING by a killed worker stops sending heartbeats: the next search
+    marks it failed, runs its parameters again, and the failed trial does not use the
+    trial budget (the study ends with --n-trials complete trials)."""
+    optuna = pytest.importorskip("optuna")
+    import time
+
+    from baselines.rl import tune
+
+    cfg = _tiny_config(tmp_path).resolve()
+    monkeypatch.chdir(tmp_path)
+    url = f"sqlite:///{tmp_path / 'hb.db'}"
+    storage = optuna.storages.RDBStorage(url, heartbeat_interval=1, grace_period=3)
+    study = optuna.create_study(study_name="rl_tiny_hb", storage=storage, direction="minimize")
+    dead = study.ask({"learning_rate": optuna.distributions.FloatDistribution(
+        1e-5, 1e-3, log=True)})
+    storage.record_heartbeat(dead._trial_id)
+    lr = dead.params["learning_rate"]
+    # its worker is gone: no heartbeat for longer than the grace period (SQLite's clock
+    # counts whole seconds, hence the margin)
+    time.sleep(4.5)
+    rec = tune.main(["--algo", "ppo", "--config", str(cfg), "--n-trials", "2",
+                     "--trial-timesteps", "128", "--eval-freq", "128", "--startup-trials", "1",
+                     "--only", "learning_rate", "--storage", url, "--heartbeat", "1",
+                     "--study", "rl_tiny_hb", "--out", "rl_tiny_hb.json"])
+    states = [t["state"] for t in rec["trials"]]
+    assert states[0] == "FAIL"
+    assert states.count("COMPLETE") == 2 and len(states) == 3, states
+    retry = [t for t in rec["trials"][1:] if t["params"]["learning_rate"] == lr]
+    assert len(retry) == 1 and retry[0]["state"] == "COMPLETE"

@@ -22,8 +22,10 @@ suite's executor (:func:`fblin_gym.benchmark.executor.run_tasks`): one after ano
 process, or at once with ``--ray`` (a local Ray with all cores; ``--address`` joins a
 cluster, whose workers must reach ``--storage``: an RDB URL such as
 ``postgresql://…``, or a SQLite file on a shared file system).  The study stops once
-``--n-trials`` trials have finished in total (``optuna.study.MaxTrialsCallback``); trials
-already running in other workers then finish too, so up to ``workers - 1`` more are run.
+``--n-trials`` trials have finished in total (complete, pruned, or failed and not retried);
+trials already running in other workers then finish too, so up to ``workers - 1`` more are
+run.  A trial whose worker died stops sending heartbeats (``--heartbeat``); it is marked
+failed and its parameters are tried once more, by whichever worker asks next.
 Worker ``i`` seeds its TPE sampler with ``seed + i``, so each worker's proposals are
 reproducible; which worker finishes first, and so what the others' samplers have seen,
 depends on timing.
@@ -100,6 +102,50 @@ def _suggest(trial, space: dict) -> dict:
     return out
 
 
+def _storage(url: str, heartbeat: int):
+    """The study's storage, with heartbeats where the storage has them.
+
+    An RDB storage (SQLite, PostgreSQL, MySQL) gets Optuna's heartbeats: a trial whose
+    worker died (killed, machine lost, session ended) stops beating, is marked failed
+    once ``3 · heartbeat`` seconds have passed, and is queued again with its parameters
+    (``RetryHeartbeatStaleTrialCallback``, one retry).  Other URLs (e.g. a journal
+    storage) are passed on as they are.
+    """
+    import optuna
+
+    if heartbeat > 0 and url.split(":", 1)[0].split("+", 1)[0] in ("sqlite", "postgresql",
+                                                                   "mysql"):
+        import warnings
+
+        with warnings.catch_warnings():  # heartbeats are marked experimental in Optuna 5
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            retry = optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=1)
+            return optuna.storages.RDBStorage(
+                url, heartbeat_interval=int(heartbeat), grace_period=3 * int(heartbeat),
+                heartbeat_stale_trial_callback=retry)
+    return url
+
+
+def _spent(trials) -> int:
+    """How many trials used the budget.
+
+    Complete, pruned, or failed and not queued again (by the heartbeat's retry, or by
+    hand with ``user_attrs["requeued_from"]``).  Optuna's ``MaxTrialsCallback`` counts by
+    state only, so a failed trial and its retry would count twice; hence this count and
+    the callback in :func:`main`.
+    """
+    import optuna
+
+    retried = set()
+    for t in trials:
+        retried.update(t.system_attrs.get("retry_history", ()))
+        if "requeued_from" in t.user_attrs:
+            retried.add(t.user_attrs["requeued_from"])
+    TS = optuna.trial.TrialState
+    return sum(t.state in (TS.COMPLETE, TS.PRUNED)
+               or (t.state == TS.FAIL and t.number not in retried) for t in trials)
+
+
 def _fields(params: dict) -> dict:
     """Sampled parameters as training fields (``net_arch`` names → layer sizes)."""
     out = dict(params)
@@ -147,6 +193,9 @@ def main(argv: list[str] | None = None) -> dict:
                     help="workers on the study (sequential, or at once with --ray)")
     ap.add_argument("--ray", action="store_true", help="run the workers as Ray tasks")
     ap.add_argument("--address", help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
+    ap.add_argument("--heartbeat", type=int, default=60,
+                    help="seconds between a running trial's heartbeats in an RDB storage; a "
+                    "trial silent for 3 heartbeats is failed and retried once (0: off)")
     ap.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
     a, rest = ap.parse_known_args(argv)
     # from the start of the call: with --workers/--ray the trials run in the workers
@@ -195,8 +244,9 @@ def main(argv: list[str] | None = None) -> dict:
                                          n_warmup_steps=warmup, interval_steps=1)
     study = optuna.create_study(study_name=study_name, direction="minimize", sampler=sampler,
                                 pruner=pruner, load_if_exists=True,
-                                storage=a.storage or
-                                f"sqlite:///{work.parent / (study_name + '.db')}")
+                                storage=_storage(a.storage or
+                                                 f"sqlite:///{work.parent / (study_name + '.db')}",
+                                                 a.heartbeat))
     optuna.logging.set_verbosity(optuna.logging.WARNING)
 
     def objective(trial):
@@ -225,12 +275,14 @@ def main(argv: list[str] | None = None) -> dict:
         trial.set_user_attr("train_seconds", cfg["train_seconds"])
         return float(best["d_tot"]) if math.isfinite(best.get("d_tot", math.inf)) else PENALTY
 
-    finished = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED,
-                optuna.trial.TrialState.FAIL)
-    remaining = a.n_trials - len([t for t in study.trials if t.state.is_finished()])
+    def stop_at_budget(study, trial):
+        if _spent(study.get_trials(deepcopy=False)) >= a.n_trials:
+            study.stop()
+
+    remaining = a.n_trials - _spent(study.get_trials(deepcopy=False))
     if remaining > 0 and (a.worker_index is not None or not (a.workers > 1 or a.ray)):
         study.optimize(objective, n_trials=remaining, catch=(ValueError,),
-                       callbacks=[optuna.study.MaxTrialsCallback(a.n_trials, states=finished)])
+                       callbacks=[stop_at_budget])
     if a.worker_index is not None:
         return {"worker": a.worker_index}
     trials = []
