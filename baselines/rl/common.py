@@ -1295,10 +1295,16 @@ def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=N
     # SB3 reseeds the environments with the model seed; put the training episodes back
     # on their own seeds (disjoint from the evaluation seeds).
     venv.seed(train_seed(args))
-    model.set_logger(configure(str(log_dir), ["csv"] + (["stdout"] if args.verbose else [])))
+    logger = configure(str(log_dir), ["csv"] + (["stdout"] if args.verbose else []))
+    model.set_logger(logger)
     evalcb = DistortionEvalCallback(args, venv, out_dir, algo, on_eval=on_eval)
     callbacks = [evalcb] + ([ProgressCallback(name, planned)] if args.progress else [])
-    model.learn(total_timesteps=int(args.total_timesteps), callback=callbacks)
+    try:
+        model.learn(total_timesteps=int(args.total_timesteps), callback=callbacks)
+    except BaseException:  # a pruned trial, Ctrl-C: close progress.csv before leaving
+        logger.close()
+        venv.close()
+        raise
     train_seconds = time.perf_counter() - t0
     last = None
     if args.eval_freq > 0:
@@ -1327,6 +1333,7 @@ def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=N
     cfg = json.loads((out_dir / "config.json").read_text())
     cfg.update(extra)
     _atomic_write_text(out_dir / "config.json", json.dumps(cfg, indent=1) + "\n")
+    logger.close()
     venv.close()
     _print_summary(cfg, out_dir, log_dir)
     return cfg
