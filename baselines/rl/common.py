@@ -30,6 +30,7 @@ baselines/trained/{run}`` to commit one)::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -1299,41 +1300,36 @@ def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=N
     model.set_logger(logger)
     evalcb = DistortionEvalCallback(args, venv, out_dir, algo, on_eval=on_eval)
     callbacks = [evalcb] + ([ProgressCallback(name, planned)] if args.progress else [])
-    try:
+    # closed however this ends (a pruned trial, Ctrl-C): progress.csv is never left open
+    with contextlib.closing(venv), contextlib.closing(logger):
         model.learn(total_timesteps=int(args.total_timesteps), callback=callbacks)
-    except BaseException:  # a pruned trial, Ctrl-C: close progress.csv before leaving
-        logger.close()
-        venv.close()
-        raise
-    train_seconds = time.perf_counter() - t0
-    last = None
-    if args.eval_freq > 0:
-        hist = evalcb.history
-        done_now = hist and hist[-1]["step"] == int(model.num_timesteps)
-        last = hist[-1] if done_now else evalcb.evaluate_now()
-    norm_last = ObsNormaliser.from_vecnormalize(venv)
-    if not (args.keep_best and evalcb.best is not None and evalcb.best is not last):
-        save_artifacts(out_dir, model, norm_last, args, algo)  # the last policy
-        selected = last if last is not None else {"step": int(model.num_timesteps)}
-    else:
-        selected = evalcb.best
-    final = None
-    if args.final_eval:
-        from fblin_gym.benchmark.protocol import evaluate
+        train_seconds = time.perf_counter() - t0
+        last = None
+        if args.eval_freq > 0:
+            hist = evalcb.history
+            done_now = hist and hist[-1]["step"] == int(model.num_timesteps)
+            last = hist[-1] if done_now else evalcb.evaluate_now()
+        norm_last = ObsNormaliser.from_vecnormalize(venv)
+        if not (args.keep_best and evalcb.best is not None and evalcb.best is not last):
+            save_artifacts(out_dir, model, norm_last, args, algo)  # the last policy
+            selected = last if last is not None else {"step": int(model.num_timesteps)}
+        else:
+            selected = evalcb.best
+        final = None
+        if args.final_eval:
+            from fblin_gym.benchmark.protocol import evaluate
 
-        ev = evaluate(lambda spec, n: load_sb3_agent(out_dir / "model.zip", spec, n),
-                      args.env_id, "quick")
-        final = _scores(ev.record)
-    extra = {"status": "done", "run": name, "timesteps": int(model.num_timesteps),
-             "selected": selected, "evaluations": evalcb.history,
-             "final_eval_quick": final, "train_seconds": train_seconds,
-             "wall_seconds": time.perf_counter() - t0,
-             "steps_per_second": int(model.num_timesteps) / train_seconds}
-    # rewrite the config of the selected policy (its files are already in place)
-    cfg = json.loads((out_dir / "config.json").read_text())
-    cfg.update(extra)
-    _atomic_write_text(out_dir / "config.json", json.dumps(cfg, indent=1) + "\n")
-    logger.close()
-    venv.close()
+            ev = evaluate(lambda spec, n: load_sb3_agent(out_dir / "model.zip", spec, n),
+                          args.env_id, "quick")
+            final = _scores(ev.record)
+        extra = {"status": "done", "run": name, "timesteps": int(model.num_timesteps),
+                 "selected": selected, "evaluations": evalcb.history,
+                 "final_eval_quick": final, "train_seconds": train_seconds,
+                 "wall_seconds": time.perf_counter() - t0,
+                 "steps_per_second": int(model.num_timesteps) / train_seconds}
+        # rewrite the config of the selected policy (its files are already in place)
+        cfg = json.loads((out_dir / "config.json").read_text())
+        cfg.update(extra)
+        _atomic_write_text(out_dir / "config.json", json.dumps(cfg, indent=1) + "\n")
     _print_summary(cfg, out_dir, log_dir)
     return cfg

@@ -103,47 +103,42 @@ def _suggest(trial, space: dict) -> dict:
 
 
 def _storage(url: str, heartbeat: int):
-    """The study's storage, with heartbeats where the storage has them.
+    """The study's storage (Optuna reads every URL as an RDB storage), with heartbeats.
 
-    An RDB storage (SQLite, PostgreSQL, MySQL) gets Optuna's heartbeats: a trial whose
-    worker died (killed, machine lost, session ended) stops beating, is marked failed
-    once ``3 · heartbeat`` seconds have passed, and is queued again with its parameters
-    (``RetryHeartbeatStaleTrialCallback``, one retry).  Other URLs (e.g. a journal
-    storage) are passed on as they are.
+    A trial whose worker died (killed, machine lost, session ended) stops beating, is
+    marked failed once ``3 · heartbeat`` seconds have passed, and is queued again with its
+    parameters (``RetryHeartbeatStaleTrialCallback``, one retry).  ``heartbeat <= 0``:
+    the plain URL, no heartbeats.
     """
+    import warnings
+
     import optuna
 
-    if heartbeat > 0 and url.split(":", 1)[0].split("+", 1)[0] in ("sqlite", "postgresql",
-                                                                   "mysql"):
-        import warnings
-
-        with warnings.catch_warnings():  # heartbeats are marked experimental in Optuna 5
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            retry = optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=1)
-            return optuna.storages.RDBStorage(
-                url, heartbeat_interval=int(heartbeat), grace_period=3 * int(heartbeat),
-                heartbeat_stale_trial_callback=retry)
-    return url
+    if heartbeat <= 0:
+        return url
+    with warnings.catch_warnings():  # heartbeats are marked experimental in Optuna 5
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        retry = optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=1)
+        return optuna.storages.RDBStorage(
+            url, heartbeat_interval=int(heartbeat), grace_period=3 * int(heartbeat),
+            heartbeat_stale_trial_callback=retry)
 
 
 def _spent(trials) -> int:
     """How many trials used the budget.
 
-    Complete, pruned, or failed and not queued again (by the heartbeat's retry, or by
-    hand with ``user_attrs["requeued_from"]``).  Optuna's ``MaxTrialsCallback`` counts by
-    state only, so a failed trial and its retry would count twice; hence this count and
-    the callback in :func:`main`.
+    Complete, pruned, or failed and not run again: a failed trial whose parameters a later
+    trial has (the heartbeat's retry, or a trial queued by hand) does not count.  Optuna's
+    ``MaxTrialsCallback`` counts by state only, so a failure and its retry would count
+    twice; hence this count and the callback in :func:`main`.
     """
     import optuna
 
-    retried = set()
-    for t in trials:
-        retried.update(t.system_attrs.get("retry_history", ()))
-        if "requeued_from" in t.user_attrs:
-            retried.add(t.user_attrs["requeued_from"])
     TS = optuna.trial.TrialState
     return sum(t.state in (TS.COMPLETE, TS.PRUNED)
-               or (t.state == TS.FAIL and t.number not in retried) for t in trials)
+               or (t.state == TS.FAIL
+                   and not any(u.number > t.number and u.params == t.params for u in trials))
+               for t in trials)
 
 
 def _fields(params: dict) -> dict:
