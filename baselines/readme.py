@@ -21,6 +21,7 @@ from pathlib import Path
 
 from fblin_gym._atomic import atomic_output
 from fblin_gym.benchmark.leaderboard import get_field, group_rows, load_records
+from fblin_gym.benchmark.metrics import get_metric
 from fblin_gym.benchmark.results import read_json
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,6 +34,17 @@ _TRAINED = "baselines/trained"
 _RESULTS = "leaderboards/results"
 _STUDIES = "leaderboards/studies"
 _MODELS = "fblin_gym/data/models"
+
+
+def _p(name: str, band: str | None = None) -> str:
+    """Record path of the registry metric ``name`` (in ``band`` of the summary if given)."""
+    m = get_metric(name)
+    return m.path if band is None else m.in_band(band)
+
+
+def _k(name: str) -> str:
+    """Key of the registry metric ``name`` inside its block (validation, quick check)."""
+    return get_metric(name).key
 
 
 def _f(x, spec: str) -> str:
@@ -100,11 +112,11 @@ def render_results(root: Path = ROOT) -> str:
     lines += [
         f"| Ideal Duffing, exact model and true state (`mpc-oracle`): odd / even distortion "
         f"suppression, (0, 14] Hz, line-dB mean (power mean) (thesis 3.1.1, Fig. 3.3) | "
-        f"≈ 100 dB | {_pair(o, f'{sc}.suppression_odd_dbmean', f'{sc}.suppression_even_dbmean')}"
-        f" dB ({_pair(o, f'{sc}.suppression_odd', f'{sc}.suppression_even')} dB) | "
+        f"≈ 100 dB | {_pair(o, _p('suppression_odd_dbmean'), _p('suppression_even_dbmean'))}"
+        f" dB ({_pair(o, _p('suppression_odd'), _p('suppression_even'))} dB) | "
         f"{src('DuffingIdeal-v0__mpc-oracle.json')} |",
         f"| the same, 0.5 N / 2 Hz sine: std(y − y_ref) / std(y) (thesis 3.1.1, Fig. 3.4) | "
-        f"2.16·10⁻⁴ % | {_sci(get_field(o, 'sine.tracking_error_pct', None))} % | "
+        f"2.16·10⁻⁴ % | {_sci(get_field(o, _p('sine_tracking_error_pct'), None))} % | "
         f"{src('DuffingIdeal-v0__mpc-oracle.json')} |"]
 
     m = rec("Duffing-v0__mpc-ukf.json")
@@ -112,10 +124,10 @@ def render_results(root: Path = ROOT) -> str:
         f"| Realistic Duffing, identified model + UKF (`mpc-ukf`): odd / even suppression, "
         f"line-dB mean (power mean); distortions above the noise floor, line-dB mean "
         f"(thesis 3.2.3, Fig. 3.13) | \"pushed to the noise floor\", residuals ≥ 50 dB below "
-        f"the output | {_pair(m, f'{sc}.suppression_odd_dbmean', f'{sc}.suppression_even_dbmean')}"
-        f" dB ({_pair(m, f'{sc}.suppression_odd', f'{sc}.suppression_even')} dB); "
-        f"{_f(get_field(m, f'{sc}.dnr_tot_dbmean', None), '.1f')} dB above the noise, "
-        f"{_f(-get_field(m, f'{sc}.d_tot_dbmean'), '.1f')} dB below the output | "
+        f"the output | {_pair(m, _p('suppression_odd_dbmean'), _p('suppression_even_dbmean'))}"
+        f" dB ({_pair(m, _p('suppression_odd'), _p('suppression_even'))} dB); "
+        f"{_f(get_field(m, _p('dnr_tot_dbmean'), None), '.1f')} dB above the noise, "
+        f"{_f(-get_field(m, _p('d_tot_dbmean')), '.1f')} dB below the output | "
         f"{src('Duffing-v0__mpc-ukf.json')} |")
     st = root / _STUDIES / "table_3_3__complete.json"
     if st.is_file():
@@ -135,8 +147,8 @@ def render_results(root: Path = ROOT) -> str:
         f"resonance{band_txt}, line-dB mean; distortions above the noise floor, "
         f"({get_field(b, f'{sc}.band')[0]:g}, {get_field(b, f'{sc}.band')[1]:g}] Hz "
         f"(thesis 4.3, Fig. 4.11) | > 30 dB; within 10 dB of the noise floor | "
-        f"{_f(get_field(b, f'{res}.suppression_odd_dbmean', None), '.1f')} dB; "
-        f"{_f(get_field(b, f'{sc}.dnr_tot_dbmean', None), '.1f')} dB | "
+        f"{_f(get_field(b, _p('suppression_odd_dbmean', 'resonance'), None), '.1f')} dB; "
+        f"{_f(get_field(b, _p('dnr_tot_dbmean'), None), '.1f')} dB | "
         f"{src('Beam-v0__mpc-ukf.json')} |")
 
     for env in ("DuffingPerturbed-v0", "BeamPerturbed-v0"):
@@ -146,10 +158,10 @@ def render_results(root: Path = ROOT) -> str:
             lines.append(
                 f"| `{env}`, worst of {n} perturbed plants: odd suppression, line-dB mean "
                 f"(power mean), `mpc-ukf` → `mpc-ukf-robust` (not in the thesis) | — | "
-                f"{_f(get_field(recs[fixed], f'{sc}.suppression_odd_dbmean', None), '.1f')} → "
-                f"{_f(get_field(recs[robust], f'{sc}.suppression_odd_dbmean', None), '.1f')}"
-                f" dB ({_f(get_field(recs[fixed], f'{sc}.suppression_odd', None), '.1f')} → "
-                f"{_f(get_field(recs[robust], f'{sc}.suppression_odd', None), '.1f')} dB) | "
+                f"{_f(get_field(recs[fixed], _p('suppression_odd_dbmean'), None), '.1f')} → "
+                f"{_f(get_field(recs[robust], _p('suppression_odd_dbmean'), None), '.1f')}"
+                f" dB ({_f(get_field(recs[fixed], _p('suppression_odd'), None), '.1f')} → "
+                f"{_f(get_field(recs[robust], _p('suppression_odd'), None), '.1f')} dB) | "
                 f"{src(fixed)}, {src(robust)} |")
 
     for env in ("fblin_gym/Duffing-v0", "fblin_gym/DuffingIdeal-v0", "fblin_gym/Beam-v0",
@@ -161,8 +173,8 @@ def render_results(root: Path = ROOT) -> str:
         place = (f"rank {ranked.index(best) + 1} of {len(ranked)}" if best in ranked
                  else f"not ranked ({', '.join(best.flags)})")
         top = ranked[0] if ranked else None
-        d = best.stats["summary.scoring.d_tot"][0]
-        n = best.stats["summary.scoring.d_tot"][2]
+        d = best.stats[_p("d_tot")][0]
+        n = best.stats[_p("d_tot")][2]
         short = env.split("/")[-1]
         what = ("D_tot, worst case over the perturbed plants"
                 if best.records[0].get("kind") == "robustness" else "D_tot")
@@ -170,7 +182,7 @@ def render_results(root: Path = ROOT) -> str:
             f"| `{short}`, best learned agent (`{best.label}`, mean of {n} training "
             f"seed(s)): {what}, and the leaderboard's top entry (not in the thesis) | — | "
             f"{_f(d, '.1f')} dBc, {place}; top: `{top.label}` "
-            f"{_f(top.stats['summary.scoring.d_tot'][0], '.1f')} dBc | "
+            f"{_f(top.stats[_p('d_tot')][0], '.1f')} dBc | "
             f"[{short}.md](leaderboards/{short}.md) |")
     return "\n".join(lines) + "\n"
 
@@ -224,14 +236,14 @@ def render_rl_runs(root: Path = ROOT) -> str:
             base += " (" + ", ".join(f"{k}={v}" for k, v in sorted(base_cfg.items())) + ")"
         obs = (cfg.get("observer") or {}).get("kind") or "—"
         steps = max((e.get("step", 0) for e in evals), default=args.get("total_timesteps"))
-        val = (f"{_f(first['d_tot'], '.2f')} → " if first else "") + _f(sel.get("d_tot"),
-                                                                        ".2f")
+        d = _k("d_tot")
+        val = (f"{_f(first[d], '.2f')} → " if first else "") + _f(sel.get(d), ".2f")
         rows.append(
             f"| `{cfg_path.parent.name}` | {cfg['env_id'].split('/')[-1]} | {base} | {obs} | "
             f"{steps:,} | {_f((cfg.get('train_seconds') or float('nan')) / 60, '.1f')} | "
             f"{_f(cfg.get('steps_per_second'), ',.0f')} | {sel.get('step', '—')} | {val} | "
-            f"{_f(q.get('d_tot'), '.2f')} | {_f(q.get('linear_tracking_error_pct'), '.2f')} | "
-            f"{_f(q.get('linear_dynamics_deviation_db'), '.2f')} |")
+            f"{_f(q.get(d), '.2f')} | {_f(q.get(_k('linear_tracking_error_pct')), '.2f')} | "
+            f"{_f(q.get(_k('linear_dynamics_deviation_db')), '.2f')} |")
     return "\n".join(rows) + "\n"
 
 
@@ -274,7 +286,7 @@ def render_rl_results(root: Path = ROOT) -> str:
            "base law | base law D_tot [dBc] | gain over the base law, mean (best seed) "
            "[dB] | ranked |",
            "|---|---|---|---|---|---:|---|---|"]
-    key = "summary.scoring.d_tot"
+    key = _p("d_tot")
     for r in rows:
         members = [recs[f] for f in r.files]
         if not any(m.get("training") for m in members):

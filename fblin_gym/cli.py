@@ -317,21 +317,32 @@ def _robustness(args, spec, factory, info, out_path, is_file) -> int:
     except BaseException:
         run.abort()
         raise
-    print(f"  {'plant':22s} {'D_tot':>8s} {'supp. odd':>10s} {'supp. even':>11s} "
-          f"{'lin. err %':>11s}")
-    for p in rec["plants"]:
-        sc, m = p["scoring"], p["metrics"]
-
-        def f(x, spec_=".2f"):
-            return "n/a" if x is None else format(x, spec_)
-        print(f"  {p['name']:22s} {f(sc['d_tot']):>8s} {f(sc['suppression_odd']):>10s} "
-              f"{f(sc['suppression_even']):>11s} "
-              f"{f(m['linear_tracking_error_pct'], '.3g'):>11s}")
-    w = rec["summary"]["scoring"]
-    print(f"  worst case: D_tot {w['d_tot']:.2f} dBc (plant {rec['summary']['worst_plant']}), "
-          f"odd suppression {w['suppression_odd']:.2f} dB; wall {rec['wall_seconds']:.0f} s")
+    print(_plants_table(rec))
     print(f"record: {path}")
     return 0
+
+
+def _plants_table(rec: dict) -> str:
+    """The per-plant figures (the registry's ``plants`` metrics) and their worst case."""
+    from .benchmark.leaderboard import get_field
+    from .benchmark.metrics import view
+    from .benchmark.robustness import plant_value
+
+    def f(x, fmt):
+        return "n/a" if x is None else format(x, fmt)
+
+    cols = view("plants")
+    widths = [max(10, len(m.header)) for m in cols]
+    lines = [f"  {'plant':22s} " + " ".join(f"{m.header:>{w}s}"
+                                             for m, w in zip(cols, widths, strict=True))]
+    for p in rec["plants"]:
+        lines.append(f"  {p['name']:22s} " + " ".join(
+            f"{f(plant_value(p, m), m.fmt):>{w}s}" for m, w in zip(cols, widths, strict=True)))
+    worst = ", ".join(f"{m.label} {f(get_field(rec, m.path, None), m.fmt)}"
+                      + (f" {m.unit}" if m.unit else "") for m in cols)
+    lines.append(f"  worst case: {worst} (worst D_tot: plant {rec['summary']['worst_plant']}); "
+                 f"wall {rec['wall_seconds']:.0f} s")
+    return "\n".join(lines)
 
 
 # -- identify ------------------------------------------------------------------------------

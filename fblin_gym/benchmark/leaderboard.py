@@ -47,6 +47,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .._atomic import atomic_output
+from .metrics import get_metric, view
 from .results import RESULT_FORMAT, read_json
 
 __all__ = ["LINEAR_DYNAMICS_TOLERANCE_DB", "MAX_CLIPPED_PCT", "MAX_EFFORT_RATIO",
@@ -77,54 +78,27 @@ RANKING_RULES = (
 REQUIRED_FIELDS = (
     "format", "version", "env_id", "agent.name", "agent.config", "protocol.name",
     "protocol.n_realisations", "protocol.n_periods", "protocol.seed", "protocol.band",
-    "summary.scoring.d_tot", "summary.scoring.d_odd", "summary.scoring.d_even",
-    "summary.scoring.dnr_tot", "summary.scoring.suppression_tot",
-    "summary.scoring.suppression_tot_dbmean",
-    "summary.scoring.linear_dynamics_deviation_db", "metrics.linear_tracking_error_pct",
-    "metrics.effort_rms_ratio", "metrics.clipped_pct", "metrics.terminated",
-    "metrics.agent_us_per_step", "provenance.git_commit",
-    "provenance.date", "provenance.versions", "provenance.command", "quick_check.protocol",
-    "quick_check.values",
+    *(m.path for m in view("required")),
+    "provenance.git_commit", "provenance.date", "provenance.versions", "provenance.command",
+    "quick_check.protocol", "quick_check.values",
 )
-"""Dotted paths every leaderboard record must hold."""
+"""Dotted paths every leaderboard record must hold (the ``required`` metrics of
+:mod:`fblin_gym.benchmark.metrics` among them)."""
 
-_NULLABLE = frozenset({"provenance.git_commit", "summary.scoring.d_odd",
-                       "summary.scoring.d_even", "metrics.linear_tracking_error_pct",
-                       "metrics.effort_rms_ratio"})
-# may be None: no git checkout; a detection set with no line in the band; a signal metric
-# that cannot be computed (a zero reference)
+_NULLABLE = frozenset({"provenance.git_commit",
+                       *(m.path for m in view("required") if m.nullable)})
+# may be None: no git checkout; a metric the registry marks nullable (a detection set with
+# no line in the band, a signal metric that cannot be computed: a zero reference)
 _SUMMARY_FIELDS = tuple(p for p in REQUIRED_FIELDS if p.startswith("summary."))
 
-QUICK_CHECK_FIELDS = (
-    "summary.scoring.d_tot", "summary.scoring.d_odd", "summary.scoring.d_even",
-    "summary.scoring.dnr_tot", "summary.scoring.suppression_tot",
-    "summary.scoring.linear_dynamics_deviation_db", "metrics.linear_tracking_error_pct",
-    "metrics.effort_rms_ratio", "metrics.u_max_abs", "metrics.output_rms_m",
-    "sine.tracking_error_pct",
-)
+QUICK_CHECK_FIELDS = tuple(m.path for m in view("quick_check"))
 """Deterministic quantities compared by the reproduction check (no timings)."""
 
-# (header, dotted path, format) of the numeric columns, in table order
-_COLUMNS = (
-    ("D_tot [dBc]", "summary.scoring.d_tot", ".2f"),
-    ("D_odd [dBc]", "summary.scoring.d_odd", ".2f"),
-    ("D_even [dBc]", "summary.scoring.d_even", ".2f"),
-    ("suppression [dB]", "summary.scoring.suppression_tot", ".2f"),
-    ("suppression, line-dB mean [dB]", "summary.scoring.suppression_tot_dbmean", ".2f"),
-    ("dist./noise [dB]", "summary.scoring.dnr_tot", ".2f"),
-    ("lin. tracking error [%]", "metrics.linear_tracking_error_pct", ".4g"),
-    ("lin.-dyn. deviation [dB]", "summary.scoring.linear_dynamics_deviation_db", ".2f"),
-    ("effort", "metrics.effort_rms_ratio", ".3f"),
-    ("clipped [%]", "metrics.clipped_pct", ".3g"),
-    ("µs/step", "metrics.agent_us_per_step", ".3g"),
-)
-_LDD = "summary.scoring.linear_dynamics_deviation_db"
-_DTOT = "summary.scoring.d_tot"
-# effort and clipping beside the score: a law that chatters at the input bound can still
-# score well on the sampled output (the one-step inverse does)
-_OVERVIEW_COLUMNS = ("D_tot [dBc]", "suppression [dB]", "suppression, line-dB mean [dB]",
-                     "lin. tracking error [%]", "lin.-dyn. deviation [dB]", "effort",
-                     "clipped [%]")
+_LDD = get_metric("linear_dynamics_deviation_db").path
+_DTOT = get_metric("d_tot").path
+_EFFORT = get_metric("effort_rms_ratio").path
+_CLIPPED = get_metric("clipped_pct").path
+_TERMINATED = get_metric("terminated").path
 _N_TOP = 5
 _PROTOCOL_ORDER = ("thesis", "quick")
 _FLAG = "⚠"
@@ -194,7 +168,7 @@ def validate_record(record, where: str = "record") -> None:
         raise ValueError(f"{where}: unsupported record version {record.get('version')!r} "
                          f"(this fblin_gym reads version {RESULT_FORMAT['version']})")
     missing, absent = [], object()
-    unsafe_no_summary = (get_field(record, "metrics.terminated", False) is True
+    unsafe_no_summary = (get_field(record, _TERMINATED, False) is True
                          and record.get("summary") is None)
     for p in REQUIRED_FIELDS:
         if unsafe_no_summary and p in _SUMMARY_FIELDS:
@@ -418,11 +392,11 @@ def _flags(stats: dict, records: tuple) -> tuple:
     ldd = stats[_LDD][0]
     if ldd is not None and ldd > LINEAR_DYNAMICS_TOLERANCE_DB:
         flags.append(_FLAG_LDD)
-    clip, eff = stats["metrics.clipped_pct"][0], stats["metrics.effort_rms_ratio"][0]
+    clip, eff = stats[_CLIPPED][0], stats[_EFFORT][0]
     if (clip is not None and clip > MAX_CLIPPED_PCT) or (eff is not None
                                                         and eff > MAX_EFFORT_RATIO):
         flags.append(_FLAG_EFFORT)
-    if any(get_field(r, "metrics.terminated", False) for r in records):
+    if any(get_field(r, _TERMINATED, False) for r in records):
         flags.append(_FLAG_UNSAFE)
     return tuple(flags)
 
@@ -461,9 +435,9 @@ def group_rows(records: Mapping[str, Mapping]) -> list[Row]:
                 files = [m[0] for m in members]
                 raise ValueError(f"records {files} share group {name!r} but differ in agent "
                                  f"or configuration ({sorted(agents)}, {sorted(configs)})")
-        stats = {path: _mean_std([get_field(r, path, None) for r in recs])
-                 for _, path, _ in _COLUMNS}
-        stats["metrics.terminated"] = (None, None, 0)
+        stats = {m.path: _mean_std([get_field(r, m.path, None) for r in recs])
+                 for m in (*view("leaderboard"), *view("overview"))}
+        stats[_TERMINATED] = (None, None, 0)
         rows.append(Row(env_id=env_id, protocol=proto,
                         label=name if kind == "group" else _label(first, name),
                         agent=_agent_name(first), configuration=_format_config(recs),
@@ -554,14 +528,14 @@ def _rank_cells(rows: list[Row]) -> list[str]:
 
 
 def _value_cells(row: Row, columns) -> list[str]:
-    fmts = {h: (p, f) for h, p, f in _COLUMNS}
+    """Cells of the metrics ``columns`` (registry entries) of a row, flags appended."""
     cells = []
-    for h in columns:
-        path, fmt = fmts[h]
-        text = _num(row.stats[path][0], row.stats[path][1], fmt)
+    for m in columns:
+        path = m.path
+        text = _num(row.stats[path][0], row.stats[path][1], m.fmt)
         if path == _LDD and _FLAG_LDD in row.flags:
             text += f" {_FLAG}"
-        if path in ("metrics.effort_rms_ratio", "metrics.clipped_pct") and \
+        if path in (_EFFORT, _CLIPPED) and \
                 _FLAG_EFFORT in row.flags:
             text += f" {_FLAG}"
         if path == _DTOT and _FLAG_UNSAFE in row.flags:
@@ -571,7 +545,7 @@ def _value_cells(row: Row, columns) -> list[str]:
 
 
 def _table(header: list[str], body: list[list[str]]) -> list[str]:
-    numeric = {h for h, _, _ in _COLUMNS}
+    numeric = {m.header for m in (*view("leaderboard"), *view("overview"))}
     lines = ["| " + " | ".join(header) + " |",
              "|" + "|".join("---:" if h in numeric else "---" for h in header) + "|"]
     lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in body]
@@ -599,8 +573,9 @@ def _flag_note() -> str:
             f"rule: {rules}.")
 
 
-_FULL_HEADER = ["rank", "agent", "configuration", *[h for h, _, _ in _COLUMNS],
-                "training budget", "seeds", "commit", "date"]
+def _full_header(columns) -> list[str]:
+    return ["rank", "agent", "configuration", *[m.header for m in columns],
+            "training budget", "seeds", "commit", "date"]
 
 
 def _env_page(env_id: str, rows: list[Row]) -> str:
@@ -609,13 +584,14 @@ def _env_page(env_id: str, rows: list[Row]) -> str:
            "[`results/`](results/); do not edit by hand._", "",
            "Columns are defined in the [overview](README.md#columns). Mean ± sample standard "
            "deviation over training seeds for RL entries.", ""]
+    columns = view("leaderboard")
     for proto in sorted({r.protocol for r in rows}, key=_protocol_order):
         prow = [r for r in rows if r.protocol == proto]
         out += [f"## {_protocol_heading(prow[0])}", ""]
         body = [[rank, f"[{_esc(r.label)}](#{r.anchor})", r.configuration,
-                 *_value_cells(r, [h for h, _, _ in _COLUMNS]), _budget(r), _seeds(r),
+                 *_value_cells(r, columns), _budget(r), _seeds(r),
                  _commit(r), _date(r)] for rank, r in zip(_rank_cells(prow), prow, strict=True)]
-        out += _table(_FULL_HEADER, body)
+        out += _table(_full_header(columns), body)
         if any(r.flagged for r in prow):
             out += ["", _flag_note()]
         out.append("")
@@ -705,6 +681,7 @@ def _overview(rows: list[Row]) -> str:
            "**Ranking rules.** An entry is flagged " + _FLAG + " and not ranked (it is "
            "listed after the ranked entries) if any of these holds:", ""]
     out += [f"{i}. {rule}" for i, rule in enumerate(RANKING_RULES, 1)] + [""]
+    columns = view("overview")
     for env_id in envs:
         erows = [r for r in rows if r.env_id == env_id]
         proto = min({r.protocol for r in erows}, key=_protocol_order)
@@ -714,9 +691,10 @@ def _overview(rows: list[Row]) -> str:
                 f"Top entries, {_protocol_heading(prow[0])}. Full table, all protocols and "
                 f"provenance: [{_esc(page)}]({page}).", ""]
         body = [[rank, f"[{_esc(r.label)}]({page}#{r.anchor})", r.configuration,
-                 *_value_cells(r, _OVERVIEW_COLUMNS), _seeds(r)]
+                 *_value_cells(r, columns), _seeds(r)]
                 for rank, r in list(zip(_rank_cells(prow), prow, strict=True))[:_N_TOP]]
-        out += _table(["rank", "agent", "configuration", *_OVERVIEW_COLUMNS, "seeds"], body)
+        out += _table(["rank", "agent", "configuration", *[m.header for m in columns],
+                       "seeds"], body)
         if any(r.flagged for r in prow[:_N_TOP]):
             out += ["", _flag_note()]
         out.append("")

@@ -10,8 +10,9 @@ task's nominal spec — is not told which plant it acts on).
 
 The record (``fblin_gym.result`` version 2, ``kind: "robustness"``) holds the per-plant
 figures under ``plants``, and ``summary.scoring`` holds the *worst case* over the plants of
-every field a leaderboard ranks by (highest D, lowest suppression, largest deviation,
-effort, clipping and tracking error), so a robustness page ranks by worst-case D_tot; the
+every ``robustness`` metric of :mod:`fblin_gym.benchmark.metrics` (highest D, lowest
+suppression, largest deviation, effort, clipping and tracking error: each metric's direction
+of worse), so a robustness page ranks by worst-case D_tot; the
 means are under ``summary.mean``.
 """
 
@@ -22,25 +23,36 @@ import math
 import time
 
 from ..envs.registration import env_spec
+from .metrics import view
 from .results import RESULT_FORMAT, provenance
 
-__all__ = ["evaluate_robustness"]
+__all__ = ["evaluate_robustness", "plant_value"]
 
-# field → True if larger is worse
-_WORST = {"d_tot": True, "d_odd": True, "d_even": True, "dnr_tot": True,
-          "d_tot_dbmean": True, "suppression_tot": False, "suppression_odd": False,
-          "suppression_even": False, "suppression_tot_dbmean": False,
-          "suppression_odd_dbmean": False, "suppression_even_dbmean": False,
-          "linear_dynamics_deviation_db": True}
-_METRICS_WORST = {"linear_tracking_error_pct": True, "effort_rms_ratio": True,
-                  "clipped_pct": True, "u_max_abs": True}
+_SCORING, _METRICS = "summary.scoring.", "metrics."
 
 
-def _worst(values, larger_is_worse: bool):
-    vals = [v for v in values if v is not None and math.isfinite(v)]
-    if not vals:
-        return None
-    return max(vals) if larger_is_worse else min(vals)
+def _worst_case_metrics() -> tuple[list, list]:
+    """The registry's ``robustness`` metrics: (scoring-band figures, signal metrics)."""
+    ms = view("robustness")
+    scoring = [m for m in ms if m.path.startswith(_SCORING)]
+    signal = [m for m in ms if m.path.startswith(_METRICS)]
+    other = [m.name for m in ms if m not in scoring and m not in signal]
+    if other:
+        raise ValueError(f"robustness metrics {other} are neither summary.scoring nor "
+                         "metrics fields")
+    return scoring, signal
+
+
+def plant_value(plant: dict, metric):
+    """The value of a registry ``metric`` in one entry of a robustness record's ``plants``.
+
+    ``summary.scoring.X`` is the plant's ``scoring.X``, ``metrics.X`` its ``metrics.X``;
+    None where the plant block does not hold it.
+    """
+    for prefix, block in ((_SCORING, "scoring"), (_METRICS, "metrics")):
+        if metric.path.startswith(prefix):
+            return (plant.get(block) or {}).get(metric.path[len(prefix):])
+    return None
 
 
 def _mean(values):
@@ -54,15 +66,16 @@ def _plant_task(task, agent_factory, spec, proto, agent_info, sine: bool,
     from .protocol import evaluate
 
     name, params = task
+    scoring, signal = _worst_case_metrics()
     ev = evaluate(agent_factory, spec, proto, agent_info=agent_info, sine=sine,
                   progress=progress, reset_options={"plant_params": params})
     rec = ev.record
     sc = (rec["summary"] or {}).get("scoring") or {}
     return {"name": name, "params": params,
-            "scoring": {k: sc.get(k) for k in _WORST},
+            "scoring": {m.key: sc.get(m.key) for m in scoring},
             "open_loop_d_tot": (sc.get("open_loop") or {}).get("d_tot"),
             "metrics": {k: rec["metrics"].get(k) for k in
-                        (*_METRICS_WORST, "terminated", "terminated_at_step",
+                        (*(m.key for m in signal), "terminated", "terminated_at_step",
                          "agent_us_per_step")},
             **({"sine": {"tracking_error_pct": rec["sine"]["tracking_error_pct"]}}
                if sine else {})}
@@ -126,11 +139,11 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
         if not out.ok:
             raise out.error
         plants[out.index] = out.value
-    worst = {k: _worst([p["scoring"][k] for p in plants], lw) for k, lw in _WORST.items()}
-    mean = {k: _mean([p["scoring"][k] for p in plants]) for k in _WORST}
+    scoring, signal = _worst_case_metrics()
+    worst = {m.key: m.worst([p["scoring"][m.key] for p in plants]) for m in scoring}
+    mean = {m.key: _mean([p["scoring"][m.key] for p in plants]) for m in scoring}
     worst["band"] = list(proto.band)
-    mworst = {k: _worst([p["metrics"][k] for p in plants], lw)
-              for k, lw in _METRICS_WORST.items()}
+    mworst = {m.key: m.worst([p["metrics"][m.key] for p in plants]) for m in signal}
     mworst["terminated"] = any(p["metrics"]["terminated"] for p in plants)
     mworst["agent_us_per_step"] = _mean([p["metrics"]["agent_us_per_step"] for p in plants])
     worst_plant = max(plants, key=lambda p: -math.inf if p["scoring"]["d_tot"] is None

@@ -58,6 +58,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .executor import RAY_INSTALL_HINT, executor_info, ray_available, run_tasks
+from .metrics import view
 from .outputs import config_hash, default_run_dir, file_sha256
 from .protocol import PROTOCOL_NAMES
 from .results import provenance, read_json, to_jsonable, write_json_atomic
@@ -76,23 +77,10 @@ _KEYS = ("format", "version", "description", "protocol", "envs", "agents", "env"
 _REQUIRED = ("protocol", "envs", "agents")
 _AGENT_KEYS = ("agent", "model", "config")
 
-SUMMARY_COLUMNS = ("d_tot_db", "d_tot_open_loop_db", "suppression_odd_db",
-                   "suppression_even_db", "suppression_tot_db", "linear_tracking_error_pct",
-                   "effort_rms_ratio", "clipped_pct", "terminated", "wall_seconds")
-"""The figures of ``summary.csv`` (scoring band; dB, %; see ``docs/sweeps.md``)."""
-
-_FIGURE_PATHS = {
-    "d_tot_db": ("summary", "scoring", "d_tot"),
-    "d_tot_open_loop_db": ("summary", "scoring", "open_loop", "d_tot"),
-    "suppression_odd_db": ("summary", "scoring", "suppression_odd"),
-    "suppression_even_db": ("summary", "scoring", "suppression_even"),
-    "suppression_tot_db": ("summary", "scoring", "suppression_tot"),
-    "linear_tracking_error_pct": ("metrics", "linear_tracking_error_pct"),
-    "effort_rms_ratio": ("metrics", "effort_rms_ratio"),
-    "clipped_pct": ("metrics", "clipped_pct"),
-    "terminated": ("metrics", "terminated"),
-    "wall_seconds": ("wall_seconds",),
-}
+SUMMARY_COLUMNS = tuple(m.column for m in view("sweep"))
+"""The figures of ``summary.csv`` (scoring band; dB, %; see ``docs/sweeps.md``): the
+``sweep`` metrics of :mod:`fblin_gym.benchmark.metrics` at import (a metric registered later
+is a column of the summaries written after it)."""
 
 
 # -- cells -------------------------------------------------------------------------------
@@ -555,8 +543,8 @@ def _failure_record(cell: Cell, error_type: str, message: str, tb: str | None,
             "wall_seconds": seconds, "provenance": prov}
 
 
-def _get(d, keys):
-    for k in keys:
+def _get(d, path: str):
+    for k in path.split("."):
         if not isinstance(d, dict):
             return None
         d = d.get(k)
@@ -581,8 +569,8 @@ def summary_rows(sweep: Sweep, out) -> list[dict]:
             except (ValueError, KeyError, TypeError):
                 err = "unreadable failure record"
         row["status"] = status or "pending"
-        for col in SUMMARY_COLUMNS:
-            row[col] = _get(rec, _FIGURE_PATHS[col]) if rec is not None else None
+        for m in view("sweep"):
+            row[m.column] = _get(rec, m.path) if rec is not None else None
         row["record"] = c.record_name if status == "ok" else (
             c.failure_name if status == "failed" else "")
         row["error"] = err

@@ -31,16 +31,22 @@ from pathlib import Path
 
 from ..agents import config_tags
 from ..benchmark.leaderboard import page_name
+from ..benchmark.metrics import view
 from .distortion import save_figure
 from .style import new_figure, style_context
 
 __all__ = ["CSV_FIELDS", "curve_rows", "load_run", "main", "plot_curves", "run_group",
            "save_curves", "write_curves_csv"]
 
-CSV_FIELDS = ("env_id", "group", "run", "algo", "seed", "step", "d_tot_db",
-              "linear_tracking_error_pct", "wall_seconds", "total_timesteps",
-              "train_seconds")
-"""Columns of the curve CSV (one row per validation of a run)."""
+def _csv_fields() -> tuple:
+    return ("env_id", "group", "run", "algo", "seed", "step",
+            *(m.column for m in view("curve")), "wall_seconds", "total_timesteps",
+            "train_seconds")
+
+
+CSV_FIELDS = _csv_fields()
+"""Columns of the curve CSV (one row per validation of a run): the ``curve`` metrics of
+:mod:`fblin_gym.benchmark.metrics` (registered at import) between the run's fields."""
 
 _MAX_CONFIG_BYTES = 16 * 1024 * 1024
 
@@ -97,14 +103,18 @@ def _num(x):
 
 
 def curve_rows(runs: list[dict]) -> list[dict]:
-    """One row per validation of every run (fields :data:`CSV_FIELDS`), sorted."""
+    """One row per validation of every run (fields :data:`CSV_FIELDS`), sorted.
+
+    A ``curve`` metric is read from the validation's entry of the metric's key
+    (``d_tot``, ``linear_tracking_error_pct``).
+    """
     rows = []
+    ms = view("curve")
     for r in runs:
         for e in r["evaluations"]:
             rows.append({"env_id": r["env_id"], "group": r["group"], "run": r["run"],
                          "algo": r["algo"], "seed": r["seed"], "step": int(e["step"]),
-                         "d_tot_db": _num(e.get("d_tot")),
-                         "linear_tracking_error_pct": _num(e.get("linear_tracking_error_pct")),
+                         **{m.column: _num(e.get(m.key)) for m in ms},
                          "wall_seconds": _num(e.get("wall_seconds")),
                          "total_timesteps": r["total_timesteps"],
                          "train_seconds": _num(r["train_seconds"])})
@@ -118,12 +128,13 @@ def write_curves_csv(rows: list[dict], path) -> Path:
 
     path = Path(path)
     with atomic_output(path, "w") as fh:
-        w = csv.DictWriter(fh, fieldnames=CSV_FIELDS, lineterminator="\n")
+        fields = _csv_fields()
+        w = csv.DictWriter(fh, fieldnames=fields, lineterminator="\n")
         w.writeheader()
         for row in rows:
             w.writerow({k: ("" if row.get(k) is None else
                             (f"{row[k]:.6g}" if isinstance(row[k], float) else row[k]))
-                        for k in CSV_FIELDS})
+                        for k in fields})
     return path
 
 
@@ -133,7 +144,7 @@ def _steps(n) -> str:
 
 
 def plot_curves(rows: list[dict], title: str | None = None):
-    """Two panels: validation D_tot and linear tracking error against environment steps.
+    """One panel per ``curve`` metric (validation D_tot, linear tracking error) against steps.
 
     Parameters
     ----------
@@ -148,8 +159,10 @@ def plot_curves(rows: list[dict], title: str | None = None):
     by_group: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for r in rows:
         by_group[r["group"]][r["run"]].append(r)
+    ms = view("curve")
     with style_context():
-        fig, (ax_d, ax_e) = new_figure(2, 1, size="double")
+        fig, axes = new_figure(len(ms), 1, size="double")
+        axes = list(axes) if len(ms) > 1 else [axes]
         colors = [f"C{i}" for i in range(10)]
         for gi, (group, runs) in enumerate(sorted(by_group.items())):
             col = colors[gi % len(colors)]
@@ -162,19 +175,19 @@ def plot_curves(rows: list[dict], title: str | None = None):
             for k, (_run, pts) in enumerate(sorted(runs.items())):
                 pts = sorted(pts, key=lambda p: p["step"])
                 x = [p["step"] for p in pts]
-                d = [p["d_tot_db"] if p["d_tot_db"] is not None else math.nan for p in pts]
-                e = [p["linear_tracking_error_pct"] if p["linear_tracking_error_pct"]
-                     is not None else math.nan for p in pts]
                 kw = {"color": col, "lw": 1.0, "alpha": 0.85, "marker": "o", "ms": 2.5}
-                ax_d.plot(x, d, label=label if k == 0 else None, **kw)
-                ax_e.plot(x, e, **kw)
-        ax_d.set_xlabel("environment steps")
-        ax_e.set_xlabel("environment steps")
-        ax_d.set_ylabel("validation D_tot [dBc] (lower is better)")
-        ax_e.set_ylabel("validation linear tracking error [%]")
-        ax_e.set_yscale("log")
+                for i, (ax, m) in enumerate(zip(axes, ms, strict=True)):
+                    y = [math.nan if p.get(m.column) is None else p[m.column] for p in pts]
+                    ax.plot(x, y, label=label if k == 0 and i == 0 else None, **kw)
+        for i, (ax, m) in enumerate(zip(axes, ms, strict=True)):
+            ax.set_xlabel("environment steps")
+            # the first panel is the ranking figure
+            better = f" ({m.better} is better)" if i == 0 and m.better else ""
+            ax.set_ylabel(f"validation {m.axis_label}{better}")
+            if m.log_scale:
+                ax.set_yscale("log")
         if by_group:
-            ax_d.legend(loc="best", fontsize=7)
+            axes[0].legend(loc="best", fontsize=7)
         if title:
             fig.suptitle(title)
     return fig

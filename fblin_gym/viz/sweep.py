@@ -15,14 +15,20 @@ from pathlib import Path
 
 import numpy as np
 
+from ..benchmark.metrics import by_column
 from .distortion import save_figure
 from .style import COLORS, new_figure, style_context
 
 __all__ = ["plot_sweep", "save_sweep_plot"]
 
-_LABELS = {"d_tot_db": "D_tot [dBc] (scoring band)",
-           "suppression_tot_db": "suppression of D_tot [dB]",
-           "linear_tracking_error_pct": "linear tracking error [%]"}
+
+
+def _axis_label(column: str) -> str:
+    """Axis label of a summary column: its registry metric's label and unit."""
+    m = by_column(column)
+    if m is None:
+        return column
+    return m.axis_label + (" (scoring band)" if m.path.startswith("summary.scoring.") else "")
 
 
 def _is_num(v) -> bool:
@@ -112,7 +118,7 @@ def plot_sweep(rows: list[dict], grid_keys: list[str], value: str = "d_tot_db",
                 ax.text(0.5, 0.5, "no finished cell", transform=ax.transAxes, ha="center")
             elif series:
                 ax.legend(loc="best")
-        axes[0].set_ylabel(_LABELS.get(value, value))
+        axes[0].set_ylabel(_axis_label(value))
         if title:
             width = max(40, int(14 * (5.6 * len(envs) + 0.8)))
             fig.suptitle(textwrap.fill(title, width), fontsize=10)
