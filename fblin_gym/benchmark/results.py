@@ -1,9 +1,10 @@
 """Result records: provenance, JSON-safe conversion and atomic writes.
 
-A result record is a JSON object (schema ``fblin_gym.result``, version 2; every key is
-documented in ``docs/protocol.md``).  Records are written atomically (temporary
-file in the target folder, then :func:`os.replace`) so a crash never leaves a
-half-written file.
+A result record is a JSON object (``fblin_gym.result``, version 2), typed in
+:mod:`fblin_gym.benchmark.record_schema`; its JSON Schema ``record.schema.json`` and the
+record table of ``docs/protocol.md`` are generated from those definitions.  Records are
+written atomically (temporary file in the target folder, then :func:`os.replace`) so a
+crash never leaves a half-written file.
 """
 
 from __future__ import annotations
