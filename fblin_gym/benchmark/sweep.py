@@ -279,8 +279,203 @@ def _load_agent_model(model_path: Path | None):
     return str(model_path)
 
 
+class _Invalid(Exception):
+    """A sweep file error (the message without the file's name)."""
+
+
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise _Invalid(message)
+
+
+def _rule(ok, message):
+    """A field check: ``ok(value)`` or :class:`_Invalid` with ``message(value)``."""
+    def check(value, ctx):
+        if not ok(value):
+            raise _Invalid(message(value))
+        return value
+    return check
+
+
+def _check_envs(envs, ctx) -> list:
+    _require(isinstance(envs, list) and bool(envs) and all(isinstance(e, str) for e in envs),
+             f"envs must be a non-empty list of environment ids, got {envs!r}")
+    _require(len(set(envs)) == len(envs), f"envs lists an id twice: {envs}")
+    from ..envs import env_spec
+
+    for env_id in envs:
+        try:
+            ctx["specs"][env_id] = env_spec(env_id)
+        except (ValueError, TypeError, ModuleNotFoundError) as e:
+            raise _Invalid(f"envs: {e}") from None
+    return envs
+
+
+def _grid_errors(k, values, fixed):
+    """The first thing wrong with ``env_grid[k]`` (checks in order), or None."""
+    checks = (
+        (lambda: isinstance(values, list) and bool(values),
+         lambda: f"env_grid[{k!r}] must be a non-empty list of values, got {values!r}"),
+        (lambda: all(_scalar(v) for v in values),
+         lambda: f"env_grid[{k!r}]: values must be finite numbers, text or booleans, got "
+                 f"{values!r}"),
+        (lambda: len({json.dumps(v) for v in values}) == len(values),
+         lambda: f"env_grid[{k!r}] lists a value twice: {values!r}"),
+        (lambda: k not in fixed, lambda: f"{k!r} is both in env and in env_grid"),
+    )
+    return next((msg() for ok, msg in checks if not ok()), None)
+
+
+def _check_grid(grid, ctx) -> dict:
+    _require(isinstance(grid, dict),
+             f"env_grid must be an object (keyword -> list of values), got {grid!r}")
+    for k, values in grid.items():
+        msg = _grid_errors(k, values, ctx["env"])
+        _require(msg is None, msg)
+    return grid
+
+
+def _check_seeds(seeds, ctx) -> list:
+    _require(isinstance(seeds, list) and bool(seeds)
+             and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds),
+             f"seeds must be a non-empty list of integers >= 0, got {seeds!r}")
+    _require(len(set(seeds)) == len(seeds), f"seeds lists a seed twice: {seeds}")
+    return seeds
+
+
+def _model_file(tag: str, name: str, model: str, base: Path) -> Path:
+    model_path = Path(model) if Path(model).is_absolute() else base / model
+    _require(model_path.exists(), f"{tag} ({name}): model file {model} does not exist "
+                                  f"(looked for {model_path})")
+    return model_path.resolve()
+
+
+def _parse_agent(j: int, a, base: Path) -> dict:
+    """One ``agents`` entry, validated: name, model (resolved, hashed) and configuration."""
+    from ..agents import check_config, get_agent
+
+    tag = f"agents[{j}]"
+    a = {"agent": a} if isinstance(a, str) else a
+    _require(isinstance(a, dict),
+             f"{tag} must be an object {{\"agent\", \"model\", \"config\"}}, got {a!r}")
+    bad = sorted(set(a) - set(_AGENT_KEYS))
+    _require(not bad, f"{tag} has unknown key(s) {bad}; accepted: {list(_AGENT_KEYS)}")
+    name = a.get("agent")
+    _require(isinstance(name, str), f"{tag} needs \"agent\": a registered agent name")
+    config = a.get("config") or {}
+    _require(isinstance(config, dict), f"{tag} ({name}): config must be an object, got "
+                                       f"{config!r}")
+    model = a.get("model")
+    _require(model is None or isinstance(model, str),
+             f"{tag} ({name}): model must be a file path or null, got {model!r}")
+    try:
+        entry = get_agent(name)
+        check_config(name, config)
+    except (ValueError, ImportError) as e:
+        raise _Invalid(f"{tag}: {e}") from None
+    _require(not (entry.needs_model and model is None),
+             f"{tag}: agent {name!r} needs a model file (\"model\": \"FILE\")")
+    model_path = None if model is None else _model_file(tag, name, model, base)
+    return {"agent": name, "model": model, "config": dict(config), "_path": model_path,
+            "_sha": _model_sha256(model_path) if model_path else None}
+
+
+def _check_agents(agents_in, ctx) -> list:
+    _require(isinstance(agents_in, list) and bool(agents_in),
+             "agents must be a non-empty list of {\"agent\", \"model\", \"config\"} objects")
+    return [_parse_agent(j, a, ctx["base"]) for j, a in enumerate(agents_in)]
+
+
+_REQUIRED_VALUE = object()
+
+# (key, default when absent, check(value, ctx) -> parsed value), checked in this order;
+# ctx holds the values parsed so far (and "specs", "base")
+_FIELDS = (
+    ("format", SWEEP_FORMAT,
+     _rule(lambda v: v == SWEEP_FORMAT, lambda v: f"format must be {SWEEP_FORMAT!r}, got {v!r}")),
+    ("version", 1, _rule(lambda v: v == 1, lambda v: f"version must be 1, got {v!r}")),
+    ("description", "", _rule(lambda v: isinstance(v, str), lambda v: "description must be text")),
+    ("protocol", _REQUIRED_VALUE,
+     _rule(lambda v: v in PROTOCOL_NAMES,
+           lambda v: f"protocol must be one of {list(PROTOCOL_NAMES)}, got {v!r}")),
+    ("envs", _REQUIRED_VALUE, _check_envs),
+    ("env", {}, _rule(lambda v: isinstance(v, dict),
+                      lambda v: f"env must be an object of environment overrides, got {v!r}")),
+    ("env_grid", {}, _check_grid),
+    ("seeds", [0], _check_seeds),
+    ("agents", _REQUIRED_VALUE, _check_agents),
+)
+
+
+def _parse_fields(data, path) -> dict:
+    _require(isinstance(data, dict),
+             f"must be an object with keys {list(_KEYS)}, got {type(data).__name__}")
+    bad = sorted(set(data) - set(_KEYS))
+    _require(not bad, f"unknown key(s) {bad}; accepted: {list(_KEYS)}")
+    missing = [k for k in _REQUIRED if k not in data]
+    _require(not missing, f"missing key(s) {missing}")
+    ctx = {"specs": {}, "base": path.parent if path is not None else Path.cwd()}
+    for key, default, check in _FIELDS:
+        ctx[key] = check(data.get(key, default), ctx)
+    return ctx
+
+
+def _overridden_specs(env_id: str, spec, fixed: dict, points: list) -> list:
+    """``(point, overrides, spec with them)`` of every grid point on one environment."""
+    out = []
+    for point in points:
+        kw = {**fixed, **point}
+        try:
+            out.append((point, kw, spec.with_overrides(**kw)))
+        except (TypeError, ValueError) as e:
+            what = f"env_grid point {point}" if point else "env"
+            raise _Invalid(f"{what} on {env_id}: {e}{_yaml_hint(kw.values())}") from None
+    return out
+
+
+def _check_agent_on(j: int, a: dict, env_id: str, spec) -> None:
+    """Build the agent once on ``spec`` (the first cell's): it must accept env and config."""
+    from ..agents import make_agent
+
+    try:
+        make_agent(a["agent"], spec, 1, model=_load_agent_model(a["_path"]), **a["config"])
+    except (TypeError, ValueError, ImportError) as e:
+        raise _Invalid(f"agents[{j}] ({a['agent']}) on {env_id}: {e}") from None
+
+
+def _build_cells(ctx: dict) -> list:
+    grid, seeds, agents = ctx["env_grid"], ctx["seeds"], ctx["agents"]
+    keys = list(grid)
+    points = [dict(zip(keys, combo, strict=True))
+              for combo in itertools.product(*(grid[k] for k in keys))]
+    n_cells = len(ctx["envs"]) * len(agents) * len(points) * len(seeds)
+    _require(n_cells <= MAX_CELLS, f"{n_cells} cells is more than {MAX_CELLS}; split the sweep")
+    cells, seen = [], {}
+    for env_id in ctx["envs"]:
+        overridden = _overridden_specs(env_id, ctx["specs"][env_id], ctx["env"], points)
+        for j, a in enumerate(agents):
+            _check_agent_on(j, a, env_id, overridden[0][2])
+            for (point, kw, spec_o), seed in itertools.product(overridden, seeds):
+                proto = spec_o.protocol(ctx["protocol"], seed=seed)
+                settings = cell_settings(spec_o, a["agent"], a["config"], a["_sha"], proto)
+                cell = Cell(len(cells), env_id, a["agent"], a["model"],
+                            str(a["_path"]) if a["_path"] else None, a["_sha"],
+                            a["config"], kw, point, seed, ctx["protocol"],
+                            json.loads(json.dumps(to_jsonable(settings))))
+                if cell.full_hash in seen:
+                    raise _Invalid(f"cells {seen[cell.full_hash]} and {cell.index} have the "
+                                   f"same settings ({cell.reproduce_command()}); remove the "
+                                   "duplicate")
+                seen[cell.full_hash] = cell.index
+                cells.append(cell)
+    return cells
+
+
 def parse_sweep(data, path=None) -> Sweep:
     """Validate a sweep (the parsed file) and build its cells.
+
+    Every key is checked in the order of a table of (key, default, check) rules, then the
+    grid points on every environment, each agent on its first cell, and the cells.
 
     Parameters
     ----------
@@ -296,152 +491,16 @@ def parse_sweep(data, path=None) -> Sweep:
         Anything wrong, named in the message (unknown key, env id or agent, bad value, an
         override an env rejects, an agent that rejects its env or configuration).
     """
-    from ..agents import check_config, get_agent, make_agent
-    from ..envs import env_spec
-
     where = f"sweep file {path}" if path is not None else "sweep"
-
-    def fail(msg):
-        raise ValueError(f"{where}: {msg}")
-
-    if not isinstance(data, dict):
-        fail(f"must be an object with keys {list(_KEYS)}, got {type(data).__name__}")
-    bad = sorted(set(data) - set(_KEYS))
-    if bad:
-        fail(f"unknown key(s) {bad}; accepted: {list(_KEYS)}")
-    missing = [k for k in _REQUIRED if k not in data]
-    if missing:
-        fail(f"missing key(s) {missing}")
-    if data.get("format", SWEEP_FORMAT) != SWEEP_FORMAT:
-        fail(f"format must be {SWEEP_FORMAT!r}, got {data['format']!r}")
-    if data.get("version", 1) != 1:
-        fail(f"version must be 1, got {data['version']!r}")
-    description = data.get("description", "")
-    if not isinstance(description, str):
-        fail("description must be text")
-    protocol = data["protocol"]
-    if protocol not in PROTOCOL_NAMES:
-        fail(f"protocol must be one of {list(PROTOCOL_NAMES)}, got {protocol!r}")
-
-    envs = data["envs"]
-    if not isinstance(envs, list) or not envs or not all(isinstance(e, str) for e in envs):
-        fail(f"envs must be a non-empty list of environment ids, got {envs!r}")
-    if len(set(envs)) != len(envs):
-        fail(f"envs lists an id twice: {envs}")
-    specs = {}
-    for env_id in envs:
-        try:
-            specs[env_id] = env_spec(env_id)
-        except (ValueError, TypeError, ModuleNotFoundError) as e:
-            fail(f"envs: {e}")
-
-    fixed = data.get("env", {})
-    if not isinstance(fixed, dict):
-        fail(f"env must be an object of environment overrides, got {fixed!r}")
-    grid = data.get("env_grid", {})
-    if not isinstance(grid, dict):
-        fail(f"env_grid must be an object (keyword -> list of values), got {grid!r}")
-    for k, values in grid.items():
-        if not isinstance(values, list) or not values:
-            fail(f"env_grid[{k!r}] must be a non-empty list of values, got {values!r}")
-        if not all(_scalar(v) for v in values):
-            fail(f"env_grid[{k!r}]: values must be finite numbers, text or booleans, got "
-                 f"{values!r}")
-        if len({json.dumps(v) for v in values}) != len(values):
-            fail(f"env_grid[{k!r}] lists a value twice: {values!r}")
-        if k in fixed:
-            fail(f"{k!r} is both in env and in env_grid")
-
-    seeds = data.get("seeds", [0])
-    if (not isinstance(seeds, list) or not seeds
-            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
-                       for s in seeds)):
-        fail(f"seeds must be a non-empty list of integers >= 0, got {seeds!r}")
-    if len(set(seeds)) != len(seeds):
-        fail(f"seeds lists a seed twice: {seeds}")
-
-    base = path.parent if path is not None else Path.cwd()
-    agents_in = data["agents"]
-    if not isinstance(agents_in, list) or not agents_in:
-        fail("agents must be a non-empty list of {\"agent\", \"model\", \"config\"} objects")
-    agents = []
-    for j, a in enumerate(agents_in):
-        tag = f"agents[{j}]"
-        if isinstance(a, str):
-            a = {"agent": a}
-        if not isinstance(a, dict):
-            fail(f"{tag} must be an object {{\"agent\", \"model\", \"config\"}}, got {a!r}")
-        bad = sorted(set(a) - set(_AGENT_KEYS))
-        if bad:
-            fail(f"{tag} has unknown key(s) {bad}; accepted: {list(_AGENT_KEYS)}")
-        name = a.get("agent")
-        if not isinstance(name, str):
-            fail(f"{tag} needs \"agent\": a registered agent name")
-        config = a.get("config") or {}
-        if not isinstance(config, dict):
-            fail(f"{tag} ({name}): config must be an object, got {config!r}")
-        model = a.get("model")
-        if model is not None and not isinstance(model, str):
-            fail(f"{tag} ({name}): model must be a file path or null, got {model!r}")
-        try:
-            entry = get_agent(name)
-            check_config(name, config)
-        except (ValueError, ImportError) as e:
-            fail(f"{tag}: {e}")
-        if entry.needs_model and model is None:
-            fail(f"{tag}: agent {name!r} needs a model file (\"model\": \"FILE\")")
-        model_path = None
-        if model is not None:
-            model_path = Path(model) if Path(model).is_absolute() else base / model
-            if not model_path.exists():
-                fail(f"{tag} ({name}): model file {model} does not exist (looked for "
-                     f"{model_path})")
-            model_path = model_path.resolve()
-        agents.append({"agent": name, "model": model, "config": dict(config),
-                       "_path": model_path,
-                       "_sha": _model_sha256(model_path) if model_path else None})
-    keys = list(grid)
-    points = [dict(zip(keys, combo, strict=True))
-              for combo in itertools.product(*(grid[k] for k in keys))]
-    n_cells = len(envs) * len(agents) * len(points) * len(seeds)
-    if n_cells > MAX_CELLS:
-        fail(f"{n_cells} cells is more than {MAX_CELLS}; split the sweep")
-
-    cells, seen = [], {}
-    for env_id in envs:
-        spec = specs[env_id]
-        overridden = []
-        for point in points:
-            kw = {**fixed, **point}
-            try:
-                overridden.append((point, kw, spec.with_overrides(**kw)))
-            except (TypeError, ValueError) as e:
-                hint = _yaml_hint(kw.values())
-                what = f"env_grid point {point}" if point else "env"
-                fail(f"{what} on {env_id}: {e}{hint}")
-        for j, a in enumerate(agents):
-            model_obj = None
-            try:  # validate the agent once per (env, agent), on the first cell's spec
-                model_obj = _load_agent_model(a["_path"])
-                make_agent(a["agent"], overridden[0][2], 1, model=model_obj, **a["config"])
-            except (TypeError, ValueError, ImportError) as e:
-                fail(f"agents[{j}] ({a['agent']}) on {env_id}: {e}")
-            for point, kw, spec_o in overridden:
-                for seed in seeds:
-                    proto = spec_o.protocol(protocol, seed=seed)
-                    settings = cell_settings(spec_o, a["agent"], a["config"], a["_sha"], proto)
-                    cell = Cell(len(cells), env_id, a["agent"], a["model"],
-                                str(a["_path"]) if a["_path"] else None, a["_sha"],
-                                a["config"], kw, point, seed, protocol,
-                                json.loads(json.dumps(to_jsonable(settings))))
-                    if cell.full_hash in seen:
-                        fail(f"cells {seen[cell.full_hash]} and {cell.index} have the same "
-                             f"settings ({cell.reproduce_command()}); remove the duplicate")
-                    seen[cell.full_hash] = cell.index
-                    cells.append(cell)
-    return Sweep(path, protocol, list(envs),
-                 [{k: a[k] for k in _AGENT_KEYS} for a in agents], dict(fixed),
-                 {k: list(v) for k, v in grid.items()}, list(seeds), description, cells)
+    try:
+        ctx = _parse_fields(data, path)
+        cells = _build_cells(ctx)
+    except _Invalid as e:
+        raise ValueError(f"{where}: {e}") from None
+    return Sweep(path, ctx["protocol"], list(ctx["envs"]),
+                 [{k: a[k] for k in _AGENT_KEYS} for a in ctx["agents"]], dict(ctx["env"]),
+                 {k: list(v) for k, v in ctx["env_grid"].items()}, list(ctx["seeds"]),
+                 ctx["description"], cells)
 
 
 def prepare_sweep_dir(out) -> Path:

@@ -42,6 +42,55 @@ def _series_key(row, keys) -> tuple:
     return (row["env_id"], f"{row['agent']}{model}{cfg}", rest)
 
 
+def _x_axis(rows: list[dict], grid_keys: list[str]):
+    """``(xkey, numeric, categories, xpos)``: the first grid keyword (agents without one)."""
+    xkey = grid_keys[0] if grid_keys else None
+    xs_all = [r.get(xkey) for r in rows] if xkey else []
+    numeric = bool(xs_all) and all(_is_num(x) for x in xs_all)
+    cats = list(dict.fromkeys(
+        (r.get(xkey) if xkey else f"{r['agent']}") for r in rows))
+
+    def xpos(r):
+        if xkey is None:
+            return float(cats.index(r["agent"]))
+        return float(r[xkey]) if numeric else float(cats.index(r.get(xkey)))
+
+    return xkey, numeric, cats, xpos
+
+
+def _plot_series(ax, i: int, key, rs: list[dict], xpos, value: str, reference) -> None:
+    """One line (seeds averaged, each seed a dot) and its dashed reference."""
+    color = f"C{i % 10}"
+    by_x: dict = {}
+    for r in rs:
+        by_x.setdefault(xpos(r), []).append(r)
+    xs = sorted(by_x)
+    ys = [float(np.mean([r[value] for r in by_x[x]])) for x in xs]
+    rest = ", ".join(f"{k}={v:g}" if _is_num(v) else f"{k}={v}" for k, v in key[2])
+    label = key[1] + (f", {rest}" if rest else "")
+    ax.plot(xs, ys, marker="o", color=color, label=label)
+    if any(len(v) > 1 for v in by_x.values()):
+        for x in xs:
+            ax.plot([x] * len(by_x[x]), [r[value] for r in by_x[x]],
+                    linestyle="none", marker=".", color=color, alpha=0.5)
+    if reference is None:
+        return
+    ref = [(x, float(np.mean([r[reference] for r in by_x[x]])))
+           for x in xs if all(_is_num(r.get(reference)) for r in by_x[x])]
+    if ref:
+        ax.plot(*zip(*ref, strict=True), linestyle="--", color=COLORS["noise"], alpha=0.8,
+                label="open loop" if i == 0 else None)
+
+
+def _x_scale(ax, rows: list[dict], xkey, numeric: bool, cats: list) -> None:
+    if not numeric:
+        ax.set_xticks(range(len(cats)), [str(c) for c in cats])
+        return
+    pos = [float(r.get(xkey)) for r in rows]
+    if pos and min(pos) > 0 and max(pos) / min(pos) >= 20:
+        ax.set_xscale("log")
+
+
 def plot_sweep(rows: list[dict], grid_keys: list[str], value: str = "d_tot_db",
                reference: str | None = "d_tot_open_loop_db", title: str | None = None):
     """Figure of ``value`` over the grid (see the module docstring).
@@ -65,18 +114,8 @@ def plot_sweep(rows: list[dict], grid_keys: list[str], value: str = "d_tot_db",
     envs = list(dict.fromkeys(r["env_id"] for r in rows)) or ["(no cells)"]
     fig, axes = new_figure(ncols=len(envs), size=(5.6 * len(envs) + 0.8, 4.2), sharey=True)
     axes = np.atleast_1d(axes)
-    xkey = grid_keys[0] if grid_keys else None
+    xkey, numeric, cats, xpos = _x_axis(rows, grid_keys)
     others = list(grid_keys[1:])
-    xs_all = [r.get(xkey) for r in rows] if xkey else []
-    numeric = bool(xs_all) and all(_is_num(x) for x in xs_all)
-    cats = list(dict.fromkeys(
-        (r.get(xkey) if xkey else f"{r['agent']}") for r in rows))
-
-    def xpos(r):
-        if xkey is None:
-            return float(cats.index(r["agent"]))
-        return float(r[xkey]) if numeric else float(cats.index(r.get(xkey)))
-
     with style_context():
         for ax, env in zip(axes, envs, strict=True):
             ok = [r for r in rows if r["env_id"] == env and r.get("status") == "ok"
@@ -85,33 +124,8 @@ def plot_sweep(rows: list[dict], grid_keys: list[str], value: str = "d_tot_db",
             for r in ok:
                 series.setdefault(_series_key(r, others), []).append(r)
             for i, (key, rs) in enumerate(series.items()):
-                color = f"C{i % 10}"
-                by_x: dict = {}
-                for r in rs:
-                    by_x.setdefault(xpos(r), []).append(r)
-                xs = sorted(by_x)
-                ys = [float(np.mean([r[value] for r in by_x[x]])) for x in xs]
-                rest = ", ".join(f"{k}={v:g}" if _is_num(v) else f"{k}={v}"
-                                 for k, v in key[2])
-                label = key[1] + (f", {rest}" if rest else "")
-                ax.plot(xs, ys, marker="o", color=color, label=label)
-                if any(len(v) > 1 for v in by_x.values()):
-                    for x in xs:
-                        ax.plot([x] * len(by_x[x]), [r[value] for r in by_x[x]],
-                                linestyle="none", marker=".", color=color, alpha=0.5)
-                if reference is not None:
-                    ref = [(x, float(np.mean([r[reference] for r in by_x[x]])))
-                           for x in xs if all(_is_num(r.get(reference)) for r in by_x[x])]
-                    if ref:
-                        ax.plot(*zip(*ref, strict=True), linestyle="--",
-                                color=COLORS["noise"], alpha=0.8,
-                                label="open loop" if i == 0 else None)
-            if not numeric:
-                ax.set_xticks(range(len(cats)), [str(c) for c in cats])
-            elif xs_all:
-                pos = [float(x) for x in xs_all]
-                if min(pos) > 0 and max(pos) / min(pos) >= 20:
-                    ax.set_xscale("log")
+                _plot_series(ax, i, key, rs, xpos, value, reference)
+            _x_scale(ax, rows, xkey, numeric, cats)
             ax.set_xlabel(xkey if xkey else "agent")
             ax.set_title(env)
             if not ok:
