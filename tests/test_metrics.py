@@ -23,7 +23,8 @@ def dummy_metric():
     before = {v: reg.view(v) for v in reg.VIEWS}
     m = register(Metric("dummy_score", "metrics.dummy_score", "dummy score [dB]",
                         "dummy score", "dB", "A test figure.", fmt=".3f",
-                        views={"leaderboard": 100, "overview": 100, "sweep": 100}))
+                        views={"leaderboard": 100, "overview": 100, "sweep": 100,
+                               "summary": 100}))
     yield m
     unregister("dummy_score")
     assert {v: reg.view(v) for v in reg.VIEWS} == before
@@ -52,6 +53,11 @@ def test_a_registered_metric_is_a_column_of_the_leaderboard_pages(dummy_metric):
     assert head.index("dummy score [dB]") == head.index("µs/step") + 1
     top = _table(pages["README.md"], "Top entries")
     assert sorted(r["dummy score [dB]"] for r in top) == ["4.250", "n/a"]
+    # and in the summary `fblin-gym evaluate` prints
+    from fblin_gym.benchmark.results import format_record
+
+    assert "   dummy score 4.250 dB\n" in format_record(a)
+    assert "   dummy score n/a dB\n" in format_record(b)
 
 
 def test_a_registered_metric_is_a_column_of_the_sweep_summary(dummy_metric, tmp_path):

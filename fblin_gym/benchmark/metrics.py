@@ -30,6 +30,9 @@ Views (:data:`VIEWS`)
     trained run's ``config.json``).
 ``plants``
     A column of the per-plant table ``fblin-gym evaluate --robustness`` prints.
+``summary``
+    A figure of the signal-metrics line of the summary ``fblin-gym evaluate`` prints
+    (:func:`~fblin_gym.benchmark.results.format_record`).
 
 Within a view, metrics are ordered by their position, then by registration order.
 """
@@ -44,7 +47,7 @@ __all__ = ["BUILTIN", "CONVENTIONS", "VIEWS", "Metric", "by_column", "get_metric
            "register", "unregister", "view"]
 
 VIEWS = ("leaderboard", "overview", "required", "quick_check", "sweep", "robustness",
-         "curve", "plants")
+         "curve", "plants", "summary")
 """The places a metric can be shown (see the module docstring)."""
 
 CONVENTIONS = ("power mean", "line-dB mean")
@@ -233,23 +236,23 @@ BUILTIN = (
            "std(y_true - y_ref) / std(y_ref) after the transient period.",
            fmt=".4g", nullable=True, log_scale=True,
            views={"leaderboard": 7, "overview": 4, "required": 8, "quick_check": 7,
-                  "sweep": 6, "robustness": 13, "curve": 2, "plants": 4}),
+                  "sweep": 6, "robustness": 13, "curve": 2, "plants": 4, "summary": 1}),
     Metric("effort_rms_ratio", "metrics.effort_rms_ratio", "effort", "effort RMS(u)/RMS(v)",
            "", "RMS of the plant input over RMS of the outer input.",
            fmt=".3f", nullable=True,
            views={"leaderboard": 9, "overview": 6, "required": 9, "quick_check": 8,
-                  "sweep": 7, "robustness": 14}),
-    Metric("clipped_pct", "metrics.clipped_pct", "clipped [%]", "clipped samples", "%",
+                  "sweep": 7, "robustness": 14, "summary": 3}),
+    Metric("clipped_pct", "metrics.clipped_pct", "clipped [%]", "clipped", "%",
            "Share of agent samples whose input was clipped at the action bound.",
            fmt=".3g",
            views={"leaderboard": 10, "overview": 7, "required": 10, "sweep": 8,
-                  "robustness": 15}),
-    Metric("u_max_abs", "metrics.u_max_abs", "max |u|", "largest |u|", "",
+                  "robustness": 15, "summary": 5}),
+    Metric("u_max_abs", "metrics.u_max_abs", "max |u|", "max |u|", "",
            "Largest absolute plant input after the transient period (input unit).",
-           fmt=".3g", views={"quick_check": 9, "robustness": 16}),
+           fmt=".3g", views={"quick_check": 9, "robustness": 16, "summary": 4}),
     Metric("output_rms_m", "metrics.output_rms_m", "output RMS [m]", "output RMS", "m",
            "RMS of the measured output after the transient period.",
-           fmt=".3e", worse=None, views={"quick_check": 10}),
+           fmt=".3e", worse=None, views={"quick_check": 10, "summary": 2}),
     Metric("sine_tracking_error_pct", "sine.tracking_error_pct", "sine tracking error [%]",
            "sine tracking error", "%",
            "std(y_true - y_ref) / std(y_true) of the sine test after its transient.",

@@ -23,6 +23,7 @@ import numpy as np
 
 from .._atomic import atomic_output
 from .._files import MAX_JSON_BYTES, parse_json, read_limited
+from .metrics import view
 
 __all__ = ["RESULT_FORMAT", "format_record", "provenance", "read_json", "to_jsonable",
            "write_json_atomic"]
@@ -117,6 +118,15 @@ def _pct(x, spec=".4g") -> str:
     return "n/a" if x is None else f"{format(x, spec)} %"
 
 
+def _figure(rec: dict, metric) -> str:
+    """``label value unit`` of a registry metric in a record (``n/a`` where absent)."""
+    node = rec
+    for part in metric.path.split("."):
+        node = node.get(part) if isinstance(node, dict) else None
+    value = "n/a" if node is None else format(node, metric.fmt)
+    return f"{metric.label} {value}" + (f" {metric.unit}" if metric.unit else "")
+
+
 def format_record(rec: dict) -> str:
     """Human-readable summary table of a result record (what ``fblin-gym evaluate`` prints)."""
     p = rec["protocol"]
@@ -156,11 +166,7 @@ def format_record(rec: dict) -> str:
                              f"{_fmt(s.get('suppression_tot_dbmean'))}            "
                              "(mean of per-line dB)")
         lines.append(f"    linear-dynamics deviation {s['linear_dynamics_deviation_db']:.2f} dB")
-    eff = m.get("effort_rms_ratio")
-    lines.append(f"  linear tracking error {_pct(m['linear_tracking_error_pct'])}   "
-                 f"output RMS {m['output_rms_m']:.3e} m   effort RMS(u)/RMS(v) "
-                 f"{'n/a' if eff is None else format(eff, '.3f')}   max|u| {m['u_max_abs']:.3g}"
-                 f"   clipped {m.get('clipped_pct', 0.0):.3g} %")
+    lines.append("  " + "   ".join(_figure(rec, mt) for mt in view("summary")))
     if "table_3_3" in m:
         t = m["table_3_3"]
         lines.append(f"  Table 3.3 row: measured output {t['measured_output_rms_m']:.3e} m, "
