@@ -75,24 +75,35 @@ RANKING_RULES = (
 )
 """The rules under which an entry is flagged and not ranked (stated on the overview)."""
 
-REQUIRED_FIELDS = (
-    "format", "version", "env_id", "agent.name", "agent.config", "protocol.name",
-    "protocol.n_realisations", "protocol.n_periods", "protocol.seed", "protocol.band",
-    *(m.path for m in view("required")),
-    "provenance.git_commit", "provenance.date", "provenance.versions", "provenance.command",
-    "quick_check.protocol", "quick_check.values",
-)
+_REQUIRED_HEAD = ("format", "version", "env_id", "agent.name", "agent.config", "protocol.name",
+                  "protocol.n_realisations", "protocol.n_periods", "protocol.seed",
+                  "protocol.band")
+_REQUIRED_TAIL = ("provenance.git_commit", "provenance.date", "provenance.versions",
+                  "provenance.command", "quick_check.protocol", "quick_check.values")
+
+
+def _required_fields() -> tuple:
+    return (*_REQUIRED_HEAD, *(m.path for m in view("required")), *_REQUIRED_TAIL)
+
+
+def _nullable_fields() -> frozenset:
+    # may be None: no git checkout; a metric the registry marks nullable (a detection set
+    # with no line in the band, a signal metric that cannot be computed: a zero reference)
+    return frozenset({"provenance.git_commit",
+                      *(m.path for m in view("required") if m.nullable)})
+
+
+def _quick_check_fields() -> tuple:
+    return tuple(m.path for m in view("quick_check"))
+
+
+REQUIRED_FIELDS = _required_fields()
 """Dotted paths every leaderboard record must hold (the ``required`` metrics of
-:mod:`fblin_gym.benchmark.metrics` among them)."""
+:mod:`fblin_gym.benchmark.metrics` among them, as registered at import)."""
 
-_NULLABLE = frozenset({"provenance.git_commit",
-                       *(m.path for m in view("required") if m.nullable)})
-# may be None: no git checkout; a metric the registry marks nullable (a detection set with
-# no line in the band, a signal metric that cannot be computed: a zero reference)
-_SUMMARY_FIELDS = tuple(p for p in REQUIRED_FIELDS if p.startswith("summary."))
-
-QUICK_CHECK_FIELDS = tuple(m.path for m in view("quick_check"))
-"""Deterministic quantities compared by the reproduction check (no timings)."""
+QUICK_CHECK_FIELDS = _quick_check_fields()
+"""Deterministic quantities compared by the reproduction check (no timings): the
+``quick_check`` metrics of :mod:`fblin_gym.benchmark.metrics`, as registered at import."""
 
 _LDD = get_metric("linear_dynamics_deviation_db").path
 _DTOT = get_metric("d_tot").path
@@ -170,11 +181,12 @@ def validate_record(record, where: str = "record") -> None:
     missing, absent = [], object()
     unsafe_no_summary = (get_field(record, _TERMINATED, False) is True
                          and record.get("summary") is None)
-    for p in REQUIRED_FIELDS:
-        if unsafe_no_summary and p in _SUMMARY_FIELDS:
+    nullable = _nullable_fields()
+    for p in _required_fields():
+        if unsafe_no_summary and p.startswith("summary."):
             continue  # an unsafe run too short for a distortion analysis
         v = get_field(record, p, absent)
-        if v is absent or (v is None and p not in _NULLABLE):
+        if v is absent or (v is None and p not in nullable):
             missing.append(p)
     if missing:
         raise ValueError(f"{where}: missing required field(s) {missing} (see the "
@@ -231,7 +243,7 @@ def load_records(folder) -> dict[str, dict]:
 
 def quick_check_values(record: Mapping) -> dict:
     """The :data:`QUICK_CHECK_FIELDS` of a record (``None`` where absent or undefined)."""
-    return {p: get_field(record, p, None) for p in QUICK_CHECK_FIELDS}
+    return {p: get_field(record, p, None) for p in _quick_check_fields()}
 
 
 def compare_quick_check(expected: Mapping, record: Mapping, rtol: float = 1e-6,
@@ -256,7 +268,7 @@ def compare_quick_check(expected: Mapping, record: Mapping, rtol: float = 1e-6,
         raise ValueError(f"rtol and atol must be >= 0, got {rtol}, {atol}")
     new = quick_check_values(record)
     bad = []
-    for p in QUICK_CHECK_FIELDS:
+    for p in _quick_check_fields():
         a, b = expected.get(p), new[p]
         if a is None or b is None:
             if (a is None) != (b is None):
@@ -745,7 +757,7 @@ _PRODUCED_DOC = [
 
 def _submission_doc() -> list[str]:
     by_parent: dict[str, list[str]] = {}
-    for p in REQUIRED_FIELDS:
+    for p in _required_fields():
         parent, _, leaf = p.rpartition(".")
         by_parent.setdefault(parent, []).append(leaf)
     fields = "\n".join(f"- `{parent}`: " + ", ".join(f"`{x}`" for x in leaves) if parent

@@ -23,7 +23,7 @@ import math
 import time
 
 from ..envs.registration import env_spec
-from .metrics import view
+from .metrics import get_metric, view
 from .results import RESULT_FORMAT, provenance
 
 __all__ = ["evaluate_robustness", "plant_value"]
@@ -146,8 +146,9 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
     mworst = {m.key: m.worst([p["metrics"][m.key] for p in plants]) for m in signal}
     mworst["terminated"] = any(p["metrics"]["terminated"] for p in plants)
     mworst["agent_us_per_step"] = _mean([p["metrics"]["agent_us_per_step"] for p in plants])
-    worst_plant = max(plants, key=lambda p: -math.inf if p["scoring"]["d_tot"] is None
-                      else p["scoring"]["d_tot"])["name"]
+    d_tot = get_metric("d_tot").key  # the ranking figure
+    worst_plant = max(plants, key=lambda p: -math.inf if p["scoring"][d_tot] is None
+                      else p["scoring"][d_tot])["name"]
     return {
         **RESULT_FORMAT, "kind": "robustness", "env_id": spec.env_id,
         "agent": dict(agent_info or {"name": getattr(agent_factory, "__name__", "agent")}),
