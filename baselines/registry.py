@@ -12,7 +12,7 @@ from __future__ import annotations
 from fblin_gym.agents import AgentEntry
 
 __all__ = ["ALL", "FL_INVERSE", "FL_IO", "FL_PHYSICS", "FL_PHYSICS_UKF", "MPC_ORACLE",
-           "MPC_UKF", "MPC_UKF_ROBUST", "SB3"]
+           "MPC_UKF", "MPC_UKF_ROBUST", "NMPC", "NMPC_ORACLE", "SB3"]
 
 MPC_UKF = AgentEntry(
     "mpc-ukf", "baselines.mpc_ukf:make_mpc_ukf",
@@ -26,6 +26,14 @@ MPC_UKF_ROBUST = AgentEntry(
 MPC_ORACLE = AgentEntry(
     "mpc-oracle", "baselines.mpc_ukf:make_oracle",
     "MPC on the exact ZOH model with the true state (Ideal envs, thesis 3.1)")
+NMPC = AgentEntry(
+    "nmpc", "baselines.nmpc:make_nmpc",
+    "nonlinear MPC (CasADi, one Gauss-Newton step per sample) + UKF on an identified PNLSS "
+    "model, the peer of mpc-ukf (default model: the task's; pip install \"fblin-gym[nmpc]\")")
+NMPC_ORACLE = AgentEntry(
+    "nmpc-oracle", "baselines.nmpc:make_nmpc_oracle",
+    "nonlinear MPC on the exact ZOH model with the true state (Ideal envs), the peer of "
+    "mpc-oracle")
 SB3 = AgentEntry(
     "sb3", "baselines.rl.common:make_sb3",
     "stable-baselines3 policy (PPO/SAC/TD3; residual on a base law, observer-fed) trained by "
@@ -48,4 +56,5 @@ FL_INVERSE = AgentEntry(
     "data-driven one-step inverse of the identified PNLSS model (relative degree 1, "
     "deadbeat; exact-ZOH model + true state on Ideal envs)")
 
-ALL = (MPC_UKF, MPC_UKF_ROBUST, MPC_ORACLE, SB3, FL_PHYSICS, FL_PHYSICS_UKF, FL_IO, FL_INVERSE)
+ALL = (MPC_UKF, MPC_UKF_ROBUST, MPC_ORACLE, NMPC, NMPC_ORACLE, SB3, FL_PHYSICS, FL_PHYSICS_UKF,
+       FL_IO, FL_INVERSE)
