@@ -182,7 +182,11 @@ def nmpc_problem(model: PNLSSModel, Q: float, R_delta: float, Np_max: int, u_max
     if not isinstance(jit, bool):
         raise TypeError(f"jit must be true or false, got {jit!r}")
     N, iterations = int(Np_max), int(iterations)
-    key = _key(model, N, Q, R_delta, u_max, iterations, jit)
+    cc = _compiler() if jit else None
+    if jit and cc is None:
+        warnings.warn("NMPC: no C compiler found (gcc, cc, clang); running the problem in "
+                      "CasADi's virtual machine (slower)", RuntimeWarning, stacklevel=2)
+    key = _key(model, N, Q, R_delta, u_max, iterations, cc)
     if key in _PROBLEMS:
         return _PROBLEMS[key]
     ca = import_casadi()
@@ -232,16 +236,9 @@ def nmpc_problem(model: PNLSSModel, Q: float, R_delta: float, Np_max: int, u_max
     H = ca.mtimes(Jr.T, Jr)
     g = ca.mtimes(Jr.T, r0)
     opts = {}
-    compiled = False
-    if jit:
-        cc = _compiler()
-        if cc is None:
-            warnings.warn("NMPC: no C compiler found (gcc, cc, clang); running the problem "
-                          "in CasADi's virtual machine (slower)", RuntimeWarning, stacklevel=2)
-        else:
-            opts = {"jit": True, "compiler": "shell", "jit_cleanup": True,
-                    "jit_options": {"compiler": cc, "flags": ["-O2"], "verbose": False}}
-            compiled = True
+    if cc is not None:
+        opts = {"jit": True, "compiler": "shell", "jit_cleanup": True,
+                "jit_options": {"compiler": cc, "flags": ["-O2"], "verbose": False}}
     lin = ca.Function("nmpc_linearise", [w, p], [ca.densify(H), ca.densify(g),
                                                 ca.densify(S), ca.densify(s0)],
                       ["w", "p"], ["H", "g", "S", "s0"], opts)
@@ -260,7 +257,8 @@ def nmpc_problem(model: PNLSSModel, Q: float, R_delta: float, Np_max: int, u_max
         wk = wk + ca.vertcat(duk, ca.mtimes(Sk, duk) + s0k)
     step = ca.Function("nmpc_step", [wm, pm], [wk], ["w", "p"], ["w_next"])
     prob = NMPCProblem(linearise=lin, qp=qp, step=step, model=model, N=N, Q=Q,
-                       R_delta=R_delta, u_max=u_max, iterations=iterations, compiled=compiled)
+                       R_delta=R_delta, u_max=u_max, iterations=iterations,
+                       compiled=cc is not None)
     _PROBLEMS[key] = prob
     return prob
 

@@ -1,0 +1,73 @@
+"""Per-step cost of the nonlinear MPC (CasADi RTI) against the linearising MPC.
+
+One closed loop per agent on one sub-environment, the 0.12 N RMS multisine of the task,
+timing every ``predict`` call: ``nmpc-oracle`` against ``mpc-oracle`` on
+``fblin_gym/DuffingIdeal-v0`` (exact model, true state: the controllers alone), then
+``nmpc`` against ``mpc-ukf`` on ``fblin_gym/Duffing-v0`` (identified model + UKF).  Horizon
+``Np_max = 10``, one core.  Prints the median and 90th percentile per step, the build time
+(the NMPC compiles its problem with the C compiler) and the ratios NMPC / linearising MPC.
+The agents run through ``predict`` (not the fused env loop of ``mpc-ukf``), so both pay
+the same Python observation handling.
+
+Usage::
+
+    python benchmarks/nmpc_speed.py [--steps 20000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import fblin_gym  # noqa: F401  (registers the environments)
+from baselines.mpc_ukf import make_mpc_ukf, make_oracle
+from baselines.nmpc import make_nmpc, make_nmpc_oracle
+from fblin_gym import env_spec
+
+
+def per_step(make, env_id, n_steps):
+    """Build time [s] and per-``predict`` times [s] of one closed loop."""
+    spec = env_spec(env_id)
+    env = gym.make(env_id)
+    t0 = time.perf_counter()
+    agent = make(spec, 1)
+    build = time.perf_counter() - t0
+    obs, _ = env.reset(seed=0)
+    start = np.ones(1, dtype=bool)
+    times = np.empty(n_steps)
+    for k in range(n_steps):
+        t0 = time.perf_counter()
+        a, _ = agent.predict(obs[None], episode_start=start)
+        times[k] = time.perf_counter() - t0
+        start = np.zeros(1, dtype=bool)
+        obs, _, term, trunc, _ = env.step(a[0])
+        if term or trunc:
+            raise RuntimeError(f"{env_id}: episode ended at step {k}")
+    env.close()
+    return build, times[n_steps // 10:]  # skip the first 10 % (warm-up)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=20_000)
+    args = ap.parse_args()
+    pairs = [("fblin_gym/DuffingIdeal-v0", ("nmpc-oracle", make_nmpc_oracle),
+              ("mpc-oracle", make_oracle)),
+             ("fblin_gym/Duffing-v0", ("nmpc", make_nmpc), ("mpc-ukf", make_mpc_ukf))]
+    for env_id, *agents in pairs:
+        med = {}
+        for name, make in agents:
+            build, t = per_step(make, env_id, args.steps)
+            med[name] = np.median(t)
+            print(f"{env_id:28s} {name:12s} median {1e6 * med[name]:8.1f} µs/step   "
+                  f"p90 {1e6 * np.percentile(t, 90):8.1f} µs   build {build:5.2f} s")
+        (a, _), (b, _) = agents
+        print(f"{'':28s} ratio {a} / {b}: {med[a] / med[b]:.1f}x   "
+              f"(target: NMPC median <= 500 µs: {'met' if med[a] <= 5e-4 else 'NOT met'})")
+
+
+if __name__ == "__main__":
+    main()
