@@ -299,7 +299,6 @@ class NonlinearMPC:
         self._W = None
         self._x_prev = None
         self._fresh = None
-        self._maps = {}
 
     @property
     def Np_max(self) -> int:
@@ -323,22 +322,28 @@ class NonlinearMPC:
         if isinstance(n_plants, bool) or not isinstance(n_plants, int | np.integer) or \
                 n_plants < 1:
             raise ValueError(f"n_plants must be an int >= 1, got {n_plants!r}")
-        self._W = np.zeros((int(n_plants), self.problem.n_w))
-        self._x_prev = np.zeros((int(n_plants), self.model.order))
-        self._fresh = np.ones(int(n_plants), dtype=np.bool_)
+        n_pl, pr = int(n_plants), self.problem
+        if self._W is None or self._W.shape[0] != n_pl:
+            # row-major (n_plants, ·) arrays are the column-major (·, n_plants) matrices of the
+            # mapped function: CasADi reads and writes them in place (no conversion per call)
+            self._W = np.zeros((n_pl, pr.n_w))
+            self._P = np.zeros((n_pl, pr.n_p))
+            self._Wn = np.zeros((n_pl, pr.n_w))
+            f = pr.step if n_pl == 1 else pr.step.map(n_pl)
+            buf, self._eval = f.buffer()
+            buf.set_arg(0, memoryview(self._W.reshape(-1)))
+            buf.set_arg(1, memoryview(self._P.reshape(-1)))
+            buf.set_res(0, memoryview(self._Wn.reshape(-1)))
+            self._buf = (f, buf)  # keep the function and its buffer alive
+        self._W[...] = 0.0
+        self._x_prev = np.zeros((n_pl, self.model.order))
+        self._fresh = np.ones(n_pl, dtype=np.bool_)
 
     def reset_plants(self, plants) -> None:
         """Restart the episodes of some plants (indices or mask)."""
         if self._fresh is None:
             raise RuntimeError("call reset(n_plants) first")
         self._fresh[np.asarray(plants)] = True
-
-    def _mapped(self, n_pl):
-        f = self._maps.get(n_pl)
-        if f is None:
-            f = self.problem.step if n_pl == 1 else self.problem.step.map(n_pl)
-            self._maps[n_pl] = f
-        return f
 
     def step(self, x_hat, y_ref_preview, i, u_prev) -> np.ndarray:
         """Input ``u(i)`` for every plant; shifts each trajectory for the next sample.
@@ -360,37 +365,43 @@ class NonlinearMPC:
         """
         if self._fresh is None:
             raise RuntimeError("call reset(n_plants) before step()")
-        n_pl, n, N = self._W.shape[0], self.model.order, self.problem.N
+        W, P = self._W, self._P
+        n_pl, n, N = W.shape[0], self.model.order, self.problem.N
         x_hat = np.asarray(x_hat, dtype=np.float64)
         if x_hat.shape != (n_pl, n):
             raise ValueError(f"x_hat must have shape {(n_pl, n)}, got {x_hat.shape}")
-        y_ref = np.asarray(y_ref_preview, dtype=np.float64)
-        if y_ref.shape != (n_pl, N):
-            raise ValueError(f"y_ref_preview must have shape {(n_pl, N)}, got {y_ref.shape}")
-        u_prev = np.broadcast_to(np.asarray(u_prev, dtype=np.float64), (n_pl,))
-        ii = np.broadcast_to(np.asarray(i), (n_pl,))
-        if ii.dtype.kind not in "iu" or ii.min() < 0 or ii.max() > N - 1:
+        y_ref_preview = np.asarray(y_ref_preview, dtype=np.float64)
+        if y_ref_preview.shape != (n_pl, N):
+            raise ValueError(f"y_ref_preview must have shape {(n_pl, N)}, got "
+                             f"{y_ref_preview.shape}")
+        ii = np.asarray(i)
+        if ii.dtype.kind not in "iu" or ii.shape not in ((), (n_pl,)) or ii.min() < 0 or \
+                ii.max() > N - 1:
             raise ValueError(f"i must be integers in [0, Np_max - 1] = [0, {N - 1}], got {i!r}")
+        P[:, :n] = x_hat
+        P[:, 2 * n] = u_prev
+        P[:, 2 * n + 1:2 * n + 1 + N] = y_ref_preview
+        P[:, 2 * n + 1 + N:] = self._mask[ii]
         fresh = self._fresh
-        if np.any(fresh):  # cold start: hold u(i−1), stay at x̂(i)
-            self._W[fresh, :N] = u_prev[fresh, None]
-            self._W[fresh, N:] = np.tile(x_hat[fresh], (1, N))
+        if fresh.any():  # cold start: x̂(i−1) = x̂(i), hold u(i−1), stay at x̂(i)
             self._x_prev[fresh] = x_hat[fresh]
-        P = np.concatenate([x_hat, self._x_prev, u_prev[:, None], y_ref, self._mask[ii]],
-                           axis=1)
-        if not (np.all(np.isfinite(P))):
+            W[fresh, :N] = P[fresh, 2 * n, None]
+            W[fresh, N:] = np.tile(x_hat[fresh], (1, N))
+        P[:, n:2 * n] = self._x_prev
+        if not np.isfinite(P).all():
             raise ValueError("NMPC input is not finite; check that x_hat, u_prev and the "
                              "reference preview are finite")
-        Wn = np.asarray(self._mapped(n_pl)(self._W.T, P.T)).T.reshape(n_pl, -1)
-        if not np.all(np.isfinite(Wn)):
-            bad = np.flatnonzero(~np.all(np.isfinite(Wn), axis=1))
+        self._eval()
+        Wn = self._Wn
+        if not np.isfinite(Wn).all():
+            bad = np.flatnonzero(~np.isfinite(Wn).all(axis=1))
             raise ValueError(f"NMPC solution is not finite for plants {bad.tolist()}")
         u = np.clip(Wn[:, 0], -self.problem.u_max, self.problem.u_max)
         # shift by one sample, repeating the last input and state
-        self._W[:, :N - 1] = Wn[:, 1:N]
-        self._W[:, N - 1] = Wn[:, N - 1]
-        self._W[:, N:-n] = Wn[:, N + n:]
-        self._W[:, -n:] = Wn[:, -n:]
+        W[:, :N - 1] = Wn[:, 1:N]
+        W[:, N - 1] = Wn[:, N - 1]
+        W[:, N:-n] = Wn[:, N + n:]
+        W[:, -n:] = Wn[:, -n:]
         self._x_prev[...] = x_hat
         fresh[...] = False
         return u
