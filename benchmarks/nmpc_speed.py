@@ -5,7 +5,8 @@ timing every ``predict`` call: ``nmpc-oracle`` against ``mpc-oracle`` on
 ``fblin_gym/DuffingIdeal-v0`` (exact model, true state: the controllers alone), then
 ``nmpc`` against ``mpc-ukf`` on ``fblin_gym/Duffing-v0`` (identified model + UKF).  Horizon
 ``Np_max = 10``, one core.  Prints the median and 90th percentile per step, the build time
-(the NMPC compiles its problem with the C compiler) and the ratios NMPC / linearising MPC.
+(the NMPC compiles its problem with the C compiler) and the ratios NMPC / linearising MPC;
+then the two controllers' ``step`` alone, without observer and observation handling.
 The agents run through ``predict`` (not the fused env loop of ``mpc-ukf``), so both pay
 the same Python observation handling.
 
@@ -23,9 +24,11 @@ import gymnasium as gym
 import numpy as np
 
 import fblin_gym  # noqa: F401  (registers the environments)
-from baselines.mpc_ukf import make_mpc_ukf, make_oracle
+from baselines.mpc_ukf import exact_zoh_model, make_mpc_ukf, make_oracle
 from baselines.nmpc import make_nmpc, make_nmpc_oracle
 from fblin_gym import env_spec
+from fblin_gym.control import LinearisingMPC
+from fblin_gym.control.nmpc import NonlinearMPC
 
 
 def per_step(make, env_id, n_steps):
@@ -50,6 +53,32 @@ def per_step(make, env_id, n_steps):
     return build, times[n_steps // 10:]  # skip the first 10 % (warm-up)
 
 
+def law_only(n_steps):
+    """Median time [s] of one controller step alone, NMPC and linearising MPC, same data."""
+    spec = env_spec("fblin_gym/DuffingIdeal-v0")
+    m = exact_zoh_model(spec)
+    t = spec.tuning
+    nm = NonlinearMPC(m, t.Q, t.R_delta, spec.np_max, spec.u_max)
+    lm = LinearisingMPC(m, t.Q, t.R_delta, spec.np_max)
+    rng = np.random.default_rng(0)
+    x = 1e-4 * rng.standard_normal((n_steps, 1, m.order))
+    ref = 1e-4 * rng.standard_normal((n_steps, 1, spec.np_max))
+    u = 0.1 * rng.standard_normal((n_steps, 1))
+    out = {}
+    for name, ctl, call in (
+            ("NonlinearMPC.step", nm, lambda k: nm.step(x[k], ref[k], k % 10, u[k])),
+            ("LinearisingMPC.step", lm, lambda k: lm.step(x[k], x[k, :, 0], ref[k], k % 10,
+                                                          u[k]))):
+        ctl.reset(1)
+        times = np.empty(n_steps)
+        for k in range(n_steps):
+            t0 = time.perf_counter()
+            call(k)
+            times[k] = time.perf_counter() - t0
+        out[name] = np.median(times[n_steps // 10:])
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=20_000)
@@ -67,6 +96,10 @@ def main():
         (a, _), (b, _) = agents
         print(f"{'':28s} ratio {a} / {b}: {med[a] / med[b]:.1f}x   "
               f"(target: NMPC median <= 500 µs: {'met' if med[a] <= 5e-4 else 'NOT met'})")
+    law = law_only(args.steps)
+    print("controller alone (exact ZOH model, random states and previews): " + ",  ".join(
+        f"{k} {1e6 * v:.1f} µs" for k, v in law.items()) +
+        f",  ratio {law['NonlinearMPC.step'] / law['LinearisingMPC.step']:.1f}x")
 
 
 if __name__ == "__main__":
