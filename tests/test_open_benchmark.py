@@ -1,5 +1,6 @@
 """The open benchmark: task specs, overrides reaching agents, user plants, ids and data."""
 
+import importlib.util
 import json
 import re
 import shlex
@@ -123,7 +124,9 @@ def test_every_registered_agent_takes_a_spec():
         if name == "sb3":
             model = REPO / "baselines/trained/ppo_duffing_s0/model.zip"
             agent, spec = _built(name, D, model=str(model), noise_std=1e-5)
-        elif name == "mpc-oracle":
+        elif name.startswith("nmpc") and importlib.util.find_spec("casadi") is None:
+            continue  # the nmpc extra is not installed
+        elif name in ("mpc-oracle", "nmpc-oracle"):
             agent, spec = _built(name, DI, dt=5e-4, np_max=20)
         else:
             agent, spec = _built(name, D, noise_std=1e-5)
