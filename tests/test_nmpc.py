@@ -132,6 +132,16 @@ def test_no_compiler_falls_back_to_the_virtual_machine(monkeypatch):
                                    jit.step(x, yref, k, np.zeros(1)), rtol=1e-12)
 
 
+def test_compilation_writes_nothing_to_the_working_directory(monkeypatch, tmp_path):
+    nm = _casadi()
+    monkeypatch.setattr(nm, "_PROBLEMS", {})
+    monkeypatch.chdir(tmp_path)
+    c = nm.NonlinearMPC(_oracle_model(), 1e12, 1.0, 10, 20.0)
+    c.reset(1)
+    c.step(np.zeros((1, 2)), np.full((1, 10), 1e-5), 0, np.zeros(1))
+    assert c.problem.compiled and list(tmp_path.iterdir()) == []
+
+
 def test_bad_arguments():
     nm = _casadi()
     m = _oracle_model()
@@ -265,7 +275,8 @@ def test_without_casadi_list_works_and_evaluate_names_the_extra(monkeypatch, cap
     from fblin_gym import agents
     from fblin_gym.cli import main
 
-    monkeypatch.setattr(agents, "_REGISTRY", dict(agents._REGISTRY))
+    agents.agent_names()  # load the entry points into the real registry first
+    monkeypatch.setattr(agents, "_REGISTRY", dict(agents._REGISTRY))  # isolated
     for e in (NMPC, NMPC_ORACLE):
         agents.register_agent(e.name, e.factory, e.description, overwrite=True)
     monkeypatch.setitem(sys.modules, "casadi", None)  # import casadi fails
