@@ -31,15 +31,26 @@ plant at rest.
 Real-time iteration.  One Gauss–Newton step per sample: the residuals and shooting
 constraints are linearised at the previous solution shifted by one sample (the gaps are
 kept), the linearised states are eliminated (condensing) and the dense box-constrained QP
-in the input corrections is solved by qpOASES (CasADi's ``conic``).  Linearisation and
-condensing are one CasADi function, compiled to machine code with the system C compiler
-(``jit``) when one is found and run by CasADi's virtual machine otherwise.
+in the input corrections is solved by CasADi's ``qrqp``.  Linearisation and condensing are
+one CasADi function, compiled to machine code with the system C compiler (``jit``) when one
+is found and run by CasADi's virtual machine otherwise; :class:`NonlinearMPC` calls the
+whole step through CasADi's zero-copy function buffer.
+
+Measured on the ideal Duffing oscillator (horizon 10, one plant, a loaded 2-core machine):
+this step costs 5 µs through the buffer and 48 µs through an ordinary call (argument
+conversion); ``nlpsol("sqpmethod")`` with ``qrqp`` and ``max_iter=1`` on the same problem
+(exact Hessian, jit) costs 346 µs per call, 57 µs of it inside the solver.  With qpOASES
+instead of ``qrqp`` the closed-loop step took 1.5× as long (and qpOASES prints its licence
+banner for every solver instance).
 """
 
 from __future__ import annotations
 
+import atexit
 import importlib
+import os
 import shutil
+import tempfile
 import warnings
 from dataclasses import dataclass
 
@@ -101,7 +112,7 @@ class NMPCProblem:
         the input corrections at the trajectory ``w = [u_0 … u_{N−1}, x_1 … x_N]`` and the
         affine map ``δx = S δu + s0`` of the linearised states.
     qp : casadi.Function
-        The box-constrained QP solver (qpOASES).
+        The box-constrained QP solver (``qrqp``).
     step : casadi.Function
         ``(w, p) -> w_next``: ``iterations`` Gauss–Newton steps (linearise, solve, update).
     model : PNLSSModel
@@ -236,9 +247,14 @@ def nmpc_problem(model: PNLSSModel, Q: float, R_delta: float, Np_max: int, u_max
     H = ca.mtimes(Jr.T, Jr)
     g = ca.mtimes(Jr.T, r0)
     opts = {}
-    if cc is not None:
-        opts = {"jit": True, "compiler": "shell", "jit_cleanup": True,
-                "jit_options": {"compiler": cc, "flags": ["-O2"], "verbose": False}}
+    if cc is not None:  # the generated source and library go to a private temporary folder,
+        tmp = tempfile.mkdtemp(prefix="fblin_gym_nmpc_")  # removed when the process exits
+        atexit.register(shutil.rmtree, tmp, True)
+        opts = {"jit": True, "compiler": "shell", "jit_cleanup": False, "jit_temp_suffix": True,
+                "jit_name": "nmpc",
+                "jit_options": {"compiler": cc, "flags": ["-O2"], "verbose": False,
+                                "cleanup": False,
+                                "directory": tmp + os.sep}}
     lin = ca.Function("nmpc_linearise", [w, p], [ca.densify(H), ca.densify(g),
                                                 ca.densify(S), ca.densify(s0)],
                       ["w", "p"], ["H", "g", "S", "s0"], opts)
