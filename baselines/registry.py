@@ -27,7 +27,7 @@ MPC_ORACLE = AgentEntry(
     "mpc-oracle", "baselines.mpc_ukf:make_oracle",
     "MPC on the exact ZOH model with the true state (Ideal envs, thesis 3.1)")
 SB3 = AgentEntry(
-    "sb3", "baselines.rl.common:make_sb3",
+    "sb3", "baselines.rl.policy:make_sb3",
     "stable-baselines3 policy (PPO/SAC/TD3; residual on a base law, observer-fed) trained by "
     "baselines/rl (docs/rl.md)",
     needs_model=True)

@@ -1,7 +1,7 @@
 """SB3 training throughput: ``DummyVecEnv`` of single envs against the native adapter.
 
 Trains PPO and SAC (stable-baselines3, one torch thread) for a fixed number of
-environment steps over both vector environments of ``baselines.rl.common.make_train_env``
+environment steps over both vector environments of ``baselines.rl.train_env.make_train_env``
 — ``vec_env="dummy"`` (SB3's ``DummyVecEnv`` of ``gym.make`` envs, each under the action
 wrapper, the observer wrapper and ``Monitor``) and ``vec_env="native"``
 (``baselines/rl/vec_env.py``: one compiled call, one base-law call and one observer call
@@ -30,7 +30,10 @@ import time
 import numpy as np
 import torch
 
-from baselines.rl import common, train_ppo, train_sac
+from baselines.rl import train_ppo, train_sac
+from baselines.rl.config import parse_args, train_seed
+from baselines.rl.train_env import make_train_env
+from baselines.rl.training import zero_init_policy
 
 SETUPS = {"residual-v": [], "residual-mpc-ukf+ukf": ["--base-agent", "mpc-ukf",
                                                       "--observer", "ukf"]}
@@ -40,12 +43,12 @@ def steps_per_second(mod, algo: str, argv: list[str], repeat: int) -> float:
     """Best steps/s of ``repeat`` ``learn`` calls (env build excluded)."""
     best = 0.0
     for _ in range(repeat):
-        args = common.parse_args(mod.Args, argv)
-        venv = common.make_train_env(args)
+        args = parse_args(mod.Args, argv)
+        venv = make_train_env(args)
         model = mod.build(args)(venv)
         if args.zero_init:
-            common.zero_init_policy(model, algo, getattr(args, "log_std_init", None))
-        venv.seed(common.train_seed(args))
+            zero_init_policy(model, algo, getattr(args, "log_std_init", None))
+        venv.seed(train_seed(args))
         t0 = time.perf_counter()
         model.learn(total_timesteps=args.total_timesteps)
         dt = time.perf_counter() - t0
@@ -56,8 +59,8 @@ def steps_per_second(mod, algo: str, argv: list[str], repeat: int) -> float:
 
 def env_steps_per_second(argv: list[str], steps: int) -> float:
     """steps/s of ``VecEnv.step`` alone (random actions, under VecNormalize), no learning."""
-    args = common.parse_args(train_ppo.Args, argv)
-    venv = common.make_train_env(args)
+    args = parse_args(train_ppo.Args, argv)
+    venv = make_train_env(args)
     venv.reset()
     acts = np.random.default_rng(0).uniform(-1, 1, (steps, args.n_envs, 1)).astype(np.float32)
     t0 = time.perf_counter()

@@ -1885,10 +1885,10 @@ def test_atomic_writers_share_permissions(tmp_path):
 
 @needs_sb3
 def test_rl_artefact_writer_follows_the_umask_like_the_package(tmp_path):
-    from baselines.rl.common import _atomic_write_text
+    from baselines.rl.policy import atomic_write_text
 
     with _umask(0o027):
-        _atomic_write_text(tmp_path / "config.json", "{}")
+        atomic_write_text(tmp_path / "config.json", "{}")
         with atomic_output(tmp_path / "ref.json") as fh:
             fh.write("{}")
     assert stat.S_IMODE((tmp_path / "config.json").stat().st_mode) == \

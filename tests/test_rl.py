@@ -14,7 +14,11 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 import fblin_gym.envs  # noqa: F401
-from baselines.rl import common, train_ppo, train_sac, train_td3
+from baselines.rl import train_ppo, train_sac, train_td3
+from baselines.rl.config import TRAINED_DIR, parse_args, run_name
+from baselines.rl.observers import ObsNormaliser
+from baselines.rl.policy import save_artifacts
+from baselines.rl.train_env import make_train_env
 from fblin_gym.agents import make_agent
 from fblin_gym.benchmark.rollout import rollout
 from fblin_gym.envs import env_spec
@@ -23,7 +27,7 @@ from fblin_gym.envs.wrappers import LimitAction, ResidualAction, absolute_action
 IDEAL = "fblin_gym/DuffingIdeal-v0"
 REAL = "fblin_gym/Duffing-v0"
 SHORT = {"n_points": 20}  # 200-step episodes
-TRAINED = sorted(p.parent for p in common.TRAINED_DIR.glob("*/model.zip"))
+TRAINED = sorted(p.parent for p in TRAINED_DIR.glob("*/model.zip"))
 
 
 # -- wrappers -----------------------------------------------------------------------
@@ -118,42 +122,42 @@ def test_wrap_action_rejects_unknown_mode():
 def test_parse_args_reads_config_and_cli_overrides(tmp_path):
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({"args": {"seed": 4, "n_steps": 64, "net_arch": [8, 8]}}))
-    args = common.parse_args(train_ppo.Args, ["--config", str(cfg), "--seed", "7",
-                                              "--norm-reward", "false", "--net-arch", "16,4"])
+    args = parse_args(train_ppo.Args, ["--config", str(cfg), "--seed", "7",
+                                       "--norm-reward", "false", "--net-arch", "16,4"])
     assert (args.seed, args.n_steps, args.norm_reward, args.net_arch) == (7, 64, False, [16, 4])
     assert args.total_timesteps == 1_000_000  # PPO's own default
     with pytest.raises(ValueError, match="action_mode"):
-        common.parse_args(train_ppo.Args, ["--action-mode", "relative"])
+        parse_args(train_ppo.Args, ["--action-mode", "relative"])
     cfg.write_text(json.dumps({"bogus": 1}))
     with pytest.raises(ValueError, match="bogus"):
-        common.parse_args(train_sac.Args, ["--config", str(cfg)])
+        parse_args(train_sac.Args, ["--config", str(cfg)])
 
 
 def test_run_name_carries_the_base_configuration():
     """Runs on differently configured base laws never share a directory."""
     base = ["--env-id", REAL, "--base-agent", "fl-physics-ukf", "--observer", "ukf-err"]
-    plain = common.parse_args(train_ppo.Args, base)
-    assert common.run_name("ppo", plain) == "ppo_res-fl-physics-ukf_obs-ukf-err_duffing_s0"
-    mis = common.parse_args(train_ppo.Args, [*base, "--seed", "2", "--base-config",
-                                             '{"kq_scale": 0.8, "kc_scale": 1.25}'])
-    assert (common.run_name("ppo", mis)
+    plain = parse_args(train_ppo.Args, base)
+    assert run_name("ppo", plain) == "ppo_res-fl-physics-ukf_obs-ukf-err_duffing_s0"
+    mis = parse_args(train_ppo.Args, [*base, "--seed", "2", "--base-config",
+                                      '{"kq_scale": 0.8, "kc_scale": 1.25}'])
+    assert (run_name("ppo", mis)
             == "ppo_res-fl-physics-ukf-kc1.25-kq0.8_obs-ukf-err_duffing_s2")
-    odd = common.parse_args(train_ppo.Args, [*base, "--base-config", '{"a/b": "../x"}'])
-    assert "/" not in common.run_name("ppo", odd)  # never a path outside the run root
-    tagged = common.parse_args(train_ppo.Args, [*base, "--tag", "tuned"])
-    assert common.run_name("ppo", tagged) == \
+    odd = parse_args(train_ppo.Args, [*base, "--base-config", '{"a/b": "../x"}'])
+    assert "/" not in run_name("ppo", odd)  # never a path outside the run root
+    tagged = parse_args(train_ppo.Args, [*base, "--tag", "tuned"])
+    assert run_name("ppo", tagged) == \
         "ppo-tuned_res-fl-physics-ukf_obs-ukf-err_duffing_s0"
     for bad in ("../x", "Tuned", "a_b", "-x"):
         with pytest.raises(ValueError, match="tag must be"):
-            common.parse_args(train_ppo.Args, [*base, f"--tag={bad}"])
+            parse_args(train_ppo.Args, [*base, f"--tag={bad}"])
 
 
 def test_committed_configs_parse():
-    cfgs = sorted((common.TRAINED_DIR.parent / "configs").glob("rl_*.json"))
+    cfgs = sorted((TRAINED_DIR.parent / "configs").glob("rl_*.json"))
     scripts = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}
     for path in cfgs:
         algo = path.stem.split("_")[1]
-        args = common.parse_args(scripts[algo].Args, ["--config", str(path)])
+        args = parse_args(scripts[algo].Args, ["--config", str(path)])
         assert args.torch_threads == 1
 
 
@@ -191,16 +195,16 @@ def test_tiny_learn_saves_loadable_agent(algo, tmp_path):
 def _tiny_model(tmp_path, mode="residual", env_id=REAL, algo="ppo"):
     """An untrained model whose VecNormalize saw a few hundred steps, saved as a run."""
     mod = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}[algo]
-    args = common.parse_args(mod.Args, ["--env-id", env_id, "--n-points", "20",
-                                        "--net-arch", "8,8", "--action-mode", mode,
-                                        "--action-scale", "0.3", "--n-envs", "2"])
-    venv = common.make_train_env(args)
+    args = parse_args(mod.Args, ["--env-id", env_id, "--n-points", "20",
+                                 "--net-arch", "8,8", "--action-mode", mode,
+                                 "--action-scale", "0.3", "--n-envs", "2"])
+    venv = make_train_env(args)
     model = mod.build(args)(venv)
     venv.reset()
     for _ in range(300):
         venv.step(np.random.default_rng(0).uniform(-1, 1, (2, 1)))
-    norm = common.ObsNormaliser.from_vecnormalize(venv)
-    common.save_artifacts(tmp_path / "run", model, norm, args, algo)
+    norm = ObsNormaliser.from_vecnormalize(venv)
+    save_artifacts(tmp_path / "run", model, norm, args, algo)
     return model, venv, tmp_path / "run" / "model.zip"
 
 
@@ -314,12 +318,12 @@ def test_sb3_agent_never_unpickles_the_model_file(tmp_path):
 
 def test_obs_normaliser_validates():
     with pytest.raises(ValueError, match="var"):
-        common.ObsNormaliser(np.zeros(3), -np.ones(3), 10.0, 1e-8)
+        ObsNormaliser(np.zeros(3), -np.ones(3), 10.0, 1e-8)
     with pytest.raises(ValueError, match="shape"):
-        common.ObsNormaliser(np.zeros(3), np.ones(2), 10.0, 1e-8)
-    n = common.ObsNormaliser(np.arange(3.0), np.ones(3) * 4, 1.0, 1e-8)
+        ObsNormaliser(np.zeros(3), np.ones(2), 10.0, 1e-8)
+    n = ObsNormaliser(np.arange(3.0), np.ones(3) * 4, 1.0, 1e-8)
     np.testing.assert_allclose(n(np.array([-1.0, 1.0, 10.0])), [-0.5, 0.0, 1.0], rtol=1e-6)
-    assert common.ObsNormaliser.from_dict(n.to_dict()).to_dict() == n.to_dict()
+    assert ObsNormaliser.from_dict(n.to_dict()).to_dict() == n.to_dict()
 
 
 @pytest.mark.parametrize("run", TRAINED, ids=[p.name for p in TRAINED])

@@ -20,7 +20,13 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import fblin_gym.envs  # noqa: F401
-from baselines.rl import common, train_ppo, train_sac, train_td3
+from baselines.rl import train_ppo, train_sac, train_td3
+from baselines.rl.callbacks import DistortionEvalCallback, ProgressCallback
+from baselines.rl.config import parse_args
+from baselines.rl.observers import ObsNormaliser, build_observer, observer_factory
+from baselines.rl.policy import FORMAT, save_artifacts
+from baselines.rl.train_env import make_train_env
+from baselines.rl.training import planned_timesteps, zero_init_policy
 from baselines.rl.vec_env import LureSB3VecEnv
 from fblin_gym.agents import make_agent
 from fblin_gym.benchmark.protocol import evaluate
@@ -64,16 +70,16 @@ def _run(tmp_path, algo, env_id, base, observer="", n_envs=2):
     argv = ["--env-id", env_id, "--n-points", "20", "--net-arch", "8,8", "--n-envs",
             str(n_envs), "--base-agent", base, "--action-scale", "0.3",
             "--observer", observer]
-    args = common.parse_args(SCRIPTS[algo].Args, argv)
-    venv = common.make_train_env(args)
+    args = parse_args(SCRIPTS[algo].Args, argv)
+    venv = make_train_env(args)
     model = SCRIPTS[algo].build(args)(venv)
-    common.zero_init_policy(model, algo, log_std_init=-1.0 if algo == "sac" else None)
+    zero_init_policy(model, algo, log_std_init=-1.0 if algo == "sac" else None)
     venv.reset()
     rng = np.random.default_rng(0)
     for _ in range(250):  # statistics away from their initial values
         venv.step(rng.uniform(-1, 1, (n_envs, 1)))
-    norm = common.ObsNormaliser.from_vecnormalize(venv)
-    common.save_artifacts(tmp_path / "run", model, norm, args, algo)
+    norm = ObsNormaliser.from_vecnormalize(venv)
+    save_artifacts(tmp_path / "run", model, norm, args, algo)
     return model, tmp_path / "run" / "model.zip"
 
 
@@ -153,7 +159,7 @@ def test_residual_law_is_batched_and_checks_its_base():
 def test_ukf_observer_state_equals_the_ukf_agents(env_id):
     spec = env_spec(env_id)
     agent = make_agent("fl-physics-ukf", spec, 1)
-    obs_f = common.observer_factory({"kind": "ukf", "model": "exact-zoh"})
+    obs_f = observer_factory({"kind": "ukf", "model": "exact-zoh"})
     env = ObserverObservation(gym.make(env_id, n_points=30), obs_f)
     n_raw = spec.obs_dim
     order = agent.model.order
@@ -240,8 +246,8 @@ def _compare(dummy, adapter, steps, rng, low=-1.2, high=1.2):
 @pytest.mark.parametrize(("env_id", "mode", "scale", "base", "observer"), [
     (REAL, "residual", 0.2, None, None),
     (IDEAL, "absolute", 0.5, None, None),
-    (PERTURBED, "residual", 0.3, _base, common.observer_factory({"kind": "ukf+history",
-                                                                 "history": 3})),
+    (PERTURBED, "residual", 0.3, _base, observer_factory({"kind": "ukf+history",
+                                                          "history": 3})),
     (BEAM, "residual", 0.3, lambda s, n: make_agent("mpc-ukf", s, n), None),
 ])
 def test_adapter_matches_dummy_vec_env(env_id, mode, scale, base, observer):
@@ -325,7 +331,7 @@ def test_training_through_the_adapter_and_the_dummy_env_is_identical(tmp_path):
 def test_ukf_err_features_are_the_tracking_errors():
     spec = env_spec(REAL)
     agent = make_agent("fl-physics-ukf", spec, 1)
-    obs_f = common.observer_factory({"kind": "ukf-err", "model": "exact-zoh"})
+    obs_f = observer_factory({"kind": "ukf-err", "model": "exact-zoh"})
     env = ObserverObservation(gym.make(REAL, n_points=30), obs_f)
     n_raw, m = spec.obs_dim, agent.model
     p0 = spec.observation_layout["y_ref_preview"].start
@@ -346,14 +352,14 @@ def test_ukf_err_features_are_the_tracking_errors():
 
 
 def test_planned_timesteps_and_progress_bar_count_the_steps_taken(tmp_path):
-    args = common.parse_args(train_ppo.Args, ["--total-timesteps", "2000"])
-    assert common.planned_timesteps("ppo", args) == 4096  # one rollout of 512 × 8 envs
-    sac = common.parse_args(train_sac.Args, ["--total-timesteps", "1001", "--n-envs", "4",
-                                             "--train-freq", "2"])
-    assert common.planned_timesteps("sac", sac) == 1008
+    args = parse_args(train_ppo.Args, ["--total-timesteps", "2000"])
+    assert planned_timesteps("ppo", args) == 4096  # one rollout of 512 × 8 envs
+    sac = parse_args(train_sac.Args, ["--total-timesteps", "1001", "--n-envs", "4",
+                                      "--train-freq", "2"])
+    assert planned_timesteps("sac", sac) == 1008
     bars = []
 
-    class Spy(common.ProgressCallback):
+    class Spy(ProgressCallback):
         def _on_training_end(self):
             bars.append((self.pbar.n, self.pbar.total))
             super()._on_training_end()
@@ -363,10 +369,10 @@ def test_planned_timesteps_and_progress_bar_count_the_steps_taken(tmp_path):
             "--net-arch", "8,8", "--eval-freq", "0", "--final-eval", "false",
             "--progress", "false", "--out-dir", str(tmp_path / "r"), "--log-dir",
             str(tmp_path / "r")]
-    args = common.parse_args(train_ppo.Args, argv)
-    venv = common.make_train_env(args)
+    args = parse_args(train_ppo.Args, argv)
+    venv = make_train_env(args)
     model = train_ppo.build(args)(venv)
-    model.learn(200, callback=[Spy("t", common.planned_timesteps("ppo", args))])
+    model.learn(200, callback=[Spy("t", planned_timesteps("ppo", args))])
     assert bars == [(256, 256)] and model.num_timesteps == 256
 
 
@@ -391,20 +397,20 @@ def test_gsde_policies_reload_bitwise(tmp_path):
 
     for algo in ("ppo", "sac"):
         mod = SCRIPTS[algo]
-        args = common.parse_args(mod.Args, ["--env-id", REAL, "--n-points", "20", "--net-arch",
-                                            "8,8", "--use-sde", "true", "--base-agent",
-                                            "fl-physics"])
-        venv = common.make_train_env(args)
+        args = parse_args(mod.Args, ["--env-id", REAL, "--n-points", "20", "--net-arch",
+                                     "8,8", "--use-sde", "true", "--base-agent",
+                                     "fl-physics"])
+        venv = make_train_env(args)
         model = mod.build(args)(venv)
-        common.zero_init_policy(model, algo, -2.0)
+        zero_init_policy(model, algo, -2.0)
         with torch.no_grad():  # move off zero: compare a non-trivial policy
             for p in model.policy.parameters():
                 p.add_(0.1 * torch.randn_like(p))
         venv.reset()
         for _ in range(50):
             venv.step(np.zeros((args.n_envs, 1)))
-        norm = common.ObsNormaliser.from_vecnormalize(venv)
-        common.save_artifacts(tmp_path / algo, model, norm, args, algo)
+        norm = ObsNormaliser.from_vecnormalize(venv)
+        save_artifacts(tmp_path / algo, model, norm, args, algo)
         agent = make_agent("sb3", REAL, 3, model=str(tmp_path / algo / "model.zip"))
         obs = np.random.default_rng(0).normal(size=(3, env_spec(REAL).obs_dim)) * 1e-4
         a_ref, _ = model.predict(norm(obs), deterministic=True)
@@ -412,16 +418,16 @@ def test_gsde_policies_reload_bitwise(tmp_path):
 
 
 def test_selection_keeps_only_rankable_policies():
-    args = common.parse_args(train_ppo.Args, ["--env-id", REAL])
-    cb = common.DistortionEvalCallback(args, None, None, "ppo")
+    args = parse_args(train_ppo.Args, ["--env-id", REAL])
+    cb = DistortionEvalCallback(args, None, None, "ppo")
     good = {"d_tot": -50.0, "terminated": False, "effort_rms_ratio": 1.0, "clipped_pct": 0.0,
             "linear_dynamics_deviation_db": 0.5}
     assert cb.rankable(good)
     for bad in ({"linear_dynamics_deviation_db": 3.5}, {"terminated": True},
                 {"effort_rms_ratio": 11.0}, {"clipped_pct": 2.0}, {"d_tot": float("inf")}):
         assert not cb.rankable({**good, **bad})
-    pert = common.DistortionEvalCallback(
-        common.parse_args(train_ppo.Args, ["--env-id", PERTURBED, "--eval-plants", "2"]),
+    pert = DistortionEvalCallback(
+        parse_args(train_ppo.Args, ["--env-id", PERTURBED, "--eval-plants", "2"]),
         None, None, "ppo")
     assert len(pert.plants) == 2 and pert.rankable({**good, "linear_dynamics_deviation_db": 6})
     pert.dev_ref = 5.0  # the step-0 policy (the base law) deviated by 5 dB
@@ -440,7 +446,7 @@ def test_learning_curves_csv_png_and_leaderboard_link(tmp_path):
         evals = [{"step": s, "d_tot": -40.0 - s / 1e5 - seed, "linear_tracking_error_pct":
                   2.0 / (1 + s / 1e5), "wall_seconds": s / 1e3} for s in (0, 100000, 200000)]
         d.joinpath("config.json").write_text(json.dumps({
-            "format": common.FORMAT, "algo": "ppo", "env_id": REAL,
+            "format": FORMAT, "algo": "ppo", "env_id": REAL,
             "action": {"mode": "residual", "scale": 0.05},
             "base": {"agent": "fl-physics", "model": None, "config": {}},
             "observer": {"kind": "ukf-err"}, "args": {"seed": seed}, "timesteps": 200000,
@@ -464,7 +470,7 @@ def test_learning_curves_csv_png_and_leaderboard_link(tmp_path):
 
 def test_true_state_errors_on_ideal_tasks():
     spec = env_spec(IDEAL)
-    obs_f = common.observer_factory({"kind": "err"})
+    obs_f = observer_factory({"kind": "err"})
     env = ObserverObservation(gym.make(IDEAL, n_points=20), obs_f)
     n_raw = spec.obs_dim
     lay = spec.observation_layout
@@ -483,7 +489,7 @@ def test_true_state_errors_on_ideal_tasks():
         yr = obs[lay["y_ref_preview"].start]
         obs, *_ = env.step(np.array([obs[lay["v"]][0]]))
     with pytest.raises(TypeError, match="true state"):
-        common.build_observer({"kind": "err"}, env_spec(REAL), 1)
+        build_observer({"kind": "err"}, env_spec(REAL), 1)
 
 
 def test_learning_curve_groups_keep_configurations_apart():

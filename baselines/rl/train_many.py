@@ -44,7 +44,7 @@ def _script(algo: str):
 
 def run_dir(algo: str, argv: list[str], out_root: str) -> Path:
     """Artefact folder of one run: ``OUT_ROOT/{run name}`` (the one-run command's name)."""
-    from baselines.rl.common import parse_args, run_name
+    from baselines.rl.config import parse_args, run_name
 
     mod = _script(algo)
     args = parse_args(mod.Args, argv)

@@ -7,34 +7,35 @@ Usage::
 Every field of :class:`Args` is a command-line option (``--help`` lists them with their
 defaults); ``--config`` loads a JSON file of field values first.  Artefacts go to
 ``runs/rl/{run}/`` unless ``--out-dir`` says otherwise (``baselines/trained/{run}`` to
-commit a run; see :mod:`baselines.rl.common`).
+commit a run; see :mod:`baselines.rl.policy`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from baselines.rl.common import CommonArgs, _help, parse_args, train
+from baselines.rl.config import CommonArgs, arg_field, parse_args
+from baselines.rl.training import train
 
 
 @dataclass
 class Args(CommonArgs):
-    """PPO on fblin_gym (shared fields: baselines.rl.common.CommonArgs)."""
+    """PPO on fblin_gym (shared fields: baselines.rl.config.CommonArgs)."""
 
-    total_timesteps: int = _help("environment steps (agent samples) to train", 1_000_000)
-    n_envs: int = _help("parallel training environments (DummyVecEnv)", 8)
-    n_steps: int = _help("steps per environment per rollout (rollout = n_steps·n_envs)", 512)
-    batch_size: int = _help("minibatch size", 256)
-    n_epochs: int = _help("passes over each rollout", 10)
-    gae_lambda: float = _help("GAE λ", 0.95)
-    clip_range: float = _help("PPO clipping parameter", 0.2)
-    ent_coef: float = _help("entropy bonus coefficient", 0.0)
-    vf_coef: float = _help("value-loss coefficient", 0.5)
-    max_grad_norm: float = _help("gradient clipping norm", 0.5)
-    log_std_init: float = _help("initial log standard deviation of the Gaussian policy", -1.0)
-    use_sde: bool = _help("generalised state-dependent exploration (gSDE): smooth noise, "
-                          "resampled every sde_sample_freq steps", False)
-    sde_sample_freq: int = _help("steps between gSDE noise draws (-1: once per rollout)", -1)
+    total_timesteps: int = arg_field("environment steps (agent samples) to train", 1_000_000)
+    n_envs: int = arg_field("parallel training environments (DummyVecEnv)", 8)
+    n_steps: int = arg_field("steps per environment per rollout (rollout = n_steps·n_envs)", 512)
+    batch_size: int = arg_field("minibatch size", 256)
+    n_epochs: int = arg_field("passes over each rollout", 10)
+    gae_lambda: float = arg_field("GAE λ", 0.95)
+    clip_range: float = arg_field("PPO clipping parameter", 0.2)
+    ent_coef: float = arg_field("entropy bonus coefficient", 0.0)
+    vf_coef: float = arg_field("value-loss coefficient", 0.5)
+    max_grad_norm: float = arg_field("gradient clipping norm", 0.5)
+    log_std_init: float = arg_field("initial log standard deviation of the Gaussian policy", -1.0)
+    use_sde: bool = arg_field("generalised state-dependent exploration (gSDE): smooth noise, "
+                              "resampled every sde_sample_freq steps", False)
+    sde_sample_freq: int = arg_field("steps between gSDE noise draws (-1: once per rollout)", -1)
 
 
 def build(args: Args):

@@ -14,27 +14,28 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from baselines.rl.common import CommonArgs, _help, parse_args, train
+from baselines.rl.config import CommonArgs, arg_field, parse_args
+from baselines.rl.training import train
 
 
 @dataclass
 class Args(CommonArgs):
-    """SAC on fblin_gym (shared fields: baselines.rl.common.CommonArgs)."""
+    """SAC on fblin_gym (shared fields: baselines.rl.config.CommonArgs)."""
 
-    total_timesteps: int = _help("environment steps (agent samples) to train", 200_000)
-    buffer_size: int = _help("replay buffer size (transitions)", 200_000)
-    learning_starts: int = _help("random-action steps before the first update", 5_000)
-    batch_size: int = _help("minibatch size", 256)
-    tau: float = _help("target network soft-update rate", 0.005)
-    train_freq: int = _help("environment steps between updates", 4)
-    gradient_steps: int = _help("gradient steps per update", 1)
-    ent_coef: str = _help("entropy coefficient ('auto' or 'auto_0.1' learns it, or a number)",
-                          "auto")
-    target_entropy: str = _help("target entropy ('auto' → -dim(action), or a number)", "auto")
-    log_std_init: float = _help("initial log std of the policy (with zero_init: "
-                                "state-independent at the start)", -1.0)
-    use_sde: bool = _help("generalised state-dependent exploration (gSDE)", False)
-    sde_sample_freq: int = _help("steps between gSDE noise draws (-1: once per rollout)", -1)
+    total_timesteps: int = arg_field("environment steps (agent samples) to train", 200_000)
+    buffer_size: int = arg_field("replay buffer size (transitions)", 200_000)
+    learning_starts: int = arg_field("random-action steps before the first update", 5_000)
+    batch_size: int = arg_field("minibatch size", 256)
+    tau: float = arg_field("target network soft-update rate", 0.005)
+    train_freq: int = arg_field("environment steps between updates", 4)
+    gradient_steps: int = arg_field("gradient steps per update", 1)
+    ent_coef: str = arg_field("entropy coefficient ('auto' or 'auto_0.1' learns it, or a number)",
+                              "auto")
+    target_entropy: str = arg_field("target entropy ('auto' → -dim(action), or a number)", "auto")
+    log_std_init: float = arg_field("initial log std of the policy (with zero_init: "
+                                    "state-independent at the start)", -1.0)
+    use_sde: bool = arg_field("generalised state-dependent exploration (gSDE)", False)
+    sde_sample_freq: int = arg_field("steps between gSDE noise draws (-1: once per rollout)", -1)
 
 
 def build(args: Args):

@@ -14,26 +14,27 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from baselines.rl.common import CommonArgs, _help, parse_args, train
+from baselines.rl.config import CommonArgs, arg_field, parse_args
+from baselines.rl.training import train
 
 
 @dataclass
 class Args(CommonArgs):
-    """TD3 on fblin_gym (shared fields: baselines.rl.common.CommonArgs)."""
+    """TD3 on fblin_gym (shared fields: baselines.rl.config.CommonArgs)."""
 
-    total_timesteps: int = _help("environment steps (agent samples) to train", 200_000)
-    learning_rate: float = _help("Adam learning rate", 1e-3)
-    buffer_size: int = _help("replay buffer size (transitions)", 200_000)
-    learning_starts: int = _help("random-action steps before the first update", 5_000)
-    batch_size: int = _help("minibatch size", 256)
-    tau: float = _help("target network soft-update rate", 0.005)
-    train_freq: int = _help("environment steps between updates", 4)
-    gradient_steps: int = _help("gradient steps per update", 1)
-    policy_delay: int = _help("critic updates per actor update", 2)
-    action_noise: float = _help("std of the Gaussian exploration noise (normalised action)",
-                                0.1)
-    target_policy_noise: float = _help("std of the target policy smoothing noise", 0.2)
-    target_noise_clip: float = _help("clip of the target policy smoothing noise", 0.5)
+    total_timesteps: int = arg_field("environment steps (agent samples) to train", 200_000)
+    learning_rate: float = arg_field("Adam learning rate", 1e-3)
+    buffer_size: int = arg_field("replay buffer size (transitions)", 200_000)
+    learning_starts: int = arg_field("random-action steps before the first update", 5_000)
+    batch_size: int = arg_field("minibatch size", 256)
+    tau: float = arg_field("target network soft-update rate", 0.005)
+    train_freq: int = arg_field("environment steps between updates", 4)
+    gradient_steps: int = arg_field("gradient steps per update", 1)
+    policy_delay: int = arg_field("critic updates per actor update", 2)
+    action_noise: float = arg_field("std of the Gaussian exploration noise (normalised action)",
+                                    0.1)
+    target_policy_noise: float = arg_field("std of the target policy smoothing noise", 0.2)
+    target_noise_clip: float = arg_field("clip of the target policy smoothing noise", 0.5)
 
 
 def build(args: Args):

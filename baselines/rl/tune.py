@@ -3,7 +3,7 @@
 One study per (algorithm, training configuration): ``n_trials`` trials of
 ``trial_timesteps`` environment steps each, a TPE sampler with a fixed seed and a median
 pruner that prunes on the benchmark's own validation ``D_tot`` — the figure
-:class:`baselines.rl.common.DistortionEvalCallback` computes every ``eval_freq`` steps
+:class:`baselines.rl.callbacks.DistortionEvalCallback` computes every ``eval_freq`` steps
 (the worst case over the validation plants on a perturbed task) and reports to the trial
 as its intermediate value.  The objective is the best validation ``D_tot`` of the trial
 (the policy ``keep_best`` would keep; lower is better).
@@ -51,7 +51,9 @@ import sys
 import time
 from pathlib import Path
 
-from baselines.rl import common, train_ppo, train_sac, train_td3
+from baselines.rl import train_ppo, train_sac, train_td3
+from baselines.rl.config import RUNS_DIR, parse_args
+from baselines.rl.training import train
 from fblin_gym._atomic import atomic_output
 from fblin_gym.benchmark.executor import run_tasks
 
@@ -215,12 +217,12 @@ def main(argv: list[str] | None = None) -> dict:
     mod = SCRIPTS[a.algo]
     fixed = ["--config", a.config] if a.config else []
     fixed += ["--env-id", a.env_id] if a.env_id else []
-    base = common.parse_args(mod.Args, fixed + list(rest))
+    base = parse_args(mod.Args, fixed + list(rest))
     out = Path(a.out)
     record_path = Path(a.record) if a.record else out.with_name(
         "tune_" + out.name.removeprefix("rl_"))
     study_name = a.study or out.stem
-    work = common.RUNS_DIR / "tune" / study_name
+    work = RUNS_DIR / "tune" / study_name
     work.mkdir(parents=True, exist_ok=True)
     space = search_space(a.algo, float(a.scale_centre or base.action_scale))
     if a.only:
@@ -263,8 +265,8 @@ def main(argv: list[str] | None = None) -> dict:
             if trial.should_prune():
                 raise optuna.TrialPruned(f"validation D_tot {value:.2f} dB at step {sc['step']}")
 
-        cfg = common.train(a.algo, args, mod.build(args), on_eval=on_eval,
-                           log_std_init=getattr(args, "log_std_init", None))
+        cfg = train(a.algo, args, mod.build(args), on_eval=on_eval,
+                    log_std_init=getattr(args, "log_std_init", None))
         best = cfg["selected"]
         trial.set_user_attr("selected_step", best.get("step"))
         trial.set_user_attr("train_seconds", cfg["train_seconds"])
