@@ -20,7 +20,7 @@ import gymnasium as gym
 import numpy as np
 
 import fblin_gym  # noqa: F401
-from fblin_gym.benchmark.agents import OpenLoopAgent
+from fblin_gym.benchmark.open_loop import OpenLoopAgent
 from fblin_gym.benchmark.protocol import get_protocol
 from fblin_gym.benchmark.rollout import make_vec, rollout
 from fblin_gym.envs import env_spec

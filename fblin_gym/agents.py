@@ -8,7 +8,7 @@ A factory builds an agent for the environment it will act on::
 applied* (``venv.unwrapped.task_spec``), never a registered id looked up again, so a
 ``gym.make``/``--env`` override of the noise, the rates or the plant reaches the agent.
 ``agent`` follows stable-baselines3's ``predict(obs, state, episode_start, deterministic)``
-protocol on a batch of observations (:mod:`fblin_gym.benchmark.agents`).  The accepted
+protocol on a batch of observations (:mod:`fblin_gym.benchmark.open_loop`).  The accepted
 ``config`` keys are the factory's keyword parameters; unknown keys are rejected with the
 list of accepted ones.
 
@@ -167,7 +167,7 @@ def make_agent(name: str, spec, n_envs: int, model=None, **config):
 
 
 def _register_builtin() -> None:
-    register_agent("open-loop", "fblin_gym.benchmark.agents:make_open_loop",
+    register_agent("open-loop", "fblin_gym.benchmark.open_loop:make_open_loop",
                    "u = v (no control): the reference every score is measured against")
 
 

@@ -16,7 +16,7 @@ from scipy import linalg, signal
 
 import fblin_gym  # noqa: F401  (registers)
 from fblin_gym.analysis import distortion_analysis, summarise
-from fblin_gym.benchmark.agents import OpenLoopAgent
+from fblin_gym.benchmark.open_loop import OpenLoopAgent
 from fblin_gym.benchmark.rollout import make_vec, rollout
 from fblin_gym.envs import env_spec
 from fblin_gym.envs.core import _NOISE_CHUNK

@@ -385,7 +385,7 @@ def test_preview_layout_dynamic_horizon():
 
 
 def test_rollout_takes_a_vector_env_an_id_or_a_spec():
-    from fblin_gym.benchmark.agents import OpenLoopAgent
+    from fblin_gym.benchmark.open_loop import OpenLoopAgent
     from fblin_gym.benchmark.rollout import make_vec, rollout
 
     spec = env_spec("fblin_gym/Duffing-v0").with_overrides(n_points=50)

@@ -8,7 +8,7 @@ import pytest
 import fblin_gym  # noqa: F401
 from baselines.mpc_ukf import exact_zoh_model, make_oracle
 from fblin_gym.agents import make_agent
-from fblin_gym.benchmark.agents import OpenLoopAgent
+from fblin_gym.benchmark.open_loop import OpenLoopAgent
 from fblin_gym.benchmark.protocol import evaluate, get_protocol
 from fblin_gym.benchmark.results import format_record, read_json, write_json_atomic
 from fblin_gym.envs import env_spec

@@ -1930,7 +1930,7 @@ def _snapshot(folder: Path) -> dict:
 @pytest.fixture(scope="module")
 def quick_evaluation():
     """One real quick-protocol evaluation (open loop), reused by the CLI runs below."""
-    from fblin_gym.benchmark.agents import OpenLoopAgent
+    from fblin_gym.benchmark.open_loop import OpenLoopAgent
     from fblin_gym.benchmark.protocol import evaluate
 
     return evaluate(lambda spec, n: OpenLoopAgent(spec.observation_layout), ENV, "quick",

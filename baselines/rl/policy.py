@@ -1,7 +1,7 @@
 """A trained policy: its files, their safe loading, and the ``sb3`` agent acting with it.
 
 * :class:`SB3Agent` / :func:`make_sb3` — a trained policy behind the batched ``predict``
-  protocol of :mod:`fblin_gym.benchmark.agents`, in plant units (``make_sb3`` is the
+  protocol of :mod:`fblin_gym.benchmark.open_loop`, in plant units (``make_sb3`` is the
   registry factory of the ``sb3`` agent).
 * :func:`load_sb3_agent` — the policy rebuilt from JSON and plain tensors (no pickle is
   ever loaded).

@@ -2,7 +2,7 @@
 
 Data are collected in open loop through the native vector environment: each
 sub-environment replays one realisation of a full random-phase multisine as the plant
-input (:class:`~fblin_gym.benchmark.agents.ReplayAgent`); the measured output is the
+input (:class:`~fblin_gym.benchmark.open_loop.ReplayAgent`); the measured output is the
 environment's noisy measurement.  The pure chain :func:`fblin_gym.ident.identify` turns the
 data into a PNLSS model.  The experiment's sizes and the model structure are the task's
 :meth:`~fblin_gym.envs.spec.TaskSpec.ident_protocol` (built-in tasks: thesis 3.2.1 and 4.1;
@@ -18,7 +18,7 @@ import numpy as np
 from ..envs.registration import env_spec
 from ..envs.spec import IdentProtocol
 from ..signals import full_lines, multisine
-from .agents import ReplayAgent
+from .open_loop import ReplayAgent
 from .results import provenance
 from .rollout import make_vec, rollout
 

@@ -39,7 +39,7 @@ from ..analysis import (
 )
 from ..envs.registration import env_spec
 from ..envs.spec import Protocol, TaskSpec
-from .agents import OpenLoopAgent
+from .open_loop import OpenLoopAgent
 from .results import RESULT_FORMAT, provenance
 from .rollout import Rollout, make_vec, rollout
 

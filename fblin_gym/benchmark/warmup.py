@@ -60,7 +60,7 @@ def warm_up(agent_factory, spec, env_kwargs: dict | None = None, notice: bool = 
     Runs the agent and open loop on one sub-environment for two outer periods of a short
     multisine (the same kernels as the protocol, a few hundred samples).
     """
-    from .agents import OpenLoopAgent
+    from .open_loop import OpenLoopAgent
     from .rollout import make_vec, rollout
 
     env_kwargs = dict(env_kwargs or {})
