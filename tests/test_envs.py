@@ -405,3 +405,14 @@ def test_rollout_takes_a_vector_env_an_id_or_a_spec():
         rollout(agent, other)
     with pytest.raises(ValueError, match="unknown environment id"):
         rollout(agent, "fblin_gym/Nope-v0", 1)
+
+
+def test_env_name_and_module_prefix_of_an_id():
+    from fblin_gym.envs.registration import env_name, split_module_prefix
+
+    assert env_name("fblin_gym/DuffingIdeal-v0") == "DuffingIdeal-v0"
+    assert env_name("my.pkg:ns/Beam-v3") == env_name("Beam-v3") == "Beam-v3"
+    assert split_module_prefix("my.pkg:ns/Beam-v3") == ("my.pkg", "ns/Beam-v3")
+    assert split_module_prefix("ns/Beam-v3") == (None, "ns/Beam-v3")
+    with pytest.raises(ValueError, match="module:ns/Name-vN"):
+        split_module_prefix("a:b:c")

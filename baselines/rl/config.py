@@ -22,6 +22,7 @@ from pathlib import Path
 import fblin_gym.envs  # noqa: F401  (registers the environments)
 from fblin_gym.agents import config_tags
 from fblin_gym.envs import env_spec
+from fblin_gym.envs.registration import env_name
 from fblin_gym.envs.wrappers import ACTION_MODES
 
 __all__ = ["ALGOS", "OBSERVERS", "REPO_ROOT", "RUNS_DIR", "TRAINED_DIR", "TRAIN_SEED_OFFSET",
@@ -231,11 +232,6 @@ def _load_config_args(path: str, cls) -> dict:
     return data
 
 
-def env_short(env_id: str) -> str:
-    """``fblin_gym/DuffingIdeal-v0`` → ``duffingideal``."""
-    return env_id.split("/")[-1].split("-")[0].lower()
-
-
 def run_name(algo: str, args: CommonArgs) -> str:
     """``{algo}[-{tag}][_abs|_res-{base}[-{config}]][_obs-{observer}]_{env}_s{seed}``.
 
@@ -253,7 +249,8 @@ def run_name(algo: str, args: CommonArgs) -> str:
         parts.append("-".join([f"res-{args.base_agent}", *config_tags(cfg)]))
     if args.observer:
         parts.append(f"obs-{args.observer.replace('+', '-')}")
-    return "_".join([*parts, env_short(args.env_id), f"s{args.seed}"])
+    env = env_name(args.env_id).split("-")[0].lower()  # fblin_gym/DuffingIdeal-v0 → duffingideal
+    return "_".join([*parts, env, f"s{args.seed}"])
 
 
 

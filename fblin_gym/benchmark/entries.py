@@ -48,6 +48,7 @@ from pathlib import Path
 from types import MappingProxyType
 
 from ..agents import get_agent, make_agent
+from ..envs.registration import env_name
 from .outputs import file_sha256
 from .results import read_json, to_jsonable, write_json_atomic
 
@@ -55,10 +56,6 @@ __all__ = ["Entry", "entry_settings", "load_entries", "record_path", "run_entrie
            "run_entry", "training_info"]
 
 ENTRIES_FORMAT = "fblin_gym.entries"
-
-
-def _short(env_id: str) -> str:
-    return env_id.split(":")[-1].split("/")[-1]
 
 
 @dataclass(frozen=True)
@@ -123,7 +120,7 @@ def load_entries(path) -> tuple[Entry, ...]:
 
 def record_path(entry: Entry, results, quick: bool = False) -> Path:
     """``<results>/<env-short>__<label>[__quick].json``."""
-    return Path(results) / f"{_short(entry.env_id)}__{entry.label}" \
+    return Path(results) / f"{env_name(entry.env_id)}__{entry.label}" \
         f"{'__quick' if quick else ''}.json"
 
 

@@ -47,11 +47,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .._atomic import atomic_output
+from ..envs.registration import env_name
 from .results import RESULT_FORMAT, read_json
 
 __all__ = ["LINEAR_DYNAMICS_TOLERANCE_DB", "MAX_CLIPPED_PCT", "MAX_EFFORT_RATIO",
            "QUICK_CHECK_FIELDS", "RANKING_RULES", "REQUIRED_FIELDS", "Row",
-           "compare_quick_check", "env_short", "get_field", "group_rows", "load_records",
+           "compare_quick_check", "get_field", "group_rows", "load_records",
            "page_name", "quick_check_values", "render", "validate_record", "write_pages"]
 
 LINEAR_DYNAMICS_TOLERANCE_DB = 3.0
@@ -131,15 +132,10 @@ _FLAG = "⚠"
 _MISSING = object()
 
 
-def env_short(env_id: str) -> str:
-    """``fblin_gym/Duffing-v0`` → ``Duffing-v0`` (file names of records and pages)."""
-    return str(env_id).split(":")[-1].split("/")[-1]
-
-
 def page_name(env_id: str) -> str:
     """Sanitised page file name of an id: letters, digits, ``.``, ``-``, ``_`` only."""
     stem = "".join(c if c.isascii() and (c.isalnum() or c in "-_.") else "_"
-                   for c in env_short(env_id)).lstrip(".") or "env"
+                   for c in env_name(env_id)).lstrip(".") or "env"
     return f"{stem[:100]}.md"
 
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..envs import fused as fused_mod
 from ..envs.core import INFO_KEYS, LureVectorEnv
-from ..envs.registration import env_spec, split_env_id
+from ..envs.registration import env_spec, split_module_prefix
 from ..envs.spec import TaskSpec
 
 __all__ = ["Rollout", "make_vec", "rollout"]
@@ -95,7 +95,7 @@ def make_vec(env, n_envs: int, **overrides):
     if isinstance(env, TaskSpec):
         return LureVectorEnv(env, num_envs=n_envs, **overrides)
     env_spec(env)  # clear error for an unknown id, imports "module:" first
-    _, name = split_env_id(env)
+    _, name = split_module_prefix(env)
     return gym.make_vec(name, num_envs=n_envs, vectorization_mode="vector_entry_point",
                         **overrides)
 

@@ -19,8 +19,9 @@ import gymnasium as gym
 
 from .spec import TaskSpec
 
-__all__ = ["ENTRY_POINT", "VECTOR_ENTRY_POINT", "benchmark_ids", "env_spec", "register_all",
-           "register_env", "register_spec", "registered_ids", "split_env_id"]
+__all__ = ["ENTRY_POINT", "VECTOR_ENTRY_POINT", "benchmark_ids", "env_name", "env_spec",
+           "register_all", "register_env", "register_spec", "registered_ids",
+           "split_module_prefix"]
 
 ENTRY_POINT = "fblin_gym.envs.core:LureEnv"
 VECTOR_ENTRY_POINT = "fblin_gym.envs.core:LureVectorEnv"
@@ -73,8 +74,12 @@ def register_all() -> None:
             register_spec(spec)
 
 
-def split_env_id(env_id: str) -> tuple[str | None, str]:
-    """``"pkg.mod:ns/Name-v0"`` → ``("pkg.mod", "ns/Name-v0")``; no module → ``(None, id)``."""
+def split_module_prefix(env_id: str) -> tuple[str | None, str]:
+    """``"pkg.mod:ns/Name-v0"`` → ``("pkg.mod", "ns/Name-v0")``; no module → ``(None, id)``.
+
+    Separates the module Gymnasium imports first; the namespace stays in the id (compare
+    :func:`env_name`).
+    """
     if not isinstance(env_id, str) or not env_id:
         raise TypeError(f"env_id must be a non-empty string, got {env_id!r}")
     module, sep, name = env_id.partition(":")
@@ -84,6 +89,15 @@ def split_env_id(env_id: str) -> tuple[str | None, str]:
                              f"{env_id!r}")
         return module, name
     return None, env_id
+
+
+def env_name(env_id: str) -> str:
+    """``"pkg.mod:ns/Name-v0"`` or ``"ns/Name-v0"`` → ``"Name-v0"``: module and namespace off.
+
+    The short name of a task in file and folder names (records, leaderboard pages, RL
+    runs); unlike :func:`split_module_prefix` it keeps neither part.
+    """
+    return str(env_id).split(":")[-1].split("/")[-1]
 
 
 def registered_ids(tag: str | None = None) -> list[str]:
@@ -116,7 +130,7 @@ def env_spec(env_id) -> TaskSpec:
     """
     if isinstance(env_id, TaskSpec):
         return env_id
-    module, name = split_env_id(env_id)
+    module, name = split_module_prefix(env_id)
     if module is not None:
         try:
             importlib.import_module(module)
@@ -180,7 +194,7 @@ def register_env(env_id: str, plant=None, like: str | TaskSpec = "fblin_gym/Duff
     from ..systems.family import PlantFamily
 
     base = env_spec(like)
-    _, name = split_env_id(env_id)
+    _, name = split_module_prefix(env_id)
     if name != env_id:
         raise ValueError(f"register_env takes a plain id ('ns/Name-vN'), got {env_id!r}")
     spec_fields = {"protocols", "ident", "tuning", "tags", "default_model", "ideal",
