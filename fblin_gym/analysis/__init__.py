@@ -1,5 +1,6 @@
 """Frequency-domain analysis of periodic experiments (pure numerics)."""
 
+from ..systems.frf import state_space_frf
 from .distortion import (
     POWER_FLOOR,
     DistortionAnalysis,
@@ -8,7 +9,6 @@ from .distortion import (
     distortion_analysis,
     linear_dynamics_deviation,
     power_db,
-    state_space_frf,
     summarise,
     suppression,
 )

@@ -37,7 +37,6 @@ __all__ = [
     "distortion_analysis",
     "linear_dynamics_deviation",
     "power_db",
-    "state_space_frf",
     "summarise",
     "suppression",
 ]
@@ -543,7 +542,8 @@ def linear_dynamics_deviation(analysis: DistortionAnalysis, G_target, band) -> f
     analysis : DistortionAnalysis
     G_target : ndarray of complex, shape (n_excited,)
         Target FRF at ``analysis.lines.excited`` (all excited lines, not only the band's),
-        e.g. from :func:`state_space_frf` at ``analysis.freqs[analysis.lines.excited]``.
+        e.g. from :func:`fblin_gym.systems.frf.state_space_frf` at
+        ``analysis.freqs[analysis.lines.excited]``.
     band : tuple of float
         ``(f_lo, f_hi)`` [Hz].
 
@@ -565,36 +565,3 @@ def linear_dynamics_deviation(analysis: DistortionAnalysis, G_target, band) -> f
         raise ValueError(f"band {tuple(band)} contains no excited line")
     ratio = np.abs(analysis.frf[m]) / np.abs(G[m])
     return float(np.max(np.abs(20.0 * np.log10(np.maximum(ratio, math.sqrt(POWER_FLOOR))))))
-
-
-def state_space_frf(A, B, C, D: float, dt: float, freqs) -> np.ndarray:
-    """FRF ``C (zI − A)⁻¹ B + D`` of a discrete SISO state-space model at ``z = e^{j2πf·dt}``.
-
-    Parameters
-    ----------
-    A : ndarray, shape (n, n)
-    B : ndarray, shape (n,)
-    C : ndarray, shape (n,)
-    D : float
-    dt : float
-        Sample time [s] (> 0).
-    freqs : ndarray, shape (m,)
-        Frequencies [Hz].
-
-    Returns
-    -------
-    ndarray of complex, shape (m,)
-    """
-    if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be finite and > 0, got {dt}")
-    A = np.asarray(A, dtype=np.float64)
-    n = A.shape[0]
-    if A.shape != (n, n):
-        raise ValueError(f"A must be square, got shape {A.shape}")
-    B = np.asarray(B, dtype=np.float64).reshape(n)
-    C = np.asarray(C, dtype=np.float64).reshape(n)
-    f = np.atleast_1d(np.asarray(freqs, dtype=np.float64))
-    z = np.exp(2j * np.pi * f * dt)
-    M = z[:, None, None] * np.eye(n) - A
-    x = np.linalg.solve(M, np.broadcast_to(B.astype(np.complex128), (f.size, n))[..., None])
-    return x[..., 0] @ C + float(D)

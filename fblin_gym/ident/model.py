@@ -21,6 +21,7 @@ import numpy as np
 
 from .._validate import as_float
 from ..systems.basis import Basis, as_basis
+from ..systems.frf import state_space_frf
 from ..systems.lure import _as_matrix, _real_array
 
 __all__ = ["PNLSSModel"]
@@ -154,10 +155,10 @@ class PNLSSModel:
         return self.transform(T)
 
     def frf(self, freqs) -> np.ndarray:
-        """Frequency response of the linear part, ``C (zI - A)^-1 B + D`` at ``freqs`` [Hz]."""
-        z = np.exp(2j * np.pi * np.asarray(freqs, dtype=np.float64) * self.dt)
-        n = self.order
-        out = np.empty(z.shape, dtype=np.complex128)
-        for i, zi in np.ndenumerate(z):
-            out[i] = self.C @ np.linalg.solve(zi * np.eye(n) - self.A, self.B) + self.D
-        return out
+        """Frequency response of the linear part, ``C (zI - A)^-1 B + D`` at ``freqs`` [Hz].
+
+        :func:`fblin_gym.systems.frf.state_space_frf` at ``z = e^{j2πf·dt}``; the result has
+        the shape of ``freqs``.
+        """
+        f = np.asarray(freqs, dtype=np.float64)
+        return state_space_frf(self.A, self.B, self.C, self.D, self.dt, f.ravel()).reshape(f.shape)

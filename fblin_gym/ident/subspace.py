@@ -37,6 +37,8 @@ import numpy as np
 from scipy.linalg import qr, svd
 from scipy.optimize import least_squares
 
+from ..systems.frf import transfer_function
+
 __all__ = ["frf", "parametric_bla", "refine_lm", "subspace", "weighted_cost"]
 
 
@@ -108,9 +110,7 @@ def frf(A, B, C, D, freqs, fs: float) -> np.ndarray:
     ndarray of complex, shape (F,)
     """
     A, B, C, D = _check_abcd(A, B, C, D)
-    z = _z(freqs, fs)
-    v, _ = _resolvent(A, B, C, z)
-    return v @ C + D
+    return transfer_function(A, B, C, D, _z(freqs, fs))
 
 
 def weighted_cost(A, B, C, D, G, freqs, fs: float, var=None) -> float:
