@@ -1883,12 +1883,11 @@ def test_atomic_writers_share_permissions(tmp_path):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o755, name
 
 
-@needs_sb3
 def test_rl_artefact_writer_follows_the_umask_like_the_package(tmp_path):
-    from baselines.rl.policy import atomic_write_text
+    from fblin_gym.benchmark.runs import write_run_config
 
     with _umask(0o027):
-        atomic_write_text(tmp_path / "config.json", "{}")
+        write_run_config(tmp_path, {})
         with atomic_output(tmp_path / "ref.json") as fh:
             fh.write("{}")
     assert stat.S_IMODE((tmp_path / "config.json").stat().st_mode) == \

@@ -24,13 +24,14 @@ from baselines.rl import train_ppo, train_sac, train_td3
 from baselines.rl.callbacks import DistortionEvalCallback, ProgressCallback
 from baselines.rl.config import parse_args
 from baselines.rl.observers import ObsNormaliser, build_observer, observer_factory
-from baselines.rl.policy import FORMAT, save_artifacts
+from baselines.rl.policy import save_artifacts
 from baselines.rl.train_env import make_train_env
 from baselines.rl.training import planned_timesteps, zero_init_policy
 from baselines.rl.vec_env import LureSB3VecEnv
 from fblin_gym.agents import make_agent
 from fblin_gym.benchmark.protocol import evaluate
 from fblin_gym.benchmark.rollout import rollout
+from fblin_gym.benchmark.runs import RUN_FORMAT
 from fblin_gym.envs import env_spec
 from fblin_gym.envs.wrappers import (
     MeasurementHistory,
@@ -446,7 +447,7 @@ def test_learning_curves_csv_png_and_leaderboard_link(tmp_path):
         evals = [{"step": s, "d_tot": -40.0 - s / 1e5 - seed, "linear_tracking_error_pct":
                   2.0 / (1 + s / 1e5), "wall_seconds": s / 1e3} for s in (0, 100000, 200000)]
         d.joinpath("config.json").write_text(json.dumps({
-            "format": FORMAT, "algo": "ppo", "env_id": REAL,
+            "format": RUN_FORMAT, "algo": "ppo", "env_id": REAL,
             "action": {"mode": "residual", "scale": 0.05},
             "base": {"agent": "fl-physics", "model": None, "config": {}},
             "observer": {"kind": "ukf-err"}, "args": {"seed": seed}, "timesteps": 200000,

@@ -8,19 +8,13 @@
 * :func:`save_artifacts` — atomic saving of a run's files.
 
 Artefacts of one run, in ``runs/rl/{run}/`` by default (``--out-dir
-baselines/trained/{run}`` to commit one)::
-
-    model.zip           SB3 model (algorithm, policy weights)
-    vecnormalize.json   observation statistics (ObsNormaliser.to_dict)
-    config.json         Args, action mapping, base law, observer, versions, wall time,
-                        validations (the learning curve)
-    progress.csv        SB3's training log (in the log folder, default the run folder)
+baselines/trained/{run}`` to commit one): the run-folder format of
+:mod:`fblin_gym.benchmark.runs` (``model.zip``, ``vecnormalize.json``, ``config.json``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import zipfile
 from pathlib import Path
@@ -29,6 +23,15 @@ import gymnasium as gym
 import numpy as np
 
 from fblin_gym._validate import as_float
+from fblin_gym.benchmark.runs import (
+    MODEL_FILE,
+    NORMALISER_FILE,
+    RUN_FORMAT,
+    read_run_config,
+    read_run_json,
+    write_normaliser,
+    write_run_config,
+)
 from fblin_gym.envs import env_spec
 from fblin_gym.envs.wrappers import ACTION_MODES, ResidualLaw
 
@@ -36,12 +39,9 @@ from .config import ALGOS, CommonArgs
 from .observers import ObsNormaliser, build_observer
 from .train_env import make_base_factory
 
-__all__ = ["FORMAT", "FORMATS", "SB3Agent", "atomic_write_text", "deterministic_actions",
+__all__ = ["SB3Agent", "deterministic_actions",
            "load_sb3_agent", "make_sb3", "policy_spec", "save_artifacts", "versions"]
 
-FORMAT = "fblin_gym.sb3/2"
-"""config.json format; version 2 adds ``base`` and ``observer`` (version 1 still loads)."""
-FORMATS = ("fblin_gym.sb3/1", FORMAT)
 
 
 def deterministic_actions(policy, obs: np.ndarray) -> np.ndarray:
@@ -175,22 +175,6 @@ class SB3Agent:
         return rec() if rec is not None else {}
 
 
-def _read_json(path: Path, what: str) -> dict:
-    from fblin_gym._files import parse_json, read_limited
-
-    if not path.exists():
-        raise ValueError(f"{what} not found: {path} (expected beside model.zip)")
-    raw = read_limited(path, 16 * 1024 * 1024, what)
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{what} {path} is not UTF-8 text: {exc}") from None
-    data = parse_json(text, f"{what} {path}")
-    if not isinstance(data, dict):
-        raise ValueError(f"{what} {path} must hold a JSON object")
-    return data
-
-
 MAX_ZIP_MEMBER_BYTES = 64 * 1024 * 1024
 """Largest ``policy.pth`` read from a model zip."""
 
@@ -315,13 +299,10 @@ def load_sb3_agent(model_path, spec, n_envs: int) -> SB3Agent:
     """
     path = Path(model_path)
     if path.is_dir():
-        path = path / "model.zip"
+        path = path / MODEL_FILE
     if not path.exists():
         raise ValueError(f"model file not found: {path}")
-    cfg = _read_json(path.parent / "config.json", "run configuration")
-    if cfg.get("format") not in FORMATS:
-        raise ValueError(f"{path.parent / 'config.json'}: format {cfg.get('format')!r} is not "
-                         f"one of {list(FORMATS)}")
+    cfg = read_run_config(path.parent)
     try:
         algo = cfg["algo"]
         mode, scale = cfg["action"]["mode"], cfg["action"]["scale"]
@@ -334,8 +315,8 @@ def load_sb3_agent(model_path, spec, n_envs: int) -> SB3Agent:
     if algo not in ALGOS:
         raise ValueError(f"{path.parent / 'config.json'}: algo must be one of {list(ALGOS)}, "
                          f"got {algo!r}")
-    norm = ObsNormaliser.from_dict(_read_json(path.parent / "vecnormalize.json",
-                                              "observation statistics"))
+    norm = ObsNormaliser.from_dict(read_run_json(path.parent / NORMALISER_FILE,
+                                                 "observation statistics"))
     spec = env_spec(spec)
     base_cfg, obs_cfg = cfg.get("base"), cfg.get("observer")
     try:
@@ -392,14 +373,6 @@ def make_sb3(spec, n_envs: int, model=None, *, torch_threads: int = 1) -> SB3Age
     return load_sb3_agent(model, spec, n_envs)
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (the package's permissions)."""
-    from fblin_gym._atomic import atomic_output
-
-    with atomic_output(path, "w") as fh:
-        fh.write(text)
-
-
 def versions() -> dict:
     """Versions of the libraries a trained model depends on."""
     import stable_baselines3
@@ -416,21 +389,22 @@ def save_artifacts(out_dir: Path, model, normaliser: ObsNormaliser, args: Common
                    algo: str, extra: dict | None = None) -> None:
     """Write ``model.zip``, ``vecnormalize.json``, ``config.json`` (each atomically).
 
-    ``config.json`` is written last, so a folder whose config says ``"status": "done"``
-    holds a complete run.  It names the base law and the observer (``base``,
-    ``observer``): the ``sb3`` agent rebuilds them from these entries.
+    In the format of :mod:`fblin_gym.benchmark.runs`.  ``config.json`` is written last, so
+    a folder whose config says ``"status": "done"`` holds a complete run.  It names the
+    base law and the observer (``base``, ``observer``): the ``sb3`` agent rebuilds them
+    from these entries.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = out_dir / "model.tmp.zip"
     model.save(tmp, exclude=["replay_buffer"])
-    os.replace(tmp, out_dir / "model.zip")
-    atomic_write_text(out_dir / "vecnormalize.json", json.dumps(normaliser.to_dict()))
-    cfg = {"format": FORMAT, "algo": algo, "env_id": args.env_id,
+    os.replace(tmp, out_dir / MODEL_FILE)
+    write_normaliser(out_dir, normaliser.to_dict())
+    cfg = {"format": RUN_FORMAT, "algo": algo, "env_id": args.env_id,
            "env_kwargs": args.env_kwargs(),
            "action": {"mode": args.action_mode, "scale": float(args.action_scale)},
            "base": args.base_spec(), "observer": args.observer_spec(),
            "policy": policy_spec(algo, dataclasses.asdict(args)),
            "obs_dim": normaliser.obs_dim, "args": dataclasses.asdict(args),
            "versions": versions(), **(extra or {})}
-    atomic_write_text(out_dir / "config.json", json.dumps(cfg, indent=1) + "\n")
+    write_run_config(out_dir, cfg)

@@ -10,15 +10,23 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
 import time
 from pathlib import Path
 
+from fblin_gym.benchmark.runs import (
+    CONFIG_FILE,
+    MODEL_FILE,
+    NORMALISER_FILE,
+    PROGRESS_FILE,
+    read_run_json,
+    write_run_config,
+)
+
 from .callbacks import DistortionEvalCallback, ProgressCallback, record_scores
 from .config import ALGOS, RUNS_DIR, CommonArgs, run_name, train_seed
 from .observers import ObsNormaliser
-from .policy import atomic_write_text, load_sb3_agent, save_artifacts
+from .policy import load_sb3_agent, save_artifacts
 from .train_env import make_train_env
 
 __all__ = ["planned_timesteps", "train", "zero_init_policy"]
@@ -82,7 +90,7 @@ def _print_config(args: CommonArgs, algo: str, name: str, out_dir: Path, log_dir
         f" ({args.total_timesteps} rounded up to whole rollouts)")
     print(f"  steps to run       = {planned}{note}")
     print(f"  artefacts          → {out_dir}/" + ("" if args.out_dir else "  (default)"))
-    print(f"  training log       → {log_dir}/progress.csv"
+    print(f"  training log       → {log_dir}/{PROGRESS_FILE}"
           + ("" if args.log_dir else "  (default)"), flush=True)
 
 
@@ -98,9 +106,9 @@ def _print_summary(cfg: dict, out_dir: Path, log_dir: Path) -> None:
               f"{fin.get('suppression_tot', float('nan')):.2f} dB, tracking "
               f"{fin['linear_tracking_error_pct']:.3g} %, lin.-dyn. deviation "
               f"{fin['linear_dynamics_deviation_db']:.2f} dB")
-    for f in ("model.zip", "vecnormalize.json", "config.json"):
+    for f in (MODEL_FILE, NORMALISER_FILE, CONFIG_FILE):
         print(f"   artefact: {out_dir / f}")
-    print(f"   log:      {log_dir / 'progress.csv'}", flush=True)
+    print(f"   log:      {log_dir / PROGRESS_FILE}", flush=True)
 
 
 def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=None) -> dict:
@@ -165,7 +173,7 @@ def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=N
         if args.final_eval:
             from fblin_gym.benchmark.protocol import evaluate
 
-            ev = evaluate(lambda spec, n: load_sb3_agent(out_dir / "model.zip", spec, n),
+            ev = evaluate(lambda spec, n: load_sb3_agent(out_dir / MODEL_FILE, spec, n),
                           args.env_id, "quick")
             final = record_scores(ev.record)
         extra = {"status": "done", "run": name, "timesteps": int(model.num_timesteps),
@@ -174,8 +182,8 @@ def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=N
                  "wall_seconds": time.perf_counter() - t0,
                  "steps_per_second": int(model.num_timesteps) / train_seconds}
         # rewrite the config of the selected policy (its files are already in place)
-        cfg = json.loads((out_dir / "config.json").read_text())
+        cfg = read_run_json(out_dir / CONFIG_FILE, "run configuration")
         cfg.update(extra)
-        atomic_write_text(out_dir / "config.json", json.dumps(cfg, indent=1) + "\n")
+        write_run_config(out_dir, cfg)
     _print_summary(cfg, out_dir, log_dir)
     return cfg

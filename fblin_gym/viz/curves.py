@@ -24,13 +24,13 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import math
 from collections import defaultdict
 from pathlib import Path
 
 from ..agents import config_tags
 from ..benchmark.leaderboard import page_name
+from ..benchmark.runs import find_run_config
 from .distortion import save_figure
 from .style import new_figure, style_context
 
@@ -41,8 +41,6 @@ CSV_FIELDS = ("env_id", "group", "run", "algo", "seed", "step", "d_tot_db",
               "linear_tracking_error_pct", "wall_seconds", "total_timesteps",
               "train_seconds")
 """Columns of the curve CSV (one row per validation of a run)."""
-
-_MAX_CONFIG_BYTES = 16 * 1024 * 1024
 
 
 def run_group(cfg: dict) -> str:
@@ -70,19 +68,15 @@ def run_group(cfg: dict) -> str:
 
 
 def load_run(folder) -> dict | None:
-    """The learning-curve data of a run folder (``config.json``), or None if not a run."""
+    """The learning-curve data of a run folder (:mod:`fblin_gym.benchmark.runs`), or None.
+
+    None if the folder holds no run configuration, or one without validations.
+    """
     path = Path(folder)
     if path.is_file():
         path = path.parent
-    cfg_path = path / "config.json"
-    if not cfg_path.is_file() or cfg_path.stat().st_size > _MAX_CONFIG_BYTES:
-        return None
-    try:
-        cfg = json.loads(cfg_path.read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
-        return None
-    if not str(cfg.get("format", "")).startswith("fblin_gym.sb3") or not cfg.get(
-            "evaluations"):
+    cfg = find_run_config(path)
+    if cfg is None or not cfg.get("evaluations"):
         return None
     args = cfg.get("args") or {}
     return {"env_id": cfg.get("env_id"), "run": path.name, "algo": cfg.get("algo"),
