@@ -439,6 +439,21 @@ def _identify_from_data(args, basis):
         f"{Path(args.data).name}"
 
 
+def _data_settings(args, basis, env_kw: dict) -> tuple[dict, str]:
+    """Settings (the run folder's key) and name of ``identify --data FILE``."""
+    if env_kw:
+        raise UserError("--env applies to identification through an environment, not to "
+                        "--data")
+    from .benchmark.outputs import file_sha256
+
+    if not Path(args.data).exists():
+        raise UserError(f"--data {args.data}: the file does not exist")
+    settings = {"data_sha256": file_sha256(args.data), "order": args.order,
+                "basis": None if basis is None else list(basis.labels),
+                "validation": args.validation, "env_id": args.env_id}
+    return settings, Path(args.data).stem
+
+
 def cmd_identify(args) -> int:
     """``fblin-gym identify``: from an environment or from a data file."""
     from .benchmark.outputs import default_run_dir, prepare_output
@@ -448,17 +463,7 @@ def cmd_identify(args) -> int:
     basis = _basis_arg(args)
     env_kw = _parse_kv(args.env, "--env")
     if args.data is not None:
-        if env_kw:
-            raise UserError("--env applies to identification through an environment, not to "
-                            "--data")
-        from .benchmark.outputs import file_sha256
-
-        if not Path(args.data).exists():
-            raise UserError(f"--data {args.data}: the file does not exist")
-        settings = {"data_sha256": file_sha256(args.data), "order": args.order,
-                    "basis": None if basis is None else list(basis.labels),
-                    "validation": args.validation, "env_id": args.env_id}
-        name = Path(args.data).stem
+        settings, name = _data_settings(args, basis, env_kw)
     else:
         spec = _spec(args.env_id)
         spec_o = _overridden(spec, env_kw)

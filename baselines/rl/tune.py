@@ -151,6 +151,37 @@ def _fields(params: dict) -> dict:
     return out
 
 
+def _run_workers(a, argv: list[str] | None) -> None:
+    """The driver of ``--workers``/``--ray``: ``a.workers`` workers optimise the study."""
+    base_argv = list(argv if argv is not None else sys.argv[1:])
+    tasks = [["--worker-index", str(i), *base_argv] for i in range(a.workers)]
+    for oc in run_tasks(_worker, tasks, parallel=a.ray, address=a.address,
+                        max_parallel=a.workers if a.ray else None, desc="workers"):
+        if not oc.ok:
+            print(f"worker {oc.index} failed: {oc.error_type}: {oc.error_message}", flush=True)
+
+
+def _searched_space(a, base) -> dict:
+    """The search space of ``a.algo``, reduced to ``--only``'s fields if given."""
+    space = search_space(a.algo, float(a.scale_centre or base.action_scale))
+    if not a.only:
+        return space
+    keep = [k.strip() for k in a.only.split(",") if k.strip()]
+    unknown = sorted(set(keep) - set(space))
+    if unknown:
+        raise SystemExit(f"--only: {unknown} not in the search space {sorted(space)}")
+    return {k: v for k, v in space.items() if k in keep}
+
+
+def _trial_record(t) -> dict:
+    """One trial of the search record."""
+    return {"number": t.number, "state": t.state.name, "value": t.value, "params": t.params,
+            "validations": {str(k): v for k, v in sorted(t.intermediate_values.items())},
+            "user_attrs": t.user_attrs,
+            "seconds": (t.datetime_complete - t.datetime_start).total_seconds()
+            if t.datetime_complete and t.datetime_start else None}
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run (or resume) a study and write the chosen configuration and the search record."""
     import optuna
@@ -204,14 +235,7 @@ def main(argv: list[str] | None = None) -> dict:
     if a.address and not a.ray:
         ap.error("--address needs --ray")
     if a.worker_index is None and (a.workers > 1 or a.ray):
-        # the driver: N workers optimise, then this process writes the config and record
-        base_argv = list(argv if argv is not None else sys.argv[1:])
-        tasks = [["--worker-index", str(i), *base_argv] for i in range(a.workers)]
-        for oc in run_tasks(_worker, tasks, parallel=a.ray, address=a.address,
-                            max_parallel=a.workers if a.ray else None, desc="workers"):
-            if not oc.ok:
-                print(f"worker {oc.index} failed: {oc.error_type}: {oc.error_message}",
-                      flush=True)
+        _run_workers(a, argv)  # the driver: then this process writes the config and record
     if rest and rest[0] == "--":
         rest = rest[1:]
     mod = SCRIPTS[a.algo]
@@ -224,13 +248,7 @@ def main(argv: list[str] | None = None) -> dict:
     study_name = a.study or out.stem
     work = RUNS_DIR / "tune" / study_name
     work.mkdir(parents=True, exist_ok=True)
-    space = search_space(a.algo, float(a.scale_centre or base.action_scale))
-    if a.only:
-        keep = [k.strip() for k in a.only.split(",") if k.strip()]
-        unknown = sorted(set(keep) - set(space))
-        if unknown:
-            raise SystemExit(f"--only: {unknown} not in the search space {sorted(space)}")
-        space = {k: v for k, v in space.items() if k in keep}
+    space = _searched_space(a, base)
     sampler = optuna.samplers.TPESampler(seed=a.seed + (a.worker_index or 0),
                                          n_startup_trials=a.startup_trials)
     # no pruning at the first two validations (step 0 is the base law for every trial, and
@@ -282,15 +300,7 @@ def main(argv: list[str] | None = None) -> dict:
                        callbacks=[stop_at_budget])
     if a.worker_index is not None:
         return {"worker": a.worker_index}
-    trials = []
-    for t in study.trials:
-        trials.append({
-            "number": t.number, "state": t.state.name, "value": t.value,
-            "params": t.params,
-            "validations": {str(k): v for k, v in sorted(t.intermediate_values.items())},
-            "user_attrs": t.user_attrs,
-            "seconds": (t.datetime_complete - t.datetime_start).total_seconds()
-            if t.datetime_complete and t.datetime_start else None})
+    trials = [_trial_record(t) for t in study.trials]
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not done:
         raise SystemExit("no trial completed")

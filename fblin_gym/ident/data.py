@@ -727,35 +727,41 @@ def _uniform_fs(t: np.ndarray, where: str) -> float:
     return 1.0 / step
 
 
-def _load_csv(fh, path: Path, fs, period) -> dict:
-    text = io.TextIOWrapper(fh, encoding="utf-8-sig", newline="")
-    try:
-        names, delim, _ = _csv_header(text)
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{path} is not a UTF-8 text file ({exc})") from None
-    alias = {"realization": "realisation"}
-    names = [alias.get(n, n) for n in names]
-    known = ("u", "y", "t", "realisation", "role")
-    cols = {}
+# The CSV columns: header name → whether it is required (the others are optional).  Header
+# names are case-insensitive; _CSV_ALIASES maps alternative spellings; column 'role' holds
+# _CSV_ROLES' words, read as their codes (anything else as -1).
+_CSV_COLUMNS = {"u": True, "y": True, "t": False, "realisation": False, "role": False}
+_CSV_ALIASES = {"realization": "realisation"}
+_CSV_ROLES = {"est": 0.0, "val": 1.0}
+_CSV_LABELS = ("t", "realisation")  # columns that must be finite wherever they are given
+_CSV_SIGNALS = ("u", "y", "t")  # columns of a record
+
+
+def _csv_columns(names: list[str], path: Path) -> dict[str, int]:
+    """Column index of every known column in the header, in header order."""
+    cols: dict[str, int] = {}
     for i, n in enumerate(names):
-        if n in known:
+        if n in _CSV_COLUMNS:
             if n in cols:
                 raise ValueError(f"{path}: column {n!r} appears twice in the header {names}")
             cols[n] = i
-    for key in ("u", "y"):
+    for key in (k for k, required in _CSV_COLUMNS.items() if required):
         if key not in cols:
             raise ValueError(f"{path}: missing column {key!r}; found columns {names}; a CSV data "
                              f"file needs a header row with columns u and y, optionally t, "
                              "realisation, role")
-    order = list(cols)
+    return cols
+
+
+def _csv_values(text, delim: str, cols: dict[str, int], path: Path) -> dict[str, np.ndarray]:
+    """The known columns of the data rows as float arrays."""
     converters = {}
     if "role" in cols:
-        codes = {"est": 0.0, "val": 1.0}
-        converters[cols["role"]] = lambda s: codes.get(s.strip().strip('"').lower(), -1.0)
+        converters[cols["role"]] = lambda s: _CSV_ROLES.get(s.strip().strip('"').lower(), -1.0)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "input contained no data"
-            data = np.loadtxt(text, delimiter=delim, usecols=[cols[n] for n in order],
+            data = np.loadtxt(text, delimiter=delim, usecols=list(cols.values()),
                               converters=converters, ndmin=2, comments="#", quotechar='"',
                               dtype=np.float64)
     except UnicodeDecodeError as exc:
@@ -765,27 +771,38 @@ def _load_csv(fh, path: Path, fs, period) -> dict:
                          "in each of the columns u, y, t, realisation") from None
     if data.shape[0] == 0:
         raise ValueError(f"{path}: no data rows after the header")
-    c = {n: data[:, j] for j, n in enumerate(order)}
+    return {n: data[:, j] for j, n in enumerate(cols)}
+
+
+def _csv_validation_rows(c: dict[str, np.ndarray], path: Path) -> np.ndarray:
+    """Rows of role 'val' (bool mask), after checking the role and label columns."""
+    rows = next(iter(c.values())).shape[0]
+    is_val = np.zeros(rows, dtype=bool)
     if "role" in c:
         bad = np.flatnonzero(c["role"] < 0)
         if bad.size:
             raise ValueError(f"{path}: column 'role' must be 'est' or 'val', data row "
                              f"{int(bad[0]) + 1} has another value")
-        is_val = c["role"] == 1
-    else:
-        is_val = np.zeros(data.shape[0], dtype=bool)
-    for key in ("t", "realisation"):
+        is_val = c["role"] == _CSV_ROLES["val"]
+    for key in _CSV_LABELS:
         if key in c:
             _check_finite(c[key], f"column {key!r}", f"{path}: ")
     if "realisation" in c and np.any(c["realisation"] != np.round(c["realisation"])):
         i = int(np.flatnonzero(c["realisation"] != np.round(c["realisation"]))[0])
         raise ValueError(f"{path}: column 'realisation' must hold integer labels, data row "
                          f"{i + 1} has {c['realisation'][i]!r}")
-    est = ~is_val
-    if not est.any():
+    if is_val.all():
         raise ValueError(f"{path}: no estimation rows (role 'est'); only validation rows")
+    return is_val
 
-    # estimation record (R, L), realisations ordered by label, rows in file order
+
+def _csv_records(c: dict[str, np.ndarray], is_val: np.ndarray, path: Path):
+    """The estimation and validation records of the CSV columns.
+
+    Estimation: (R, L), realisations ordered by label, rows in file order; validation:
+    (1, L), or None without validation rows.
+    """
+    est = ~is_val
     labels = c["realisation"][est] if "realisation" in c else np.zeros(int(est.sum()))
     uniq = np.unique(labels)
     groups = [np.flatnonzero(est)[labels == lab] for lab in uniq]
@@ -794,16 +811,18 @@ def _load_csv(fh, path: Path, fs, period) -> dict:
         desc = ", ".join(f"{int(lab)}: {n}" for lab, n in zip(uniq, lengths, strict=True))
         raise ValueError(f"{path}: the realisations must have records of equal length, got "
                          f"{desc} samples")
-    rec = {k: np.stack([c[k][g] for g in groups]) for k in ("u", "y", "t") if k in c}
-    rec_val = None
-    if is_val.any():
-        vi = np.flatnonzero(is_val)
-        if "realisation" in c and np.unique(c["realisation"][vi]).size > 1:
-            raise ValueError(f"{path}: validation rows (role 'val') must be one realisation, "
-                             f"got labels {np.unique(c['realisation'][vi]).tolist()}")
-        rec_val = {k: c[k][vi][None] for k in ("u", "y", "t") if k in c}
+    rec = {k: np.stack([c[k][g] for g in groups]) for k in _CSV_SIGNALS if k in c}
+    if not is_val.any():
+        return rec, None
+    vi = np.flatnonzero(is_val)
+    if "realisation" in c and np.unique(c["realisation"][vi]).size > 1:
+        raise ValueError(f"{path}: validation rows (role 'val') must be one realisation, "
+                         f"got labels {np.unique(c['realisation'][vi]).tolist()}")
+    return rec, {k: c[k][vi][None] for k in _CSV_SIGNALS if k in c}
 
-    # sample rate
+
+def _csv_fs(rec: dict, rec_val: dict | None, fs, path: Path) -> float:
+    """The sample rate: from the time stamps if any (checked against ``fs``), else ``fs``."""
     if "t" in rec:
         fs_t = _uniform_fs(rec["t"], f"{path}")
         if rec_val is not None and rec_val["t"].shape[-1] >= 2:
@@ -818,22 +837,40 @@ def _load_csv(fh, path: Path, fs, period) -> dict:
     if fs is None:
         raise ValueError(f"{path}: the sample rate is unknown: add a column t (time stamps) or "
                          "pass fs=... (Hz)")
+    return fs
 
-    # period
+
+def _csv_period(u_rec: np.ndarray, period, path: Path) -> int:
+    """The period: ``period`` (checked), or detected in ``u``."""
+    L = u_rec.shape[-1]
+    if period is not None:
+        if L % period:
+            raise ValueError(f"{path}: the record length {L} is not a multiple of "
+                             f"period={period}")
+        return period
+    N = _detect_period(u_rec, _CSV_PERIOD_RTOL, 2)
+    if N is None:
+        raise ValueError(f"{path}: no period found in u: no N >= 8 dividing the record length "
+                         f"{L} (with at least 2 periods) for which u repeats to "
+                         f"{_CSV_PERIOD_RTOL:g} of its RMS; pass period=N")
+    return N
+
+
+def _load_csv(fh, path: Path, fs, period) -> dict:
+    text = io.TextIOWrapper(fh, encoding="utf-8-sig", newline="")
+    try:
+        names, delim, _ = _csv_header(text)
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path} is not a UTF-8 text file ({exc})") from None
+    names = [_CSV_ALIASES.get(n, n) for n in names]
+    c = _csv_values(text, delim, _csv_columns(names, path), path)
+    is_val = _csv_validation_rows(c, path)
+    rec, rec_val = _csv_records(c, is_val, path)
+    fs = _csv_fs(rec, rec_val, fs, path)
     u_rec, y_rec = rec["u"], rec["y"]
     _check_finite(u_rec, "u", f"{path}: ")
-    L = u_rec.shape[-1]
-    if period is None:
-        N = _detect_period(u_rec, _CSV_PERIOD_RTOL, 2)
-        if N is None:
-            raise ValueError(f"{path}: no period found in u: no N >= 8 dividing the record length "
-                             f"{L} (with at least 2 periods) for which u repeats to "
-                             f"{_CSV_PERIOD_RTOL:g} of its RMS; pass period=N")
-    else:
-        N = period
-        if L % N:
-            raise ValueError(f"{path}: the record length {L} is not a multiple of period={N}")
-    R = u_rec.shape[0]
+    N = _csv_period(u_rec, period, path)
+    R, L = u_rec.shape
     out = {"u": u_rec.reshape(R, L // N, N), "y": y_rec.reshape(R, L // N, N), "fs": fs}
     if rec_val is not None:
         uv, yv = rec_val["u"], rec_val["y"]

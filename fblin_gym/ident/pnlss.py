@@ -415,6 +415,27 @@ def _progress_hook(progress, desc):
     raise TypeError("progress must be None, a callable or a tqdm-like object with .update()")
 
 
+def _fit_inputs(model0, u_period, y_period, excited, sigma_G, blowup):
+    """Checked inputs of :func:`fit_pnlss`: ``U, Y`` (R, N), excited bins, ``σ_G`` (F,)."""
+    if not isinstance(model0, PNLSSModel):
+        raise TypeError(f"model0 must be a PNLSSModel, got {type(model0).__name__}")
+    U, _ = _as_batch(u_period, "u_period")
+    Yd, _ = _as_batch(y_period, "y_period")
+    if Yd.shape != U.shape:
+        raise ValueError(f"y_period must have the shape of u_period {U.shape}, got {Yd.shape}")
+    q = check_excited(excited, U.shape[1])
+    F = q.size
+    if sigma_G is None:
+        sG = np.ones(F)
+    else:
+        sG = np.asarray(sigma_G, dtype=np.float64)
+        if sG.shape != (F,) or not (np.all(np.isfinite(sG)) and np.all(sG > 0)):
+            raise ValueError(f"sigma_G must be finite, > 0 and of shape ({F},)")
+    if not (np.isfinite(blowup) and blowup > 1):
+        raise ValueError(f"blowup must be > 1, got {blowup}")
+    return U, Yd, q, sG
+
+
 def fit_pnlss(model0: PNLSSModel, u_period, y_period, excited, sigma_G=None,
               n_lead: int | None = None, normalise: bool = True, max_nfev: int = 200,
               ftol: float = 1e-10, xtol: float = 1e-10, gtol: float = 1e-10,
@@ -459,23 +480,9 @@ def fit_pnlss(model0: PNLSSModel, u_period, y_period, excited, sigma_G=None,
         ``nfev``, ``njev``, ``status``, ``message``, ``time`` [s], ``accepted`` (False if the
         start model was returned), ``su``, ``sy``.
     """
-    if not isinstance(model0, PNLSSModel):
-        raise TypeError(f"model0 must be a PNLSSModel, got {type(model0).__name__}")
-    U, _ = _as_batch(u_period, "u_period")
-    Yd, _ = _as_batch(y_period, "y_period")
-    if Yd.shape != U.shape:
-        raise ValueError(f"y_period must have the shape of u_period {U.shape}, got {Yd.shape}")
+    U, Yd, q, sG = _fit_inputs(model0, u_period, y_period, excited, sigma_G, blowup)
     R, N = U.shape
-    q = check_excited(excited, N)
     F = q.size
-    if sigma_G is None:
-        sG = np.ones(F)
-    else:
-        sG = np.asarray(sigma_G, dtype=np.float64)
-        if sG.shape != (F,) or not (np.all(np.isfinite(sG)) and np.all(sG > 0)):
-            raise ValueError(f"sigma_G must be finite, > 0 and of shape ({F},)")
-    if not (np.isfinite(blowup) and blowup > 1):
-        raise ValueError(f"blowup must be > 1, got {blowup}")
     su = float(np.std(U)) if normalise else 1.0
     sy = float(np.std(Yd)) if normalise else 1.0
     if su == 0 or sy == 0:
