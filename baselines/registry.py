@@ -35,7 +35,7 @@ NMPC_ORACLE = AgentEntry(
     "nonlinear MPC on the exact ZOH model with the true state (Ideal envs), the peer of "
     "mpc-oracle")
 SB3 = AgentEntry(
-    "sb3", "baselines.rl.common:make_sb3",
+    "sb3", "baselines.rl.policy:make_sb3",
     "stable-baselines3 policy (PPO/SAC/TD3; residual on a base law, observer-fed) trained by "
     "baselines/rl (docs/rl.md)",
     needs_model=True)

@@ -103,7 +103,7 @@ def test_schema_rejects_broken_records(validator):
 
 
 def test_a_fresh_record_is_valid(validator):
-    from fblin_gym.benchmark.agents import OpenLoopAgent
+    from fblin_gym.benchmark.open_loop import OpenLoopAgent
     from fblin_gym.benchmark.protocol import evaluate
     from fblin_gym.benchmark.results import to_jsonable
 

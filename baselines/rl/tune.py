@@ -3,7 +3,7 @@
 One study per (algorithm, training configuration): ``n_trials`` trials of
 ``trial_timesteps`` environment steps each, a TPE sampler with a fixed seed and a median
 pruner that prunes on the benchmark's own validation ``D_tot`` — the figure
-:class:`baselines.rl.common.DistortionEvalCallback` computes every ``eval_freq`` steps
+:class:`baselines.rl.callbacks.DistortionEvalCallback` computes every ``eval_freq`` steps
 (the worst case over the validation plants on a perturbed task) and reports to the trial
 as its intermediate value.  The objective is the best validation ``D_tot`` of the trial
 (the policy ``keep_best`` would keep; lower is better).
@@ -51,7 +51,9 @@ import sys
 import time
 from pathlib import Path
 
-from baselines.rl import common, train_ppo, train_sac, train_td3
+from baselines.rl import train_ppo, train_sac, train_td3
+from baselines.rl.config import RUNS_DIR, parse_args
+from baselines.rl.training import train
 from fblin_gym._atomic import atomic_output
 from fblin_gym.benchmark.executor import run_tasks
 
@@ -149,6 +151,37 @@ def _fields(params: dict) -> dict:
     return out
 
 
+def _run_workers(a, argv: list[str] | None) -> None:
+    """The driver of ``--workers``/``--ray``: ``a.workers`` workers optimise the study."""
+    base_argv = list(argv if argv is not None else sys.argv[1:])
+    tasks = [["--worker-index", str(i), *base_argv] for i in range(a.workers)]
+    for oc in run_tasks(_worker, tasks, parallel=a.ray, address=a.address,
+                        max_parallel=a.workers if a.ray else None, desc="workers"):
+        if not oc.ok:
+            print(f"worker {oc.index} failed: {oc.error_type}: {oc.error_message}", flush=True)
+
+
+def _searched_space(a, base) -> dict:
+    """The search space of ``a.algo``, reduced to ``--only``'s fields if given."""
+    space = search_space(a.algo, float(a.scale_centre or base.action_scale))
+    if not a.only:
+        return space
+    keep = [k.strip() for k in a.only.split(",") if k.strip()]
+    unknown = sorted(set(keep) - set(space))
+    if unknown:
+        raise SystemExit(f"--only: {unknown} not in the search space {sorted(space)}")
+    return {k: v for k, v in space.items() if k in keep}
+
+
+def _trial_record(t) -> dict:
+    """One trial of the search record."""
+    return {"number": t.number, "state": t.state.name, "value": t.value, "params": t.params,
+            "validations": {str(k): v for k, v in sorted(t.intermediate_values.items())},
+            "user_attrs": t.user_attrs,
+            "seconds": (t.datetime_complete - t.datetime_start).total_seconds()
+            if t.datetime_complete and t.datetime_start else None}
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run (or resume) a study and write the chosen configuration and the search record."""
     import optuna
@@ -202,33 +235,20 @@ def main(argv: list[str] | None = None) -> dict:
     if a.address and not a.ray:
         ap.error("--address needs --ray")
     if a.worker_index is None and (a.workers > 1 or a.ray):
-        # the driver: N workers optimise, then this process writes the config and record
-        base_argv = list(argv if argv is not None else sys.argv[1:])
-        tasks = [["--worker-index", str(i), *base_argv] for i in range(a.workers)]
-        for oc in run_tasks(_worker, tasks, parallel=a.ray, address=a.address,
-                            max_parallel=a.workers if a.ray else None, desc="workers"):
-            if not oc.ok:
-                print(f"worker {oc.index} failed: {oc.error_type}: {oc.error_message}",
-                      flush=True)
+        _run_workers(a, argv)  # the driver: then this process writes the config and record
     if rest and rest[0] == "--":
         rest = rest[1:]
     mod = SCRIPTS[a.algo]
     fixed = ["--config", a.config] if a.config else []
     fixed += ["--env-id", a.env_id] if a.env_id else []
-    base = common.parse_args(mod.Args, fixed + list(rest))
+    base = parse_args(mod.Args, fixed + list(rest))
     out = Path(a.out)
     record_path = Path(a.record) if a.record else out.with_name(
         "tune_" + out.name.removeprefix("rl_"))
     study_name = a.study or out.stem
-    work = common.RUNS_DIR / "tune" / study_name
+    work = RUNS_DIR / "tune" / study_name
     work.mkdir(parents=True, exist_ok=True)
-    space = search_space(a.algo, float(a.scale_centre or base.action_scale))
-    if a.only:
-        keep = [k.strip() for k in a.only.split(",") if k.strip()]
-        unknown = sorted(set(keep) - set(space))
-        if unknown:
-            raise SystemExit(f"--only: {unknown} not in the search space {sorted(space)}")
-        space = {k: v for k, v in space.items() if k in keep}
+    space = _searched_space(a, base)
     sampler = optuna.samplers.TPESampler(seed=a.seed + (a.worker_index or 0),
                                          n_startup_trials=a.startup_trials)
     # no pruning at the first two validations (step 0 is the base law for every trial, and
@@ -263,8 +283,8 @@ def main(argv: list[str] | None = None) -> dict:
             if trial.should_prune():
                 raise optuna.TrialPruned(f"validation D_tot {value:.2f} dB at step {sc['step']}")
 
-        cfg = common.train(a.algo, args, mod.build(args), on_eval=on_eval,
-                           log_std_init=getattr(args, "log_std_init", None))
+        cfg = train(a.algo, args, mod.build(args), on_eval=on_eval,
+                    log_std_init=getattr(args, "log_std_init", None))
         best = cfg["selected"]
         trial.set_user_attr("selected_step", best.get("step"))
         trial.set_user_attr("train_seconds", cfg["train_seconds"])
@@ -280,15 +300,7 @@ def main(argv: list[str] | None = None) -> dict:
                        callbacks=[stop_at_budget])
     if a.worker_index is not None:
         return {"worker": a.worker_index}
-    trials = []
-    for t in study.trials:
-        trials.append({
-            "number": t.number, "state": t.state.name, "value": t.value,
-            "params": t.params,
-            "validations": {str(k): v for k, v in sorted(t.intermediate_values.items())},
-            "user_attrs": t.user_attrs,
-            "seconds": (t.datetime_complete - t.datetime_start).total_seconds()
-            if t.datetime_complete and t.datetime_start else None})
+    trials = [_trial_record(t) for t in study.trials]
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not done:
         raise SystemExit("no trial completed")
