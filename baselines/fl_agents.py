@@ -111,12 +111,8 @@ _U_CAP = 1e3
 
 
 def _continuous_lure(plant) -> LureSystem:
-    """The continuous Lur'e description of an environment's plant."""
-    if isinstance(plant, LureSystem):
-        return plant
-    if hasattr(plant, "continuous_lure"):  # the beam's digital spring, approximated
-        return plant.continuous_lure()
-    raise ValueError(f"no continuous Lur'e description for plant {type(plant).__name__}")
+    """The continuous Lur'e description of an environment's plant (exact or approximate)."""
+    return plant.continuous_lure()
 
 
 def physics_gains(spec: TaskSpec):

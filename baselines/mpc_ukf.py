@@ -59,9 +59,10 @@ def exact_zoh_model(spec: TaskSpec, plant: LureSystem | None = None) -> PNLSSMod
         Another continuous plant to discretise (default ``spec.plant``).
     """
     p = spec.plant if plant is None else plant
-    if not isinstance(p, LureSystem) or not len(p.basis):
+    if not p.exact_lure or not len(p.continuous_lure().basis):
         raise ValueError(f"{spec.env_id}: the exact-ZOH model needs a continuous Lur'e plant "
                          "with a nonlinearity")
+    p = p.continuous_lure()
     if p.basis.has_user:
         raise ValueError(f"{spec.env_id}: the plant has a user basis term, which a model "
                          "cannot carry; pass --model")

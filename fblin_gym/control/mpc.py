@@ -49,6 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from .. import _thesis
 from ..ident.model import PNLSSModel
 from ..systems.basis import zeta1
 
@@ -86,10 +87,10 @@ class MPCTuning:
     R_delta: float
 
 
-DUFFING_TUNING = MPCTuning(Q=1e12, R_delta=1.0)
+DUFFING_TUNING = MPCTuning(Q=_thesis.DUFFING_TUNING["Q"], R_delta=_thesis.DUFFING_TUNING["R_delta"])
 """Duffing oscillator, thesis Table 3.2."""
 
-BEAM_TUNING = MPCTuning(Q=3e8, R_delta=1.0)
+BEAM_TUNING = MPCTuning(Q=_thesis.BEAM_TUNING["Q"], R_delta=_thesis.BEAM_TUNING["R_delta"])
 """Flexible beam, thesis Table 4.1."""
 
 

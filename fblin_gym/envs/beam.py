@@ -56,7 +56,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..systems.beam import BeamPlant, beam, beam_fast_soa, beam_fast_soa_rows
+from .._thesis import BEAM_TUNING
+from ..systems.beam import BEAM_SENSOR_NOISE, BeamPlant, beam_fast_soa, beam_fast_soa_rows
 from ..systems.family import BEAM_FAMILY
 from ._kernels import (
     I_CLIP,
@@ -339,14 +340,13 @@ IDENT = {
     "thesis": IdentProtocol(10, 5, 8192, 0.015, f_max=51.2),
     "quick": IdentProtocol(4, 3, 2048, 0.015, f_max=51.2, name="quick"),
 }
-TUNING = BaselineTuning(Q=3e8, R_delta=1.0, q_ratio=10.0)
+TUNING = BaselineTuning(**BEAM_TUNING)
 REFERENCE = {"ident_bla_pct": 57.4, "ident_pnlss_pct": 7.34}
 
-_PLANT = beam()
 BEAM = TaskSpec(
-    plant=_PLANT, dt=1.0 / 512.0, np_max=5, noise_std=_PLANT.sensor_noise, ideal=False,
+    plant=None, dt=1.0 / 512.0, np_max=5, noise_std=BEAM_SENSOR_NOISE, ideal=False,
     u_max=2.0, y_max=5e-3, y_scale=2e-4, task=BEAM_TASK, env_id="fblin_gym/Beam-v0",
-    family=BEAM_FAMILY, plant_params=dict(BEAM_FAMILY.params), protocols=PROTOCOLS,
+    family=BEAM_FAMILY, protocols=PROTOCOLS,
     ident=IDENT, tuning=TUNING, default_model="data/models/beam_pnlss.json",
     tags={"benchmark", "realistic", "beam"}, reference=REFERENCE,
     description="flexible beam with a digital cubic spring, noisy displacement (thesis ch. 4)")

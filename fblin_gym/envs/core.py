@@ -44,7 +44,6 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from ..systems import LureSystem, rk4_substeps
 from . import _kernels as K
 from .spec import MAX_SUBSTEPS, TaskSpec
 from .tasks import check_task_options, make_task
@@ -314,10 +313,10 @@ def _check_plant_option(spec: TaskSpec, options: dict) -> None:
         raise ValueError(f"options['plant_params'] has unknown parameter(s) {bad}; accepted: "
                          f"{sorted(spec.family.params)}")
     plant = spec.plant_for(params)  # validates the values (clear errors naming the parameter)
-    if isinstance(plant, LureSystem) and spec.n_sub == 0:
+    if plant.integrated and spec.n_sub == 0:
         # the task integrates every row with the substeps its perturbation box needs: a plant
         # outside the box that needs more would be integrated inaccurately, without a word
-        need, have = rk4_substeps(plant, spec.dt, max_substeps=MAX_SUBSTEPS), spec.substeps()
+        need, have = plant.substeps(spec.dt, MAX_SUBSTEPS), spec.substeps()
         if need > have:
             raise ValueError(f"options['plant_params'] {dict(params)} give a plant that needs "
                              f"{need} RK4 substeps per sample; {spec.env_id or 'this task'} "

@@ -34,7 +34,7 @@ Version history: v0 — initial release.
 
 from __future__ import annotations
 
-from ..systems import duffing
+from .._thesis import DUFFING_TUNING
 from ..systems.family import DUFFING_FAMILY
 from .spec import (
     BaselineTuning,
@@ -64,15 +64,15 @@ IDENT = {
     # against a fresh noiseless multisine in about 1.5 s (4 s periods gave 12-30 %)
     "quick": IdentProtocol(6, 3, 10000, 0.12, f_max=50.0, name="quick"),
 }
-TUNING = BaselineTuning(Q=1e12, R_delta=1.0, q_ratio=0.05)
+TUNING = BaselineTuning(**DUFFING_TUNING)
 REFERENCE = {"ident_bla_pct": 59.2, "ident_pnlss_pct": 6.64, "ident_model": "table_b1"}
 """Thesis figures the identification is compared with (validation error, %), and the
 thesis model (Table B.1) re-scored on the same data."""
 
 DUFFING = TaskSpec(
-    plant=duffing(), dt=1e-3, np_max=10, noise_std=3.8e-6, ideal=False, u_max=20.0,
+    plant=None, dt=1e-3, np_max=10, noise_std=3.8e-6, ideal=False, u_max=20.0,
     y_max=0.02, y_scale=1e-4, task=DUFFING_TASK, env_id="fblin_gym/Duffing-v0",
-    family=DUFFING_FAMILY, plant_params=dict(DUFFING_FAMILY.params), protocols=PROTOCOLS,
+    family=DUFFING_FAMILY, protocols=PROTOCOLS,
     ident=IDENT, tuning=TUNING, default_model="data/models/duffing_pnlss.json",
     tags={"benchmark", "realistic", "duffing"}, reference=REFERENCE,
     description="Duffing oscillator, noisy displacement only (thesis 3.2)")
@@ -81,7 +81,7 @@ DUFFING_IDEAL = DUFFING.replace(
     tags={"benchmark", "ideal", "duffing"},
     description="Duffing oscillator, noiseless, true state observed (thesis 3.1)")
 DUFFING_FEEDTHROUGH = DUFFING_IDEAL.replace(
-    plant=duffing(D=2e-4), plant_params={**DUFFING_FAMILY.params, "D": 2e-4},
+    plant=None, plant_params={"D": 2e-4},
     env_id="fblin_gym/DuffingFeedthrough-v0", default_model=None,
     tags={"ideal", "duffing", "feedthrough"},
     description="Ideal Duffing with direct feedthrough D = 2e-4 m/N (thesis 3.1.2)")

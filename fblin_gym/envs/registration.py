@@ -150,8 +150,10 @@ def register_env(env_id: str, plant=None, like: str | TaskSpec = "fblin_gym/Duff
     ----------
     env_id : str
         New id, e.g. ``"user/TwoMass-v0"`` (Gymnasium's ``[namespace/]Name-vN`` form).
-    plant : LureSystem, BeamPlant or PlantFamily, optional
-        The plant (a family makes its parameters ``gym.make`` keywords); default: ``like``'s.
+    plant : Plant or PlantFamily, optional
+        The plant (a :class:`~fblin_gym.systems.plant.Plant`: ``LureSystem``, ``BeamPlant``
+        or a type with a registered kernel), or a family (its parameters become
+        ``gym.make`` keywords); default: ``like``'s.
     like : str or TaskSpec
         The task to copy.
     overwrite : bool
@@ -175,9 +177,8 @@ def register_env(env_id: str, plant=None, like: str | TaskSpec = "fblin_gym/Duff
     """
     import dataclasses
 
-    from ..systems import LureSystem
-    from ..systems.beam import BeamPlant
     from ..systems.family import PlantFamily
+    from ..systems.plant import missing_members
 
     base = env_spec(like)
     _, name = split_env_id(env_id)
@@ -188,13 +189,14 @@ def register_env(env_id: str, plant=None, like: str | TaskSpec = "fblin_gym/Duff
     direct = {k: overrides.pop(k) for k in list(overrides) if k in spec_fields}
     changes: dict = {"env_id": env_id, "overrides": {}}
     if plant is not None:
-        if isinstance(plant, PlantFamily):
-            changes.update(plant=plant.make(), family=plant, plant_params=dict(plant.params))
-        elif isinstance(plant, LureSystem | BeamPlant):
+        if isinstance(plant, PlantFamily):  # the plant is derived from the family
+            changes.update(plant=None, family=plant, plant_params=dict(plant.params))
+        elif not missing_members(plant):
             changes.update(plant=plant, family=None, plant_params={})
         else:
-            raise TypeError(f"plant must be a LureSystem, a BeamPlant or a PlantFamily, got "
-                            f"{type(plant).__name__}")
+            raise TypeError(f"plant must be a LureSystem, a BeamPlant or a PlantFamily (or "
+                            f"implement fblin_gym.systems.Plant), got {type(plant).__name__} "
+                            f"without {missing_members(plant)}")
         changes["default_model"] = None
         changes["reference"] = {}
     tags = set(base.tags) - {"benchmark"} | {"user"}

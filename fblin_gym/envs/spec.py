@@ -31,10 +31,10 @@ from types import MappingProxyType
 import numpy as np
 
 from .._validate import as_bool, as_float, as_int
-from ..systems import LureSystem, rk4_substeps, zoh
+from ..systems import zoh
 from ..systems.basis import Basis, as_basis
-from ..systems.beam import BeamPlant
 from ..systems.family import PlantFamily
+from ..systems.plant import Plant, check_plant, same_plant
 from .tasks import MAX_TASK_GAIN, TaskDefaults
 
 __all__ = ["MAX_MAGNITUDE", "MAX_SUBSTEPS", "MIN_MAGNITUDE", "BaselineTuning", "IdentProtocol",
@@ -347,14 +347,7 @@ class RobustnessProtocol:
 
 def plant_description(plant) -> dict:
     """JSON-ready description of a plant (for records and leaderboards)."""
-    d = {"type": type(plant).__name__, "name": plant.name, "order": int(plant.order)}
-    if isinstance(plant, LureSystem):
-        d.update(A=plant.A.tolist(), B=plant.B.tolist(), C=plant.C.tolist(), D=plant.D,
-                 E=plant.E.tolist(), basis=list(plant.basis.labels))
-    elif isinstance(plant, BeamPlant):
-        d.update(modes=[list(m) for m in plant.modes], kc=plant.kc, delay=plant.delay,
-                 fs_sensor=plant.fs_sensor)
-    return d
+    return check_plant(plant).describe()
 
 
 _SPEC_FIELDS = ("dt", "np_max", "noise_std", "u_max", "y_max", "y_scale", "n_sub", "plant")
@@ -371,8 +364,11 @@ class TaskSpec:
 
     Attributes
     ----------
-    plant : LureSystem or BeamPlant
-        The plant; its type selects the compiled kernel (``envs/_kernels.py``).
+    plant : Plant or None
+        The plant (:class:`~fblin_gym.systems.plant.Plant`: a ``LureSystem``, a ``BeamPlant``
+        or a user type); its type selects the compiled kernel registered for it
+        (``envs/_kernels.py``).  None: built from ``family`` and ``plant_params``.  Given
+        with a family, it must be the plant the family builds from ``plant_params``.
     dt : float
         Agent (inner) sample time [s].
     np_max : int
@@ -396,7 +392,8 @@ class TaskSpec:
     family : PlantFamily or None
         The family the plant was built from; its parameters are ``gym.make`` keywords.
     plant_params : Mapping
-        The family parameters of ``plant`` (empty without a family).
+        The family parameters of ``plant``, completed with the family's defaults (empty
+        without a family).
     protocols : Mapping of str to Protocol
         Evaluation protocols, at least ``"thesis"`` and ``"quick"``.
     ident : Mapping of str to IdentProtocol
@@ -423,7 +420,7 @@ class TaskSpec:
         One line for listings.
     """
 
-    plant: LureSystem | BeamPlant
+    plant: Plant | None
     dt: float
     np_max: int
     noise_std: float
@@ -448,9 +445,54 @@ class TaskSpec:
     description: str = ""
 
     def __post_init__(self):
-        if not isinstance(self.plant, LureSystem | BeamPlant):
-            raise TypeError(f"plant must be a LureSystem or a BeamPlant, got "
-                            f"{type(self.plant).__name__}")
+        self._resolve_plant()
+        self._check_numbers()
+        if not isinstance(self.task, TaskDefaults):
+            raise TypeError(f"task must be a TaskDefaults, got {type(self.task).__name__}")
+        v_max = MAX_TASK_GAIN * self.u_max
+        for name in ("rms", "sine_amplitude"):
+            if getattr(self.task, name) > v_max:
+                raise ValueError(f"{name} must be <= {v_max:g} ({MAX_TASK_GAIN:g} × the action "
+                                 f"bound u_max = {self.u_max:g}), got "
+                                 f"{getattr(self.task, name):g}")
+        for name in ("plant_params", "protocols", "ident", "overrides", "reference"):
+            object.__setattr__(self, name, _frozen(getattr(self, name)))
+        for name, cls, what in (("protocols", Protocol, "a Protocol"),
+                                ("ident", IdentProtocol, "an IdentProtocol")):
+            for k, p in getattr(self, name).items():
+                if not isinstance(p, cls):
+                    raise TypeError(f"{name}[{k!r}] must be {what}")
+        object.__setattr__(self, "tags", frozenset(self.tags))
+        self._check_perturbation()
+        self.substeps()  # a plant too stiff for dt is refused here, not at the first step
+
+    def _resolve_plant(self) -> None:
+        """Derive the plant from the family (or check that both agree)."""
+        fam = self.family
+        if fam is None:
+            if self.plant is None:
+                raise ValueError("a task spec needs a plant or a family (with plant_params), "
+                                 "got neither")
+            if self.plant_params:
+                raise ValueError(f"plant_params {dict(self.plant_params)} need a family; got "
+                                 "family=None (pass the family, or plant_params={})")
+            check_plant(self.plant)
+            return
+        if not isinstance(fam, PlantFamily):
+            raise TypeError(f"family must be a PlantFamily, got {type(fam).__name__}")
+        params = {**fam.params, **dict(self.plant_params or {})}
+        built = fam.make(**params)
+        object.__setattr__(self, "plant_params", params)
+        if self.plant is None:
+            object.__setattr__(self, "plant", built)
+        elif not same_plant(check_plant(self.plant), built):
+            raise ValueError(f"plant and family/plant_params disagree: plant is "
+                             f"{type(self.plant).__name__} {self.plant.name!r}, but family "
+                             f"{fam.name!r} with plant_params {params} builds another plant; "
+                             "give one of them (plant=None derives the plant from the "
+                             "family, family=None and plant_params={} keep the plant alone)")
+
+    def _check_numbers(self) -> None:
         object.__setattr__(self, "dt", as_float("dt", self.dt, gt=0))
         object.__setattr__(self, "np_max", as_int("np_max", self.np_max, ge=1, le=10_000))
         object.__setattr__(self, "noise_std", as_float("noise_std", self.noise_std, ge=0))
@@ -464,36 +506,19 @@ class TaskSpec:
             raise ValueError(f"noise_std must be <= y_max = {self.y_max:g} (noise larger than "
                              f"the safe range), got {self.noise_std:g}")
         object.__setattr__(self, "n_sub", as_int("n_sub", self.n_sub, ge=0, le=MAX_SUBSTEPS))
-        if not isinstance(self.task, TaskDefaults):
-            raise TypeError(f"task must be a TaskDefaults, got {type(self.task).__name__}")
-        v_max = MAX_TASK_GAIN * self.u_max
-        for name in ("rms", "sine_amplitude"):
-            if getattr(self.task, name) > v_max:
-                raise ValueError(f"{name} must be <= {v_max:g} ({MAX_TASK_GAIN:g} × the action "
-                                 f"bound u_max = {self.u_max:g}), got "
-                                 f"{getattr(self.task, name):g}")
-        if self.family is not None and not isinstance(self.family, PlantFamily):
-            raise TypeError(f"family must be a PlantFamily, got {type(self.family).__name__}")
-        for name in ("plant_params", "protocols", "ident", "overrides", "reference"):
-            object.__setattr__(self, name, _frozen(getattr(self, name)))
-        for k, p in self.protocols.items():
-            if not isinstance(p, Protocol):
-                raise TypeError(f"protocols[{k!r}] must be a Protocol")
-        for k, p in self.ident.items():
-            if not isinstance(p, IdentProtocol):
-                raise TypeError(f"ident[{k!r}] must be an IdentProtocol")
-        object.__setattr__(self, "tags", frozenset(self.tags))
-        if self.perturbation is not None:
-            if not isinstance(self.perturbation, Perturbation):
-                raise TypeError("perturbation must be a Perturbation")
-            if self.family is None:
-                raise ValueError("a perturbed task needs a plant family (its parameters are "
-                                 "what is perturbed)")
-            bad = sorted(set(self.perturbation.ranges) - set(self.family.params))
-            if bad:
-                raise ValueError(f"perturbed parameter(s) {bad} are not parameters of the "
-                                 f"{self.family.name} family: {sorted(self.family.params)}")
-        self.substeps()  # a plant too stiff for dt is refused here, not at the first step
+
+    def _check_perturbation(self) -> None:
+        if self.perturbation is None:
+            return
+        if not isinstance(self.perturbation, Perturbation):
+            raise TypeError("perturbation must be a Perturbation")
+        if self.family is None:
+            raise ValueError("a perturbed task needs a plant family (its parameters are "
+                             "what is perturbed)")
+        bad = sorted(set(self.perturbation.ranges) - set(self.family.params))
+        if bad:
+            raise ValueError(f"perturbed parameter(s) {bad} are not parameters of the "
+                             f"{self.family.name} family: {sorted(self.family.params)}")
 
     # immutable: copies are the object itself (gym.make deep-copies its kwargs)
     def __copy__(self):
@@ -550,15 +575,13 @@ class TaskSpec:
 
         A perturbed task uses the largest number any corner of its parameter box needs.
         """
-        if not isinstance(self.plant, LureSystem):
-            return 0
-        if self.n_sub > 0:
+        if self.n_sub > 0 and self.plant.integrated:
             return self.n_sub
-        n = rk4_substeps(self.plant, self.dt, max_substeps=MAX_SUBSTEPS)
-        if self.perturbation is not None:
+        n = self.plant.substeps(self.dt, MAX_SUBSTEPS)  # 0: stepped exactly
+        if n and self.perturbation is not None:
             for c in self.perturbation.corners(self.plant_params):
-                n = max(n, rk4_substeps(self.family.make(**{**self.plant_params, **c}),
-                                        self.dt, max_substeps=MAX_SUBSTEPS))
+                n = max(n, self.family.make(**{**self.plant_params, **c})
+                        .substeps(self.dt, MAX_SUBSTEPS))
         return n
 
     def plant_for(self, params: Mapping | None):
@@ -579,8 +602,7 @@ class TaskSpec:
 
     def model_basis(self) -> Basis:
         """Model basis derived from the plant (the continuous nonlinearity's terms)."""
-        p = self.plant
-        bas = p.basis if isinstance(p, LureSystem) else p.continuous_lure().basis
+        bas = self.plant.continuous_lure().basis
         if bas.has_user:
             raise ValueError(f"the plant of {self.env_id or 'this task'} has a user basis "
                              f"term; choose the model basis explicitly (identify --basis, "
@@ -652,15 +674,11 @@ class TaskSpec:
         changes: dict = {}
         plant_params = dict(self.plant_params)
         family = self.family
-        if plant_kw:
+        if plant_kw:  # built here: the plant parameters are validated first
             plant_params.update(plant_kw)
             changes["plant"] = self.family.make(**plant_params)
         if "plant" in kwargs:
-            plant = kwargs["plant"]
-            if not isinstance(plant, LureSystem | BeamPlant):
-                raise TypeError(f"plant must be a LureSystem or a BeamPlant, got "
-                                f"{type(plant).__name__}")
-            changes["plant"] = plant
+            changes["plant"] = check_plant(kwargs["plant"])
             family, plant_params = None, {}
         task_kw = {k: v for k, v in kwargs.items() if k in _TASK_FIELDS}
         if task_kw:

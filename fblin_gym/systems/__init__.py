@@ -3,6 +3,7 @@
 from .beam import BEAM_MODES, BeamPlant, beam, beam_fast_soa, modal_state_space, simulate_beam
 from .discretise import zoh, zoh_input_matrix
 from .lure import LureSystem, duffing, linear_natural_frequency
+from .plant import Plant, check_plant
 from .simulate import (
     plant_arrays,
     rk4_hold,
@@ -17,8 +18,10 @@ __all__ = [
     "BEAM_MODES",
     "BeamPlant",
     "LureSystem",
+    "Plant",
     "beam",
     "beam_fast_soa",
+    "check_plant",
     "duffing",
     "linear_natural_frequency",
     "modal_state_space",

@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from numba import njit
@@ -47,6 +48,7 @@ from .lure import LureSystem
 
 __all__ = [
     "BEAM_MODES",
+    "BEAM_SENSOR_NOISE",
     "BeamPlant",
     "beam",
     "beam_fast_soa",
@@ -58,6 +60,11 @@ __all__ = [
 BEAM_MODES = ((3.565, 0.1606, 10.32), (38.68, 0.01554, 8.455))
 """Modal parameters ``(f [Hz], ζ, r [m/(V s²)])`` of the two modes (rigid-body, flexible),
 fitted to the linear part of the thesis' identified beam model (docs/protocol.md)."""
+
+BEAM_SENSOR_NOISE = 1e-6
+"""Standard deviation σ [m] of the fibre-optic sensor noise: the default of :func:`beam` and
+the ``noise_std`` of the realistic beam tasks (in an environment the sensor noise is the
+spec's ``noise_std``, in the observation and in the feedback loop)."""
 
 SUPPORTED_DELAYS = (0, 1)
 MAX_MODE_HZ = 1e9  # ω² stays far from overflow
@@ -144,9 +151,15 @@ class BeamPlant:
     -----
     Deliberately not a :class:`~fblin_gym.systems.LureSystem` subclass: the nonlinearity is a
     sampled feedback, not a continuous ``E ζ(y)`` term, and environments dispatch their
-    kernel on the plant type.  :meth:`continuous_lure` gives the continuous Lur'e
-    approximation (no sampling, no delay).
+    kernel on the plant type.  Implements :class:`~fblin_gym.systems.plant.Plant`: it is
+    stepped exactly (not ``integrated``), and :meth:`continuous_lure` is only an
+    approximation (no sampling, no delay; not ``exact_lure``).  In an environment the sensor
+    noise is the spec's ``noise_std``; ``sensor_noise`` is the default of
+    :func:`simulate_beam`.
     """
+
+    integrated: ClassVar[bool] = False
+    exact_lure: ClassVar[bool] = False
 
     A: np.ndarray
     B: np.ndarray
@@ -222,6 +235,20 @@ class BeamPlant:
         return LureSystem(self.A, self.B, self.C, 0.0, E, (3,), self.name + "-lure",
                           self.input_unit, self.output_unit)
 
+    def substeps(self, dt: float, max_substeps: int | None = None) -> int:
+        """0: the beam is stepped exactly, not integrated.
+
+        Raises ``ValueError`` if the agent rate ``1/dt`` does not divide ``fs_sensor``.
+        """
+        self.n_fast(1.0 / float(dt))
+        return 0
+
+    def describe(self) -> dict:
+        """JSON-ready description: type, name, order, modes, ``kc``, delay, sensor rate."""
+        return {"type": type(self).__name__, "name": self.name, "order": int(self.order),
+                "modes": [list(m) for m in self.modes], "kc": self.kc, "delay": self.delay,
+                "fs_sensor": self.fs_sensor}
+
     def fast_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """Exact ZOH ``(A_f, B_f)`` at the sensor period ``1/fs_sensor``.
 
@@ -254,7 +281,8 @@ class BeamPlant:
 def beam(f1: float = BEAM_MODES[0][0], zeta1: float = BEAM_MODES[0][1],
          r1: float = BEAM_MODES[0][2], f2: float = BEAM_MODES[1][0],
          zeta2: float = BEAM_MODES[1][1], r2: float = BEAM_MODES[1][2], kc: float = 2e9,
-         delay: int = 1, fs_sensor: float = 4096.0, sensor_noise: float = 1e-6) -> BeamPlant:
+         delay: int = 1, fs_sensor: float = 4096.0,
+         sensor_noise: float = BEAM_SENSOR_NOISE) -> BeamPlant:
     """Return the flexible beam with artificial hardening spring of thesis chapter 4.
 
     Parameters

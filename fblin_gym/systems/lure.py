@@ -15,6 +15,7 @@ and pure functions on arrays that use it; nothing here holds state.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -80,8 +81,13 @@ class LureSystem:
     Notes
     -----
     The *underlying linear part* is ``(A, B, C, D)``; the *target dynamics* of the
-    benchmark are ``(A, B, C)`` without ``D``.
+    benchmark are ``(A, B, C)`` without ``D``.  Implements
+    :class:`~fblin_gym.systems.plant.Plant`: environments integrate it with RK4
+    (``integrated``) and it is its own continuous Lur'e form (``exact_lure``).
     """
+
+    integrated: ClassVar[bool] = True
+    exact_lure: ClassVar[bool] = True
 
     A: np.ndarray
     B: np.ndarray
@@ -127,6 +133,22 @@ class LureSystem:
     def exponents(self) -> tuple[int, ...]:
         """Exponents of a monomial basis (``ValueError`` for other bases)."""
         return self.basis.exponents
+
+    def substeps(self, dt: float, max_substeps: int | None = None) -> int:
+        """RK4 substeps per sample of ``dt`` (:func:`~fblin_gym.systems.rk4_substeps`)."""
+        from .simulate import rk4_substeps
+
+        return rk4_substeps(self, dt, max_substeps=max_substeps)
+
+    def continuous_lure(self) -> LureSystem:
+        """The plant itself (it is in the continuous Lur'e form)."""
+        return self
+
+    def describe(self) -> dict:
+        """JSON-ready description: type, name, order, ``A, B, C, D, E`` and the basis."""
+        return {"type": type(self).__name__, "name": self.name, "order": int(self.order),
+                "A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist(), "D": self.D,
+                "E": self.E.tolist(), "basis": list(self.basis.labels)}
 
     def linear_part(self) -> LureSystem:
         """Return the same plant with the nonlinearity removed (E = 0)."""
