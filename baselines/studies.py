@@ -85,13 +85,13 @@ def table_3_3(quick: bool, out: Path) -> None:
 
 def feedthrough(quick: bool, out: Path) -> None:
     """Evaluate the feedthrough configurations at 1 and 2 kHz and write their records."""
-    env = "fblin_gym/DuffingFeedthrough-v0"
     for rate, kw in FEEDTHROUGH_RATES.items():
+        env = env_spec("fblin_gym/DuffingFeedthrough-v0").with_overrides(**kw)
         for ignore in (True, False):
             for conv in (("thesis",) if ignore else ("thesis", "sampled")):
                 cfg = {"ignore_D": ignore, "feedthrough": conv}
                 ev = evaluate(lambda spec, n, cfg=cfg: make_oracle(spec, n, **cfg),
-                              env, "quick" if quick else "thesis", sine=False, env_kwargs=kw,
+                              env, "quick" if quick else "thesis", sine=False,
                               agent_info={"name": "mpc-oracle", "config": cfg,
                                           "study": "feedthrough", "rate": rate},
                               command=[sys.executable, "-m", "baselines.studies",

@@ -257,15 +257,15 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
 
     from .benchmark.warmup import warm_up
 
-    warm_up(factory, spec, env_kw)  # compile first (with a note if slow): honest progress bars
+    warm_up(factory, spec_o)  # compile first (with a note if slow): honest progress bars
     if getattr(args, "robustness", False):
         return _robustness(args, spec, factory, info, out_path, is_file)
     print(f"{'analysing' if analyse_only else 'evaluating'} {args.agent} on {spec.env_id} "
           f"({proto.name} protocol: {proto.n_realisations} realisations × {proto.n_periods} "
           f"periods) …", flush=True)
-    ev = evaluate(factory, spec, proto, agent_info=info, open_loop=not analyse_only,
+    ev = evaluate(factory, spec_o, proto, agent_info=info, open_loop=not analyse_only,
                   sine=not analyse_only, progress=not args.no_progress,
-                  command=["fblin-gym", *sys.argv[1:]], env_kwargs=env_kw)
+                  command=["fblin-gym", *sys.argv[1:]])
     rec = ev.record
     if analyse_only and ev.agent_analysis is not None:
         rec["analysis"] = ev.agent_analysis.to_dict()
@@ -491,8 +491,8 @@ def cmd_identify(args) -> int:
         print(f"collecting {proto.n_realisations} × {proto.n_periods} periods × "
               f"{proto.n_points} samples through {spec.env_id} …", flush=True)
         model, rep, spec_used = identify_task(
-            spec, quick=args.quick, seed=args.seed, env_kwargs=env_kw,
-            progress=not args.no_progress, command=["fblin-gym", *sys.argv[1:]], **changes)
+            spec_o, quick=args.quick, seed=args.seed, progress=not args.no_progress,
+            command=["fblin-gym", *sys.argv[1:]], **changes)
         stats = model.meta["report"]
         vdesc = f"realisation {proto.n_realisations - 1}"
         fs, title = 1.0 / spec_used.dt, spec.env_id

@@ -53,6 +53,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from fblin_gym.benchmark.rollout import make_vec
+from fblin_gym.envs import env_spec
 from fblin_gym.envs.core import LureVectorEnv
 from fblin_gym.envs.tasks import check_task_options
 
@@ -86,8 +87,8 @@ class LureSB3VecEnv(VecEnv):
                  observer=None):
         if isinstance(env, LureVectorEnv):
             venv = env
-        else:
-            venv = make_vec(env, n_envs, **dict(env_kwargs or {}))
+        else:  # the overrides are applied to the spec, once
+            venv = make_vec(env_spec(env).with_overrides(**dict(env_kwargs or {})), n_envs)
         base = venv.unwrapped
         if not isinstance(base, LureVectorEnv):
             raise TypeError(f"env must be an fblin_gym task or LureVectorEnv, got "

@@ -262,16 +262,15 @@ def _entry_record(entry: Entry, root: Path, quick: bool = False, seed: int = 0,
         rec = robust(name)
         qrec = rec if quick else robust("quick")
         return _finish_entry_record(rec, qrec, entry, root, built, quick, seed)
-    proto = spec.with_overrides(**entry.env).protocol(name, seed=seed)
-    ev = evaluate(factory, spec, proto, agent_info=info, progress=progress, command=cmd,
-                  env_kwargs=dict(entry.env))
+    spec = spec.with_overrides(**entry.env)  # once: only the spec travels
+    proto = spec.protocol(name, seed=seed)
+    ev = evaluate(factory, spec, proto, agent_info=info, progress=progress, command=cmd)
     rec = ev.record
     if quick:
         qrec = rec
     else:
-        qproto = spec.with_overrides(**entry.env).protocol("quick", seed=seed)
-        qrec = evaluate(factory, spec, qproto, agent_info=info, progress=progress,
-                        command=cmd, env_kwargs=dict(entry.env)).record
+        qrec = evaluate(factory, spec, spec.protocol("quick", seed=seed), agent_info=info,
+                        progress=progress, command=cmd).record
     return _finish_entry_record(rec, qrec, entry, root, built, quick, seed)
 
 

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from ..envs.registration import env_spec
+from ..envs.registration import spec_with_env_kwargs
 from ..envs.spec import IdentProtocol
 from ..signals import full_lines, multisine
 from .agents import ReplayAgent
@@ -31,10 +31,11 @@ def collect(env, proto: IdentProtocol, progress: bool = False, env_kwargs: dict 
     Parameters
     ----------
     env : str or TaskSpec
+        The task, with any ``gym.make`` overrides applied (``spec.with_overrides(...)``).
     proto : IdentProtocol
     progress : bool
     env_kwargs : dict, optional
-        ``gym.make`` overrides.
+        Deprecated: ``gym.make`` overrides applied to ``env`` once.
 
     Returns
     -------
@@ -47,10 +48,9 @@ def collect(env, proto: IdentProtocol, progress: bool = False, env_kwargs: dict 
     spec : TaskSpec
         The spec the data were taken with (overrides applied).
     """
-    base = env_spec(env)
-    venv = make_vec(base, proto.n_realisations, **dict(env_kwargs or {}))
+    spec = spec_with_env_kwargs(env, env_kwargs, "collect")
+    venv = make_vec(spec, proto.n_realisations)
     try:
-        spec = venv.unwrapped.task_spec
         fs = 1.0 / spec.dt
         N = proto.n_points
         if (proto.n_periods * N) % spec.np_max:
@@ -86,12 +86,14 @@ def identify_task(env, quick: bool = False, seed: int = 0, env_kwargs: dict | No
     Parameters
     ----------
     env : str or TaskSpec
+        The task, with any ``gym.make`` overrides applied (``spec.with_overrides(...)``;
+        stored in the model file as ``env_overrides``).
     quick : bool
         The task's quick identification protocol.
     seed : int
         Seed of the phases and the noise.
     env_kwargs : dict, optional
-        ``gym.make`` overrides (stored in the model file as ``env_overrides``).
+        Deprecated: ``gym.make`` overrides applied to ``env`` once.
     progress : bool
     command : list of str, optional
         Stored in the model's provenance.
@@ -109,10 +111,10 @@ def identify_task(env, quick: bool = False, seed: int = 0, env_kwargs: dict | No
     from ..ident import identify
     from ..ident.pnlss import validate_model
 
-    base = env_spec(env)
-    proto = base.ident_protocol(quick=quick, seed=seed, **proto_changes)
+    spec = spec_with_env_kwargs(env, env_kwargs, "identify_task")
+    proto = spec.ident_protocol(quick=quick, seed=seed, **proto_changes)
     t0 = time.perf_counter()
-    u, y, lines, fs, spec = collect(base, proto, progress=progress, env_kwargs=env_kwargs)
+    u, y, lines, fs, spec = collect(spec, proto, progress=progress)
     t_collect = time.perf_counter() - t0
     R = proto.n_realisations
     meta = {"env_id": spec.env_id, "protocol": proto.to_dict(), "seed": proto.seed,

@@ -8,8 +8,8 @@ the raw artefacts (rollouts and analyses) for plots and rerun logging.
 
 The protocols themselves (sizes, bands) are fields of the task's spec
 (:attr:`~fblin_gym.envs.spec.TaskSpec.protocols`).  The agent is built by
-``agent_factory(spec, n_envs)`` from the spec of the vector environment it acts on, with
-every ``env_kwargs`` override applied.
+``agent_factory(spec, n_envs)`` from the spec of the vector environment it acts on: the
+spec passed in, which carries every ``gym.make`` override.
 
 Alignment: the rollout records ``y[:, t] = y(t+1)`` against ``v[:, t]``, a one-sample
 advance, so the target FRF used for the linear-dynamics deviation is
@@ -37,7 +37,7 @@ from ..analysis import (
     summarise,
     suppression,
 )
-from ..envs.registration import env_spec
+from ..envs.registration import env_spec, spec_with_env_kwargs
 from ..envs.spec import Protocol, TaskSpec
 from .agents import OpenLoopAgent
 from .results import RESULT_FORMAT, provenance
@@ -200,7 +200,9 @@ def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
         for each rollout, built from the :class:`~fblin_gym.envs.spec.TaskSpec` of the
         vector environment it will act on (overrides applied).
     env : str or TaskSpec
-        Registered id (``"module:id"`` form too) or a task spec.
+        Registered id (``"module:id"`` form too) or a task spec, with any ``gym.make``
+        overrides already applied (``env_spec(id).with_overrides(kc=1.2e8)``): they reach
+        the agent through the spec and are stored in the record as ``env_overrides``.
     protocol : Protocol or str
         A :class:`Protocol` or the name of one of the task's protocols.
     agent_info : dict, optional
@@ -214,8 +216,8 @@ def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
     command : list of str, optional
         The command line to store in the provenance.
     env_kwargs : dict, optional
-        ``gym.make`` overrides (plant parameters, noise, rates, …); they reach the agent
-        through the spec and are stored in the record as ``env_overrides``.
+        Deprecated: ``gym.make`` overrides applied to ``env`` once (pass the overridden
+        spec instead).
     reset_options : dict, optional
         Extra ``reset`` options of every rollout, e.g. ``{"plant_params": {...}}`` to fix
         the plant of a perturbed task (the agent is not told); stored in the record.
@@ -225,21 +227,18 @@ def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
     Evaluation
     """
     t0 = time.perf_counter()
-    base = env_spec(env)
-    env_kwargs = dict(env_kwargs or {})
-    spec = base.with_overrides(**env_kwargs)  # validates the overrides before any work
+    spec = spec_with_env_kwargs(env, env_kwargs, "evaluate")  # validated before any work
     proto = spec.protocol(protocol) if isinstance(protocol, str) else protocol
     if not isinstance(proto, Protocol):
         raise TypeError(f"protocol must be a Protocol or a name, got {type(protocol).__name__}")
     R, P = proto.n_realisations, proto.n_periods
     extra = dict(reset_options or {})
     opts = {**proto.reset_options(), **extra}
-    venv = make_vec(base, R, **env_kwargs)
-    spec = venv.unwrapped.task_spec
+    venv = make_vec(spec, R)
     N = (proto.n_points or spec.task.n_points) * spec.np_max
 
     def run(agent, options, n_envs=R):
-        env_ = venv if n_envs == R else make_vec(base, n_envs, **env_kwargs)
+        env_ = venv if n_envs == R else make_vec(spec, n_envs)
         try:
             return rollout(agent, env_, seed=proto.seed, options=options, progress=progress)
         finally:

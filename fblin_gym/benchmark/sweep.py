@@ -505,8 +505,8 @@ def run_cell(task: dict) -> dict:
                              "was validated with (SHA-256 mismatch)")
     model = _load_agent_model(model_path)
     agent, config, env_kw = task["agent"], dict(task["config"]), dict(task["env"])
-    spec = env_spec(task["env_id"])
-    proto = spec.with_overrides(**env_kw).protocol(task["protocol"], seed=task["seed"])
+    spec = env_spec(task["env_id"]).with_overrides(**env_kw)  # once: only the spec travels
+    proto = spec.protocol(task["protocol"], seed=task["seed"])
     info = {"name": agent, "model": str(Path(task["model"])) if task["model"] else None,
             "config": config}
 
@@ -514,7 +514,7 @@ def run_cell(task: dict) -> dict:
         return make_agent(agent, spec_, n, model=model, **config)
 
     ev = evaluate(factory, spec, proto, agent_info=info, open_loop=True, sine=True,
-                  progress=False, command=task["command"], env_kwargs=env_kw)
+                  progress=False, command=task["command"])
     rec = ev.record
     rec["provenance"]["executor"] = (executor_info() if task.get("executor") == "ray"
                                      else {"kind": "local"})

@@ -58,16 +58,18 @@ def warm_up(agent_factory, spec, env_kwargs: dict | None = None, notice: bool = 
     """Compile what a protocol on ``spec`` with this agent needs; returns the seconds taken.
 
     Runs the agent and open loop on one sub-environment for two outer periods of a short
-    multisine (the same kernels as the protocol, a few hundred samples).
+    multisine (the same kernels as the protocol, a few hundred samples).  ``spec`` carries
+    its overrides (``env_kwargs`` is deprecated: applied to it once).
     """
+    from ..envs.registration import spec_with_env_kwargs
     from .agents import OpenLoopAgent
     from .rollout import make_vec, rollout
 
-    env_kwargs = dict(env_kwargs or {})
+    spec = spec_with_env_kwargs(spec, env_kwargs, "warm_up")
     opts = {"task": "multisine", "n_points": 16, "n_periods": 2}
     with _Notice(_NOTE, stream=stream) if notice else _Null() as n:
         for n_envs in (1, 2):  # batches of 1 (sine test) and of several (the protocol)
-            venv = make_vec(spec, n_envs, **env_kwargs)
+            venv = make_vec(spec, n_envs)
             try:
                 s = venv.unwrapped.task_spec
                 rollout(agent_factory(s, n_envs), venv, seed=0, options=opts)

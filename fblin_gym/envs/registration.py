@@ -14,13 +14,15 @@ The benchmark suite is the ids tagged ``"benchmark"`` (:func:`benchmark_ids`).
 from __future__ import annotations
 
 import importlib
+import warnings
 
 import gymnasium as gym
 
 from .spec import TaskSpec
 
 __all__ = ["ENTRY_POINT", "VECTOR_ENTRY_POINT", "benchmark_ids", "env_spec", "register_all",
-           "register_env", "register_spec", "registered_ids", "split_env_id"]
+           "register_env", "register_spec", "registered_ids", "spec_with_env_kwargs",
+           "split_env_id"]
 
 ENTRY_POINT = "fblin_gym.envs.core:LureEnv"
 VECTOR_ENTRY_POINT = "fblin_gym.envs.core:LureVectorEnv"
@@ -131,6 +133,22 @@ def env_spec(env_id) -> TaskSpec:
     if not isinstance(spec, TaskSpec):
         raise ValueError(f"environment id {name!r} is registered with Gymnasium but is not an "
                          f"fblin_gym task (no TaskSpec); fblin_gym ids: {registered_ids()}")
+    return spec
+
+
+def spec_with_env_kwargs(env, env_kwargs=None, caller: str = "this function") -> TaskSpec:
+    """The spec of ``env`` with a deprecated ``env_kwargs`` argument of ``caller`` applied.
+
+    The functions that run a task take a spec that already carries its overrides
+    (``env_spec(id).with_overrides(**kw)``); their ``env_kwargs`` keyword still works and
+    is applied here, once, with a ``DeprecationWarning``.
+    """
+    spec = env_spec(env)
+    if env_kwargs:
+        warnings.warn(f"{caller}(env_kwargs=...) is deprecated: pass the task as "
+                      f"env_spec(id).with_overrides(**env_kwargs)", DeprecationWarning,
+                      stacklevel=3)
+        spec = spec.with_overrides(**dict(env_kwargs))
     return spec
 
 
