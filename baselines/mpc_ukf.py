@@ -49,7 +49,8 @@ def exact_zoh_model(spec: TaskSpec, plant: LureSystem | None = None) -> PNLSSMod
 
     ``A, B`` and the nonlinearity's input matrix ``E`` are ZOH-discretised at the agent
     rate ``spec.dt`` (ζ(y) held over a sample); ``C``, ``D`` unchanged; the state is the
-    plant's physical state.  Only for continuous Lur'e plants with built-in basis terms.
+    plant's physical state.  Only for plants that are their continuous Lur'e form
+    (``plant.exact_lure``), with built-in basis terms.
 
     Parameters
     ----------

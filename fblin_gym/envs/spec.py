@@ -1,6 +1,7 @@
 """The task spec: every fact about an environment id in one frozen object.
 
-A :class:`TaskSpec` holds the plant (and the family it was built from), the rates, the noise,
+A :class:`TaskSpec` holds the plant (a :class:`~fblin_gym.systems.plant.Plant`; or the family
+and parameters it is built from, with the plant derived), the rates, the noise,
 the bounds, the default task, the evaluation protocols with their bands, the identification
 protocol, the reference baseline's tuning, the default model file and the tags that put the
 id in the benchmark suite.  It is registered with Gymnasium as the ``spec`` keyword of one
