@@ -14,6 +14,7 @@ The benchmark suite is the ids tagged ``"benchmark"`` (:func:`benchmark_ids`).
 from __future__ import annotations
 
 import importlib
+import warnings
 
 import gymnasium as gym
 
@@ -21,7 +22,7 @@ from .spec import TaskSpec
 
 __all__ = ["ENTRY_POINT", "VECTOR_ENTRY_POINT", "benchmark_ids", "env_name", "env_spec",
            "register_all", "register_env", "register_spec", "registered_ids",
-           "split_module_prefix"]
+           "spec_with_env_kwargs", "split_module_prefix"]
 
 ENTRY_POINT = "fblin_gym.envs.core:LureEnv"
 VECTOR_ENTRY_POINT = "fblin_gym.envs.core:LureVectorEnv"
@@ -148,6 +149,22 @@ def env_spec(env_id) -> TaskSpec:
     return spec
 
 
+def spec_with_env_kwargs(env, env_kwargs=None, caller: str = "this function") -> TaskSpec:
+    """The spec of ``env`` with a deprecated ``env_kwargs`` argument of ``caller`` applied.
+
+    The functions that run a task take a spec that already carries its overrides
+    (``env_spec(id).with_overrides(**kw)``); their ``env_kwargs`` keyword still works and
+    is applied here, once, with a ``DeprecationWarning``.
+    """
+    spec = env_spec(env)
+    if env_kwargs:
+        warnings.warn(f"{caller}(env_kwargs=...) is deprecated: pass the task as "
+                      f"env_spec(id).with_overrides(**env_kwargs)", DeprecationWarning,
+                      stacklevel=3)
+        spec = spec.with_overrides(**dict(env_kwargs))
+    return spec
+
+
 def register_env(env_id: str, plant=None, like: str | TaskSpec = "fblin_gym/Duffing-v0",
                  overwrite: bool = False, **overrides) -> TaskSpec:
     """Register a new task for your own plant, copying everything else from ``like``.
@@ -164,8 +181,10 @@ def register_env(env_id: str, plant=None, like: str | TaskSpec = "fblin_gym/Duff
     ----------
     env_id : str
         New id, e.g. ``"user/TwoMass-v0"`` (Gymnasium's ``[namespace/]Name-vN`` form).
-    plant : LureSystem, BeamPlant or PlantFamily, optional
-        The plant (a family makes its parameters ``gym.make`` keywords); default: ``like``'s.
+    plant : Plant or PlantFamily, optional
+        The plant (a :class:`~fblin_gym.systems.plant.Plant`: ``LureSystem``, ``BeamPlant``
+        or a type with a registered kernel), or a family (its parameters become
+        ``gym.make`` keywords); default: ``like``'s.
     like : str or TaskSpec
         The task to copy.
     overwrite : bool
@@ -189,9 +208,8 @@ def register_env(env_id: str, plant=None, like: str | TaskSpec = "fblin_gym/Duff
     """
     import dataclasses
 
-    from ..systems import LureSystem
-    from ..systems.beam import BeamPlant
     from ..systems.family import PlantFamily
+    from ..systems.plant import missing_members
 
     base = env_spec(like)
     _, name = split_module_prefix(env_id)
@@ -202,13 +220,14 @@ def register_env(env_id: str, plant=None, like: str | TaskSpec = "fblin_gym/Duff
     direct = {k: overrides.pop(k) for k in list(overrides) if k in spec_fields}
     changes: dict = {"env_id": env_id, "overrides": {}}
     if plant is not None:
-        if isinstance(plant, PlantFamily):
-            changes.update(plant=plant.make(), family=plant, plant_params=dict(plant.params))
-        elif isinstance(plant, LureSystem | BeamPlant):
+        if isinstance(plant, PlantFamily):  # the plant is derived from the family
+            changes.update(plant=None, family=plant, plant_params=dict(plant.params))
+        elif not missing_members(plant):
             changes.update(plant=plant, family=None, plant_params={})
         else:
-            raise TypeError(f"plant must be a LureSystem, a BeamPlant or a PlantFamily, got "
-                            f"{type(plant).__name__}")
+            raise TypeError(f"plant must be a LureSystem, a BeamPlant or a PlantFamily (or "
+                            f"implement fblin_gym.systems.Plant), got {type(plant).__name__} "
+                            f"without {missing_members(plant)}")
         changes["default_model"] = None
         changes["reference"] = {}
     tags = set(base.tags) - {"benchmark"} | {"user"}
