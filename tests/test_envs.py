@@ -255,6 +255,7 @@ def test_vector_equals_single(env_id):
                                     "fblin_gym/DuffingFeedthrough-v0"])
 def test_fused_second_order_kernel_equals_generic(env_id):
     """The Duffing envs step with the fused n = 2 kernel; the generic one agrees bitwise."""
+    from fblin_gym._jit import bound_call
     from fblin_gym.envs import _kernels as K
 
     n_envs, T = 5, 450
@@ -267,6 +268,8 @@ def test_fused_second_order_kernel_equals_generic(env_id):
         assert sim._kernel is K.step_lure_kernel((2, 3))
         if generic:
             sim._kernel = K.step_lure
+            sim._build_args()  # the step calls the overload bound to the kernel
+            assert sim._step is bound_call(K.step_lure, *sim.kernel_args)
         obs, _ = venv.reset(seed=5)
         rec = [obs]
         n_term = n_clip = 0

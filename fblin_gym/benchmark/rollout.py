@@ -10,6 +10,7 @@ import numpy as np
 
 from ..envs import fused as fused_mod
 from ..envs.core import INFO_KEYS, LureVectorEnv
+from ..envs.layout import IT_K, IT_NCLIP
 from ..envs.registration import env_spec, split_env_id
 from ..envs.spec import TaskSpec
 
@@ -146,8 +147,8 @@ def rollout(agent, env, n_envs: int | None = None, seed: int = 0,
     obs, _ = venv.reset(seed=seed, options=options)
     sim = base.sim
     y0 = obs[:, spec.observation_layout["y_meas"].start].copy()
-    T = int(sim.IT[:, 1].max()) * spec.np_max
-    if np.any(sim.IT[:, 1] * spec.np_max != T):
+    T = int(sim.IT[:, IT_K].max()) * spec.np_max
+    if np.any(sim.IT[:, IT_K] * spec.np_max != T):
         raise ValueError("rollout needs tasks of equal length in every sub-environment")
     # time-major while recording (contiguous row writes), transposed at the end
     # the kernel's info block (INFO_KEYS × n_envs) is copied once per step
@@ -171,16 +172,9 @@ def rollout(agent, env, n_envs: int | None = None, seed: int = 0,
     stopped_at = None
     fused = _fused_loop(agent, venv, base) if use_fused else None
     if fused is not None:
-        loop, use_ukf, agent_state = fused
-        ycol = np.full((T, n_envs), np.nan)
-        t, why, terminated = _run_fused(loop, use_ukf, agent_state, base, T, block, reward,
-                                        ycol, bar)
+        T, stopped_at, terminated = _rollout_fused(fused, base, T, block, reward, extra, bar,
+                                                   stop_on_termination)
         t_agent = None  # not separable from the environment's time in a fused loop
-        if why == fused_mod.STOP_DONE and terminated.any() and stop_on_termination:
-            stopped_at = t - 1
-            T = t
-        if use_ukf:  # the filtered output, as the agent's record() reports it
-            extra["y_filt"] = ycol
         steps = ()
         if bar is not None:
             bar.close()
@@ -209,7 +203,7 @@ def rollout(agent, env, n_envs: int | None = None, seed: int = 0,
     finally:
         if bar is not None:
             bar.close()
-    n_clipped = sim.IT[:, 3].copy()
+    n_clipped = sim.IT[:, IT_NCLIP].copy()
     rec = {k: np.ascontiguousarray(block[:T, INFO_KEYS.index(k)].T) for k in RECORD_KEYS}
     reward = np.ascontiguousarray(reward[:T].T)
     extra = {k: np.ascontiguousarray(a[:T].T) for k, a in extra.items()}
@@ -237,18 +231,34 @@ def _fused_loop(agent, venv, base):
     return loop, st[0], st[1]
 
 
-def _run_fused(loop, use_ukf, agent_state, base, T, block, reward, ycol, bar):
+def _rollout_fused(fused, base, T, block, reward, extra, bar, stop_on_termination):
+    """The fused branch of :func:`rollout`: returns ``(T, stopped_at, terminated)``.
+
+    Records into ``block``, ``reward`` and (the filtered output, as the agent's ``record()``
+    reports it) ``extra["y_filt"]``.
+    """
+    loop, use_ukf, agent_state = fused
+    ycol = np.full((T, base.num_envs), np.nan)
+    t, why, terminated = _run_fused(loop, use_ukf, agent_state, base, T,
+                                    fused_mod.Record(block, reward, ycol), bar)
+    stopped_at = None
+    if why == fused_mod.STOP_DONE and terminated.any() and stop_on_termination:
+        stopped_at = t - 1
+        T = t
+    if use_ukf:
+        extra["y_filt"] = ycol
+    return T, stopped_at, terminated
+
+
+def _run_fused(loop, use_ukf, agent_state, base, T, rec, bar):
     """Run the compiled closed loop to the end of the episode (or the first that ends)."""
     sim = base.sim
-    spec = base.task_spec
     args = sim.kernel_args
-    U = sim.input_buffer
     t, why = 0, fused_mod.STOP_REFILL
     terminated = np.zeros(base.num_envs, dtype=bool)
     while t < T:
         sim.prepare_step()
-        t_new, why = loop(t, T, use_ukf, agent_state, args, sim.OBS, U, sim.INFO, sim.REW,
-                          spec.np_max, spec.ideal, spec.plant.order, block, reward, ycol)
+        t_new, why = loop(t, T, use_ukf, agent_state, args, rec)
         if bar is not None:
             bar.update(t_new - t)
         t = t_new

@@ -4,17 +4,21 @@ The physics lives in :mod:`fblin_gym.systems`; these kernels only sequence one a
 sample for a batch of independent environments so that the single and the vector
 environment run the very same code (and therefore agree bitwise).
 
-State arrays
-------------
-``XS`` float64 (n, B): plant states, structure-of-arrays (plant index innermost).
-``XR`` float64 (B, n): reference states.
-``ST`` float64 (B, 3): ``[u_prev, y_meas, y_fb]`` (``y_fb``: the last sensor sample fed
-back by a digital plant nonlinearity; unused by continuous plants).
-``IT`` int64 (B, 6): ``[t, K, noise_index, n_clipped, i, k]`` with ``t`` the agent-sample
-index, ``K`` the number of outer samples in the episode, and ``t = k·np_max + i``.
-``YR`` float64 (B, np_max): ``y_ref(1 … np_max | k)`` of the current outer period.
-``V`` float64 (K_max, B): outer-rate task samples.
-``NB`` float64 (chunk, B): pre-drawn standard normal noise.
+Arguments
+---------
+A step kernel takes four named tuples, ``kernel(plant, consts, state, io)``:
+
+- ``plant``: the plant's arrays, one bundle type per plant kind (:class:`LurePlantArgs`,
+  :class:`fblin_gym.envs.beam.BeamPlantArgs`);
+- ``consts`` (:class:`EnvConsts`): target dynamics, rates, bounds, noise level;
+- ``state`` (:class:`EnvState`): the episode state arrays;
+- ``io`` (:class:`StepIO`): the input buffer, the per-step outputs and scratch arrays.
+
+A perturbed task's kernels take the same bundles with a leading row axis on the plant and
+target arrays (each row's plant).  The column layouts of ``IT``, ``ST`` and of the
+observation are named in :mod:`fblin_gym.envs.layout`.  Python callers that step often call
+the overload bound once with :func:`fblin_gym._jit.bound_call` (named tuples are typed
+slowly by numba's dispatcher).
 
 Time-major ``V`` and ``NB`` keep the plants of one sample on the same memory pages:
 row-major per plant put them 32 KB apart and TLB misses made the step 5x slower.
@@ -23,6 +27,7 @@ row-major per plant put them 32 KB apart and TLB misses made the step 5x slower.
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -34,6 +39,22 @@ from ..systems.simulate import (
     rk4_hold_soa_n2,
     rk4_hold_soa_rows,
 )
+from .layout import (
+    IT_I,
+    IT_K,
+    IT_K_OUTER,
+    IT_NCLIP,
+    IT_NOISE,
+    IT_T,
+    OBS_I,
+    OBS_PREVIEW,
+    OBS_U_PREV,
+    OBS_V,
+    OBS_Y_MEAS,
+    ST_U_PREV,
+    ST_Y_FB,
+    ST_Y_MEAS,
+)
 
 # Rows of the info array INFO (N_INFO, B) (see envs/core.py INFO_KEYS).
 I_YTRUE, I_YMEAS, I_YREF, I_V, I_U, I_CLIP = 0, 1, 2, 3, 4, 5
@@ -42,8 +63,99 @@ N_INFO = 6
 CODE_REFILL, CODE_DONE = 1, 2
 
 
+class LurePlantArgs(NamedTuple):
+    """Plant bundle of a continuous Lur'e plant (:func:`~fblin_gym.systems.plant_arrays`).
+
+    A perturbed task's bundle holds each row's plant: ``A`` (B, n, n), ``B``/``C`` (B, n),
+    ``D`` (B,), ``E`` (B, n, s); otherwise ``A`` (n, n), ``B``/``C`` (n,), ``D`` float,
+    ``E`` (n, s).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: object
+    E: np.ndarray
+    exps: np.ndarray
+    """Basis codes (:func:`~fblin_gym.systems.simulate.basis_arrays`)."""
+    zsc: np.ndarray
+    dt: float
+    """Agent sample time [s]."""
+    n_sub: int
+    """RK4 substeps per agent sample."""
+
+
+class EnvConsts(NamedTuple):
+    """Constants of a task: its target dynamics, rates, bounds and noise level.
+
+    ``Ad`` (n, n), ``Bd``/``Cr`` (n,): the target (ZOH at the agent rate); a perturbed task
+    holds each row's target, ``Ad`` (B, n, n), ``Bd``/``Cr`` (B, n).
+    """
+
+    Ad: np.ndarray
+    Bd: np.ndarray
+    Cr: np.ndarray
+    np_max: int
+    u_max: float
+    y_max: float
+    y_scale: float
+    noise_std: float
+    ideal: bool
+
+
+class EnvState(NamedTuple):
+    """Episode state arrays of a batch of ``B`` environments (updated in place)."""
+
+    XS: np.ndarray
+    """float64 (n, B): plant states, structure-of-arrays (plant index innermost)."""
+    XR: np.ndarray
+    """float64 (B, n): reference states."""
+    ST: np.ndarray
+    """float64 (B, N_ST): sensor values, columns ``ST_*`` (:mod:`~fblin_gym.envs.layout`)."""
+    IT: np.ndarray
+    """int64 (B, N_IT): counters, columns ``IT_*`` (:mod:`~fblin_gym.envs.layout`)."""
+    V: np.ndarray
+    """float64 (K_max, B): outer-rate task samples (time-major)."""
+    YR: np.ndarray
+    """float64 (B, np_max): ``y_ref(1 … np_max | k)`` of the current outer period."""
+    NB: np.ndarray
+    """float64 (chunk, B): pre-drawn standard normal noise (time-major)."""
+
+
+class StepIO(NamedTuple):
+    """Input, outputs and scratch arrays of one step kernel call (length ``B`` unless noted)."""
+
+    U: np.ndarray
+    """Plant inputs (read)."""
+    active: np.ndarray
+    """bool: rows to step (others are left untouched)."""
+    OBS: np.ndarray
+    """(B, obs_dim): observations (written)."""
+    REW: np.ndarray
+    TERM: np.ndarray
+    TRUNC: np.ndarray
+    INFO: np.ndarray
+    """(N_INFO, B): the info block, rows ``I_*``."""
+    UE: np.ndarray
+    """Scratch: the clipped inputs."""
+    XSAVE: np.ndarray
+    """Scratch (n, B): saved states."""
+    FIN: np.ndarray
+    """Scratch, bool: whether a row's new state is finite."""
+
+
+class EnvArgs(NamedTuple):
+    """The four argument bundles of a step kernel, in call order."""
+
+    plant: tuple
+    """The plant bundle (:class:`LurePlantArgs`, ...)."""
+    consts: EnvConsts
+    state: EnvState
+    io: StepIO
+
+
 @njit(cache=True)
-def _preview(Ad, Bd, Cr, XR, YR, v, tmp=None):
+def preview(Ad, Bd, Cr, XR, YR, v, tmp=None):
     """Advance the reference state ``XR`` (n,) over one outer period with ``v`` held.
 
     Writes ``YR[j] = y_ref(j+1 | k)`` for j = 0 … Np-1.  ``tmp`` (n,) is scratch space;
@@ -67,7 +179,7 @@ def _preview(Ad, Bd, Cr, XR, YR, v, tmp=None):
 
 
 @njit(cache=True, inline="always")
-def _tick(IT, b, i, k, np_max):
+def tick(IT, b, i, k, np_max):
     """Advance the sub-sample counter of row ``b``; returns the new ``i`` (0: new period).
 
     Counters instead of ``t // np_max``: numba's signed floor division (sign fix-up and
@@ -76,57 +188,64 @@ def _tick(IT, b, i, k, np_max):
     i += 1
     if i == np_max:
         i = 0
-        IT[b, 5] = k + 1
-    IT[b, 4] = i
+        IT[b, IT_K_OUTER] = k + 1
+    IT[b, IT_I] = i
     return i
 
 
 @njit(cache=True, inline="always")
-def _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS):
-    K = IT[b, 1]
-    i = IT[b, 4]
-    k = IT[b, 5]
-    OBS[b, 0] = ST[b, 1]
-    OBS[b, 1] = ST[b, 0]
-    OBS[b, 2] = V[k, b] if k < K else 0.0
-    OBS[b, 3] = i
+def obs_row(b, state, np_max, ideal, OBS):
+    """Write the observation of row ``b`` (layout: :mod:`fblin_gym.envs.layout`)."""
+    XS, ST, IT, V, YR = state.XS, state.ST, state.IT, state.V, state.YR
+    K = IT[b, IT_K]
+    i = IT[b, IT_I]
+    k = IT[b, IT_K_OUTER]
+    OBS[b, OBS_Y_MEAS] = ST[b, ST_Y_MEAS]
+    OBS[b, OBS_U_PREV] = ST[b, ST_U_PREV]
+    OBS[b, OBS_V] = V[k, b] if k < K else 0.0
+    OBS[b, OBS_I] = i
     last = YR[b, np_max - 1]
     for j in range(np_max):
         src = i + j
-        OBS[b, 4 + j] = YR[b, src] if src < np_max else last
+        OBS[b, OBS_PREVIEW + j] = YR[b, src] if src < np_max else last
     if ideal:
         for a in range(XS.shape[0]):
-            OBS[b, 4 + np_max + a] = XS[a, b]
+            OBS[b, OBS_PREVIEW + np_max + a] = XS[a, b]
 
 
 @njit(cache=True)
-def write_obs(XS, ST, IT, V, YR, np_max, ideal, OBS):
-    """Fill every observation row from the state arrays (layout: envs/core.py)."""
+def write_obs(state, consts, OBS):
+    """Fill every observation row from the state arrays (layout: :mod:`.layout`)."""
     for b in range(OBS.shape[0]):
-        _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
+        obs_row(b, state, consts.np_max, consts.ideal, OBS)
 
 
 @njit(cache=True)
-def reset_rows(rows, XS, XR, ST, IT, V, YR, NB, Cp, Ad, Bd, Cr, noise_std):
-    """Initialise ``rows`` after their XS columns, V, NB and IT[:, 1] were set."""
+def reset_rows(rows, state, consts, Cp):
+    """Initialise ``rows`` after their XS columns, V, NB and ``IT[:, IT_K]`` were set.
+
+    ``Cp`` (n,) is the plant's output vector.
+    """
+    XS, XR, ST, IT, V, YR, NB = state
+    Ad, Bd, Cr, noise_std = consts.Ad, consts.Bd, consts.Cr, consts.noise_std
     for r in range(rows.shape[0]):
         b = rows[r]
-        IT[b, 0] = 0
-        IT[b, 3] = 0
-        IT[b, 4] = 0
-        IT[b, 5] = 0
-        ST[b, 0] = 0.0
+        IT[b, IT_T] = 0
+        IT[b, IT_NCLIP] = 0
+        IT[b, IT_I] = 0
+        IT[b, IT_K_OUTER] = 0
+        ST[b, ST_U_PREV] = 0.0
         y = 0.0
         for a in range(XS.shape[0]):
             y += Cp[a] * XS[a, b]
         ym = y + noise_std * NB[0, b]
-        IT[b, 2] = 1
-        ST[b, 1] = ym
-        ST[b, 2] = ym
+        IT[b, IT_NOISE] = 1
+        ST[b, ST_Y_MEAS] = ym
+        ST[b, ST_Y_FB] = ym
         for a in range(XR.shape[1]):
             XR[b, a] = 0.0
-        v0 = V[0, b] if IT[b, 1] > 0 else 0.0
-        _preview(Ad, Bd, Cr, XR[b], YR[b], v0)
+        v0 = V[0, b] if IT[b, IT_K] > 0 else 0.0
+        preview(Ad, Bd, Cr, XR[b], YR[b], v0)
 
 
 @functools.cache
@@ -161,13 +280,12 @@ def step_lure_kernel(exps2=None, user_rk4=None):
     rk4_user = user_rk4
 
     @njit(cache=not USER)
-    def step_lure(A, Bp, Cp, Dp, E, exps, zsc, dt, n_sub, Ad, Bd, Cr, np_max,
-                  u_max, y_max,
-                  y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active,
-                  OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN):
+    def step_lure(plant, consts, state, io):
         """One agent sample of a batch of continuous Lur'e plants (RK4, ZOH input).
 
-        Rows with ``active[b] == False`` are left untouched.
+        ``plant`` is a :class:`LurePlantArgs`, ``consts`` an :class:`EnvConsts`, ``state``
+        an :class:`EnvState` and ``io`` a :class:`StepIO`.  Rows with
+        ``io.active[b] == False`` are left untouched.
 
         Returns
         -------
@@ -176,6 +294,10 @@ def step_lure_kernel(exps2=None, user_rk4=None):
             of :data:`CODE_REFILL` (some row's noise buffer is used up: refill before
             the next step) and :data:`CODE_DONE` (some row terminated or truncated).
         """
+        A, Bp, Cp, Dp, E, exps, zsc, dt, n_sub = plant
+        Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal = consts
+        XS, XR, ST, IT, V, YR, NB = state
+        U, active, OBS, REW, TERM, TRUNC, INFO, UE, _, FIN = io
         B = XS.shape[1]
         for b in range(B):
             if not np.isfinite(U[b]):
@@ -211,32 +333,32 @@ def step_lure_kernel(exps2=None, user_rk4=None):
                 continue
             u = UE[b]
             if INFO[I_CLIP, b] > 0.0:
-                IT[b, 3] += 1
+                IT[b, IT_NCLIP] += 1
             finite = FIN[b]
             y = Dp * u
             for a in range(n):
                 y += Cp[a] * XS[a, b]
-            t = IT[b, 0]
-            i = IT[b, 4]
-            k = IT[b, 5]
-            v = V[k, b] if k < IT[b, 1] else 0.0
+            t = IT[b, IT_T]
+            i = IT[b, IT_I]
+            k = IT[b, IT_K_OUTER]
+            v = V[k, b] if k < IT[b, IT_K] else 0.0
             y_ref = YR[b, i]
             e = (y - y_ref) * inv_scale
             t += 1
-            IT[b, 0] = t
-            i = _tick(IT, b, i, k, np_max)
+            IT[b, IT_T] = t
+            i = tick(IT, b, i, k, np_max)
             if i == 0:
                 k_new = k + 1
-                v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
-                _preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
-            ym = y + noise_std * NB[IT[b, 2], b]
-            IT[b, 2] += 1
-            ST[b, 0] = u
-            ST[b, 1] = ym
-            ST[b, 2] = ym
+                v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+                preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
+            ym = y + noise_std * NB[IT[b, IT_NOISE], b]
+            IT[b, IT_NOISE] += 1
+            ST[b, ST_U_PREV] = u
+            ST[b, ST_Y_MEAS] = ym
+            ST[b, ST_Y_FB] = ym
             unsafe = (not finite) or abs(y) > y_max
             TERM[b] = unsafe
-            TRUNC[b] = t >= IT[b, 1] * np_max
+            TRUNC[b] = t >= IT[b, IT_K] * np_max
             # An unsafe sample is charged as an error of 2·y_max: finite and worse than
             # any in-range sample.
             REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
@@ -245,7 +367,7 @@ def step_lure_kernel(exps2=None, user_rk4=None):
             INFO[I_YREF, b] = y_ref
             INFO[I_V, b] = v
             INFO[I_U, b] = u
-            _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
+            obs_row(b, state, np_max, ideal, OBS)
         return status_code(IT, NB, 1, TERM, TRUNC)
 
     return step_lure
@@ -260,7 +382,7 @@ def status_code(IT, NB, noise_per_step, TERM, TRUNC):
     """
     code = 0
     for b in range(IT.shape[0]):
-        if IT[b, 2] > NB.shape[0] - noise_per_step:
+        if IT[b, IT_NOISE] > NB.shape[0] - noise_per_step:
             code = CODE_REFILL
             break
     for b in range(TERM.shape[0]):
@@ -276,11 +398,11 @@ step_lure = step_lure_kernel(None)
 def lure_kernel(spec):
     """Kernel and plant arguments for a continuous :class:`~fblin_gym.systems.LureSystem`.
 
-    Returns ``(kernel, plant_args, noise_per_step, generic)``; the kernel is called as
-    ``kernel(*plant_args, Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal,
-    XS, XR, ST, IT, V, YR, NB, U, active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN)`` and
-    returns 0 (ok), -1 (non-finite input, nothing changed) or 1 (some row has fewer
-    than ``noise_per_step`` pre-drawn noise samples left: refill before the next step).
+    Returns ``(kernel, plant, noise_per_step, generic)`` with ``plant`` a
+    :class:`LurePlantArgs`; the kernel is called as ``kernel(plant, consts, state, io)``
+    (:class:`EnvConsts`, :class:`EnvState`, :class:`StepIO`) and returns 0 (ok), -1
+    (non-finite input, nothing changed) or a sum of :data:`CODE_REFILL` and
+    :data:`CODE_DONE`.
     """
     from ..systems import plant_arrays
 
@@ -297,11 +419,12 @@ def lure_kernel(spec):
     else:
         kernel = step_lure_kernel(tuple(exps) if fused else None)
         generic = step_lure
-    return kernel, (*plant_arrays(plant), float(spec.dt), int(spec.substeps())), 1, generic
+    args = LurePlantArgs(*plant_arrays(plant), float(spec.dt), int(spec.substeps()))
+    return kernel, args, 1, generic
 
 
-# Plant type → function(spec) returning (kernel, plant_args, noise_per_step).  A new plant kind adds
-# its entry with :func:`register_plant_kernel` (see envs/beam.py).
+# Plant type → function(spec) returning (kernel, plant_args, noise_per_step, generic).  A new
+# plant kind adds its entry with :func:`register_plant_kernel` (see envs/beam.py).
 PLANT_KERNELS: dict = {}
 
 
@@ -311,7 +434,7 @@ def register_plant_kernel(plant_type, factory) -> None:
 
 
 def kernel_for(spec):
-    """``(kernel, plant_args, noise_per_step, generic)`` for ``spec.plant``.
+    """``(kernel, plant, noise_per_step, generic)`` for ``spec.plant`` (``plant``: its bundle).
 
     ``generic`` is a module-level kernel with the same arguments and bitwise the same
     results as ``kernel`` (which may be a specialised closure), for compiled loops that
@@ -346,7 +469,7 @@ _register_lure()
 
 @njit(cache=True)
 def _preview_row(RA, RB, RC, r, XR, YR, v):
-    """:func:`_preview` with the target ``(RA[r], RB[r], RC[r])`` of row ``r``."""
+    """:func:`preview` with the target ``(RA[r], RB[r], RC[r])`` of row ``r``."""
     n = XR.shape[0]
     tmp = np.empty(n)
     for j in range(YR.shape[0]):
@@ -363,39 +486,45 @@ def _preview_row(RA, RB, RC, r, XR, YR, v):
 
 
 @njit(cache=True)
-def reset_rows_per_row(rows, XS, XR, ST, IT, V, YR, NB, PC, PD, RA, RB, RC, noise_std):
+def reset_rows_per_row(rows, state, consts, PC):
     """:func:`reset_rows` for per-row plants (output vector ``PC[b]``, target of row ``b``)."""
+    XS, XR, ST, IT, V, YR, NB = state
+    RA, RB, RC, noise_std = consts.Ad, consts.Bd, consts.Cr, consts.noise_std
     for r in range(rows.shape[0]):
         b = rows[r]
-        IT[b, 0] = 0
-        IT[b, 3] = 0
-        IT[b, 4] = 0
-        IT[b, 5] = 0
-        ST[b, 0] = 0.0
+        IT[b, IT_T] = 0
+        IT[b, IT_NCLIP] = 0
+        IT[b, IT_I] = 0
+        IT[b, IT_K_OUTER] = 0
+        ST[b, ST_U_PREV] = 0.0
         y = 0.0
         for a in range(XS.shape[0]):
             y += PC[b, a] * XS[a, b]
         ym = y + noise_std * NB[0, b]
-        IT[b, 2] = 1
-        ST[b, 1] = ym
-        ST[b, 2] = ym
+        IT[b, IT_NOISE] = 1
+        ST[b, ST_Y_MEAS] = ym
+        ST[b, ST_Y_FB] = ym
         for a in range(XR.shape[1]):
             XR[b, a] = 0.0
-        v0 = V[0, b] if IT[b, 1] > 0 else 0.0
+        v0 = V[0, b] if IT[b, IT_K] > 0 else 0.0
         _preview_row(RA, RB, RC, b, XR[b], YR[b], v0)
 
 
 @njit(cache=True, inline="always")
-def bookkeep_rows(Y, YM, YFB, noise_inc, RA, RB, RC, np_max, y_max, y_scale, ideal, XS, XR,
-                  ST, IT, V, YR, NB, active, OBS, REW, TERM, TRUNC, INFO, UE, FIN,
-                  noise_per_step):
+def bookkeep_rows(Y, YM, YFB, noise_inc, consts, state, io):
     """Clock, reference preview, reward, flags, info and observation of every active row.
 
     ``Y``, ``YM``, ``YFB`` (B,) are the true output, the measurement and the fed-back sensor
-    sample after the plant step; ``FIN[b]`` whether row ``b``'s new state is finite;
-    ``noise_inc`` the noise draws a row consumed.  Same semantics as the bookkeeping of
-    :func:`step_lure_kernel` (an unsafe sample is charged as an error of 2·y_max).
+    sample after the plant step; ``io.FIN[b]`` whether row ``b``'s new state is finite;
+    ``noise_inc`` the noise draws a row consumed per step (also the draws a row needs left
+    for the next step).  ``consts`` holds each row's target.  Same semantics as the
+    bookkeeping of :func:`step_lure_kernel` (an unsafe sample is charged as an error of
+    2·y_max).
     """
+    RA, RB, RC, np_max, _, y_max, y_scale, _, ideal = consts
+    XS, XR, ST, IT, V, YR, NB = state
+    active, OBS, REW, TERM, TRUNC, INFO, UE, FIN = (io.active, io.OBS, io.REW, io.TERM,
+                                                     io.TRUNC, io.INFO, io.UE, io.FIN)
     B = XS.shape[1]
     inv_scale = 1.0 / y_scale
     for b in range(B):
@@ -403,40 +532,44 @@ def bookkeep_rows(Y, YM, YFB, noise_inc, RA, RB, RC, np_max, y_max, y_scale, ide
             continue
         u = UE[b]
         if INFO[I_CLIP, b] > 0.0:
-            IT[b, 3] += 1
+            IT[b, IT_NCLIP] += 1
         y = Y[b]
-        t = IT[b, 0]
-        i = IT[b, 4]
-        k = IT[b, 5]
-        v = V[k, b] if k < IT[b, 1] else 0.0
+        t = IT[b, IT_T]
+        i = IT[b, IT_I]
+        k = IT[b, IT_K_OUTER]
+        v = V[k, b] if k < IT[b, IT_K] else 0.0
         y_ref = YR[b, i]
         e = (y - y_ref) * inv_scale
         t += 1
-        IT[b, 0] = t
-        i = _tick(IT, b, i, k, np_max)
+        IT[b, IT_T] = t
+        i = tick(IT, b, i, k, np_max)
         if i == 0:
             k_new = k + 1
-            v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
+            v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
             _preview_row(RA, RB, RC, b, XR[b], YR[b], v_new)
-        IT[b, 2] += noise_inc
-        ST[b, 0] = u
-        ST[b, 1] = YM[b]
-        ST[b, 2] = YFB[b]
+        IT[b, IT_NOISE] += noise_inc
+        ST[b, ST_U_PREV] = u
+        ST[b, ST_Y_MEAS] = YM[b]
+        ST[b, ST_Y_FB] = YFB[b]
         unsafe = (not FIN[b]) or abs(y) > y_max
         TERM[b] = unsafe
-        TRUNC[b] = t >= IT[b, 1] * np_max
+        TRUNC[b] = t >= IT[b, IT_K] * np_max
         REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
         INFO[I_YTRUE, b] = y
         INFO[I_YMEAS, b] = YM[b]
         INFO[I_YREF, b] = y_ref
         INFO[I_V, b] = v
         INFO[I_U, b] = u
-        _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
-    return status_code(IT, NB, noise_per_step, TERM, TRUNC)
+        obs_row(b, state, np_max, ideal, OBS)
+    return status_code(IT, NB, noise_inc, TERM, TRUNC)
 
 
 @njit(cache=True)
-def _clip_inputs(U, u_max, UE, INFO):
+def clip_inputs(U, u_max, UE, INFO):
+    """Clip the inputs ``U`` to ``±u_max`` into ``UE`` and flag clipped rows in ``INFO``.
+
+    Returns False (and changes nothing) if some input is not finite.
+    """
     for b in range(U.shape[0]):
         if not np.isfinite(U[b]):
             return False
@@ -455,16 +588,18 @@ def _clip_inputs(U, u_max, UE, INFO):
 
 
 @njit(cache=True)
-def step_lure_rows(PA, PB, PC, PD, PE, exps, zsc, dt, n_sub, RA, RB, RC, np_max,
-                   u_max, y_max, y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U,
-                   active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, FIN):
+def step_lure_rows(plant, consts, state, io):
     """One agent sample of continuous Lur'e plants with a plant per row (RK4, ZOH input).
 
-    ``PA`` (B, n, n), ``PB``/``PC`` (B, n), ``PD`` (B,), ``PE`` (B, n, s): each row's plant;
-    ``RA``, ``RB``, ``RC``: each row's target (its plant's linear part, ZOH at ``dt``).
-    Otherwise the calling convention and return code of :func:`step_lure_kernel`.
+    ``plant`` (:class:`LurePlantArgs`) holds each row's plant, ``consts`` each row's target
+    (its plant's linear part, ZOH at ``dt``).  Otherwise the calling convention and return
+    code of :func:`step_lure_kernel`.
     """
-    if not _clip_inputs(U, u_max, UE, INFO):
+    PA, PB, PC, PD, PE, exps, zsc, dt, n_sub = plant
+    noise_std = consts.noise_std
+    XS, IT, NB = state.XS, state.IT, state.NB
+    U, active, UE, INFO, FIN = io.U, io.active, io.UE, io.INFO, io.FIN
+    if not clip_inputs(U, consts.u_max, UE, INFO):
         return -1
     B = XS.shape[1]
     n = XS.shape[0]
@@ -479,9 +614,8 @@ def step_lure_rows(PA, PB, PC, PD, PE, exps, zsc, dt, n_sub, RA, RB, RC, np_max,
         for a in range(n):
             y += PC[b, a] * XS[a, b]
         Y[b] = y
-        YM[b] = y + noise_std * NB[IT[b, 2], b]
-    return bookkeep_rows(Y, YM, YM, 1, RA, RB, RC, np_max, y_max, y_scale, ideal, XS, XR, ST,
-                         IT, V, YR, NB, active, OBS, REW, TERM, TRUNC, INFO, UE, FIN, 1)
+        YM[b] = y + noise_std * NB[IT[b, IT_NOISE], b]
+    return bookkeep_rows(Y, YM, YM, 1, consts, state, io)
 
 
 class LureRows:
@@ -519,22 +653,23 @@ class LureRows:
         self.RA[r], self.RB[r], self.RC[r] = Ad, Bd, plant.C
 
     @property
-    def plant_args(self) -> tuple:
-        """Leading kernel arguments."""
+    def plant_args(self) -> LurePlantArgs:
+        """The plant bundle (each row's plant)."""
         from ..systems.simulate import basis_arrays
 
-        return (self.PA, self.PB, self.PC, self.PD, self.PE,
-                *basis_arrays(self.spec.plant.basis), float(self.spec.dt), self.n_sub)
+        return LurePlantArgs(self.PA, self.PB, self.PC, self.PD, self.PE,
+                             *basis_arrays(self.spec.plant.basis), float(self.spec.dt),
+                             self.n_sub)
 
     @property
     def ref_args(self) -> tuple:
-        """Per-row target arguments."""
+        """Per-row target ``(Ad, Bd, Cr)`` of :class:`EnvConsts`."""
         return (self.RA, self.RB, self.RC)
 
     @property
-    def out_args(self) -> tuple:
-        """``(PC, PD)`` for :func:`reset_rows_per_row`."""
-        return (self.PC, self.PD)
+    def out_vector(self) -> np.ndarray:
+        """Each row's output vector ``PC`` (B, n), for :func:`reset_rows_per_row`."""
+        return self.PC
 
 
 # Plant type → (row-array class, kernel, noise_per_step(spec)) for perturbed tasks.

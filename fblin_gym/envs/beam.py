@@ -53,6 +53,8 @@ Version history: v0 — initial release.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -65,15 +67,16 @@ from ._kernels import (
     I_YMEAS,
     I_YREF,
     I_YTRUE,
-    _clip_inputs,
-    _obs_row,
-    _preview,
-    _tick,
     bookkeep_rows,
+    clip_inputs,
+    obs_row,
+    preview,
     register_plant_kernel,
     register_row_kernel,
     status_code,
+    tick,
 )
+from .layout import IT_I, IT_K, IT_K_OUTER, IT_NCLIP, IT_NOISE, IT_T, ST_U_PREV, ST_Y_FB, ST_Y_MEAS
 from .spec import (
     BaselineTuning,
     IdentProtocol,
@@ -84,22 +87,37 @@ from .spec import (
 )
 from .tasks import TaskDefaults
 
-__all__ = ["BEAM", "BEAM_IDEAL", "BEAM_PERTURBED", "BEAM_TASK", "beam_kernel", "step_beam",
-           "step_beam_rows"]
+__all__ = ["BEAM", "BEAM_IDEAL", "BEAM_PERTURBED", "BEAM_TASK", "BeamPlantArgs", "beam_kernel",
+           "step_beam", "step_beam_rows"]
+
+
+class BeamPlantArgs(NamedTuple):
+    """Plant bundle of a beam: sensor-rate matrices, output vector, digital spring.
+
+    A perturbed task's bundle holds each row's beam: ``Af`` (B, n, n), ``Bf``/``C`` (B, n),
+    ``kc`` (B,); otherwise ``Af`` (n, n), ``Bf``/``C`` (n,), ``kc`` float.
+    """
+
+    Af: np.ndarray
+    Bf: np.ndarray
+    C: np.ndarray
+    kc: object
+    """Cubic gain of the digital spring [V/m³]."""
+    delay: int
+    """Sensor samples of feedback delay."""
+    n_fast: int
+    """Sensor samples per agent sample."""
 
 
 @njit(cache=True)
-def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y_scale,
-              noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active, OBS, REW, TERM, TRUNC,
-              INFO, UE, XSAVE, FIN):
+def step_beam(plant, consts, state, io):
     """One agent sample of a batch of beams: ``n_fast`` exact sensor-rate steps per row.
 
-    Same calling convention and state arrays as :func:`fblin_gym.envs._kernels.step_lure`
-    after the plant arguments ``(Af, Bf, Cp, kc, delay, n_fast)``.  ``ST[b] = [u_prev,
-    y_meas(t), y_meas(t·n_fast − 1)]`` (the last column is the sensor sample the delayed
-    feedback uses next).  With ``noise_std > 0`` each active row consumes ``n_fast`` noise
-    draws (row ``IT[b, 2] + s`` of ``NB`` is the noise of sensor sample ``t·n_fast + s + 1``);
-    a noiseless environment consumes none.
+    Same calling convention and bundles as :func:`fblin_gym.envs._kernels.step_lure` with a
+    :class:`BeamPlantArgs` plant.  ``ST[b, ST_Y_FB]`` is ``y_meas(t·n_fast − 1)``, the sensor
+    sample the delayed feedback uses next.  With ``noise_std > 0`` each active row consumes
+    ``n_fast`` noise draws (row ``IT[b, IT_NOISE] + s`` of ``NB`` is the noise of sensor
+    sample ``t·n_fast + s + 1``); a noiseless environment consumes none.
 
     Returns
     -------
@@ -107,6 +125,10 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
         0 on success; -1 if an input was not finite (nothing changed); 1 if some row has
         fewer than ``n_fast`` noise draws left (refill before the next step).
     """
+    Af, Bf, Cp, kc, delay, n_fast = plant
+    Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal = consts
+    XS, XR, ST, IT, V, YR, NB = state
+    U, active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, _ = io
     nb = XS.shape[1]
     n = XS.shape[0]
     for b in range(nb):
@@ -126,8 +148,8 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
             clipped = 1.0
         UE[b] = u
         INFO[I_CLIP, b] = clipped
-        YFB[b] = ST[b, 2]
-        YM[b] = ST[b, 1]
+        YFB[b] = ST[b, ST_Y_FB]
+        YM[b] = ST[b, ST_Y_MEAS]
         for a in range(n):
             XSAVE[a, b] = XS[a, b]
     noisy = noise_std != 0.0  # a noiseless environment consumes no draws
@@ -135,7 +157,7 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
         for s in range(n_fast):
             for b in range(nb):
                 if active[b]:
-                    W[s, b] = NB[IT[b, 2] + s, b]
+                    W[s, b] = NB[IT[b, IT_NOISE] + s, b]
     beam_fast_soa(Af, Bf, Cp, kc, delay, noise_std, XS, YFB, YM, UE, W, 0, nb)
     # Same per-row bookkeeping as envs/_kernels.py::step_lure_kernel, deliberately
     # repeated (a shared njit function was measured 3x slower); change both together.
@@ -146,7 +168,7 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
             continue
         u = UE[b]
         if INFO[I_CLIP, b] > 0.0:
-            IT[b, 3] += 1
+            IT[b, IT_NCLIP] += 1
         finite = np.isfinite(YM[b]) and np.isfinite(YFB[b])
         for a in range(n):
             if not np.isfinite(XS[a, b]):
@@ -159,27 +181,27 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
             y += Cp[a] * XS[a, b]
         ym = YM[b] if finite else y
         yfb = YFB[b] if finite else y
-        t = IT[b, 0]
-        i = IT[b, 4]
-        k = IT[b, 5]
-        v = V[k, b] if k < IT[b, 1] else 0.0
+        t = IT[b, IT_T]
+        i = IT[b, IT_I]
+        k = IT[b, IT_K_OUTER]
+        v = V[k, b] if k < IT[b, IT_K] else 0.0
         y_ref = YR[b, i]
         e = (y - y_ref) / y_scale
         t += 1
-        IT[b, 0] = t
-        i = _tick(IT, b, i, k, np_max)
+        IT[b, IT_T] = t
+        i = tick(IT, b, i, k, np_max)
         if i == 0:
             k_new = k + 1
-            v_new = V[k_new, b] if k_new < IT[b, 1] else 0.0
-            _preview(Ad, Bd, Cr, XR[b], YR[b], v_new)
+            v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+            preview(Ad, Bd, Cr, XR[b], YR[b], v_new)
         if noisy:
-            IT[b, 2] += n_fast
-        ST[b, 0] = u
-        ST[b, 1] = ym
-        ST[b, 2] = yfb
+            IT[b, IT_NOISE] += n_fast
+        ST[b, ST_U_PREV] = u
+        ST[b, ST_Y_MEAS] = ym
+        ST[b, ST_Y_FB] = yfb
         unsafe = (not finite) or abs(y) > y_max
         TERM[b] = unsafe
-        TRUNC[b] = t >= IT[b, 1] * np_max
+        TRUNC[b] = t >= IT[b, IT_K] * np_max
         # An unsafe sample is charged as an error of 2·y_max, as for the Duffing plants.
         REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
         INFO[I_YTRUE, b] = y
@@ -187,7 +209,7 @@ def step_beam(Af, Bf, Cp, kc, delay, n_fast, Ad, Bd, Cr, np_max, u_max, y_max, y
         INFO[I_YREF, b] = y_ref
         INFO[I_V, b] = v
         INFO[I_U, b] = u
-        _obs_row(b, XS, ST, IT, V, YR, np_max, ideal, OBS)
+        obs_row(b, state, np_max, ideal, OBS)
     return status_code(IT, NB, n_fast if noisy else 0, TERM, TRUNC)
 
 
@@ -197,7 +219,7 @@ def beam_kernel(spec: TaskSpec):
     Returns
     -------
     tuple
-        ``(step_beam, (Af, Bf, C, kc, delay, n_fast), n_fast, step_beam)``; ``spec.noise_std`` (not
+        ``(step_beam, BeamPlantArgs, n_fast, step_beam)``; ``spec.noise_std`` (not
         ``plant.sensor_noise``) is the sensor noise of the environment, in the observation
         and in the feedback.
 
@@ -211,8 +233,8 @@ def beam_kernel(spec: TaskSpec):
     Af, Bf = p.fast_matrices()
     # Writeable copies: the plant's arrays are read-only, a different numba type from the
     # writeable arrays an unpickled environment holds (that would compile a second kernel).
-    args = (np.array(Af, order="C"), np.array(Bf, order="C"), np.array(p.C, order="C"),
-            float(p.kc), int(p.delay), int(n_fast))
+    args = BeamPlantArgs(np.array(Af, order="C"), np.array(Bf, order="C"),
+                         np.array(p.C, order="C"), float(p.kc), int(p.delay), int(n_fast))
     return step_beam, args, n_fast, step_beam
 
 
@@ -220,15 +242,17 @@ register_plant_kernel(BeamPlant, beam_kernel)
 
 
 @njit(cache=True)
-def step_beam_rows(PAf, PBf, PC, PKC, delay, n_fast, RA, RB, RC, np_max, u_max, y_max,
-                   y_scale, noise_std, ideal, XS, XR, ST, IT, V, YR, NB, U, active, OBS, REW,
-                   TERM, TRUNC, INFO, UE, XSAVE, FIN):
+def step_beam_rows(plant, consts, state, io):
     """:func:`step_beam` with a beam per row (perturbed tasks).
 
-    ``PAf`` (B, n, n), ``PBf``/``PC`` (B, n), ``PKC`` (B,): each row's sensor-rate matrices,
-    output vector and cubic gain; ``RA``, ``RB``, ``RC`` each row's target.
+    ``plant`` (:class:`BeamPlantArgs`) holds each row's sensor-rate matrices, output vector
+    and cubic gain, ``consts`` each row's target.
     """
-    if not _clip_inputs(U, u_max, UE, INFO):
+    PAf, PBf, PC, PKC, delay, n_fast = plant
+    noise_std = consts.noise_std
+    XS, ST, IT, NB = state.XS, state.ST, state.IT, state.NB
+    U, active, UE, INFO, XSAVE, FIN = io.U, io.active, io.UE, io.INFO, io.XSAVE, io.FIN
+    if not clip_inputs(U, consts.u_max, UE, INFO):
         return -1
     nb = XS.shape[1]
     n = XS.shape[0]
@@ -238,13 +262,13 @@ def step_beam_rows(PAf, PBf, PC, PKC, delay, n_fast, RA, RB, RC, np_max, u_max, 
     Y = np.empty(nb)
     noisy = noise_std != 0.0
     for b in range(nb):
-        YFB[b] = ST[b, 2]
-        YM[b] = ST[b, 1]
+        YFB[b] = ST[b, ST_Y_FB]
+        YM[b] = ST[b, ST_Y_MEAS]
         for a in range(n):
             XSAVE[a, b] = XS[a, b]
         if noisy and active[b]:
             for s_ in range(n_fast):
-                W[s_, b] = NB[IT[b, 2] + s_, b]
+                W[s_, b] = NB[IT[b, IT_NOISE] + s_, b]
     beam_fast_soa_rows(PAf, PBf, PC, PKC, delay, noise_std, XS, YFB, YM, UE, W)
     for b in range(nb):
         if not active[b]:  # every column was advanced: inactive rows keep their state
@@ -266,9 +290,7 @@ def step_beam_rows(PAf, PBf, PC, PKC, delay, n_fast, RA, RB, RC, np_max, u_max, 
             YM[b] = y
             YFB[b] = y
         FIN[b] = finite
-    return bookkeep_rows(Y, YM, YFB, n_fast if noisy else 0, RA, RB, RC, np_max, y_max,
-                         y_scale, ideal, XS, XR, ST, IT, V, YR, NB, active, OBS, REW, TERM,
-                         TRUNC, INFO, UE, FIN, n_fast if noisy else 0)
+    return bookkeep_rows(Y, YM, YFB, n_fast if noisy else 0, consts, state, io)
 
 
 class BeamRows:
@@ -283,7 +305,6 @@ class BeamRows:
         self.PAf = np.zeros((n, nx, nx))
         self.PBf = np.zeros((n, nx))
         self.PC = np.zeros((n, nx))
-        self.PD = np.zeros(n)
         self.PKC = np.zeros(n)
         self.RA = np.zeros((n, nx, nx))
         self.RB = np.zeros((n, nx))
@@ -306,19 +327,20 @@ class BeamRows:
         self.RA[r], self.RB[r], self.RC[r] = Ad, Bd, plant.C
 
     @property
-    def plant_args(self) -> tuple:
-        """Leading kernel arguments."""
-        return (self.PAf, self.PBf, self.PC, self.PKC, self.delay, int(self.n_fast))
+    def plant_args(self) -> BeamPlantArgs:
+        """The plant bundle (each row's beam)."""
+        return BeamPlantArgs(self.PAf, self.PBf, self.PC, self.PKC, self.delay,
+                             int(self.n_fast))
 
     @property
     def ref_args(self) -> tuple:
-        """Per-row target arguments."""
+        """Per-row target ``(Ad, Bd, Cr)`` of :class:`~fblin_gym.envs._kernels.EnvConsts`."""
         return (self.RA, self.RB, self.RC)
 
     @property
-    def out_args(self) -> tuple:
-        """``(PC, PD)`` for ``reset_rows_per_row``."""
-        return (self.PC, self.PD)
+    def out_vector(self) -> np.ndarray:
+        """Each row's output vector ``PC`` (B, n), for ``reset_rows_per_row``."""
+        return self.PC
 
 
 register_row_kernel(BeamPlant, BeamRows, step_beam_rows,

@@ -44,8 +44,10 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from .._jit import bound_call
 from ..systems import LureSystem, rk4_substeps
 from . import _kernels as K
+from .layout import IT_K, IT_NCLIP, IT_NOISE, IT_T, N_IT, N_ST, ST_Y_MEAS
 from .spec import MAX_SUBSTEPS, TaskSpec
 from .tasks import check_task_options, make_task
 
@@ -68,8 +70,8 @@ class BatchSim:
         self._set_kernel()
         self.XS = np.zeros((p.order, n))  # structure-of-arrays plant states
         self.XR = np.zeros((n, p.order))
-        self.ST = np.zeros((n, 3))
-        self.IT = np.zeros((n, 6), dtype=np.int64)
+        self.ST = np.zeros((n, N_ST))
+        self.IT = np.zeros((n, N_IT), dtype=np.int64)
         self.V = np.zeros((1, n))  # time-major (K_max, n)
         self.YR = np.zeros((n, spec.np_max))
         self.NB = np.zeros((_NOISE_CHUNK, n))  # time-major
@@ -109,11 +111,12 @@ class BatchSim:
         self._ref = (np.ascontiguousarray(Ad), np.ascontiguousarray(Bd),
                      np.ascontiguousarray(Cr))
 
-    # The compiled kernel and its plant arguments (which hold a compiled user-term
-    # dispatcher, not picklable) are rebuilt from the spec after unpickling.
+    # The compiled kernel, its bound overload and the argument bundles are rebuilt from the
+    # spec after unpickling.
     def __getstate__(self):
         d = self.__dict__.copy()
-        for k in ("_kernel", "_plant_args", "_args", "generic_kernel", "row_kernel"):
+        for k in ("_kernel", "_plant_args", "_args", "_step", "consts", "state", "io",
+                  "generic_kernel", "row_kernel"):
             d.pop(k, None)
         return d
 
@@ -132,15 +135,20 @@ class BatchSim:
         self._build_args()
 
     def _build_args(self) -> None:
-        """The kernel's argument tuple, built once (rebuilt when ``V`` is reallocated).
+        """The kernel's argument bundles, built once (rebuilt when ``V`` is reallocated).
 
-        Building it per step (attribute look-ups, tuple packing) cost ≈ 2 µs of a step.
+        Building them per step (attribute look-ups, tuple packing) cost ≈ 2 µs of a step.
+        The step calls the overload bound to these bundles' types (:func:`bound_call`):
+        numba's dispatcher types named tuples slowly.
         """
         s = self.spec
-        self._args = (*self._plant_args, *self._ref, s.np_max, s.u_max, s.y_max, s.y_scale,
-                      s.noise_std, s.ideal, self.XS, self.XR, self.ST, self.IT, self.V,
-                      self.YR, self.NB, self._U, self.active, self.OBS, self.REW, self.TERM,
-                      self.TRUNC, self.INFO, *self._work)
+        self.consts = K.EnvConsts(*self._ref, s.np_max, s.u_max, s.y_max, s.y_scale,
+                                  s.noise_std, s.ideal)
+        self.state = K.EnvState(self.XS, self.XR, self.ST, self.IT, self.V, self.YR, self.NB)
+        self.io = K.StepIO(self._U, self.active, self.OBS, self.REW, self.TERM, self.TRUNC,
+                           self.INFO, *self._work)
+        self._args = K.EnvArgs(self._plant_args, self.consts, self.state, self.io)
+        self._step = bound_call(self._kernel, *self._args)
 
     # -- episodes -----------------------------------------------------------------
     def reset_rows(self, rows, options: dict | None):
@@ -170,18 +178,14 @@ class BatchSim:
         for r, v in zip(rows, tasks, strict=True):
             self.V[: len(v), r] = v
             self.V[len(v):, r] = 0.0
-            self.IT[r, 1] = len(v)
+            self.IT[r, IT_K] = len(v)
             self.XS[:, r] = 0.0 if x0 is None else self.check_x0(x0)
             self.NB[:, r] = self.rngs[r].standard_normal(_NOISE_CHUNK)
         if self.rows is not None:
-            K.reset_rows_per_row(rows, self.XS, self.XR, self.ST, self.IT, self.V, self.YR,
-                                 self.NB, *self.rows.out_args, *self._ref,
-                                 self.spec.noise_std)
+            K.reset_rows_per_row(rows, self.state, self.consts, self.rows.out_vector)
         else:
-            K.reset_rows(rows, self.XS, self.XR, self.ST, self.IT, self.V, self.YR, self.NB,
-                         self._cp, *self._ref, self.spec.noise_std)
-        K.write_obs(self.XS, self.ST, self.IT, self.V, self.YR, self.spec.np_max,
-                    self.spec.ideal, self.OBS)
+            K.reset_rows(rows, self.state, self.consts, self._cp)
+        K.write_obs(self.state, self.consts, self.OBS)
 
     def check_x0(self, x0) -> np.ndarray:
         """``options['x0']`` as a finite float64 array of the plant's order (or an error).
@@ -203,8 +207,8 @@ class BatchSim:
         return a
 
     @property
-    def kernel_args(self) -> tuple:
-        """The step kernel's argument tuple (shared arrays: the kernel updates them)."""
+    def kernel_args(self) -> K.EnvArgs:
+        """The step kernel's argument bundles (shared arrays: the kernel updates them)."""
         return self._args
 
     def prepare_step(self) -> None:
@@ -215,7 +219,7 @@ class BatchSim:
 
     def after_steps(self, code_done: bool) -> None:
         """Bookkeeping after a compiled loop ran some steps (``code_done``: an episode ended)."""
-        self._refill = bool(np.any(self.IT[:, 2] > _NOISE_CHUNK - self._noise_per_step))
+        self._refill = bool(np.any(self.IT[:, IT_NOISE] > _NOISE_CHUNK - self._noise_per_step))
         self.any_done = code_done
 
     @property
@@ -224,10 +228,10 @@ class BatchSim:
         return self._U
 
     def _refill_noise(self):
-        need = np.flatnonzero(self.IT[:, 2] > _NOISE_CHUNK - self._noise_per_step)
+        need = np.flatnonzero(self.IT[:, IT_NOISE] > _NOISE_CHUNK - self._noise_per_step)
         for r in need:
             self.NB[:, r] = self.rngs[r].standard_normal(_NOISE_CHUNK)
-            self.IT[r, 2] = 0
+            self.IT[r, IT_NOISE] = 0
         self._refill = False
 
     def step(self, U: np.ndarray) -> None:
@@ -250,7 +254,7 @@ class BatchSim:
         # One serial compiled call for the whole batch.  A prange split over the two
         # cores was measured slower here (thread hand-off > work at 1000 plants).
         np.copyto(self._U, U)
-        code = self._kernel(*self._args)
+        code = self._step(*self._args)
         if code < 0:
             s = self.spec
             raise ValueError(f"action must be finite (plant input in [-{s.u_max}, {s.u_max}]; "
@@ -262,8 +266,8 @@ class BatchSim:
         """Per-step info of row ``r`` as a dict of Python scalars."""
         row = self.INFO[:, r].tolist()
         return {"y_true": row[0], "y_meas": row[1], "y_ref": row[2], "v": row[3],
-                "u": row[4], "clipped": bool(row[5]), "n_clipped": int(self.IT[r, 3]),
-                "unsafe": bool(self.TERM[r]), "t": int(self.IT[r, 0])}
+                "u": row[4], "clipped": bool(row[5]), "n_clipped": int(self.IT[r, IT_NCLIP]),
+                "unsafe": bool(self.TERM[r]), "t": int(self.IT[r, IT_T])}
 
 
 def _validate_action(action, shape: tuple[int, ...], u_max: float) -> np.ndarray:
@@ -379,7 +383,7 @@ class LureEnv(gym.Env):
     @property
     def task_signal(self) -> np.ndarray:
         """Outer-rate samples of the current task."""
-        return self._sim.V[: self._sim.IT[0, 1], 0].copy()
+        return self._sim.V[: self._sim.IT[0, IT_K], 0].copy()
 
     @property
     def state(self) -> np.ndarray:
@@ -397,7 +401,7 @@ class LureEnv(gym.Env):
         self._sim.rngs[0] = self.np_random
         self._sim.reset_rows(np.zeros(1, dtype=np.int64), options)
         self._needs_reset = False
-        info = {"task": self._sim.task_info[0], "y_meas": self._sim.ST[0, 1]}
+        info = {"task": self._sim.task_info[0], "y_meas": self._sim.ST[0, ST_Y_MEAS]}
         if self._sim.rows is not None:
             info["plant_params"] = dict(self._sim.plant_params[0])
         return self._sim.OBS[0].copy(), info
@@ -504,7 +508,7 @@ class LureVectorEnv(gym.vector.VectorEnv):
         self._autoreset[:] = False
         self._any_autoreset = False
         self._needs_reset = False
-        info = {"y_meas": self._sim.ST[:, 1].copy()}
+        info = {"y_meas": self._sim.ST[:, ST_Y_MEAS].copy()}
         pinfo = _plant_info(self._sim, range(self.num_envs))
         if pinfo:
             info["plant_params"] = pinfo
@@ -549,5 +553,5 @@ class LureVectorEnv(gym.vector.VectorEnv):
         # one dict literal (rows of INFO in INFO_KEYS order): cheaper than zip + updates
         infos = {"y_true": info[K.I_YTRUE], "y_meas": info[K.I_YMEAS], "y_ref": info[K.I_YREF],
                  "v": info[K.I_V], "u": info[K.I_U], "clipped": info[K.I_CLIP] > 0,
-                 "n_clipped": sim.IT[:, 3].copy(), "unsafe": sim.TERM.copy(), **self._masks}
+                 "n_clipped": sim.IT[:, IT_NCLIP].copy(), "unsafe": sim.TERM.copy(), **self._masks}
         return (sim.OBS.copy(), sim.REW.copy(), sim.TERM.copy(), sim.TRUNC.copy(), infos)

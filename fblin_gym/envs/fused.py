@@ -24,15 +24,18 @@ in inline helpers (``_agent_step``, ``_record``); each loop only names its kerne
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
 from ..control.closed_loop import closed_loop_kernel
 from . import _kernels as K
 from .beam import step_beam, step_beam_rows
+from .layout import OBS_I, OBS_PREVIEW, OBS_U_PREV, OBS_Y_MEAS
 
-__all__ = ["STOP_AGENT", "STOP_DONE", "STOP_END", "STOP_INPUT", "STOP_REFILL", "run_beam",
-           "run_beam_rows", "run_lure", "run_lure_rows", "supports"]
+__all__ = ["STOP_AGENT", "STOP_DONE", "STOP_END", "STOP_INPUT", "STOP_REFILL", "Record",
+           "run_beam", "run_beam_rows", "run_lure", "run_lure_rows", "supports"]
 
 STOP_END, STOP_REFILL, STOP_DONE, STOP_INPUT, STOP_AGENT = 0, 1, 2, -1, -2
 """Why a loop returned: end reached, noise refill needed, an episode ended, a non-finite
@@ -46,30 +49,46 @@ _GO = 3
 """Internal: the sample ran, go on (never returned by a loop)."""
 
 
+class Record(NamedTuple):
+    """What a loop records per sample ``t`` (time-major, ``B`` sub-environments)."""
+
+    BLOCK: np.ndarray
+    """(T, N_INFO, B): the environment's info block."""
+    REWARD: np.ndarray
+    """(T, B): rewards."""
+    YFILT: np.ndarray
+    """(T, B): the agent's output estimate."""
+
+
 @njit(cache=True, inline="always")
-def _work(B, np_max, ideal, n_state):
+def _work(env):
     """Scratch arrays of the agent's inputs, one row per sub-environment."""
-    x_true = np.empty((B, n_state)) if ideal else np.zeros((1, 1))
+    B = env.io.OBS.shape[0]
+    np_max = env.consts.np_max
+    x_true = np.empty((B, env.state.XS.shape[0])) if env.consts.ideal else np.zeros((1, 1))
     return (np.empty(B), np.empty(B), np.empty(B, dtype=np.int64), np.empty((B, np_max)),
             x_true)
 
 
 @njit(cache=True, inline="always")
-def _agent_step(t, use_ukf, agent_state, work, OBS, U, np_max, ideal, n_state, YFILT):
-    """The agent's observer and law on the current observations, writing ``U``.
+def _agent_step(t, use_ukf, agent_state, work, env, YFILT):
+    """The agent's observer and law on the current observations, writing ``env.io.U``.
 
     Returns False if the agent's kernel failed.
     """
+    OBS, U = env.io.OBS, env.io.U
+    np_max, ideal = env.consts.np_max, env.consts.ideal
+    n_state = env.state.XS.shape[0]
     y_meas, u_prev, i_sub, preview, x_true = work
     for b in range(OBS.shape[0]):
-        y_meas[b] = OBS[b, 0]
-        u_prev[b] = OBS[b, 1]
-        i_sub[b] = int(OBS[b, 3])
+        y_meas[b] = OBS[b, OBS_Y_MEAS]
+        u_prev[b] = OBS[b, OBS_U_PREV]
+        i_sub[b] = int(OBS[b, OBS_I])
         for j in range(np_max):
-            preview[b, j] = OBS[b, 4 + j]
+            preview[b, j] = OBS[b, OBS_PREVIEW + j]
         if ideal:
             for j in range(n_state):
-                x_true[b, j] = OBS[b, 4 + np_max + j]
+                x_true[b, j] = OBS[b, OBS_PREVIEW + np_max + j]
     (X, P, fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, Kg, Sx, Sg, Dm,
      x_prev, y_prev, fresh_m) = agent_state
     if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, X, P,
@@ -82,11 +101,12 @@ def _agent_step(t, use_ukf, agent_state, work, OBS, U, np_max, ideal, n_state, Y
 
 
 @njit(cache=True, inline="always")
-def _record(t, code, INFO, REW, BLOCK, REWARD):
+def _record(t, code, io, rec):
     """Record sample ``t`` after the environment kernel returned ``code``.
 
     Returns ``(next sample, STOP_* or _GO)``.
     """
+    INFO, REW, BLOCK, REWARD = io.INFO, io.REW, rec.BLOCK, rec.REWARD
     if code < 0:
         return t, STOP_INPUT
     for r in range(INFO.shape[0]):
@@ -102,71 +122,67 @@ def _record(t, code, INFO, REW, BLOCK, REWARD):
 
 
 @njit(cache=True)
-def run_lure(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max, ideal,
-             n_state, BLOCK, REWARD, YFILT):
+def run_lure(t0, t_end, use_ukf, agent_state, env, rec):
     """Samples ``t0 … t_end − 1`` of a Lur'e environment under the compiled agent.
 
-    ``agent_state`` is :func:`fblin_gym.control.kernel_state`; ``env_args`` the generic
-    kernel's argument tuple (:meth:`BatchSim.kernel_args`), whose ``U`` is ``U`` here and
-    whose ``OBS``, ``INFO``, ``REW`` are the arrays passed.  ``BLOCK[t]`` (6, B),
-    ``REWARD[t]`` (B,) and ``YFILT[t]`` (B,) receive what the Python rollout records.
+    ``agent_state`` is :func:`fblin_gym.control.kernel_state`; ``env`` the generic
+    kernel's argument bundles (:attr:`BatchSim.kernel_args
+    <fblin_gym.envs.core.BatchSim.kernel_args>`, an :class:`~fblin_gym.envs._kernels.EnvArgs`);
+    ``rec`` (:class:`Record`) receives at row ``t`` what the Python rollout records.
 
     Returns
     -------
     (t, why)
         The next sample to run and the reason the loop stopped (``STOP_*``).
     """
-    work = _work(OBS.shape[0], np_max, ideal, n_state)
+    work = _work(env)
     for t in range(t0, t_end):
-        if not _agent_step(t, use_ukf, agent_state, work, OBS, U, np_max, ideal, n_state,
-                           YFILT):
+        if not _agent_step(t, use_ukf, agent_state, work, env, rec.YFILT):
             return t, STOP_AGENT
-        nxt, why = _record(t, step_lure(*env_args), INFO, REW, BLOCK, REWARD)
+        code = step_lure(env.plant, env.consts, env.state, env.io)
+        nxt, why = _record(t, code, env.io, rec)
         if why != _GO:
             return nxt, why
     return t_end, STOP_END
 
 
 @njit(cache=True)
-def run_beam(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max, ideal,
-             n_state, BLOCK, REWARD, YFILT):
+def run_beam(t0, t_end, use_ukf, agent_state, env, rec):
     """:func:`run_lure` for beam environments (the same loop around ``step_beam``)."""
-    work = _work(OBS.shape[0], np_max, ideal, n_state)
+    work = _work(env)
     for t in range(t0, t_end):
-        if not _agent_step(t, use_ukf, agent_state, work, OBS, U, np_max, ideal, n_state,
-                           YFILT):
+        if not _agent_step(t, use_ukf, agent_state, work, env, rec.YFILT):
             return t, STOP_AGENT
-        nxt, why = _record(t, step_beam(*env_args), INFO, REW, BLOCK, REWARD)
+        code = step_beam(env.plant, env.consts, env.state, env.io)
+        nxt, why = _record(t, code, env.io, rec)
         if why != _GO:
             return nxt, why
     return t_end, STOP_END
 
 
 @njit(cache=True)
-def run_lure_rows(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max,
-                  ideal, n_state, BLOCK, REWARD, YFILT):
+def run_lure_rows(t0, t_end, use_ukf, agent_state, env, rec):
     """:func:`run_lure` for a perturbed Lur'e task (the loop around ``step_lure_rows``)."""
-    work = _work(OBS.shape[0], np_max, ideal, n_state)
+    work = _work(env)
     for t in range(t0, t_end):
-        if not _agent_step(t, use_ukf, agent_state, work, OBS, U, np_max, ideal, n_state,
-                           YFILT):
+        if not _agent_step(t, use_ukf, agent_state, work, env, rec.YFILT):
             return t, STOP_AGENT
-        nxt, why = _record(t, step_lure_rows(*env_args), INFO, REW, BLOCK, REWARD)
+        code = step_lure_rows(env.plant, env.consts, env.state, env.io)
+        nxt, why = _record(t, code, env.io, rec)
         if why != _GO:
             return nxt, why
     return t_end, STOP_END
 
 
 @njit(cache=True)
-def run_beam_rows(t0, t_end, use_ukf, agent_state, env_args, OBS, U, INFO, REW, np_max,
-                  ideal, n_state, BLOCK, REWARD, YFILT):
+def run_beam_rows(t0, t_end, use_ukf, agent_state, env, rec):
     """:func:`run_lure` for a perturbed beam task (the loop around ``step_beam_rows``)."""
-    work = _work(OBS.shape[0], np_max, ideal, n_state)
+    work = _work(env)
     for t in range(t0, t_end):
-        if not _agent_step(t, use_ukf, agent_state, work, OBS, U, np_max, ideal, n_state,
-                           YFILT):
+        if not _agent_step(t, use_ukf, agent_state, work, env, rec.YFILT):
             return t, STOP_AGENT
-        nxt, why = _record(t, step_beam_rows(*env_args), INFO, REW, BLOCK, REWARD)
+        code = step_beam_rows(env.plant, env.consts, env.state, env.io)
+        nxt, why = _record(t, code, env.io, rec)
         if why != _GO:
             return nxt, why
     return t_end, STOP_END

@@ -35,6 +35,7 @@ from ..systems import LureSystem, rk4_substeps, zoh
 from ..systems.basis import Basis, as_basis
 from ..systems.beam import BeamPlant
 from ..systems.family import PlantFamily
+from . import layout
 from .tasks import MAX_TASK_GAIN, TaskDefaults
 
 __all__ = ["MAX_MAGNITUDE", "MAX_SUBSTEPS", "MIN_MAGNITUDE", "BaselineTuning", "IdentProtocol",
@@ -518,16 +519,12 @@ class TaskSpec:
     @property
     def obs_dim(self) -> int:
         """Length of the observation vector."""
-        return 4 + self.np_max + (self.plant.order if self.ideal else 0)
+        return layout.obs_dim(self.np_max, self.plant.order, self.ideal)
 
     @property
     def observation_layout(self) -> dict[str, slice]:
-        """Slot names → slices of the observation vector."""
-        lay = {"y_meas": slice(0, 1), "u_prev": slice(1, 2), "v": slice(2, 3),
-               "i": slice(3, 4), "y_ref_preview": slice(4, 4 + self.np_max)}
-        if self.ideal:
-            lay["x_true"] = slice(4 + self.np_max, 4 + self.np_max + self.plant.order)
-        return lay
+        """Slot names → slices of the observation vector (:mod:`fblin_gym.envs.layout`)."""
+        return layout.observation_layout(self.np_max, self.plant.order, self.ideal)
 
     @property
     def input_unit(self) -> str:
