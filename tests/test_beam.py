@@ -172,7 +172,7 @@ def test_linear_part_lure_approximation_and_fast_matrices():
 def test_per_row_fast_step_equals_one_call_per_beam_bitwise(delay):
     """Perturbed beams: a different beam in every column, the same operations per beam as
     beam_fast_soa on that column alone."""
-    from fblin_gym.systems.beam import beam_fast_soa, beam_fast_soa_rows
+    from fblin_gym.systems.beam import BeamFastPlant, beam_fast_soa, beam_fast_soa_rows
 
     rng = np.random.default_rng(5 + delay)
     nb = 13
@@ -188,13 +188,14 @@ def test_per_row_fast_step_equals_one_call_per_beam_bitwise(delay):
     X_cols = X_rows.copy()
     YFB_r, YM_r = 1e-4 * rng.standard_normal(nb), 1e-4 * rng.standard_normal(nb)
     YFB_c, YM_c = YFB_r.copy(), YM_r.copy()
+    rows = BeamFastPlant(PAf, PBf, PC, PKC, delay, N_FAST)
+    cols = [BeamFastPlant(PAf[b], PBf[b], PC[b], float(PKC[b]), delay, N_FAST) for b in range(nb)]
     for _ in range(40):
         U = 0.2 * rng.standard_normal(nb)
         W = rng.standard_normal((N_FAST, nb))
-        beam_fast_soa_rows(PAf, PBf, PC, PKC, delay, 1e-6, X_rows, YFB_r, YM_r, U, W)
+        beam_fast_soa_rows(rows, 1e-6, X_rows, (YFB_r, YM_r), U, W)
         for b in range(nb):
-            beam_fast_soa(PAf[b], PBf[b], PC[b], PKC[b], delay, 1e-6, X_cols, YFB_c, YM_c, U,
-                          W, b, b + 1)
+            beam_fast_soa(cols[b], 1e-6, X_cols, (YFB_c, YM_c), U, W, b, b + 1)
         np.testing.assert_array_equal(X_rows, X_cols)
         np.testing.assert_array_equal(YM_r, YM_c)
         np.testing.assert_array_equal(YFB_r, YFB_c)

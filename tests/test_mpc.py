@@ -23,8 +23,9 @@ from fblin_gym.control import (
 )
 from fblin_gym.ident.model import PNLSSModel
 from fblin_gym.signals.multisine import multisine, odd_lines
-from fblin_gym.systems import duffing, plant_arrays, rk4_hold_batch, zoh, zoh_input_matrix
+from fblin_gym.systems import duffing, rk4_hold_batch, zoh, zoh_input_matrix
 from fblin_gym.systems.basis import as_basis
+from fblin_gym.systems.simulate import rk4_plant
 
 TABLE_B1 = PNLSSModel(
     A=[[0.9992, 0.02428], [-0.02070, 0.9994]], B=[-2.468e-3, 2.916e-4],
@@ -280,7 +281,7 @@ def test_duffing_sine_matches_spec_ideal_figure():
     Np_max, dt = 10, 1e-3
     mpc = LinearisingMPC(model, DUFFING_TUNING.Q, DUFFING_TUNING.R_delta, Np_max)
     mpc.reset(1)
-    arrs = plant_arrays(d)
+    arrs = rk4_plant(d, dt, 4)
     n_out = 600                                   # 6 s, first 3 s dropped
     v = 0.5 * np.sin(2 * np.pi * 2.0 * np.arange(n_out) * Np_max * dt)
     X, x_ref, u_prev = np.zeros((1, 2)), np.zeros(2), 0.0
@@ -293,7 +294,7 @@ def test_duffing_sine_matches_spec_ideal_figure():
             prev = np.zeros(Np_max)
             prev[:Np_max - i] = yr[i + 1:]
             u = mpc.step(X, X[:, 0], prev[None], i, np.array([u_prev]))
-            rk4_hold_batch(*arrs, X, u, dt, 4)
+            rk4_hold_batch(arrs, X, u)
             u_prev = u[0]
         x_ref = x_ref_next
     y, y_ref = np.array(y)[3000:], np.array(y_ref)[3000:]
@@ -311,7 +312,7 @@ def test_realistic_duffing_with_ukf_matches_spec_figures():
     Np_max, dt, sigma = 10, 1e-3, 3.8e-6
     v = multisine(odd_lines(4000, 100.0, rng, f_max=50.0), 0.12, rng)
     v = np.concatenate([v[-1000:], v])           # 10 s of run-in, then one period
-    plant, arrs = duffing(), plant_arrays(duffing())
+    plant, arrs = duffing(), rk4_plant(duffing(), dt, 4)
     Q, R = ukf_noise(2, sigma, 0.05)
     ukf = UKF(TABLE_B1, Q, R)
     ukf.reset(np.zeros((1, 2)))
@@ -331,7 +332,7 @@ def test_realistic_duffing_with_ukf_matches_spec_figures():
             prev[:Np_max - i] = yr[i + 1:]
             u = mpc.step(x_f, y_f, prev[None], i, u_prev)
             rec[:, t] = y, y_f[0], yr[i]
-            rk4_hold_batch(*arrs, X, u, dt, 4)
+            rk4_hold_batch(arrs, X, u)
             u_prev = u
         x_ref = x_ref_next
     y, y_f, y_r = rec[:, 10_000:]

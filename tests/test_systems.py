@@ -11,7 +11,6 @@ from fblin_gym.systems import (
     LureSystem,
     duffing,
     linear_natural_frequency,
-    plant_arrays,
     rk4_hold_batch,
     rk4_hold_soa,
     rk4_hold_soa_n2,
@@ -21,6 +20,7 @@ from fblin_gym.systems import (
     zoh_input_matrix,
 )
 from fblin_gym.systems.basis import Basis, Term
+from fblin_gym.systems.simulate import rk4_plant
 
 DT = 1e-3
 
@@ -274,8 +274,8 @@ def _n2_const(exps):
     EXPS = tuple(exps)
 
     @njit
-    def step(A, B, C, D, E, X, U, dt, n_sub, lo, hi, update, finite):
-        rk4_hold_soa_n2(A, B, C, D, E, EXPS, X, U, dt, n_sub, lo, hi, update, finite)
+    def step(plant, X, U, lo, hi, update, finite):
+        rk4_hold_soa_n2(plant, EXPS, X, U, lo, hi, update, finite)
 
     return step
 
@@ -291,7 +291,7 @@ def test_soa_kernels_equal_scalar_rk4_bitwise(exps):
     E[0] *= 0.01
     sys_ = LureSystem(A=[[0.0, 1.0], [-500.0, -1.0]], B=[0.0, 1.0], C=[1.0, 0.0], D=3e-4,
                       E=E, exponents=exps)
-    arrs = plant_arrays(sys_)
+    plant = rk4_plant(sys_, DT, 4)
     n_pl, T = 37, 60
     U = 0.1 * rng.standard_normal((T, n_pl))
     Xr = 1e-4 * rng.standard_normal((n_pl, 2))  # (plants, n): scalar rk4_hold per plant
@@ -301,13 +301,13 @@ def test_soa_kernels_equal_scalar_rk4_bitwise(exps):
     const = _n2_const(exps) if exps else None
     for t in range(T):
         Xr_new = Xr.copy()
-        rk4_hold_batch(*arrs, Xr_new, U[t], DT, 4)
+        rk4_hold_batch(plant, Xr_new, U[t])
         Xr[upd] = Xr_new[upd]
-        rk4_hold_soa(*arrs, Xs, U[t], DT, 4, 0, n_pl, upd, fin)
+        rk4_hold_soa(plant, Xs, U[t], 0, n_pl, upd, fin)
         assert fin.all()
         if exps:
-            rk4_hold_soa_n2(*arrs[:5], exps, Xf, U[t], DT, 4, 0, n_pl, upd, fin)
-            const(*arrs[:5], Xc, U[t], DT, 4, 0, n_pl, upd, fin)
+            rk4_hold_soa_n2(plant, exps, Xf, U[t], 0, n_pl, upd, fin)
+            const(plant, Xc, U[t], 0, n_pl, upd, fin)
         else:
             Xf, Xc = Xs.copy(), Xs.copy()
         assert np.array_equal(Xs, Xr.T) and np.array_equal(Xf, Xs) and np.array_equal(Xc, Xs)
@@ -318,7 +318,7 @@ def test_soa_kernels_equal_scalar_rk4_bitwise(exps):
 def test_per_row_soa_kernel_equals_scalar_rk4_per_plant_bitwise(exps):
     """Perturbed tasks: a different plant in every column, the same operations per plant
     as rk4_hold on that plant alone (monomials, y|y|^p and tanh terms)."""
-    from fblin_gym.systems.simulate import rk4_hold, rk4_hold_soa_rows
+    from fblin_gym.systems.simulate import RK4Plant, rk4_hold, rk4_hold_soa_rows, rk4_work
 
     rng = np.random.default_rng(11 + len(exps))
     n_pl, T, n = 23, 50, 2
@@ -341,30 +341,31 @@ def test_per_row_soa_kernel_equals_scalar_rk4_per_plant_bitwise(exps):
     Xs = np.ascontiguousarray(Xr.T)
     upd = rng.random(n_pl) < 0.8
     fin = np.zeros(n_pl, dtype=bool)
-    work = [np.empty(n) for _ in range(5)]
+    work = rk4_work(n)
+    rows = RK4Plant(PA, PB, PC, PD, PE, exps_a, zsc, DT, 4)
+    plants = [RK4Plant(PA[b], PB[b], PC[b], float(PD[b]), PE[b], exps_a, zsc, DT, 4)
+              for b in range(n_pl)]
     for t in range(T):
         for b in np.flatnonzero(upd):
-            rk4_hold(PA[b], PB[b], PC[b], PD[b], PE[b], exps_a, zsc, Xr[b], U[t, b], DT, 4,
-                     *work)
-        rk4_hold_soa_rows(PA, PB, PC, PD, PE, exps_a, zsc, Xs, U[t], DT, 4, upd, fin)
+            rk4_hold(plants[b], Xr[b], U[t, b], work)
+        rk4_hold_soa_rows(rows, Xs, U[t], upd, fin)
         assert fin.all()
         assert np.array_equal(Xs, Xr.T)
     assert np.abs(Xs).max() > 1e-5  # a real trajectory
     X_bad = Xs.copy()
     X_bad[:, 3] = 1e308  # A·x overflows
     before = X_bad[:, 3].copy()
-    rk4_hold_soa_rows(PA, PB, PC, PD, PE, exps_a, zsc, X_bad, U[0], DT, 4, upd | True, fin)
+    rk4_hold_soa_rows(rows, X_bad, U[0], upd | True, fin)
     assert not fin[3] and np.array_equal(X_bad[:, 3], before)  # kept, never inf/NaN
 
 
 def test_soa_kernels_keep_last_finite_state():
-    sys_ = duffing()
-    arrs = plant_arrays(sys_)
+    plant = rk4_plant(duffing(), DT, 4)
     X = np.array([[1e-4, 1e30, 2e-4], [0.0, 0.0, 0.0]])
     U = np.array([0.1, 0.1, 0.1])
     upd = np.ones(3, dtype=bool)
-    for kernel in (lambda X, f: rk4_hold_soa(*arrs, X, U, DT, 4, 0, 3, upd, f),
-                   lambda X, f: rk4_hold_soa_n2(*arrs[:5], (2, 3), X, U, DT, 4, 0, 3, upd, f)):
+    for kernel in (lambda X, f: rk4_hold_soa(plant, X, U, 0, 3, upd, f),
+                   lambda X, f: rk4_hold_soa_n2(plant, (2, 3), X, U, 0, 3, upd, f)):
         Xk, fin = X.copy(), np.ones(3, dtype=bool)
         kernel(Xk, fin)
         assert fin.tolist() == [True, False, True]

@@ -8,8 +8,9 @@ Arguments
 ---------
 A step kernel takes four named tuples, ``kernel(plant, consts, state, io)``:
 
-- ``plant``: the plant's arrays, one bundle type per plant kind (:class:`LurePlantArgs`,
-  :class:`fblin_gym.envs.beam.BeamPlantArgs`);
+- ``plant``: the plant's arrays, one bundle type per plant kind
+  (:class:`~fblin_gym.systems.simulate.RK4Plant`,
+  :class:`~fblin_gym.systems.beam.BeamFastPlant`);
 - ``consts`` (:class:`EnvConsts`): target dynamics, rates, bounds, noise level;
 - ``state`` (:class:`EnvState`): the episode state arrays;
 - ``io`` (:class:`StepIO`): the input buffer, the per-step outputs and scratch arrays.
@@ -35,9 +36,11 @@ from numba import njit
 from ..systems.simulate import (
     N2_MAX_EXPONENT,
     N2_MAX_MONOMIALS,
+    RK4Plant,
     rk4_hold_soa,
     rk4_hold_soa_n2,
     rk4_hold_soa_rows,
+    rk4_plant,
 )
 from .layout import (
     IT_I,
@@ -61,28 +64,6 @@ I_YTRUE, I_YMEAS, I_YREF, I_V, I_U, I_CLIP = 0, 1, 2, 3, 4, 5
 N_INFO = 6
 # Bits of a step kernel's return code (-1: non-finite input, nothing changed).
 CODE_REFILL, CODE_DONE = 1, 2
-
-
-class LurePlantArgs(NamedTuple):
-    """Plant bundle of a continuous Lur'e plant (:func:`~fblin_gym.systems.plant_arrays`).
-
-    A perturbed task's bundle holds each row's plant: ``A`` (B, n, n), ``B``/``C`` (B, n),
-    ``D`` (B,), ``E`` (B, n, s); otherwise ``A`` (n, n), ``B``/``C`` (n,), ``D`` float,
-    ``E`` (n, s).
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    D: object
-    E: np.ndarray
-    exps: np.ndarray
-    """Basis codes (:func:`~fblin_gym.systems.simulate.basis_arrays`)."""
-    zsc: np.ndarray
-    dt: float
-    """Agent sample time [s]."""
-    n_sub: int
-    """RK4 substeps per agent sample."""
 
 
 class EnvConsts(NamedTuple):
@@ -148,7 +129,7 @@ class EnvArgs(NamedTuple):
     """The four argument bundles of a step kernel, in call order."""
 
     plant: tuple
-    """The plant bundle (:class:`LurePlantArgs`, ...)."""
+    """The plant bundle (:class:`RK4Plant`, ...)."""
     consts: EnvConsts
     state: EnvState
     io: StepIO
@@ -283,7 +264,7 @@ def step_lure_kernel(exps2=None, user_rk4=None):
     def step_lure(plant, consts, state, io):
         """One agent sample of a batch of continuous Lur'e plants (RK4, ZOH input).
 
-        ``plant`` is a :class:`LurePlantArgs`, ``consts`` an :class:`EnvConsts`, ``state``
+        ``plant`` is a :class:`RK4Plant`, ``consts`` an :class:`EnvConsts`, ``state``
         an :class:`EnvState` and ``io`` a :class:`StepIO`.  Rows with
         ``io.active[b] == False`` are left untouched.
 
@@ -294,7 +275,7 @@ def step_lure_kernel(exps2=None, user_rk4=None):
             of :data:`CODE_REFILL` (some row's noise buffer is used up: refill before
             the next step) and :data:`CODE_DONE` (some row terminated or truncated).
         """
-        A, Bp, Cp, Dp, E, exps, zsc, dt, n_sub = plant
+        Cp, Dp = plant.C, plant.D
         Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal = consts
         XS, XR, ST, IT, V, YR, NB = state
         U, active, OBS, REW, TERM, TRUNC, INFO, UE, _, FIN = io
@@ -319,11 +300,11 @@ def step_lure_kernel(exps2=None, user_rk4=None):
         # inactive rows keep their state; a row whose new state is not finite keeps its
         # last finite state and terminates (FIN[b] is False)
         if FUSED:
-            rk4_hold_soa_n2(A, Bp, Cp, Dp, E, EXPS, XS, UE, dt, n_sub, 0, B, active, FIN)
+            rk4_hold_soa_n2(plant, EXPS, XS, UE, 0, B, active, FIN)
         elif USER:
-            rk4_user(A, Bp, Cp, Dp, E, exps, zsc, XS, UE, dt, n_sub, 0, B, active, FIN)
+            rk4_user(plant, XS, UE, 0, B, active, FIN)
         else:
-            rk4_hold_soa(A, Bp, Cp, Dp, E, exps, zsc, XS, UE, dt, n_sub, 0, B, active, FIN)
+            rk4_hold_soa(plant, XS, UE, 0, B, active, FIN)
         # The per-row bookkeeping below is repeated in envs/beam.py::step_beam on purpose:
         # moving it into a shared njit function (inline="always" or a plain call) made this
         # kernel 3x slower at 1000 envs (75 -> 235 us per step, measured).  Keep the copies
@@ -399,13 +380,11 @@ def lure_kernel(spec):
     """Kernel and plant arguments for a continuous :class:`~fblin_gym.systems.LureSystem`.
 
     Returns ``(kernel, plant, noise_per_step, generic)`` with ``plant`` a
-    :class:`LurePlantArgs`; the kernel is called as ``kernel(plant, consts, state, io)``
+    :class:`RK4Plant`; the kernel is called as ``kernel(plant, consts, state, io)``
     (:class:`EnvConsts`, :class:`EnvState`, :class:`StepIO`) and returns 0 (ok), -1
     (non-finite input, nothing changed) or a sum of :data:`CODE_REFILL` and
     :data:`CODE_DONE`.
     """
-    from ..systems import plant_arrays
-
     plant = spec.plant
     # the fused kernel indexes the exponent tuple, so it needs at least one monomial
     fused = (plant.order == 2 and plant.basis.is_monomial
@@ -419,8 +398,7 @@ def lure_kernel(spec):
     else:
         kernel = step_lure_kernel(tuple(exps) if fused else None)
         generic = step_lure
-    args = LurePlantArgs(*plant_arrays(plant), float(spec.dt), int(spec.substeps()))
-    return kernel, args, 1, generic
+    return kernel, rk4_plant(plant, spec.dt, spec.substeps()), 1, generic
 
 
 # Plant type → function(spec) returning (kernel, plant_args, noise_per_step, generic).  A new
@@ -591,11 +569,11 @@ def clip_inputs(U, u_max, UE, INFO):
 def step_lure_rows(plant, consts, state, io):
     """One agent sample of continuous Lur'e plants with a plant per row (RK4, ZOH input).
 
-    ``plant`` (:class:`LurePlantArgs`) holds each row's plant, ``consts`` each row's target
+    ``plant`` (:class:`RK4Plant`) holds each row's plant, ``consts`` each row's target
     (its plant's linear part, ZOH at ``dt``).  Otherwise the calling convention and return
     code of :func:`step_lure_kernel`.
     """
-    PA, PB, PC, PD, PE, exps, zsc, dt, n_sub = plant
+    PC, PD = plant.C, plant.D
     noise_std = consts.noise_std
     XS, IT, NB = state.XS, state.IT, state.NB
     U, active, UE, INFO, FIN = io.U, io.active, io.UE, io.INFO, io.FIN
@@ -606,7 +584,7 @@ def step_lure_rows(plant, consts, state, io):
     Y = np.empty(B)
     YM = np.empty(B)
     # a row whose new state is not finite keeps its last finite state (FIN[b] False)
-    rk4_hold_soa_rows(PA, PB, PC, PD, PE, exps, zsc, XS, UE, dt, n_sub, active, FIN)
+    rk4_hold_soa_rows(plant, XS, UE, active, FIN)
     for b in range(B):
         if not active[b]:
             continue
@@ -653,11 +631,11 @@ class LureRows:
         self.RA[r], self.RB[r], self.RC[r] = Ad, Bd, plant.C
 
     @property
-    def plant_args(self) -> LurePlantArgs:
+    def plant_args(self) -> RK4Plant:
         """The plant bundle (each row's plant)."""
         from ..systems.simulate import basis_arrays
 
-        return LurePlantArgs(self.PA, self.PB, self.PC, self.PD, self.PE,
+        return RK4Plant(self.PA, self.PB, self.PC, self.PD, self.PE,
                              *basis_arrays(self.spec.plant.basis), float(self.spec.dt),
                              self.n_sub)
 

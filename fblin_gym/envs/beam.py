@@ -53,12 +53,17 @@ Version history: v0 — initial release.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 from numba import njit
 
-from ..systems.beam import BeamPlant, beam, beam_fast_soa, beam_fast_soa_rows
+from ..systems.beam import (
+    BeamFastPlant,
+    BeamPlant,
+    beam,
+    beam_fast_soa,
+    beam_fast_soa_rows,
+    fast_plant,
+)
 from ..systems.family import BEAM_FAMILY
 from ._kernels import (
     I_CLIP,
@@ -87,26 +92,8 @@ from .spec import (
 )
 from .tasks import TaskDefaults
 
-__all__ = ["BEAM", "BEAM_IDEAL", "BEAM_PERTURBED", "BEAM_TASK", "BeamPlantArgs", "beam_kernel",
-           "step_beam", "step_beam_rows"]
-
-
-class BeamPlantArgs(NamedTuple):
-    """Plant bundle of a beam: sensor-rate matrices, output vector, digital spring.
-
-    A perturbed task's bundle holds each row's beam: ``Af`` (B, n, n), ``Bf``/``C`` (B, n),
-    ``kc`` (B,); otherwise ``Af`` (n, n), ``Bf``/``C`` (n,), ``kc`` float.
-    """
-
-    Af: np.ndarray
-    Bf: np.ndarray
-    C: np.ndarray
-    kc: object
-    """Cubic gain of the digital spring [V/m³]."""
-    delay: int
-    """Sensor samples of feedback delay."""
-    n_fast: int
-    """Sensor samples per agent sample."""
+__all__ = ["BEAM", "BEAM_IDEAL", "BEAM_PERTURBED", "BEAM_TASK", "beam_kernel", "step_beam",
+           "step_beam_rows"]
 
 
 @njit(cache=True)
@@ -114,10 +101,11 @@ def step_beam(plant, consts, state, io):
     """One agent sample of a batch of beams: ``n_fast`` exact sensor-rate steps per row.
 
     Same calling convention and bundles as :func:`fblin_gym.envs._kernels.step_lure` with a
-    :class:`BeamPlantArgs` plant.  ``ST[b, ST_Y_FB]`` is ``y_meas(t·n_fast − 1)``, the sensor
-    sample the delayed feedback uses next.  With ``noise_std > 0`` each active row consumes
-    ``n_fast`` noise draws (row ``IT[b, IT_NOISE] + s`` of ``NB`` is the noise of sensor
-    sample ``t·n_fast + s + 1``); a noiseless environment consumes none.
+    :class:`~fblin_gym.systems.beam.BeamFastPlant` plant.  ``ST[b, ST_Y_FB]`` is
+    ``y_meas(t·n_fast − 1)``, the sensor sample the delayed feedback uses next.  With
+    ``noise_std > 0`` each active row consumes ``n_fast`` noise draws (row
+    ``IT[b, IT_NOISE] + s`` of ``NB`` is the noise of sensor sample ``t·n_fast + s + 1``); a
+    noiseless environment consumes none.
 
     Returns
     -------
@@ -125,7 +113,7 @@ def step_beam(plant, consts, state, io):
         0 on success; -1 if an input was not finite (nothing changed); 1 if some row has
         fewer than ``n_fast`` noise draws left (refill before the next step).
     """
-    Af, Bf, Cp, kc, delay, n_fast = plant
+    Cp, n_fast = plant.C, plant.n_fast
     Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal = consts
     XS, XR, ST, IT, V, YR, NB = state
     U, active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, _ = io
@@ -158,7 +146,7 @@ def step_beam(plant, consts, state, io):
             for b in range(nb):
                 if active[b]:
                     W[s, b] = NB[IT[b, IT_NOISE] + s, b]
-    beam_fast_soa(Af, Bf, Cp, kc, delay, noise_std, XS, YFB, YM, UE, W, 0, nb)
+    beam_fast_soa(plant, noise_std, XS, (YFB, YM), UE, W, 0, nb)
     # Same per-row bookkeeping as envs/_kernels.py::step_lure_kernel, deliberately
     # repeated (a shared njit function was measured 3x slower); change both together.
     for b in range(nb):
@@ -219,7 +207,7 @@ def beam_kernel(spec: TaskSpec):
     Returns
     -------
     tuple
-        ``(step_beam, BeamPlantArgs, n_fast, step_beam)``; ``spec.noise_std`` (not
+        ``(step_beam, BeamFastPlant, n_fast, step_beam)``; ``spec.noise_std`` (not
         ``plant.sensor_noise``) is the sensor noise of the environment, in the observation
         and in the feedback.
 
@@ -228,14 +216,8 @@ def beam_kernel(spec: TaskSpec):
     ValueError
         If the agent rate ``1/spec.dt`` does not divide ``plant.fs_sensor``.
     """
-    p = spec.plant
-    n_fast = p.n_fast(1.0 / spec.dt)
-    Af, Bf = p.fast_matrices()
-    # Writeable copies: the plant's arrays are read-only, a different numba type from the
-    # writeable arrays an unpickled environment holds (that would compile a second kernel).
-    args = BeamPlantArgs(np.array(Af, order="C"), np.array(Bf, order="C"),
-                         np.array(p.C, order="C"), float(p.kc), int(p.delay), int(n_fast))
-    return step_beam, args, n_fast, step_beam
+    args = fast_plant(spec.plant, 1.0 / spec.dt)
+    return step_beam, args, args.n_fast, step_beam
 
 
 register_plant_kernel(BeamPlant, beam_kernel)
@@ -245,10 +227,10 @@ register_plant_kernel(BeamPlant, beam_kernel)
 def step_beam_rows(plant, consts, state, io):
     """:func:`step_beam` with a beam per row (perturbed tasks).
 
-    ``plant`` (:class:`BeamPlantArgs`) holds each row's sensor-rate matrices, output vector
-    and cubic gain, ``consts`` each row's target.
+    ``plant`` (:class:`~fblin_gym.systems.beam.BeamFastPlant`) holds each row's sensor-rate
+    matrices, output vector and cubic gain, ``consts`` each row's target.
     """
-    PAf, PBf, PC, PKC, delay, n_fast = plant
+    PC, n_fast = plant.C, plant.n_fast
     noise_std = consts.noise_std
     XS, ST, IT, NB = state.XS, state.ST, state.IT, state.NB
     U, active, UE, INFO, XSAVE, FIN = io.U, io.active, io.UE, io.INFO, io.XSAVE, io.FIN
@@ -269,7 +251,7 @@ def step_beam_rows(plant, consts, state, io):
         if noisy and active[b]:
             for s_ in range(n_fast):
                 W[s_, b] = NB[IT[b, IT_NOISE] + s_, b]
-    beam_fast_soa_rows(PAf, PBf, PC, PKC, delay, noise_std, XS, YFB, YM, UE, W)
+    beam_fast_soa_rows(plant, noise_std, XS, (YFB, YM), UE, W)
     for b in range(nb):
         if not active[b]:  # every column was advanced: inactive rows keep their state
             for a in range(n):
@@ -327,9 +309,9 @@ class BeamRows:
         self.RA[r], self.RB[r], self.RC[r] = Ad, Bd, plant.C
 
     @property
-    def plant_args(self) -> BeamPlantArgs:
+    def plant_args(self) -> BeamFastPlant:
         """The plant bundle (each row's beam)."""
-        return BeamPlantArgs(self.PAf, self.PBf, self.PC, self.PKC, self.delay,
+        return BeamFastPlant(self.PAf, self.PBf, self.PC, self.PKC, self.delay,
                              int(self.n_fast))
 
     @property

@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -47,10 +48,12 @@ from .lure import LureSystem
 
 __all__ = [
     "BEAM_MODES",
+    "BeamFastPlant",
     "BeamPlant",
     "beam",
     "beam_fast_soa",
     "beam_fast_soa_rows",
+    "fast_plant",
     "modal_state_space",
     "simulate_beam",
 ]
@@ -297,6 +300,38 @@ def beam(f1: float = BEAM_MODES[0][0], zeta1: float = BEAM_MODES[0][1],
                      sensor_noise=sensor_noise, modes=modes, name="beam")
 
 
+class BeamFastPlant(NamedTuple):
+    """A beam as the sensor-rate kernels take it (:func:`fast_plant`).
+
+    ``Af`` (n, n), ``Bf``/``C`` (n,), ``kc`` float; for :func:`beam_fast_soa_rows` (a beam
+    per column) ``Af`` (B, n, n), ``Bf``/``C`` (B, n), ``kc`` (B,).
+    """
+
+    Af: np.ndarray
+    """Exact ZOH state matrix at the sensor period."""
+    Bf: np.ndarray
+    C: np.ndarray
+    kc: object
+    """Cubic feedback gain [V/m³]."""
+    delay: int
+    """Feedback delay: 0 or 1 sensor samples."""
+    n_fast: int
+    """Sensor samples per agent sample."""
+
+
+def fast_plant(plant: BeamPlant, fs_agent: float) -> BeamFastPlant:
+    """:class:`BeamFastPlant` of ``plant`` driven at the agent rate ``fs_agent`` [Hz].
+
+    Writeable C-contiguous copies: the plant's arrays are read-only, a different numba type
+    from the writeable arrays an unpickled environment holds (that would compile a second
+    kernel).
+    """
+    Af, Bf = plant.fast_matrices()
+    return BeamFastPlant(np.array(Af, order="C"), np.array(Bf, order="C"),
+                         np.array(plant.C, order="C"), float(plant.kc), int(plant.delay),
+                         int(plant.n_fast(fs_agent)))
+
+
 @njit(cache=True, inline="always")
 def _cols_in(X, YFB, YM, U, lo, x, yfb, ym, u):
     """Copy columns ``lo…lo+m`` of the batch into the local work arrays (m = ``u.size``)."""
@@ -319,27 +354,22 @@ def _cols_out(x, yfb, ym, lo, X, YFB, YM):
 
 
 @njit(cache=True)
-def beam_fast_soa(Af, Bf, C, kc, delay, sigma, X, YFB, YM, U, W, lo, hi):
+def beam_fast_soa(plant, sigma, X, sensor, U, W, lo, hi):
     """Advance columns ``lo:hi`` of a batch over one agent sample of ``W.shape[0]`` sensor samples.
 
     Parameters
     ----------
-    Af : ndarray, shape (n, n)
-    Bf : ndarray, shape (n,)
-        Exact ZOH matrices at the sensor period.
-    C : ndarray, shape (n,)
-    kc : float
-        Cubic feedback gain.
-    delay : int
-        0 or 1 sensor samples.
+    plant : BeamFastPlant
+        Sensor-rate matrices, output vector, cubic gain and delay (``n_fast`` is not read:
+        ``W`` sets the number of sensor samples).
     sigma : float
         Sensor noise standard deviation.
     X : ndarray, shape (n, n_plants)
         States at sensor sample ``j``, structure-of-arrays; advanced to ``j + n_fast``.
-    YFB : ndarray, shape (n_plants,)
-        ``y_meas(j − 1)`` in, ``y_meas(j + n_fast − 1)`` out.
-    YM : ndarray, shape (n_plants,)
-        ``y_meas(j)`` in, ``y_meas(j + n_fast)`` out.
+    sensor : (YFB, YM)
+        The last two sensor samples, arrays of shape (n_plants,): ``YFB`` holds
+        ``y_meas(j − 1)`` in, ``y_meas(j + n_fast − 1)`` out; ``YM`` ``y_meas(j)`` in,
+        ``y_meas(j + n_fast)`` out.
     U : ndarray, shape (n_plants,)
         Command held over the agent sample.
     W : ndarray, shape (n_fast, n_plants)
@@ -347,6 +377,8 @@ def beam_fast_soa(Af, Bf, C, kc, delay, sigma, X, YFB, YM, U, W, lo, hi):
     lo, hi : int
         Column range.
     """
+    Af, Bf, C, kc, delay = plant.Af, plant.Bf, plant.C, plant.kc, plant.delay
+    YFB, YM = sensor
     n = X.shape[0]
     n_fast = W.shape[0]
     m = hi - lo
@@ -389,14 +421,16 @@ def beam_fast_soa(Af, Bf, C, kc, delay, sigma, X, YFB, YM, U, W, lo, hi):
 
 
 @njit(cache=True)
-def beam_fast_soa_rows(PAf, PBf, PC, PKC, delay, sigma, X, YFB, YM, U, W):
+def beam_fast_soa_rows(plant, sigma, X, sensor, U, W):
     """:func:`beam_fast_soa` over all columns with a beam per column (perturbed tasks).
 
-    ``PAf`` (B, n, n), ``PBf``/``PC`` (B, n), ``PKC`` (B,): beam ``b``'s sensor-rate
-    matrices, output vector and cubic gain.  Per beam the operations are those of
+    ``plant`` (:class:`BeamFastPlant`) holds beam ``b``'s sensor-rate matrices, output
+    vector and cubic gain at index ``b``.  Per beam the operations are those of
     :func:`beam_fast_soa` in the same order, so the results are bitwise the same as one
     call per column (tested), without the per-call overhead.
     """
+    PAf, PBf, PC, PKC, delay = plant.Af, plant.Bf, plant.C, plant.kc, plant.delay
+    YFB, YM = sensor
     n = X.shape[0]
     n_fast = W.shape[0]
     m = X.shape[1]
@@ -435,7 +469,8 @@ def beam_fast_soa_rows(PAf, PBf, PC, PKC, delay, sigma, X, YFB, YM, U, W):
 
 
 @njit(cache=True)
-def _simulate_beam(Af, Bf, C, kc, delay, sigma, X, U, WT, n_fast, Y, YMEAS, YFB, YM):
+def _simulate_beam(plant, sigma, X, U, WT, Y, YMEAS, YFB, YM):
+    C, n_fast = plant.C, plant.n_fast
     n_pl, N = U.shape
     n = X.shape[0]
     u = np.empty(n_pl)
@@ -453,8 +488,47 @@ def _simulate_beam(Af, Bf, C, kc, delay, sigma, X, U, WT, n_fast, Y, YMEAS, YFB,
             Y[b, k] = y
             YMEAS[b, k] = YM[b]
             u[b] = U[b, k]
-        beam_fast_soa(Af, Bf, C, kc, delay, sigma, X, YFB, YM, u,
-                      WT[1 + k * n_fast: 1 + (k + 1) * n_fast], 0, n_pl)
+        beam_fast_soa(plant, sigma, X, (YFB, YM), u, WT[1 + k * n_fast: 1 + (k + 1) * n_fast],
+                      0, n_pl)
+
+
+def _noise_draws(rng, noise, shape, sig) -> np.ndarray:
+    """The standard normal sensor noise of :func:`simulate_beam`, shape ``(n_plants, n_w)``."""
+    n_pl, n_w = shape
+    if rng is not None and noise is not None:
+        raise ValueError("pass either rng or noise, not both")
+    if noise is not None:
+        W = np.asarray(noise, dtype=np.float64)
+        if W.shape == (n_w,) and n_pl == 1:
+            W = W[None]
+        if W.shape != (n_pl, n_w):
+            raise ValueError(f"noise must have shape ({n_pl}, {n_w}) (n_plants, n_fast·N + 1), "
+                             f"got {np.shape(noise)}")
+        if not np.all(np.isfinite(W)):
+            raise ValueError("noise must be finite")
+        return W
+    if rng is not None:
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        return rng.standard_normal((n_pl, n_w))
+    if sig > 0:
+        raise ValueError(f"sensor noise sigma={sig} > 0 needs rng or noise (or pass sigma=0)")
+    return np.zeros((n_pl, n_w))
+
+
+def _initial_states(x0, n_pl: int, n: int) -> np.ndarray:
+    """Initial states of :func:`simulate_beam`, structure-of-arrays ``(n, n_plants)``."""
+    if x0 is None:
+        return np.zeros((n, n_pl))
+    x0 = np.asarray(x0, dtype=np.float64)
+    try:
+        X0 = np.broadcast_to(x0, (n_pl, n))
+    except ValueError:
+        raise ValueError(f"x0 must have shape ({n},) or ({n_pl}, {n}), got {x0.shape}") \
+            from None
+    if not np.all(np.isfinite(X0)):
+        raise ValueError("x0 must be finite")
+    return np.ascontiguousarray(X0.T)
 
 
 def simulate_beam(plant: BeamPlant, u, fs_agent: float, rng: np.random.Generator | None = None,
@@ -515,48 +589,14 @@ def simulate_beam(plant: BeamPlant, u, fs_agent: float, rng: np.random.Generator
     sig = plant.sensor_noise if sigma is None else float(sigma)
     if not (math.isfinite(sig) and sig >= 0):
         raise ValueError(f"sigma must be finite and >= 0, got {sigma}")
-    n_w = n_fast * N + 1
-    if rng is not None and noise is not None:
-        raise ValueError("pass either rng or noise, not both")
-    if noise is not None:
-        W = np.asarray(noise, dtype=np.float64)
-        if W.shape == (n_w,) and n_pl == 1:
-            W = W[None]
-        if W.shape != (n_pl, n_w):
-            raise ValueError(f"noise must have shape ({n_pl}, {n_w}) (n_plants, n_fast·N + 1), "
-                             f"got {np.shape(noise)}")
-        if not np.all(np.isfinite(W)):
-            raise ValueError("noise must be finite")
-    elif rng is not None:
-        if not isinstance(rng, np.random.Generator):
-            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-        W = rng.standard_normal((n_pl, n_w))
-    elif sig > 0:
-        raise ValueError(f"sensor noise sigma={sig} > 0 needs rng or noise (or pass sigma=0)")
-    else:
-        W = np.zeros((n_pl, n_w))
-    n = plant.order
-    if x0 is None:
-        X = np.zeros((n, n_pl))
-    else:
-        x0 = np.asarray(x0, dtype=np.float64)
-        try:
-            X0 = np.broadcast_to(x0, (n_pl, n))
-        except ValueError:
-            raise ValueError(f"x0 must have shape ({n},) or ({n_pl}, {n}), got {x0.shape}") \
-                from None
-        if not np.all(np.isfinite(X0)):
-            raise ValueError("x0 must be finite")
-        X = np.ascontiguousarray(X0.T)
-    Af, Bf = plant.fast_matrices()
+    W = _noise_draws(rng, noise, (n_pl, n_fast * N + 1), sig)
+    X = _initial_states(x0, n_pl, plant.order)
     WT = np.ascontiguousarray(W.T)  # time-major (n_w, n_plants)
     Y = np.empty((n_pl, N))
     YMEAS = np.empty((n_pl, N))
     YFB = np.empty(n_pl)
     YM = np.empty(n_pl)
-    _simulate_beam(np.ascontiguousarray(Af), np.ascontiguousarray(Bf),
-                   np.ascontiguousarray(plant.C), plant.kc, plant.delay, sig, X, U, WT,
-                   n_fast, Y, YMEAS, YFB, YM)
+    _simulate_beam(fast_plant(plant, fs_agent), sig, X, U, WT, Y, YMEAS, YFB, YM)
     if squeeze:
         out = (Y[0], YMEAS[0])
         state = (X[:, 0].copy(), float(YFB[0]), float(YM[0]))

@@ -25,11 +25,15 @@ that LLVM vectorises across plants (measured 8x faster at 1000 plants), and
 :func:`rk4_hold_soa_n2` is its fused form for second-order plants (2.4x faster again
 when inlined with constant exponents).  All do the floating-point operations in the
 same order and agree bitwise.
+
+The kernels take the plant as one named tuple, :class:`RK4Plant` (its arrays and the
+discretisation ``dt``, ``n_sub``), built by :func:`rk4_plant`.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -38,6 +42,7 @@ from .basis import Basis, dzeta1, ipow, zeta1  # noqa: F401  (ipow re-exported)
 from .lure import LureSystem
 
 __all__ = [
+    "RK4Plant",
     "basis_arrays",
     "plant_arrays",
     "rk4_hold",
@@ -45,12 +50,46 @@ __all__ = [
     "rk4_hold_soa",
     "rk4_hold_soa_n2",
     "rk4_hold_soa_rows",
+    "rk4_plant",
     "rk4_substeps",
+    "rk4_work",
     "simulate",
     "user_kernels",
 ]
 
 OMEGA_H_MAX = 0.006
+
+
+class RK4Plant(NamedTuple):
+    """A continuous Lur'e plant as the RK4 kernels take it: arrays and discretisation.
+
+    ``A`` (n, n), ``B``/``C`` (n,), ``D`` float, ``E`` (n, s) (:func:`plant_arrays`).  For
+    :func:`rk4_hold_soa_rows` (a plant per column) ``A`` (B, n, n), ``B``/``C`` (B, n),
+    ``D`` (B,), ``E`` (B, n, s).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: object
+    E: np.ndarray
+    exps: np.ndarray
+    """Basis codes (:func:`basis_arrays`)."""
+    zsc: np.ndarray
+    dt: float
+    """Sample time [s]; the input is held over it."""
+    n_sub: int
+    """RK4 substeps per sample."""
+
+
+def rk4_plant(sys: LureSystem, dt: float, n_sub: int) -> RK4Plant:
+    """:class:`RK4Plant` of ``sys`` sampled at ``dt`` with ``n_sub`` substeps."""
+    return RK4Plant(*plant_arrays(sys), float(dt), int(n_sub))
+
+
+def rk4_work(n: int) -> tuple:
+    """Work arrays ``(k1, k2, k3, k4, tmp)`` of :func:`rk4_hold` for order ``n``."""
+    return tuple(np.empty(n) for _ in range(5))
 
 
 def basis_arrays(basis: Basis):
@@ -140,8 +179,13 @@ def _rhs(A, B, C, D, E, exps, zsc, x, u, out):
 
 
 @njit(cache=True, fastmath=False)
-def rk4_hold(A, B, C, D, E, exps, zsc, x, u, dt, n_sub, k1, k2, k3, k4, tmp):
-    """Advance one state ``x`` (shape (n,)) in place over one held sample."""
+def rk4_hold(plant, x, u, work):
+    """Advance one state ``x`` (shape (n,)) in place over one held sample ``u``.
+
+    ``plant`` is an :class:`RK4Plant`, ``work`` :func:`rk4_work`.
+    """
+    A, B, C, D, E, exps, zsc, dt, n_sub = plant
+    k1, k2, k3, k4, tmp = work
     n = x.shape[0]
     h = dt / n_sub
     for _ in range(n_sub):
@@ -160,20 +204,16 @@ def rk4_hold(A, B, C, D, E, exps, zsc, x, u, dt, n_sub, k1, k2, k3, k4, tmp):
 
 
 @njit(cache=True)
-def rk4_hold_batch(A, B, C, D, E, exps, zsc, X, U, dt, n_sub):
+def rk4_hold_batch(plant, X, U):
     """Advance a batch of states ``X`` (shape (n_plants, n)) in place over one sample.
 
-    ``U`` has shape (n_plants,) and is held over the sample.
+    ``plant`` is an :class:`RK4Plant`; ``U`` has shape (n_plants,) and is held over the
+    sample.
     """
     n = X.shape[1]
-    k1 = np.empty(n)
-    k2 = np.empty(n)
-    k3 = np.empty(n)
-    k4 = np.empty(n)
-    tmp = np.empty(n)
+    work = (np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n))
     for b in range(X.shape[0]):
-        rk4_hold(A, B, C, D, E, exps, zsc, X[b], U[b], dt, n_sub, k1, k2, k3, k4,
-                 tmp)
+        rk4_hold(plant, X[b], U[b], work)
 
 
 # Layout-independent parts of the structure-of-arrays RK4 step, shared by rk4_hold_soa and
@@ -231,6 +271,31 @@ def _soa_store(x, X, lo, update, finite):
                 X[i, lo + b] = x[i, b]
 
 
+@njit(cache=True, inline="always")
+def _soa_linear(A, B, C, D, src, u, y, K, st):
+    """Stage ``st``'s linear part: ``y = D u + C src`` and ``K[st] = B u + A src``.
+
+    Plant index innermost everywhere (stride-1, vectorisable); per plant the additions
+    happen in the same order as in :func:`_rhs`, so results are bitwise equal.
+    """
+    n = src.shape[0]
+    m = src.shape[1]
+    for b in range(m):
+        y[b] = D * u[b]
+    for j in range(n):
+        cj = C[j]
+        for b in range(m):
+            y[b] += cj * src[j, b]
+    for i in range(n):
+        bi = B[i]
+        for b in range(m):
+            K[st, i, b] = bi * u[b]
+        for j in range(n):
+            aij = A[i, j]
+            for b in range(m):
+                K[st, i, b] += aij * src[j, b]
+
+
 def _make_rk4_soa(user=None):
     """:func:`rk4_hold_soa`, or its variant for a plant with user basis terms.
 
@@ -246,23 +311,17 @@ def _make_rk4_soa(user=None):
     call, SLOTS = user if USER else (None, (-1,))
 
     @njit(cache=not USER)
-    def rk4_hold_soa(A, B, C, D, E, exps, zsc, X, U, dt, n_sub, lo, hi, update, finite):
+    def rk4_hold_soa(plant, X, U, lo, hi, update, finite):
         """Advance columns ``lo:hi`` of a structure-of-arrays batch over one held sample.
 
         Parameters
         ----------
-        A, B, C, D, E : plant arrays
-            As from :func:`plant_arrays`.
-        exps, zsc
-            The basis (:func:`basis_arrays`).
+        plant : RK4Plant
+            The plant and its discretisation (:func:`rk4_plant`).
         X : ndarray, shape (n, n_plants)
             States, modified in place.
         U : ndarray, shape (n_plants,)
             Held inputs.
-        dt : float
-            Sample time.
-        n_sub : int
-            RK4 substeps.
         lo, hi : int
             Column range.
         update : ndarray of bool, shape (n_plants,)
@@ -278,6 +337,7 @@ def _make_rk4_soa(user=None):
         alias ``X`` and vectorises the plant loops (measured 1.5x faster than with
         caller-provided work arrays).
         """
+        A, B, C, D, E, exps, zsc, dt, n_sub = plant
         n = X.shape[0]
         s = exps.shape[0]
         m = hi - lo
@@ -292,22 +352,7 @@ def _make_rk4_soa(user=None):
         for _ in range(n_sub):
             for st in range(4):
                 src = x if st == 0 else tmp
-                # Plant index innermost everywhere (stride-1, vectorisable); per plant the
-                # additions happen in the same order as in _rhs, so results are bitwise equal.
-                for b in range(m):
-                    y[b] = D * u[b]
-                for j in range(n):
-                    cj = C[j]
-                    for b in range(m):
-                        y[b] += cj * src[j, b]
-                for i in range(n):
-                    bi = B[i]
-                    for b in range(m):
-                        K[st, i, b] = bi * u[b]
-                    for j in range(n):
-                        aij = A[i, j]
-                        for b in range(m):
-                            K[st, i, b] += aij * src[j, b]
+                _soa_linear(A, B, C, D, src, u, y, K, st)
                 for q in range(s):
                     if USER and SLOTS[q] >= 0:  # a user function
                         for b in range(m):
@@ -332,15 +377,17 @@ rk4_hold_soa = _make_rk4_soa(None)
 
 
 @njit(cache=True)
-def rk4_hold_soa_rows(PA, PB, PC, PD, PE, exps, zsc, X, U, dt, n_sub, update, finite):
+def rk4_hold_soa_rows(plant, X, U, update, finite):
     """:func:`rk4_hold_soa` over all columns with a plant per column (perturbed tasks).
 
-    ``PA`` (B, n, n), ``PB``/``PC`` (B, n), ``PD`` (B,), ``PE`` (B, n, s): plant ``b``'s
-    arrays; built-in basis terms only.  Per plant the operations are those of
-    :func:`rk4_hold` in the same order, so the states are bitwise the same as plant-by-plant
-    :func:`rk4_hold` calls (tested).  Measured at 10 and 1000 plants: 6–11× faster than
-    those calls, whose per-call overhead dominated a 2-state plant.
+    ``plant`` (:class:`RK4Plant`) holds plant ``b``'s arrays at index ``b``, ``A`` (B, n, n),
+    ``B``/``C`` (B, n), ``D`` (B,), ``E`` (B, n, s); built-in basis terms only.  Per plant
+    the operations are those of :func:`rk4_hold` in the same order, so the states are
+    bitwise the same as plant-by-plant :func:`rk4_hold` calls (tested).  Measured at 10 and
+    1000 plants: 6–11× faster than those calls, whose per-call overhead dominated a 2-state
+    plant.
     """
+    PA, PB, PC, PD, PE, exps, zsc, dt, n_sub = plant
     n = X.shape[0]
     s = exps.shape[0]
     m = X.shape[1]
@@ -416,7 +463,8 @@ def user_kernels(basis: Basis):
         rk4 = _make_rk4_soa((_chain(key), tuple(slots)))
 
         @njit
-        def sim_kernel(A, B, C, D, E, exps, zsc, X, U, u_prev, dt, n_sub, Y):
+        def sim_kernel(plant, X, U, u_prev, Y):
+            C, D = plant.C, plant.D
             n_pl, N = U.shape
             n = X.shape[1]
             XS = np.empty((n, n_pl))
@@ -434,7 +482,7 @@ def user_kernels(basis: Basis):
                         y += C[j] * XS[j, b]
                     Y[b, k] = y
                     u[b] = U[b, k]
-                rk4(A, B, C, D, E, exps, zsc, XS, u, dt, n_sub, 0, n_pl, ones, fin)
+                rk4(plant, XS, u, 0, n_pl, ones, fin)
                 for b in range(n_pl):
                     if not fin[b]:
                         for j in range(n):
@@ -476,12 +524,13 @@ def _rhs_n2(A, B, C, D, E, exps, x0, x1, u):
 
 
 @njit(cache=True, inline="always")
-def rk4_hold_soa_n2(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi, update, finite):
+def rk4_hold_soa_n2(plant, exps, X, U, lo, hi, update, finite):
     """:func:`rk4_hold_soa` for second-order plants, fused into one pass per substep.
 
     Same arguments and results as :func:`rk4_hold_soa` (bitwise: per plant the
-    floating-point operations are in :func:`_rhs`'s order), except that ``exps`` is a
-    tuple of ints and ``X`` has exactly two rows.
+    floating-point operations are in :func:`_rhs`'s order), except that the exponents are
+    passed as ``exps``, a tuple of ints (``plant.exps`` is not read), and ``X`` has exactly
+    two rows.
 
     Notes
     -----
@@ -493,6 +542,8 @@ def rk4_hold_soa_n2(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi, update, finite
     stores of every intermediate.  With a run-time ``exps`` tuple the same code takes
     75 µs, so do not call it that way on a hot path.
     """
+    A, B, C, D, E = plant.A, plant.B, plant.C, plant.D, plant.E
+    dt, n_sub = plant.dt, plant.n_sub
     h = dt / n_sub
     c = 0.5 * h
     h6 = h / 6.0
@@ -526,14 +577,11 @@ def rk4_hold_soa_n2(A, B, C, D, E, exps, X, U, dt, n_sub, lo, hi, update, finite
 
 
 @njit(cache=True)
-def _simulate(A, B, C, D, E, exps, zsc, X, U, u_prev, dt, n_sub, Y):
+def _simulate(plant, X, U, u_prev, Y):
+    C, D = plant.C, plant.D
     n_pl, N = U.shape
     n = X.shape[1]
-    k1 = np.empty(n)
-    k2 = np.empty(n)
-    k3 = np.empty(n)
-    k4 = np.empty(n)
-    tmp = np.empty(n)
+    work = (np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n))
     for b in range(n_pl):
         x = X[b]
         up = u_prev[b]
@@ -542,8 +590,7 @@ def _simulate(A, B, C, D, E, exps, zsc, X, U, u_prev, dt, n_sub, Y):
             for j in range(n):
                 y += C[j] * x[j]
             Y[b, k] = y
-            rk4_hold(A, B, C, D, E, exps, zsc, x, U[b, k], dt, n_sub, k1, k2, k3,
-                     k4, tmp)
+            rk4_hold(plant, x, U[b, k], work)
             up = U[b, k]
 
 
@@ -606,7 +653,7 @@ def simulate(sys: LureSystem, u, dt: float, x0=None, n_sub: int | None = None,
         raise ValueError(f"n_sub must be an integer >= 1, got {n_sub!r}")
     Y = np.empty_like(U)
     kernel = user_kernels(sys.basis)[1] if sys.basis.has_user else _simulate
-    kernel(*plant_arrays(sys), X, U, up, float(dt), int(n_sub), Y)
+    kernel(rk4_plant(sys, dt, n_sub), X, U, up, Y)
     y = Y[0] if squeeze else Y
     if return_state:
         return y, (X[0] if squeeze else X)
