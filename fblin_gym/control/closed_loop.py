@@ -6,33 +6,53 @@ their kernels (measured at 10 plants); the thesis-size evaluation is 2·10⁶ pl
 :func:`observe_and_control` runs both kernels in one numba call on the same state
 arrays the two objects hold, so the two paths give identical results
 (``tests/test_closed_loop.py``).
+
+The kernel's agent argument is one named tuple, :class:`AgentKernel`: the observer's state
+and model (:class:`~fblin_gym.control.ukf.UKFState`, :class:`~fblin_gym.control.ukf.UKFModel`)
+and the law and its memory (:class:`~fblin_gym.control.mpc.MPCLaw`,
+:class:`~fblin_gym.control.mpc.MPCMemory`).
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
-from .mpc import LinearisingMPC, _mpc_kernel
-from .ukf import UKF, _ukf_step_batch
+from .mpc import LinearisingMPC, MPCLaw, MPCMemory, mpc_kernel
+from .ukf import UKF, UKFModel, UKFState, ukf_step_batch
 
-__all__ = ["closed_loop_kernel", "kernel_state", "observe_and_control"]
+__all__ = ["AgentKernel", "closed_loop_kernel", "kernel_state", "observe_and_control"]
+
+
+class AgentKernel(NamedTuple):
+    """The state and constants of :func:`closed_loop_kernel` (arrays updated in place)."""
+
+    observer: UKFState
+    """Filter state; without a UKF its ``X`` holds the true state and ``y`` the output."""
+    model: UKFModel
+    """The filter's model (without a UKF: the true-state output ``C``, ``D``; the rest
+    unused)."""
+    law: MPCLaw
+    memory: MPCMemory
 
 
 @njit(cache=True)
-def closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, y_ref, x_true,
-                       X, P, fresh_u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat,
-                       K, Sx, Sg, Dm, x_prev, y_prev, fresh_m, u_out):
+def closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, y_ref, x_true, agent, u_out):
     """Observer step (UKF, or the true state) then the MPC law, for every plant.
 
-    Arguments after ``x_true`` are :func:`kernel_state`; ``u_out`` (n_plants,) receives
-    ``u(i)``.  Returns False if a value became non-finite.
+    ``agent`` is :func:`kernel_state` (an :class:`AgentKernel`); ``u_out`` (n_plants,)
+    receives ``u(i)``.  Returns False if a value became non-finite.
     """
+    observer, model, law, memory = agent
+    X, y_hat = observer.X, observer.y
+    C, D = model.C, model.D
+    x_prev, y_prev, fresh_m = memory
     n_pl, n = X.shape
     ok = True
     if use_ukf:
-        ok = _ukf_step_batch(X, P, fresh_u, u_prev, y_meas, A, B, C, D, E, exps, zsc, lam_n, W,
-                             c0, Q, R, y_hat)
+        ok = ukf_step_batch(observer, model, u_prev, y_meas)
     else:
         for p in range(n_pl):
             yy = 0.0
@@ -42,8 +62,7 @@ def closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, y_ref, x_true,
             y_hat[p] = yy + D * u_prev[p]  # same order as x @ C + D * u
     if not ok:
         return False
-    ok = _mpc_kernel(K, Sx, Sg, Dm, exps, zsc, X, x_prev, y_hat, y_prev, fresh_m, u_prev, y_ref,
-                     i_sub, u_out)
+    ok = mpc_kernel(law, memory, X, y_hat, u_prev, y_ref, i_sub, u_out)
     for p in range(n_pl):
         for j in range(n):
             x_prev[p, j] = X[p, j]
@@ -52,28 +71,24 @@ def closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, y_ref, x_true,
     return ok
 
 
-def kernel_state(mpc: LinearisingMPC, ukf: UKF | None, n_pl: int, state_model=None) -> tuple:
-    """The state and constant arguments of :func:`closed_loop_kernel` after ``x_true``.
+def kernel_state(mpc: LinearisingMPC, ukf: UKF | None, n_pl: int,
+                 state_model=None) -> AgentKernel:
+    """The agent argument of :func:`closed_loop_kernel`.
 
-    ``(X, P, fresh_u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, K, Sx, Sg, Dm,
-    x_prev, y_prev, fresh_m)``: the arrays the filter and controller objects hold (updated
-    in place by the kernel), so a compiled rollout loop
-    (:mod:`fblin_gym.envs.fused`) and :func:`observe_and_control` run the same state.
+    It holds the arrays the filter and controller objects hold (updated in place by the
+    kernel), so a compiled rollout loop (:mod:`fblin_gym.envs.fused`) and
+    :func:`observe_and_control` run the same state.
     """
-    g = mpc.gains
     if ukf is not None:
-        consts = ukf._consts
-        X, P, fresh_u, y_hat = ukf._X, ukf._P, ukf._fresh, ukf._y
+        observer, model = ukf.kernel_state, ukf.kernel_model
     else:
         m = state_model if state_model is not None else mpc.model
-        consts = (m.A, m.B, m.C, m.D, m.E, *m.basis.codes(), 0.0,
-                  0.0, 0.0, np.zeros((m.order, m.order)), 1.0)  # filter constants unused
-        X = np.empty((n_pl, m.order))
-        P = np.zeros((1, 1, 1))
-        fresh_u = np.zeros(1, dtype=np.bool_)
-        y_hat = np.empty(n_pl)
-    return (X, P, fresh_u, *consts, y_hat, g.K, g.Sx, g.Sg, g.D, mpc._x_prev, mpc._y_prev,
-            mpc._fresh)
+        # the filter constants are unused without a UKF
+        model = UKFModel(m.A, m.B, m.C, m.D, m.E, *m.basis.codes(), 0.0, 0.0, 0.0,
+                         np.zeros((m.order, m.order)), 1.0)
+        observer = UKFState(np.empty((n_pl, m.order)), np.zeros((1, 1, 1)),
+                            np.zeros(1, dtype=np.bool_), np.empty(n_pl))
+    return AgentKernel(observer, model, mpc.gains.law, mpc.memory)
 
 
 def observe_and_control(mpc: LinearisingMPC, ukf: UKF | None, y_meas, u_prev, i_sub, y_ref,
@@ -110,11 +125,10 @@ def observe_and_control(mpc: LinearisingMPC, ukf: UKF | None, y_meas, u_prev, i_
     """
     n_pl = y_meas.shape[0]
     u = np.empty(n_pl)
-    state = kernel_state(mpc, ukf, n_pl, state_model)
+    agent = kernel_state(mpc, ukf, n_pl, state_model)
     xt = np.zeros((1, 1)) if ukf is not None else x_true
-    ok = closed_loop_kernel(ukf is not None, y_meas, u_prev, i_sub, y_ref, xt, *state, u)
-    y_hat = state[15]
+    ok = closed_loop_kernel(ukf is not None, y_meas, u_prev, i_sub, y_ref, xt, agent, u)
     if not ok:
         raise ValueError("observer or MPC produced a non-finite value; check the inputs "
                          "(restart the affected plants with reset_plants)")
-    return u, y_hat.copy()
+    return u, agent.observer.y.copy()

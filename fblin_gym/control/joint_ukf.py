@@ -70,7 +70,14 @@ from numba import njit
 from ..ident.model import PNLSSModel
 from ..systems.basis import zeta1
 from .mpc import LinearisingMPC, prediction_matrices, zeta_diff
-from .ukf import _check_sigma_params, _predict_into, _update_into, _workspace, merwe_weights
+from .ukf import (
+    UKFModel,
+    check_sigma_params,
+    merwe_weights,
+    predict_into,
+    ukf_workspace,
+    update_into,
+)
 
 __all__ = ["JointUKF", "disturbance_gain", "joint_ukf_filter", "linear_terms",
            "observe_and_control_joint", "zeta_parts"]
@@ -274,8 +281,10 @@ def _joint_step_batch(Z, P, fresh, U, Y, A, B, C, Ca, D, E, Ef, exps, zsc, col, 
     n = A.shape[0]
     s = exps.shape[0]
     plain = na == n
-    ws = _workspace(na, s)
+    ws = ukf_workspace(na, s)
     jws = _jworkspace(na, s)
+    plain_model = UKFModel(A, B, C, D, Ef, exps, zsc, lam_n, W, c0, Q, R)
+    meas = (Ca, D, R)
     zp = np.empty(na)
     Pp = np.empty((na, na))
     ok_all = True
@@ -284,8 +293,7 @@ def _joint_step_batch(Z, P, fresh, U, Y, A, B, C, Ca, D, E, Ef, exps, zsc, col, 
             zp[:] = Z[p]
             Pp[:, :] = P[p]
         elif plain:
-            if not _predict_into(Z[p], P[p], U[p], A, B, C, D, Ef, exps, zsc, lam_n, W, c0, Q,
-                                 ws, zp, Pp):
+            if not predict_into(Z[p], P[p], U[p], plain_model, ws, zp, Pp):
                 ok_all = False
                 y_out[p] = np.nan
                 continue
@@ -294,7 +302,7 @@ def _joint_step_batch(Z, P, fresh, U, Y, A, B, C, Ca, D, E, Ef, exps, zsc, col, 
             ok_all = False
             y_out[p] = np.nan
             continue
-        y_out[p] = _update_into(zp, Pp, U[p], Y[p], Ca, D, R, ws, Z[p], P[p])
+        y_out[p] = update_into(zp, Pp, U[p], Y[p], meas, ws, Z[p], P[p])
         if not np.isfinite(y_out[p]):
             ok_all = False
         fresh[p] = False
@@ -359,7 +367,7 @@ class _JointFilter:
         self.H, self.Gl = H, Gl
         self.n_lin = nl = H.shape[0]
         self.na = na = n + self.n_theta + nl + self.n_d
-        _check_sigma_params(na, alpha, beta, kappa)
+        check_sigma_params(na, alpha, beta, kappa)
         Qx = _psd("Q", Q, (n, n))
         Qt = _psd("Q_theta", np.zeros((0, 0)) if self.n_theta == 0 else
                   _as_cov(Q_theta, self.n_theta), (self.n_theta, self.n_theta))
@@ -937,9 +945,10 @@ def observe_and_control_joint(mpc: LinearisingMPC, jukf: JointUKF, y_meas, u_pre
         Su0 = disturbance_gain(mpc) if disturbance_feedforward else np.zeros(g.Np_max)
     if d_prev.shape != (n_pl, jukf.n_d):
         raise ValueError(f"d_prev must have shape ({n_pl}, {jukf.n_d}), got {d_prev.shape}")
+    mem = mpc.memory
     ok = _robust_kernel(y_meas, u_prev, i_sub, y_ref, jukf._Z, jukf._P, jukf._fresh,
-                        *jukf._consts, jukf._y, g.K, g.Sx, g.Sg, Su0, g.D, mpc._x_prev,
-                        mpc._y_prev, d_prev, mpc._fresh, bool(disturbance_feedforward), u)
+                        *jukf._consts, jukf._y, g.K, g.Sx, g.Sg, Su0, g.D, mem.x_prev,
+                        mem.y_prev, d_prev, mem.fresh, bool(disturbance_feedforward), u)
     if not ok:
         raise ValueError("joint observer or MPC produced a non-finite value; check the inputs "
                          "(restart the affected plants with reset_plants)")

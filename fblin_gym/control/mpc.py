@@ -45,6 +45,7 @@ Episode start.  The velocity form needs ``x̂(i−1)`` and ``ŷ(i−1)``.  After
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -59,11 +60,14 @@ __all__ = [
     "AugmentedModel",
     "LinearisingMPC",
     "MPCGains",
+    "MPCLaw",
+    "MPCMemory",
     "MPCTuning",
     "PredictionMatrices",
     "augment",
     "mpc_control",
     "mpc_gains",
+    "mpc_kernel",
     "prediction_matrices",
 ]
 
@@ -299,6 +303,11 @@ class MPCGains:
     Np_max: int
     feedthrough: str
 
+    @property
+    def law(self) -> MPCLaw:
+        """The arrays of the law as the kernels take them."""
+        return MPCLaw(self.K, self.Sx, self.Sg, self.D, self.exponents, self.zeta_scales)
+
 
 def mpc_gains(model: PNLSSModel, Q: float, R_delta: float, Np_max: int,
               feedthrough: str = "thesis") -> MPCGains:
@@ -359,9 +368,38 @@ def zeta_diff(a, b, p):
     return (a - b) * acc
 
 
+class MPCLaw(NamedTuple):
+    """The analytic MPC law as the kernels take it (from :class:`MPCGains`)."""
+
+    K: np.ndarray
+    Sx: np.ndarray
+    Sg: np.ndarray
+    D: float
+    exps: np.ndarray
+    zsc: np.ndarray
+
+
+class MPCMemory(NamedTuple):
+    """Per-plant memory of the velocity form (updated in place by the closed-loop kernels)."""
+
+    x_prev: np.ndarray
+    """(n_pl, n): ``x̂(i−1)``."""
+    y_prev: np.ndarray
+    """(n_pl,): ``ŷ(i−1)``."""
+    fresh: np.ndarray
+    """bool (n_pl,): plants whose ``x̂(i−1)``, ``ŷ(i−1)`` are unknown (episode start)."""
+
+
 @njit(cache=True)
-def _mpc_kernel(K, Sx, Sg, D, exps, zsc, x_hat, x_prev, y_hat, y_prev, fresh, u_prev, y_ref,
-                i_sub, u_out):
+def mpc_kernel(law, memory, x_hat, y_hat, u_prev, y_ref, i_sub, u_out):
+    """The law of :func:`mpc_control` for every plant, writing ``u_out`` (n_pl,).
+
+    ``law`` is an :class:`MPCLaw`, ``memory`` an :class:`MPCMemory` (read, not updated);
+    the other arguments as for :func:`mpc_control` (``i_sub`` an int64 array).  Returns
+    False if some input is not finite.
+    """
+    K, Sx, Sg, D, exps, zsc = law
+    x_prev, y_prev, fresh = memory
     n_pl, n = x_hat.shape
     Np_max = K.shape[0]
     s = exps.shape[0]
@@ -478,9 +516,8 @@ def mpc_control(gains: MPCGains, x_hat, x_prev, y_hat, y_prev, u_prev, y_ref_pre
             raise ValueError(f"fresh must have shape ({n_pl},), got {fr.shape}")
         fr = np.ascontiguousarray(fr)
     u = np.empty(n_pl)
-    if not _mpc_kernel(gains.K, gains.Sx, gains.Sg, gains.D, gains.exponents, gains.zeta_scales,
-                       x_hat, x_prev,
-                       y_hat, y_prev, fr, u_prev, y_ref, ii, u):
+    if not mpc_kernel(gains.law, MPCMemory(x_prev, y_prev, fr), x_hat, y_hat, u_prev, y_ref,
+                      ii, u):
         bad = np.flatnonzero(~np.isfinite(u))
         raise ValueError(f"MPC input is not finite for plants {bad.tolist()}; check that "
                          "x_hat, y_hat, u_prev and the used reference entries are finite")
@@ -535,6 +572,13 @@ class LinearisingMPC:
     def n_plants(self) -> int:
         """Batch size set by :meth:`reset` (0 before)."""
         return 0 if self._fresh is None else self._fresh.shape[0]
+
+    @property
+    def memory(self) -> MPCMemory:
+        """The per-plant memory as the kernels take it (the arrays themselves)."""
+        if self._fresh is None:
+            raise RuntimeError("call reset(n_plants) first")
+        return MPCMemory(self._x_prev, self._y_prev, self._fresh)
 
     def reset(self, n_plants: int, x_prev=None, y_prev=None) -> None:
         """Start episodes for ``n_plants`` plants.

@@ -33,20 +33,68 @@ Numerics
 * P is symmetrised after every step.  The sigma-point square root is a Cholesky
   factor; if it fails, a jitter relative to ``trace(P)/n`` (1e-15, growing ×10 up
   to 1e-8) is added; beyond that the step raises.
+
+Kernel arguments
+----------------
+The compiled kernels take the filter's model and constants as one named tuple,
+:class:`UKFModel`, and a batch's filter state as another, :class:`UKFState`.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints
 from numba import njit
 
+from .._jit import bound_call
 from ..ident.model import PNLSSModel
 from ..systems.basis import zeta1
 
-__all__ = ["UKF", "merwe_weights", "ukf_filter", "ukf_noise", "ukf_predict", "ukf_update"]
+__all__ = ["UKF", "UKFModel", "UKFState", "merwe_weights", "predict_into", "ukf_filter",
+           "ukf_noise", "ukf_predict", "ukf_step_batch", "ukf_update", "ukf_workspace",
+           "update_into"]
+
+
+class UKFModel(NamedTuple):
+    """Model arrays, sigma-point constants and noise of a UKF, as the kernels take them.
+
+    ``A`` (n, n), ``B``/``C`` (n,), ``D`` float, ``E`` (n, s); ``exps``, ``zsc`` the basis
+    codes (s,) (:meth:`fblin_gym.systems.basis.Basis.codes`).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: float
+    E: np.ndarray
+    exps: np.ndarray
+    zsc: np.ndarray
+    lam_n: float
+    """``n + λ = α² (n + κ)``."""
+    W: float
+    """Weight of every non-central sigma point, ``1 / (2 (n + λ))``."""
+    c0: float
+    """``Wc[0] − Wm[0] − 1 = β − α²``."""
+    Q: np.ndarray
+    """Process-noise covariance (n, n)."""
+    R: float
+    """Measurement-noise variance."""
+
+
+class UKFState(NamedTuple):
+    """Filter state of a batch of ``n_pl`` plants (updated in place by the kernels)."""
+
+    X: np.ndarray
+    """(n_pl, n): state estimates."""
+    P: np.ndarray
+    """(n_pl, n, n): covariances."""
+    fresh: np.ndarray
+    """bool (n_pl,): plants whose next step only updates (the prior was just set)."""
+    y: np.ndarray
+    """(n_pl,): filtered outputs of the last step."""
 
 _JITTER_START = 1e-15
 _JITTER_STOP = 1e-8
@@ -93,12 +141,13 @@ def merwe_weights(n: int, alpha: float = 1e-3, beta: float = 2.0,
     -------
     Wm, Wc : ndarray, shape (2n+1,)
     """
-    _check_sigma_params(n, alpha, beta, kappa)
+    check_sigma_params(n, alpha, beta, kappa)
     pts = MerweScaledSigmaPoints(n, alpha=alpha, beta=beta, kappa=kappa)
     return pts.Wm.copy(), pts.Wc.copy()
 
 
-def _check_sigma_params(n, alpha, beta, kappa):
+def check_sigma_params(n, alpha, beta, kappa):
+    """Validate Merwe sigma-point parameters for order ``n`` (clear errors naming them)."""
     if not (np.isfinite(alpha) and alpha > 0):
         raise ValueError(f"alpha must be finite and > 0, got {alpha!r}")
     if not np.isfinite(beta):
@@ -179,15 +228,21 @@ def _sqrt_scaled(P, scale, L, Ps):
 
 
 @njit(cache=True)
-def _workspace(n, s):
-    """Scratch arrays for :func:`_predict_into` / :func:`_update_into`."""
+def ukf_workspace(n, s):
+    """Scratch arrays of :func:`predict_into` / :func:`update_into` (order n, s terms)."""
     return (np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n)), np.zeros(n),
             np.zeros(n), np.zeros(n), np.zeros(s), np.zeros(s))
 
 
 @njit(cache=True)
-def _predict_into(x, P, u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, ws, x_out, P_out):
-    """Body of :func:`ukf_predict`, writing into ``x_out`` (n,) and ``P_out`` (n, n)."""
+def predict_into(x, P, u, model, ws, x_out, P_out):
+    """:func:`ukf_predict` writing into ``x_out`` (n,) and ``P_out`` (n, n); returns ok.
+
+    ``model`` is a :class:`UKFModel` (its ``R`` is not read), ``ws`` :func:`ukf_workspace`.
+    """
+    A, B, C, D, E, exps, zsc, lam_n, W, c0, Q = (model.A, model.B, model.C, model.D, model.E,
+                                                 model.exps, model.zsc, model.lam_n, model.W,
+                                                 model.c0, model.Q)
     L, Ps, _, delta, ALk, d, dzp, dzm = ws
     n = x.shape[0]
     s = exps.shape[0]
@@ -256,8 +311,13 @@ def _predict_into(x, P, u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, ws, x_out,
 
 
 @njit(cache=True)
-def _update_into(x_prior, P_prior, u, y_meas, C, D, R, ws, x_out, P_out):
-    """Body of :func:`ukf_update`, writing into ``x_out`` and ``P_out``; returns ŷ."""
+def update_into(x_prior, P_prior, u, y_meas, meas, ws, x_out, P_out):
+    """:func:`ukf_update` writing into ``x_out`` and ``P_out``; returns ŷ.
+
+    ``meas`` is ``(C, D, R)``: the output map ``h(x, u) = C x + D u`` and the noise
+    variance; ``ws`` :func:`ukf_workspace`.
+    """
+    C, D, R = meas
     IKC, T, _, PCt, K, _, _, _ = ws
     n = x_prior.shape[0]
     S = R
@@ -300,7 +360,7 @@ def _update_into(x_prior, P_prior, u, y_meas, C, D, R, ws, x_out, P_out):
 
 
 @njit(cache=True)
-def ukf_predict(x, P, u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q):
+def ukf_predict(x, P, u, model):
     """Unscented prediction through ``f(x, u) = A x + B u + E ζ(C x + D u)``.
 
     Parameters
@@ -311,17 +371,8 @@ def ukf_predict(x, P, u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q):
         Posterior covariance.
     u : float
         ``u(i−1)``.
-    A, B, C, D, E, exps, zsc
-        Model arrays, shapes (n, n), (n,), (n,), float, (n, s), and the basis codes
-        (s,) int64 and (s,) float64 (:meth:`fblin_gym.systems.basis.Basis.codes`).
-    lam_n : float
-        ``n + λ = α² (n + κ)``.
-    W : float
-        Weight of every non-central sigma point, ``1 / (2 (n + λ))``.
-    c0 : float
-        ``Wc[0] − Wm[0] − 1 = β − α²``.
-    Q : ndarray, shape (n, n)
-        Process-noise covariance.
+    model : UKFModel
+        Model arrays, sigma-point constants and process noise (``R`` is not read).
 
     Returns
     -------
@@ -333,8 +384,7 @@ def ukf_predict(x, P, u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q):
     n = x.shape[0]
     x_out = np.empty(n)
     P_out = np.empty((n, n))
-    ok = _predict_into(x, P, u, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q,
-                       _workspace(n, exps.shape[0]), x_out, P_out)
+    ok = predict_into(x, P, u, model, ukf_workspace(n, model.exps.shape[0]), x_out, P_out)
     if not ok:
         x_out[:] = np.nan
         P_out[:, :] = np.nan
@@ -369,8 +419,8 @@ def ukf_update(x_prior, P_prior, u, y_meas, C, D, R):
     n = x_prior.shape[0]
     x_out = np.empty(n)
     P_out = np.empty((n, n))
-    y_filt = _update_into(x_prior, P_prior, u, y_meas, C, D, R, _workspace(n, 1), x_out,
-                          P_out)
+    y_filt = update_into(x_prior, P_prior, u, y_meas, (C, D, R), ukf_workspace(n, 1), x_out,
+                         P_out)
     return x_out, P_out, y_filt
 
 
@@ -384,11 +434,16 @@ def _copy_state(x, P, x_out, P_out):
 
 
 @njit(cache=True)
-def _ukf_step_batch(X, P, fresh, U, Y, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
-                    y_out):
-    """One filter step for every plant, in place on ``X`` (n_pl, n) and ``P``."""
+def ukf_step_batch(state, model, U, Y):
+    """One filter step for every plant, in place on ``state`` (a :class:`UKFState`).
+
+    ``U`` (n_pl,) holds ``u(i−1)``, ``Y`` (n_pl,) ``y_meas(i)``; ``model`` is a
+    :class:`UKFModel`.  Returns False if some plant's estimate is not finite.
+    """
+    X, P, fresh, y_out = state
+    meas = (model.C, model.D, model.R)
     n_pl, n = X.shape
-    ws = _workspace(n, exps.shape[0])
+    ws = ukf_workspace(n, model.exps.shape[0])
     xp = np.empty(n)
     Pp = np.empty((n, n))
     ok_all = True
@@ -397,12 +452,11 @@ def _ukf_step_batch(X, P, fresh, U, Y, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q
             # element loops, not slice assignments: those compile shape checks with
             # message formatting, which tripled this kernel's compile time (measured)
             _copy_state(X[p], P[p], xp, Pp)
-        elif not _predict_into(X[p], P[p], U[p], A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, ws,
-                               xp, Pp):
+        elif not predict_into(X[p], P[p], U[p], model, ws, xp, Pp):
             ok_all = False
             y_out[p] = np.nan
             continue
-        y_out[p] = _update_into(xp, Pp, U[p], Y[p], C, D, R, ws, X[p], P[p])
+        y_out[p] = update_into(xp, Pp, U[p], Y[p], meas, ws, X[p], P[p])
         if not np.isfinite(y_out[p]):
             ok_all = False
         fresh[p] = False
@@ -410,11 +464,11 @@ def _ukf_step_batch(X, P, fresh, U, Y, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q
 
 
 @njit(cache=True)
-def _ukf_filter_kernel(U, u_prev, Y, X0, P0, A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
-                       x_out, y_out, P_out):
+def _ukf_filter_kernel(U, u_prev, Y, X0, P0, model, x_out, y_out, P_out):
+    meas = (model.C, model.D, model.R)
     n_pl, N = Y.shape
     n = X0.shape[1]
-    ws = _workspace(n, exps.shape[0])
+    ws = ukf_workspace(n, model.exps.shape[0])
     xp = np.empty(n)
     Pp = np.empty((n, n))
     for p in range(n_pl):
@@ -422,11 +476,9 @@ def _ukf_filter_kernel(U, u_prev, Y, X0, P0, A, B, C, D, E, exps, zsc, lam_n, W,
             uk = u_prev[p] if k == 0 else U[p, k - 1]
             if k == 0:
                 _copy_state(X0[p], P0[p], xp, Pp)
-            elif not _predict_into(x_out[p, k - 1], P_out[p, k - 1], uk, A, B, C, D, E,
-                                   exps, zsc, lam_n, W, c0, Q, ws, xp, Pp):
+            elif not predict_into(x_out[p, k - 1], P_out[p, k - 1], uk, model, ws, xp, Pp):
                 return False
-            y_out[p, k] = _update_into(xp, Pp, uk, Y[p, k], C, D, R, ws, x_out[p, k],
-                                       P_out[p, k])
+            y_out[p, k] = update_into(xp, Pp, uk, Y[p, k], meas, ws, x_out[p, k], P_out[p, k])
     return True
 
 
@@ -437,7 +489,7 @@ class _Filter:
         if not isinstance(model, PNLSSModel):
             raise TypeError(f"model must be a PNLSSModel, got {type(model).__name__}")
         n = model.order
-        _check_sigma_params(n, alpha, beta, kappa)
+        check_sigma_params(n, alpha, beta, kappa)
         Q = np.array(Q, dtype=np.float64)
         if Q.shape != (n, n):
             raise ValueError(f"Q must have shape ({n}, {n}), got {Q.shape}")
@@ -464,8 +516,8 @@ class _Filter:
                        np.ascontiguousarray(model.C), float(model.D),
                        np.ascontiguousarray(model.E), *model.basis.codes())
 
-    def consts(self):
-        return (*self.arrays, self.lam_n, self.W, self.c0, self.Q, self.R)
+    def consts(self) -> UKFModel:
+        return UKFModel(*self.arrays, self.lam_n, self.W, self.c0, self.Q, self.R)
 
 
 def _prior(x0, P0, n_pl, n):
@@ -529,7 +581,7 @@ def ukf_filter(model: PNLSSModel, Q, R: float, u, y_meas, x0=None, P0=None, u_pr
     x_out = np.empty((n_pl, N, n))
     y_out = np.empty((n_pl, N))
     P_out = np.empty((n_pl, N, n, n))
-    if not _ukf_filter_kernel(U, up, Y, X0, P0, *flt.consts(), x_out, y_out, P_out):
+    if not _ukf_filter_kernel(U, up, Y, X0, P0, flt.consts(), x_out, y_out, P_out):
         raise ValueError("UKF covariance lost positive definiteness beyond the jitter limit")
     return x_out, y_out, P_out
 
@@ -564,6 +616,8 @@ class UKF:
         self._P = None
         self._fresh = None
         self._y = None
+        self._UY = None  # input buffers of step (fixed types: the bound kernel needs them)
+        self._step_fn = None
 
     @property
     def Q(self) -> np.ndarray:
@@ -587,6 +641,22 @@ class UKF:
         self._require()
         return self._P.copy()
 
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        d["_step_fn"] = None  # a compiled entry point: rebound after unpickling
+        return d
+
+    @property
+    def kernel_model(self) -> UKFModel:
+        """The model bundle the compiled kernels take (shared, do not modify)."""
+        return self._consts
+
+    @property
+    def kernel_state(self) -> UKFState:
+        """The batch's filter state as the kernels take it (the arrays themselves)."""
+        self._require()
+        return UKFState(self._X, self._P, self._fresh, self._y)
+
     def _require(self):
         if self._X is None:
             raise RuntimeError("call reset(x0, P0) first")
@@ -608,6 +678,7 @@ class UKF:
         self._X, self._P = _prior(x0, self._flt.Q if P0 is None else P0, x0.shape[0], n)
         self._fresh = np.ones(x0.shape[0], dtype=np.bool_)
         self._y = np.empty(x0.shape[0])
+        self._UY = (np.empty(x0.shape[0]), np.empty(x0.shape[0]))
 
     def reset_plants(self, plants, x0, P0=None) -> None:
         """Restart the filters of some plants.
@@ -659,7 +730,13 @@ class UKF:
         if U.shape != (n_pl,) or Y.shape != (n_pl,):
             raise ValueError(f"u_applied and y_meas must have shape ({n_pl},), got "
                              f"{U.shape} and {Y.shape}")
-        if not _ukf_step_batch(self._X, self._P, self._fresh, U, Y, *self._consts, self._y):
+        Ub, Yb = self._UY
+        Ub[...] = U
+        Yb[...] = Y
+        args = (self.kernel_state, self._consts, Ub, Yb)
+        if self._step_fn is None:  # the arrays' types never change: bind the overload once
+            self._step_fn = bound_call(ukf_step_batch, *args)
+        if not self._step_fn(*args):
             raise ValueError("UKF step failed: non-finite input/measurement or covariance "
                              "no longer positive definite")
         return self._X.copy(), self._y.copy()

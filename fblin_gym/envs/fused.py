@@ -89,12 +89,9 @@ def _agent_step(t, use_ukf, agent_state, work, env, YFILT):
         if ideal:
             for j in range(n_state):
                 x_true[b, j] = OBS[b, OBS_PREVIEW + np_max + j]
-    (X, P, fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R, y_hat, Kg, Sx, Sg, Dm,
-     x_prev, y_prev, fresh_m) = agent_state
-    if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, X, P,
-                              fresh_u, A, Bm, C, D, E, exps, zsc, lam_n, W, c0, Q, R,
-                              y_hat, Kg, Sx, Sg, Dm, x_prev, y_prev, fresh_m, U):
+    if not closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, preview, x_true, agent_state, U):
         return False
+    y_hat = agent_state.observer.y
     for b in range(OBS.shape[0]):
         YFILT[t, b] = y_hat[b]
     return True
@@ -125,7 +122,8 @@ def _record(t, code, io, rec):
 def run_lure(t0, t_end, use_ukf, agent_state, env, rec):
     """Samples ``t0 … t_end − 1`` of a Lur'e environment under the compiled agent.
 
-    ``agent_state`` is :func:`fblin_gym.control.kernel_state`; ``env`` the generic
+    ``agent_state`` is :func:`fblin_gym.control.kernel_state` (an
+    :class:`~fblin_gym.control.closed_loop.AgentKernel`); ``env`` the generic
     kernel's argument bundles (:attr:`BatchSim.kernel_args
     <fblin_gym.envs.core.BatchSim.kernel_args>`, an :class:`~fblin_gym.envs._kernels.EnvArgs`);
     ``rec`` (:class:`Record`) receives at row ``t`` what the Python rollout records.
