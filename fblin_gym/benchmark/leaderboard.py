@@ -47,11 +47,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .._atomic import atomic_output
+from ..envs.registration import env_name
+from .metrics import get_metric, view
 from .results import RESULT_FORMAT, read_json
 
 __all__ = ["LINEAR_DYNAMICS_TOLERANCE_DB", "MAX_CLIPPED_PCT", "MAX_EFFORT_RATIO",
            "QUICK_CHECK_FIELDS", "RANKING_RULES", "REQUIRED_FIELDS", "Row",
-           "compare_quick_check", "env_short", "get_field", "group_rows", "load_records",
+           "compare_quick_check", "get_field", "group_rows", "load_records",
            "page_name", "quick_check_values", "render", "validate_record", "write_pages"]
 
 LINEAR_DYNAMICS_TOLERANCE_DB = 3.0
@@ -74,72 +76,51 @@ RANKING_RULES = (
 )
 """The rules under which an entry is flagged and not ranked (stated on the overview)."""
 
-REQUIRED_FIELDS = (
-    "format", "version", "env_id", "agent.name", "agent.config", "protocol.name",
-    "protocol.n_realisations", "protocol.n_periods", "protocol.seed", "protocol.band",
-    "summary.scoring.d_tot", "summary.scoring.d_odd", "summary.scoring.d_even",
-    "summary.scoring.dnr_tot", "summary.scoring.suppression_tot",
-    "summary.scoring.suppression_tot_dbmean",
-    "summary.scoring.linear_dynamics_deviation_db", "metrics.linear_tracking_error_pct",
-    "metrics.effort_rms_ratio", "metrics.clipped_pct", "metrics.terminated",
-    "metrics.agent_us_per_step", "provenance.git_commit",
-    "provenance.date", "provenance.versions", "provenance.command", "quick_check.protocol",
-    "quick_check.values",
-)
-"""Dotted paths every leaderboard record must hold."""
+_REQUIRED_HEAD = ("format", "version", "env_id", "agent.name", "agent.config", "protocol.name",
+                  "protocol.n_realisations", "protocol.n_periods", "protocol.seed",
+                  "protocol.band")
+_REQUIRED_TAIL = ("provenance.git_commit", "provenance.date", "provenance.versions",
+                  "provenance.command", "quick_check.protocol", "quick_check.values")
 
-_NULLABLE = frozenset({"provenance.git_commit", "summary.scoring.d_odd",
-                       "summary.scoring.d_even", "metrics.linear_tracking_error_pct",
-                       "metrics.effort_rms_ratio"})
-# may be None: no git checkout; a detection set with no line in the band; a signal metric
-# that cannot be computed (a zero reference)
-_SUMMARY_FIELDS = tuple(p for p in REQUIRED_FIELDS if p.startswith("summary."))
 
-QUICK_CHECK_FIELDS = (
-    "summary.scoring.d_tot", "summary.scoring.d_odd", "summary.scoring.d_even",
-    "summary.scoring.dnr_tot", "summary.scoring.suppression_tot",
-    "summary.scoring.linear_dynamics_deviation_db", "metrics.linear_tracking_error_pct",
-    "metrics.effort_rms_ratio", "metrics.u_max_abs", "metrics.output_rms_m",
-    "sine.tracking_error_pct",
-)
-"""Deterministic quantities compared by the reproduction check (no timings)."""
+def _required_fields() -> tuple:
+    return (*_REQUIRED_HEAD, *(m.path for m in view("required")), *_REQUIRED_TAIL)
 
-# (header, dotted path, format) of the numeric columns, in table order
-_COLUMNS = (
-    ("D_tot [dBc]", "summary.scoring.d_tot", ".2f"),
-    ("D_odd [dBc]", "summary.scoring.d_odd", ".2f"),
-    ("D_even [dBc]", "summary.scoring.d_even", ".2f"),
-    ("suppression [dB]", "summary.scoring.suppression_tot", ".2f"),
-    ("suppression, line-dB mean [dB]", "summary.scoring.suppression_tot_dbmean", ".2f"),
-    ("dist./noise [dB]", "summary.scoring.dnr_tot", ".2f"),
-    ("lin. tracking error [%]", "metrics.linear_tracking_error_pct", ".4g"),
-    ("lin.-dyn. deviation [dB]", "summary.scoring.linear_dynamics_deviation_db", ".2f"),
-    ("effort", "metrics.effort_rms_ratio", ".3f"),
-    ("clipped [%]", "metrics.clipped_pct", ".3g"),
-    ("µs/step", "metrics.agent_us_per_step", ".3g"),
-)
-_LDD = "summary.scoring.linear_dynamics_deviation_db"
-_DTOT = "summary.scoring.d_tot"
-# effort and clipping beside the score: a law that chatters at the input bound can still
-# score well on the sampled output (the one-step inverse does)
-_OVERVIEW_COLUMNS = ("D_tot [dBc]", "suppression [dB]", "suppression, line-dB mean [dB]",
-                     "lin. tracking error [%]", "lin.-dyn. deviation [dB]", "effort",
-                     "clipped [%]")
+
+def _nullable_fields() -> frozenset:
+    # may be None: no git checkout; a metric the registry marks nullable (a detection set
+    # with no line in the band, a signal metric that cannot be computed: a zero reference)
+    return frozenset({"provenance.git_commit",
+                      *(m.path for m in view("required") if m.nullable)})
+
+
+def _quick_check_fields() -> tuple:
+    return tuple(m.path for m in view("quick_check"))
+
+
+REQUIRED_FIELDS = _required_fields()
+"""Dotted paths every leaderboard record must hold (the ``required`` metrics of
+:mod:`fblin_gym.benchmark.metrics` among them, as registered at import)."""
+
+QUICK_CHECK_FIELDS = _quick_check_fields()
+"""Deterministic quantities compared by the reproduction check (no timings): the
+``quick_check`` metrics of :mod:`fblin_gym.benchmark.metrics`, as registered at import."""
+
+_LDD = get_metric("linear_dynamics_deviation_db").path
+_DTOT = get_metric("d_tot").path
+_EFFORT = get_metric("effort_rms_ratio").path
+_CLIPPED = get_metric("clipped_pct").path
+_TERMINATED = get_metric("terminated").path
 _N_TOP = 5
 _PROTOCOL_ORDER = ("thesis", "quick")
 _FLAG = "⚠"
 _MISSING = object()
 
 
-def env_short(env_id: str) -> str:
-    """``fblin_gym/Duffing-v0`` → ``Duffing-v0`` (file names of records and pages)."""
-    return str(env_id).split(":")[-1].split("/")[-1]
-
-
 def page_name(env_id: str) -> str:
     """Sanitised page file name of an id: letters, digits, ``.``, ``-``, ``_`` only."""
     stem = "".join(c if c.isascii() and (c.isalnum() or c in "-_.") else "_"
-                   for c in env_short(env_id)).lstrip(".") or "env"
+                   for c in env_name(env_id)).lstrip(".") or "env"
     return f"{stem[:100]}.md"
 
 
@@ -194,13 +175,14 @@ def validate_record(record, where: str = "record") -> None:
         raise ValueError(f"{where}: unsupported record version {record.get('version')!r} "
                          f"(this fblin_gym reads version {RESULT_FORMAT['version']})")
     missing, absent = [], object()
-    unsafe_no_summary = (get_field(record, "metrics.terminated", False) is True
+    unsafe_no_summary = (get_field(record, _TERMINATED, False) is True
                          and record.get("summary") is None)
-    for p in REQUIRED_FIELDS:
-        if unsafe_no_summary and p in _SUMMARY_FIELDS:
+    nullable = _nullable_fields()
+    for p in _required_fields():
+        if unsafe_no_summary and p.startswith("summary."):
             continue  # an unsafe run too short for a distortion analysis
         v = get_field(record, p, absent)
-        if v is absent or (v is None and p not in _NULLABLE):
+        if v is absent or (v is None and p not in nullable):
             missing.append(p)
     if missing:
         raise ValueError(f"{where}: missing required field(s) {missing} (see the "
@@ -257,7 +239,7 @@ def load_records(folder) -> dict[str, dict]:
 
 def quick_check_values(record: Mapping) -> dict:
     """The :data:`QUICK_CHECK_FIELDS` of a record (``None`` where absent or undefined)."""
-    return {p: get_field(record, p, None) for p in QUICK_CHECK_FIELDS}
+    return {p: get_field(record, p, None) for p in _quick_check_fields()}
 
 
 def compare_quick_check(expected: Mapping, record: Mapping, rtol: float = 1e-6,
@@ -282,7 +264,7 @@ def compare_quick_check(expected: Mapping, record: Mapping, rtol: float = 1e-6,
         raise ValueError(f"rtol and atol must be >= 0, got {rtol}, {atol}")
     new = quick_check_values(record)
     bad = []
-    for p in QUICK_CHECK_FIELDS:
+    for p in _quick_check_fields():
         a, b = expected.get(p), new[p]
         if a is None or b is None:
             if (a is None) != (b is None):
@@ -418,11 +400,11 @@ def _flags(stats: dict, records: tuple) -> tuple:
     ldd = stats[_LDD][0]
     if ldd is not None and ldd > LINEAR_DYNAMICS_TOLERANCE_DB:
         flags.append(_FLAG_LDD)
-    clip, eff = stats["metrics.clipped_pct"][0], stats["metrics.effort_rms_ratio"][0]
+    clip, eff = stats[_CLIPPED][0], stats[_EFFORT][0]
     if (clip is not None and clip > MAX_CLIPPED_PCT) or (eff is not None
                                                         and eff > MAX_EFFORT_RATIO):
         flags.append(_FLAG_EFFORT)
-    if any(get_field(r, "metrics.terminated", False) for r in records):
+    if any(get_field(r, _TERMINATED, False) for r in records):
         flags.append(_FLAG_UNSAFE)
     return tuple(flags)
 
@@ -461,9 +443,9 @@ def group_rows(records: Mapping[str, Mapping]) -> list[Row]:
                 files = [m[0] for m in members]
                 raise ValueError(f"records {files} share group {name!r} but differ in agent "
                                  f"or configuration ({sorted(agents)}, {sorted(configs)})")
-        stats = {path: _mean_std([get_field(r, path, None) for r in recs])
-                 for _, path, _ in _COLUMNS}
-        stats["metrics.terminated"] = (None, None, 0)
+        stats = {m.path: _mean_std([get_field(r, m.path, None) for r in recs])
+                 for m in (*view("leaderboard"), *view("overview"))}
+        stats[_TERMINATED] = (None, None, 0)
         rows.append(Row(env_id=env_id, protocol=proto,
                         label=name if kind == "group" else _label(first, name),
                         agent=_agent_name(first), configuration=_format_config(recs),
@@ -554,14 +536,14 @@ def _rank_cells(rows: list[Row]) -> list[str]:
 
 
 def _value_cells(row: Row, columns) -> list[str]:
-    fmts = {h: (p, f) for h, p, f in _COLUMNS}
+    """Cells of the metrics ``columns`` (registry entries) of a row, flags appended."""
     cells = []
-    for h in columns:
-        path, fmt = fmts[h]
-        text = _num(row.stats[path][0], row.stats[path][1], fmt)
+    for m in columns:
+        path = m.path
+        text = _num(row.stats[path][0], row.stats[path][1], m.fmt)
         if path == _LDD and _FLAG_LDD in row.flags:
             text += f" {_FLAG}"
-        if path in ("metrics.effort_rms_ratio", "metrics.clipped_pct") and \
+        if path in (_EFFORT, _CLIPPED) and \
                 _FLAG_EFFORT in row.flags:
             text += f" {_FLAG}"
         if path == _DTOT and _FLAG_UNSAFE in row.flags:
@@ -571,7 +553,7 @@ def _value_cells(row: Row, columns) -> list[str]:
 
 
 def _table(header: list[str], body: list[list[str]]) -> list[str]:
-    numeric = {h for h, _, _ in _COLUMNS}
+    numeric = {m.header for m in (*view("leaderboard"), *view("overview"))}
     lines = ["| " + " | ".join(header) + " |",
              "|" + "|".join("---:" if h in numeric else "---" for h in header) + "|"]
     lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in body]
@@ -599,8 +581,9 @@ def _flag_note() -> str:
             f"rule: {rules}.")
 
 
-_FULL_HEADER = ["rank", "agent", "configuration", *[h for h, _, _ in _COLUMNS],
-                "training budget", "seeds", "commit", "date"]
+def _full_header(columns) -> list[str]:
+    return ["rank", "agent", "configuration", *[m.header for m in columns],
+            "training budget", "seeds", "commit", "date"]
 
 
 def _env_page(env_id: str, rows: list[Row]) -> str:
@@ -609,13 +592,14 @@ def _env_page(env_id: str, rows: list[Row]) -> str:
            "[`results/`](results/); do not edit by hand._", "",
            "Columns are defined in the [overview](README.md#columns). Mean ± sample standard "
            "deviation over training seeds for RL entries.", ""]
+    columns = view("leaderboard")
     for proto in sorted({r.protocol for r in rows}, key=_protocol_order):
         prow = [r for r in rows if r.protocol == proto]
         out += [f"## {_protocol_heading(prow[0])}", ""]
         body = [[rank, f"[{_esc(r.label)}](#{r.anchor})", r.configuration,
-                 *_value_cells(r, [h for h, _, _ in _COLUMNS]), _budget(r), _seeds(r),
+                 *_value_cells(r, columns), _budget(r), _seeds(r),
                  _commit(r), _date(r)] for rank, r in zip(_rank_cells(prow), prow, strict=True)]
-        out += _table(_FULL_HEADER, body)
+        out += _table(_full_header(columns), body)
         if any(r.flagged for r in prow):
             out += ["", _flag_note()]
         out.append("")
@@ -705,6 +689,7 @@ def _overview(rows: list[Row]) -> str:
            "**Ranking rules.** An entry is flagged " + _FLAG + " and not ranked (it is "
            "listed after the ranked entries) if any of these holds:", ""]
     out += [f"{i}. {rule}" for i, rule in enumerate(RANKING_RULES, 1)] + [""]
+    columns = view("overview")
     for env_id in envs:
         erows = [r for r in rows if r.env_id == env_id]
         proto = min({r.protocol for r in erows}, key=_protocol_order)
@@ -714,9 +699,10 @@ def _overview(rows: list[Row]) -> str:
                 f"Top entries, {_protocol_heading(prow[0])}. Full table, all protocols and "
                 f"provenance: [{_esc(page)}]({page}).", ""]
         body = [[rank, f"[{_esc(r.label)}]({page}#{r.anchor})", r.configuration,
-                 *_value_cells(r, _OVERVIEW_COLUMNS), _seeds(r)]
+                 *_value_cells(r, columns), _seeds(r)]
                 for rank, r in list(zip(_rank_cells(prow), prow, strict=True))[:_N_TOP]]
-        out += _table(["rank", "agent", "configuration", *_OVERVIEW_COLUMNS, "seeds"], body)
+        out += _table(["rank", "agent", "configuration", *[m.header for m in columns],
+                       "seeds"], body)
         if any(r.flagged for r in prow[:_N_TOP]):
             out += ["", _flag_note()]
         out.append("")
@@ -767,7 +753,7 @@ _PRODUCED_DOC = [
 
 def _submission_doc() -> list[str]:
     by_parent: dict[str, list[str]] = {}
-    for p in REQUIRED_FIELDS:
+    for p in _required_fields():
         parent, _, leaf = p.rpartition(".")
         by_parent.setdefault(parent, []).append(leaf)
     fields = "\n".join(f"- `{parent}`: " + ", ".join(f"`{x}`" for x in leaves) if parent
