@@ -42,12 +42,13 @@ class AgentKernel(NamedTuple):
 def closed_loop_kernel(use_ukf, y_meas, u_prev, i_sub, y_ref, x_true, agent, u_out):
     """Observer step (UKF, or the true state) then the MPC law, for every plant.
 
-    ``agent`` is :func:`kernel_state` (an :class:`AgentKernel`); ``u_out`` (n_plants,)
-    receives ``u(i)``.  Returns False if a value became non-finite.
+    ``agent`` is :func:`kernel_state` (an :class:`AgentKernel`; it is read by position, so
+    plain tuples of the same layout work too); ``u_out`` (n_plants,) receives ``u(i)``.
+    Returns False if a value became non-finite.
     """
     observer, model, law, memory = agent
-    X, y_hat = observer.X, observer.y
-    C, D = model.C, model.D
+    X, _, _, y_hat = observer
+    _, _, C, D, _, _, _, _, _, _, _, _ = model
     x_prev, y_prev, fresh_m = memory
     n_pl, n = X.shape
     ok = True
@@ -127,7 +128,9 @@ def observe_and_control(mpc: LinearisingMPC, ukf: UKF | None, y_meas, u_prev, i_
     u = np.empty(n_pl)
     agent = kernel_state(mpc, ukf, n_pl, state_model)
     xt = np.zeros((1, 1)) if ukf is not None else x_true
-    ok = closed_loop_kernel(ukf is not None, y_meas, u_prev, i_sub, y_ref, xt, agent, u)
+    # plain tuples: numba's dispatcher types them in C, named tuples in Python (slower)
+    plain = tuple(tuple(b) for b in agent)
+    ok = closed_loop_kernel(ukf is not None, y_meas, u_prev, i_sub, y_ref, xt, plain, u)
     if not ok:
         raise ValueError("observer or MPC produced a non-finite value; check the inputs "
                          "(restart the affected plants with reset_plants)")

@@ -44,6 +44,7 @@ Episode start.  The velocity form needs ``x̂(i−1)`` and ``ŷ(i−1)``.  After
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -303,7 +304,7 @@ class MPCGains:
     Np_max: int
     feedthrough: str
 
-    @property
+    @functools.cached_property
     def law(self) -> MPCLaw:
         """The arrays of the law as the kernels take them."""
         return MPCLaw(self.K, self.Sx, self.Sg, self.D, self.exponents, self.zeta_scales)
@@ -394,9 +395,10 @@ class MPCMemory(NamedTuple):
 def mpc_kernel(law, memory, x_hat, y_hat, u_prev, y_ref, i_sub, u_out):
     """The law of :func:`mpc_control` for every plant, writing ``u_out`` (n_pl,).
 
-    ``law`` is an :class:`MPCLaw`, ``memory`` an :class:`MPCMemory` (read, not updated);
-    the other arguments as for :func:`mpc_control` (``i_sub`` an int64 array).  Returns
-    False if some input is not finite.
+    ``law`` is an :class:`MPCLaw`, ``memory`` an :class:`MPCMemory` (read, not updated;
+    both read by position, so plain tuples of the same layout work too); the other
+    arguments as for :func:`mpc_control` (``i_sub`` an int64 array).  Returns False if
+    some input is not finite.
     """
     K, Sx, Sg, D, exps, zsc = law
     x_prev, y_prev, fresh = memory
@@ -516,7 +518,8 @@ def mpc_control(gains: MPCGains, x_hat, x_prev, y_hat, y_prev, u_prev, y_ref_pre
             raise ValueError(f"fresh must have shape ({n_pl},), got {fr.shape}")
         fr = np.ascontiguousarray(fr)
     u = np.empty(n_pl)
-    if not mpc_kernel(gains.law, MPCMemory(x_prev, y_prev, fr), x_hat, y_hat, u_prev, y_ref,
+    # plain tuples: numba's dispatcher types them in C, named tuples in Python (slower)
+    if not mpc_kernel(tuple(gains.law), (x_prev, y_prev, fr), x_hat, y_hat, u_prev, y_ref,
                       ii, u):
         bad = np.flatnonzero(~np.isfinite(u))
         raise ValueError(f"MPC input is not finite for plants {bad.tolist()}; check that "

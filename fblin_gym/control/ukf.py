@@ -49,7 +49,6 @@ import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints
 from numba import njit
 
-from .._jit import bound_call
 from ..ident.model import PNLSSModel
 from ..systems.basis import zeta1
 
@@ -240,9 +239,7 @@ def predict_into(x, P, u, model, ws, x_out, P_out):
 
     ``model`` is a :class:`UKFModel` (its ``R`` is not read), ``ws`` :func:`ukf_workspace`.
     """
-    A, B, C, D, E, exps, zsc, lam_n, W, c0, Q = (model.A, model.B, model.C, model.D, model.E,
-                                                 model.exps, model.zsc, model.lam_n, model.W,
-                                                 model.c0, model.Q)
+    A, B, C, D, E, exps, zsc, lam_n, W, c0, Q, _ = model
     L, Ps, _, delta, ALk, d, dzp, dzm = ws
     n = x.shape[0]
     s = exps.shape[0]
@@ -384,7 +381,7 @@ def ukf_predict(x, P, u, model):
     n = x.shape[0]
     x_out = np.empty(n)
     P_out = np.empty((n, n))
-    ok = predict_into(x, P, u, model, ukf_workspace(n, model.exps.shape[0]), x_out, P_out)
+    ok = predict_into(x, P, u, model, ukf_workspace(n, model[5].shape[0]), x_out, P_out)
     if not ok:
         x_out[:] = np.nan
         P_out[:, :] = np.nan
@@ -438,12 +435,14 @@ def ukf_step_batch(state, model, U, Y):
     """One filter step for every plant, in place on ``state`` (a :class:`UKFState`).
 
     ``U`` (n_pl,) holds ``u(i−1)``, ``Y`` (n_pl,) ``y_meas(i)``; ``model`` is a
-    :class:`UKFModel`.  Returns False if some plant's estimate is not finite.
+    :class:`UKFModel`.  Returns False if some plant's estimate is not finite.  The bundles
+    are read by position, so plain tuples of the same layout work too.
     """
     X, P, fresh, y_out = state
-    meas = (model.C, model.D, model.R)
+    _, _, C, D, _, exps, _, _, _, _, _, R = model
+    meas = (C, D, R)
     n_pl, n = X.shape
-    ws = ukf_workspace(n, model.exps.shape[0])
+    ws = ukf_workspace(n, exps.shape[0])
     xp = np.empty(n)
     Pp = np.empty((n, n))
     ok_all = True
@@ -465,10 +464,11 @@ def ukf_step_batch(state, model, U, Y):
 
 @njit(cache=True)
 def _ukf_filter_kernel(U, u_prev, Y, X0, P0, model, x_out, y_out, P_out):
-    meas = (model.C, model.D, model.R)
+    _, _, C, D, _, exps, _, _, _, _, _, R = model
+    meas = (C, D, R)
     n_pl, N = Y.shape
     n = X0.shape[1]
-    ws = ukf_workspace(n, model.exps.shape[0])
+    ws = ukf_workspace(n, exps.shape[0])
     xp = np.empty(n)
     Pp = np.empty((n, n))
     for p in range(n_pl):
@@ -616,8 +616,7 @@ class UKF:
         self._P = None
         self._fresh = None
         self._y = None
-        self._UY = None  # input buffers of step (fixed types: the bound kernel needs them)
-        self._step_fn = None
+        self._plain = None  # (state, model) as plain tuples, see step
 
     @property
     def Q(self) -> np.ndarray:
@@ -640,11 +639,6 @@ class UKF:
         """Current covariances, shape (n_plants, n, n) (a copy)."""
         self._require()
         return self._P.copy()
-
-    def __getstate__(self):
-        d = self.__dict__.copy()
-        d["_step_fn"] = None  # a compiled entry point: rebound after unpickling
-        return d
 
     @property
     def kernel_model(self) -> UKFModel:
@@ -678,7 +672,7 @@ class UKF:
         self._X, self._P = _prior(x0, self._flt.Q if P0 is None else P0, x0.shape[0], n)
         self._fresh = np.ones(x0.shape[0], dtype=np.bool_)
         self._y = np.empty(x0.shape[0])
-        self._UY = (np.empty(x0.shape[0]), np.empty(x0.shape[0]))
+        self._plain = (tuple(self.kernel_state), tuple(self._consts))
 
     def reset_plants(self, plants, x0, P0=None) -> None:
         """Restart the filters of some plants.
@@ -730,13 +724,8 @@ class UKF:
         if U.shape != (n_pl,) or Y.shape != (n_pl,):
             raise ValueError(f"u_applied and y_meas must have shape ({n_pl},), got "
                              f"{U.shape} and {Y.shape}")
-        Ub, Yb = self._UY
-        Ub[...] = U
-        Yb[...] = Y
-        args = (self.kernel_state, self._consts, Ub, Yb)
-        if self._step_fn is None:  # the arrays' types never change: bind the overload once
-            self._step_fn = bound_call(ukf_step_batch, *args)
-        if not self._step_fn(*args):
+        # plain tuples: the dispatcher types them in C, named tuples in Python (slower)
+        if not ukf_step_batch(*self._plain, U, Y):
             raise ValueError("UKF step failed: non-finite input/measurement or covariance "
                              "no longer positive definite")
         return self._X.copy(), self._y.copy()

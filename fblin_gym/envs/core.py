@@ -19,6 +19,8 @@ plant's underlying linear part (without ``D``), ZOH-discretised at ``dt``, to ``
 
 Observation layout (flat float64 Box; ``env.unwrapped.observation_layout``)
 ----------------------------------------------------------------------------
+The slots are numbered in :mod:`fblin_gym.envs.layout`.
+
 =====  =====================  ===============================================
 slot   name                   meaning
 =====  =====================  ===============================================
