@@ -126,12 +126,20 @@ def observe_and_control(mpc: LinearisingMPC, ukf: UKF | None, y_meas, u_prev, i_
     """
     n_pl = y_meas.shape[0]
     u = np.empty(n_pl)
-    agent = kernel_state(mpc, ukf, n_pl, state_model)
-    xt = np.zeros((1, 1)) if ukf is not None else x_true
     # plain tuples: numba's dispatcher types them in C, named tuples in Python (slower)
-    plain = tuple(tuple(b) for b in agent)
-    ok = closed_loop_kernel(ukf is not None, y_meas, u_prev, i_sub, y_ref, xt, plain, u)
+    if ukf is not None:
+        observer, model = ukf.kernel_tuples
+        xt = _NO_STATE
+    else:
+        observer, model, _, _ = kernel_state(mpc, ukf, n_pl, state_model)
+        xt = x_true
+    agent = (observer, model, tuple(mpc.gains.law), tuple(mpc.memory))
+    ok = closed_loop_kernel(ukf is not None, y_meas, u_prev, i_sub, y_ref, xt, agent, u)
     if not ok:
         raise ValueError("observer or MPC produced a non-finite value; check the inputs "
                          "(restart the affected plants with reset_plants)")
-    return u, agent.observer.y.copy()
+    return u, observer[3].copy()
+
+
+_NO_STATE = np.zeros((1, 1))
+"""The (unread) ``x_true`` argument when a UKF observes."""

@@ -565,6 +565,7 @@ class LinearisingMPC:
         self._x_prev = None
         self._y_prev = None
         self._fresh = None
+        self._memory = None
 
     @property
     def Np_max(self) -> int:
@@ -581,7 +582,7 @@ class LinearisingMPC:
         """The per-plant memory as the kernels take it (the arrays themselves)."""
         if self._fresh is None:
             raise RuntimeError("call reset(n_plants) first")
-        return MPCMemory(self._x_prev, self._y_prev, self._fresh)
+        return self._memory
 
     def reset(self, n_plants: int, x_prev=None, y_prev=None) -> None:
         """Start episodes for ``n_plants`` plants.
@@ -608,6 +609,7 @@ class LinearisingMPC:
             self._x_prev = _as_batch("x_prev", x_prev, (n_plants, n)).copy()
             self._y_prev = _as_batch("y_prev", y_prev, (n_plants,)).copy()
             self._fresh = np.zeros(n_plants, dtype=np.bool_)
+        self._memory = MPCMemory(self._x_prev, self._y_prev, self._fresh)
 
     def reset_plants(self, plants) -> None:
         """Restart the episodes of some plants (e.g. a vector env's autoreset).

@@ -646,6 +646,16 @@ class UKF:
         return self._consts
 
     @property
+    def kernel_tuples(self) -> tuple[tuple, tuple]:
+        """``(state, model)``: :attr:`kernel_state` and :attr:`kernel_model` as plain tuples.
+
+        numba's dispatcher types plain tuples in C and named tuples in Python, so per-call
+        entry points pass these (cached: the arrays are replaced only by :meth:`reset`).
+        """
+        self._require()
+        return self._plain
+
+    @property
     def kernel_state(self) -> UKFState:
         """The batch's filter state as the kernels take it (the arrays themselves)."""
         self._require()
@@ -725,7 +735,7 @@ class UKF:
             raise ValueError(f"u_applied and y_meas must have shape ({n_pl},), got "
                              f"{U.shape} and {Y.shape}")
         # plain tuples: the dispatcher types them in C, named tuples in Python (slower)
-        if not ukf_step_batch(*self._plain, U, Y):
+        if not ukf_step_batch(*self._plain, U, Y):  # plain tuples: see kernel_tuples
             raise ValueError("UKF step failed: non-finite input/measurement or covariance "
                              "no longer positive definite")
         return self._X.copy(), self._y.copy()
