@@ -74,7 +74,7 @@ class FilterpyObserverAgent(MPCUKFAgent):
         """Run filterpy predict/update per plant, then the compiled MPC law."""
         obs = np.asarray(observation)
         lay = self.lay
-        y_meas, u_prev = obs[:, 0], obs[:, 1]
+        y_meas, u_prev = obs[:, lay["y_meas"].start], obs[:, lay["u_prev"].start]
         x_hat = np.empty((self.n_envs, self.model.order))
         for r, f in enumerate(self._fp):
             if not self._first:
