@@ -63,6 +63,7 @@ per agent sample.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -273,10 +274,45 @@ def _jpredict_into(z, P, u, A, B, C, D, E, exps, zsc, col, th_fix, G, H, Gl, lam
     return True
 
 
+class JointModel(NamedTuple):
+    """The augmented model and sigma-point constants of a :class:`JointUKF` (kernel bundle).
+
+    Passed to the kernels as a plain tuple of this layout (numba's dispatcher types plain
+    tuples in C, named tuples in Python).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    Ca: np.ndarray
+    """Output vector of the augmented state, ``[C, 0]``."""
+    D: float
+    E: np.ndarray
+    Ef: np.ndarray
+    """``E diag(theta_fixed)``."""
+    exps: np.ndarray
+    zsc: np.ndarray
+    col: np.ndarray
+    """Column of term ``q``'s scale in ``θ`` (−1: fixed)."""
+    th_fix: np.ndarray
+    G: np.ndarray
+    H: np.ndarray
+    Gl: np.ndarray
+    lam_n: float
+    W: float
+    c0: float
+    Q: np.ndarray
+    R: float
+
+
 @njit(cache=True)
-def _joint_step_batch(Z, P, fresh, U, Y, A, B, C, Ca, D, E, Ef, exps, zsc, col, th_fix, G,
-                      H, Gl, lam_n, W, c0, Q, R, y_out):
-    """One filter step for every plant, in place on ``Z`` (n_pl, n_a) and ``P``."""
+def _joint_step_batch(state, model, U, Y):
+    """One filter step for every plant, in place on ``state = (Z, P, fresh, y_out)``.
+
+    ``Z`` (n_pl, n_a); ``model`` a :class:`JointModel` layout (plain tuple).
+    """
+    Z, P, fresh, y_out = state
+    A, B, C, Ca, D, E, Ef, exps, zsc, col, th_fix, G, H, Gl, lam_n, W, c0, Q, R = model
     n_pl, na = Z.shape
     n = A.shape[0]
     s = exps.shape[0]
@@ -310,8 +346,7 @@ def _joint_step_batch(Z, P, fresh, U, Y, A, B, C, Ca, D, E, Ef, exps, zsc, col, 
 
 
 @njit(cache=True)
-def _joint_filter_kernel(U, u_prev, Y, Z0, P0, A, B, C, Ca, D, E, Ef, exps, zsc, col, th_fix,
-                         G, H, Gl, lam_n, W, c0, Q, R, z_out, y_out, P_out):
+def _joint_filter_kernel(U, u_prev, Y, Z0, P0, model, z_out, y_out, P_out):
     n_pl, N = Y.shape
     na = Z0.shape[1]
     Zc = np.empty((1, na))
@@ -327,8 +362,7 @@ def _joint_filter_kernel(U, u_prev, Y, Z0, P0, A, B, C, Ca, D, E, Ef, exps, zsc,
         for k in range(N):
             uu[0] = u_prev[p] if k == 0 else U[p, k - 1]
             yy[0] = Y[p, k]
-            if not _joint_step_batch(Zc, Pc, fr, uu, yy, A, B, C, Ca, D, E, Ef, exps, zsc, col,
-                                     th_fix, G, H, Gl, lam_n, W, c0, Q, R, yo):
+            if not _joint_step_batch((Zc, Pc, fr, yo), model, uu, yy):
                 return False
             z_out[p, k] = Zc[0]
             P_out[p, k] = Pc[0]
@@ -401,8 +435,8 @@ class _JointFilter:
                        np.ascontiguousarray(E * th_fix[None, :]), *model.basis.codes(),
                        col, th_fix, self.G, self.H, self.Gl)
 
-    def consts(self):
-        return (*self.arrays, self.lam_n, self.W, self.c0, self.Q, self.R)
+    def consts(self) -> JointModel:
+        return JointModel(*self.arrays, self.lam_n, self.W, self.c0, self.Q, self.R)
 
 
 def linear_terms(model: PNLSSModel, linear) -> tuple[np.ndarray, np.ndarray]:
@@ -567,7 +601,7 @@ class JointUKF:
         P0[o:o + nl, o:o + nl] = self.P0_lin
         P0[o + nl:, o + nl:] = self.P0_d
         self._P0_default = P0
-        self._consts = f.consts()
+        self._consts = tuple(f.consts())  # a JointModel as a plain tuple (see JointModel)
         self._Z = None
         self._P = None
         self._fresh = None
@@ -715,6 +749,7 @@ class JointUKF:
         self._Z, self._P = self._prior(x0, theta0, d0, P0, x0.shape[0])
         self._fresh = np.ones(x0.shape[0], dtype=np.bool_)
         self._y = np.empty(x0.shape[0])
+        self._state = (self._Z, self._P, self._fresh, self._y)  # the kernels' state bundle
 
     def reset_plants(self, plants, x0, theta0=None, d0=None, P0=None) -> None:
         """Restart the filters of some plants (every augmented state back to its prior).
@@ -756,7 +791,7 @@ class JointUKF:
         if U.shape != (n_pl,) or Y.shape != (n_pl,):
             raise ValueError(f"u_applied and y_meas must have shape ({n_pl},), got "
                              f"{U.shape} and {Y.shape}")
-        if not _joint_step_batch(self._Z, self._P, self._fresh, U, Y, *self._consts, self._y):
+        if not _joint_step_batch(self._state, self._consts, U, Y):
             raise ValueError("joint UKF step failed: non-finite input/measurement or "
                              "covariance no longer positive definite")
         return self._Z.copy(), self._y.copy()
@@ -804,7 +839,7 @@ def joint_ukf_filter(jukf: JointUKF, u, y_meas, x0=None, theta0=None, P0=None, u
     z_out = np.empty((n_pl, N, na))
     y_out = np.empty((n_pl, N))
     P_out = np.empty((n_pl, N, na, na))
-    if not _joint_filter_kernel(U, up, Y, Z0, P0_, *jukf._consts, z_out, y_out, P_out):
+    if not _joint_filter_kernel(U, up, Y, Z0, P0_, jukf._consts, z_out, y_out, P_out):
         raise ValueError("joint UKF covariance lost positive definiteness beyond the jitter "
                          "limit")
     return z_out, y_out, P_out
@@ -872,14 +907,22 @@ def _mpc_scaled_kernel(K, Sx, Sg, Su0, D, exps, zsc, col, th_fix, Z, x_prev, y_h
 
 
 @njit(cache=True)
-def _robust_kernel(y_meas, u_prev, i_sub, y_ref, Z, P, fresh_u, A, B, C, Ca, D, E, Ef, exps,
-                   zsc, col, th_fix, G, H, Gl, lam_n, W, c0, Q, R, y_hat, K, Sx, Sg, Su0, Dm,
-                   x_prev, y_prev, d_prev, fresh_m, use_dff, u_out):
+def _robust_kernel(inputs, state, model, law, memory, use_dff, u_out):
+    """Joint-UKF step then the scaled MPC law, for every plant (bundles as plain tuples).
+
+    ``inputs = (y_meas, u_prev, i_sub, y_ref)``, ``state = (Z, P, fresh, y_hat)``, ``model``
+    a :class:`JointModel` layout, ``law = (K, Sx, Sg, Su0, D)``, ``memory = (x_prev, y_prev,
+    d_prev, fresh)`` (the MPC's, updated in place).
+    """
+    y_meas, u_prev, i_sub, y_ref = inputs
+    Z, _, _, y_hat = state
+    A, exps, zsc, col, th_fix = model[0], model[7], model[8], model[9], model[10]
+    K, Sx, Sg, Su0, Dm = law
+    x_prev, y_prev, d_prev, fresh_m = memory
     n_pl, na = Z.shape
     n = A.shape[0]
     nd = d_prev.shape[1]
-    if not _joint_step_batch(Z, P, fresh_u, u_prev, y_meas, A, B, C, Ca, D, E, Ef, exps, zsc,
-                             col, th_fix, G, H, Gl, lam_n, W, c0, Q, R, y_hat):
+    if not _joint_step_batch(state, model, u_prev, y_meas):
         return False
     ok = _mpc_scaled_kernel(K, Sx, Sg, Su0, Dm, exps, zsc, col, th_fix, Z, x_prev, y_hat,
                             y_prev, d_prev, fresh_m, use_dff, u_prev, y_ref, i_sub, u_out)
@@ -946,9 +989,10 @@ def observe_and_control_joint(mpc: LinearisingMPC, jukf: JointUKF, y_meas, u_pre
     if d_prev.shape != (n_pl, jukf.n_d):
         raise ValueError(f"d_prev must have shape ({n_pl}, {jukf.n_d}), got {d_prev.shape}")
     mem = mpc.memory
-    ok = _robust_kernel(y_meas, u_prev, i_sub, y_ref, jukf._Z, jukf._P, jukf._fresh,
-                        *jukf._consts, jukf._y, g.K, g.Sx, g.Sg, Su0, g.D, mem.x_prev,
-                        mem.y_prev, d_prev, mem.fresh, bool(disturbance_feedforward), u)
+    jukf._require()
+    ok = _robust_kernel((y_meas, u_prev, i_sub, y_ref), jukf._state, jukf._consts,
+                        (g.K, g.Sx, g.Sg, Su0, g.D), (mem.x_prev, mem.y_prev, d_prev, mem.fresh),
+                        bool(disturbance_feedforward), u)
     if not ok:
         raise ValueError("joint observer or MPC produced a non-finite value; check the inputs "
                          "(restart the affected plants with reset_plants)")
