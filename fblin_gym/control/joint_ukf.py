@@ -305,6 +305,12 @@ class JointModel(NamedTuple):
     R: float
 
 
+# Positions of JointModel fields read from the plain-tuple form the kernels are called with
+# (module constants: numba indexes the tuple statically).
+_JM_A, _JM_EXPS, _JM_ZSC, _JM_COL, _JM_TH_FIX = (
+    JointModel._fields.index(f) for f in ("A", "exps", "zsc", "col", "th_fix"))
+
+
 @njit(cache=True)
 def _joint_step_batch(state, model, U, Y):
     """One filter step for every plant, in place on ``state = (Z, P, fresh, y_out)``.
@@ -916,7 +922,8 @@ def _robust_kernel(inputs, state, model, law, memory, use_dff, u_out):
     """
     y_meas, u_prev, i_sub, y_ref = inputs
     Z, _, _, y_hat = state
-    A, exps, zsc, col, th_fix = model[0], model[7], model[8], model[9], model[10]
+    A, exps, zsc = model[_JM_A], model[_JM_EXPS], model[_JM_ZSC]
+    col, th_fix = model[_JM_COL], model[_JM_TH_FIX]
     K, Sx, Sg, Su0, Dm = law
     x_prev, y_prev, d_prev, fresh_m = memory
     n_pl, na = Z.shape

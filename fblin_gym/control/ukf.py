@@ -83,6 +83,11 @@ class UKFModel(NamedTuple):
     """Measurement-noise variance."""
 
 
+_EXPS = UKFModel._fields.index("exps")
+"""Position of ``exps`` in a :class:`UKFModel` passed as a plain tuple (the kernels' fast
+dispatch form; a module constant, so numba indexes the tuple statically)."""
+
+
 class UKFState(NamedTuple):
     """Filter state of a batch of ``n_pl`` plants (updated in place by the kernels)."""
 
@@ -381,7 +386,7 @@ def ukf_predict(x, P, u, model):
     n = x.shape[0]
     x_out = np.empty(n)
     P_out = np.empty((n, n))
-    ok = predict_into(x, P, u, model, ukf_workspace(n, model[5].shape[0]), x_out, P_out)
+    ok = predict_into(x, P, u, model, ukf_workspace(n, model[_EXPS].shape[0]), x_out, P_out)
     if not ok:
         x_out[:] = np.nan
         P_out[:, :] = np.nan
