@@ -172,8 +172,9 @@ def _jworkspace(na, s):
             np.zeros(s), np.zeros(s), np.zeros(s), np.zeros(s), np.zeros(na), np.zeros(na))
 
 
+# A compiled kernel: its loop nest stays whole (numba; complexity rule is for Python).
 @njit(cache=True)
-def _jpredict_into(z, P, u, A, B, C, D, E, exps, zsc, col, th_fix, G, H, Gl, lam_n, W, c0, Q,
+def _jpredict_into(z, P, u, A, B, C, D, E, exps, zsc, col, th_fix, G, H, Gl, lam_n, W, c0, Q,  # noqa: C901
                    ws, z_out, P_out):
     """Unscented prediction of the augmented state (module docstring) into ``z_out``/``P_out``."""
     L, Ps, av, bv, delta, z0, od, ev, th, hx, hl = ws
@@ -851,8 +852,9 @@ def joint_ukf_filter(jukf: JointUKF, u, y_meas, x0=None, theta0=None, P0=None, u
     return z_out, y_out, P_out
 
 
+# A compiled kernel: its loop nest stays whole (numba; complexity rule is for Python).
 @njit(cache=True)
-def _mpc_scaled_kernel(K, Sx, Sg, Su0, D, exps, zsc, col, th_fix, Z, x_prev, y_hat, y_prev,
+def _mpc_scaled_kernel(K, Sx, Sg, Su0, D, exps, zsc, col, th_fix, Z, x_prev, y_hat, y_prev,  # noqa: C901
                        d_prev, fresh, use_dff, u_prev, y_ref, i_sub, u_out):
     """The law of ``mpc._mpc_kernel`` with ``Δζ_q`` scaled by ``θ̂_q`` and optional ``Δd``."""
     n_pl, na = Z.shape

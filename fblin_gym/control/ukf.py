@@ -238,8 +238,9 @@ def ukf_workspace(n, s):
             np.zeros(n), np.zeros(n), np.zeros(s), np.zeros(s))
 
 
+# A compiled kernel: its loop nest stays whole (numba; complexity rule is for Python).
 @njit(cache=True)
-def predict_into(x, P, u, model, ws, x_out, P_out):
+def predict_into(x, P, u, model, ws, x_out, P_out):  # noqa: C901
     """:func:`ukf_predict` writing into ``x_out`` (n,) and ``P_out`` (n, n); returns ok.
 
     ``model`` is a :class:`UKFModel` (its ``R`` is not read), ``ws`` :func:`ukf_workspace`.

@@ -97,8 +97,9 @@ __all__ = ["BEAM", "BEAM_IDEAL", "BEAM_PERTURBED", "BEAM_TASK", "beam_kernel", "
            "step_beam_rows"]
 
 
+# A compiled kernel: its loop nest stays whole (numba; complexity rule is for Python).
 @njit(cache=True)
-def step_beam(plant, consts, state, io):
+def step_beam(plant, consts, state, io):  # noqa: C901
     """One agent sample of a batch of beams: ``n_fast`` exact sensor-rate steps per row.
 
     Same calling convention and bundles as :func:`fblin_gym.envs._kernels.step_lure` with a

@@ -170,8 +170,9 @@ def _sim_batch(A, B, C, D, E, exps, zsc, X0, U, n_lead, ylim, Y, Xend):
     return flags
 
 
+# A compiled kernel: its loop nest stays whole (numba; complexity rule is for Python).
 @njit(cache=True, parallel=True)
-def _sens_batch(A, B, C, D, E, exps, zsc, U, n_lead, ylim, Y, J):
+def _sens_batch(A, B, C, D, E, exps, zsc, U, n_lead, ylim, Y, J):  # noqa: C901
     """Simulate with forward sensitivity over periodic input, from zero state.
 
     ``J`` has shape (R, n_θ, N) and receives ∂y(k)/∂θ of the last N samples.
