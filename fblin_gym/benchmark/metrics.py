@@ -39,7 +39,7 @@ Within a view, metrics are ordered by their position, then by registration order
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
@@ -91,6 +91,12 @@ class Metric:
         Plot on a logarithmic axis.
     views : Mapping
         View name (:data:`VIEWS`) → position in that view.
+    compute : callable or None
+        ``compute(record) -> float or None`` for a figure derived from other figures of a
+        record (the score): :meth:`value` always recomputes it and never reads a stored
+        value at :attr:`path`; None for a figure read from the record.
+    uncertainty : str or None
+        Name of the metric holding this figure's standard uncertainty, if any.
     """
 
     name: str
@@ -105,6 +111,8 @@ class Metric:
     nullable: bool = False
     log_scale: bool = False
     views: Mapping = field(default_factory=dict)
+    compute: Callable | None = None
+    uncertainty: str | None = None
 
     def __post_init__(self):
         for attr in ("name", "path", "header", "label", "doc"):
@@ -129,6 +137,22 @@ class Metric:
             raise ValueError(f"Metric.views must map view names to numeric positions, got "
                              f"{dict(self.views)!r}")
         object.__setattr__(self, "views", MappingProxyType(dict(self.views)))
+        if self.compute is not None and not callable(self.compute):
+            raise ValueError(f"Metric.compute must be callable or None, got {self.compute!r}")
+
+    def value(self, record: Mapping):
+        """The figure in a record: :attr:`compute` of it, else the value at :attr:`path`.
+
+        None where the record does not hold it.
+        """
+        if self.compute is not None:
+            return self.compute(record)
+        node = record
+        for part in self.path.split("."):
+            if not isinstance(node, Mapping) or part not in node:
+                return None
+            node = node[part]
+        return node
 
     @property
     def key(self) -> str:
@@ -174,6 +198,17 @@ class Metric:
 _SC = "summary.scoring."
 _PM, _DBM = "power mean", "line-dB mean"
 
+
+def _score_of(key: str) -> Callable:
+    def compute(record):
+        from .score import record_scores
+
+        return record_scores(record).get(key)
+
+    compute.__name__ = f"compute_{key}"
+    return compute
+
+
 BUILTIN = (
     Metric("d_tot", _SC + "d_tot", "D_tot [dBc]", "D_tot", "dBc",
            "Output power at all detection lines relative to the excited lines.",
@@ -183,6 +218,24 @@ BUILTIN = (
     Metric("d_tot_open_loop", _SC + "open_loop.d_tot", "open-loop D_tot [dBc]",
            "open-loop D_tot", "dBc", "D_tot of open loop on the same seeds.",
            convention=_PM, views={"sweep": 2}),
+    Metric("score", _SC + "score", "score", "linearisation score", "",
+           "100 (D_tot of open loop − D_tot) / (D_tot of open loop − open loop's noise floor), "
+           "same seeds: 0 open loop, 100 the noise floor.",
+           fmt=".1f", worse="lower", convention=_PM, compute=_score_of("score"),
+           uncertainty="score_std", views={"leaderboard": 0.5, "overview": 0.5}),
+    Metric("score_std", _SC + "score_std", "score uncertainty", "score uncertainty", "",
+           "Standard uncertainty of the score from the noise of the evaluation.",
+           fmt=".2f", worse=None, convention=_PM, nullable=True,
+           compute=_score_of("score_std")),
+    Metric("score_dbmean", _SC + "score_dbmean", "score, line-dB mean", "linearisation score",
+           "", "The score with D_tot and the floor in the line-dB mean.",
+           fmt=".1f", worse="lower", convention=_DBM, nullable=True,
+           compute=_score_of("score_dbmean"), uncertainty="score_dbmean_std"),
+    Metric("score_dbmean_std", _SC + "score_dbmean_std", "score uncertainty, line-dB mean",
+           "score uncertainty", "",
+           "Standard uncertainty of the line-dB-mean score from the noise of the evaluation.",
+           fmt=".2f", worse=None, convention=_DBM, nullable=True,
+           compute=_score_of("score_dbmean_std")),
     Metric("d_odd", _SC + "d_odd", "D_odd [dBc]", "D_odd", "dBc",
            "Output power at the odd detection lines relative to the excited lines.",
            convention=_PM, nullable=True,

@@ -1,0 +1,151 @@
+"""The noise-normalised linearisation score (fblin_gym.benchmark.score)."""
+
+import copy
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fblin_gym.analysis import distortion_analysis, summarise
+from fblin_gym.benchmark import score as sc
+from fblin_gym.benchmark.metrics import get_metric
+from fblin_gym.signals import multisine, odd_lines
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "leaderboards" / "results"
+C = 10.0 / math.log(10.0)
+
+
+def _load(name):
+    return json.loads((RESULTS / name).read_text())
+
+
+# -- synthetic multisine data with known noise: the independent truth ----------------------
+
+N, FS, F_MAX, R, P, N_TR = 256, 256.0, 60.0, 4, 5, 1
+BAND = (0.0, F_MAX)
+LINES = odd_lines(N, FS, np.random.default_rng(0), f_max=F_MAX)
+U1 = multisine(LINES, 1.0, np.random.default_rng(1), n_realisations=R)
+U = np.repeat(U1[:, None, :], P, axis=1)  # (R, P, N), periodic input
+
+
+def _summary(y, scale):
+    s = summarise(distortion_analysis(U * scale, y * scale, LINES, n_transient=N_TR), BAND)
+    return s.to_dict()
+
+
+def _figures(a3, noise_std, rng, scale):
+    y = U + a3 * U ** 3 + noise_std * rng.standard_normal(U.shape)
+    return _summary(y, scale)
+
+
+def _score(agent, open_loop, convention="power mean"):
+    return sc.band_score(agent, open_loop, R, P - N_TR, convention)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-5])
+@pytest.mark.parametrize("a_agent", [0.0, 0.004])
+def test_uncertainty_matches_monte_carlo(scale, a_agent):
+    noise, a_open, n_mc = 0.01, 0.05, 500
+    rng = np.random.default_rng(12)
+    runs = {"power mean": [], "line-dB mean": []}
+    pred = {"power mean": [], "line-dB mean": []}
+    for _ in range(n_mc):
+        ag = _figures(a_agent, noise, rng, scale)
+        ol = _figures(a_open, noise, rng, scale)
+        for conv in runs:
+            s, u = _score(ag, ol, conv)
+            runs[conv].append(s)
+            pred[conv].append(u)
+    for conv, tol in (("power mean", 0.15), ("line-dB mean", 0.2)):
+        mc_std = float(np.std(runs[conv], ddof=1))
+        u = float(np.mean(pred[conv]))
+        assert u > 0
+        assert abs(u / mc_std - 1.0) < tol, (conv, u, mc_std)
+    # the power-mean score is unbiased to a small share of its uncertainty: truth from the
+    # noiseless figures and the known noise variance of the period average
+    ag0, ol0 = _figures(a_agent, 0.0, rng, scale), _figures(a_open, 0.0, rng, scale)
+    var = (noise * scale) ** 2 / (N * (P - N_TR))
+    L = lambda p: 10 * math.log10(p)  # noqa: E731
+    pd_a, pd_o = ag0["p_det"] + var, ol0["p_det"] + var
+    truth = 100 * (L(pd_o) - L(ol0["p_exc"]) - L(pd_a) + L(ag0["p_exc"])) / (L(pd_o) - L(var))
+    u = float(np.mean(pred["power mean"]))
+    assert abs(np.mean(runs["power mean"]) - truth) < 0.2 * u + 4 * u / math.sqrt(n_mc)
+
+
+def test_figure_variance_is_the_noise_variance_of_the_line_powers():
+    # pure noise (ρ = 1): Var|N|² = σ⁴ -> relative variance 1/(M R)
+    assert sc.figure_variance(0.0, 10, 4) == pytest.approx(C ** 2 / 40, rel=1e-12)
+    # ρ = 10: (σ⁴ + 2|G|²σ²)/p² = (1 + 18)/100
+    assert sc.figure_variance(10.0, 1, 1) == pytest.approx(C ** 2 * 19 / 100, rel=1e-12)
+    with pytest.raises(ValueError, match="n_lines"):
+        sc.figure_variance(0.0, 0, 4)
+
+
+def test_open_loop_scores_zero():
+    for name in ("Duffing-v0__open-loop.json", "Beam-v0__open-loop.json",
+                 "DuffingIdeal-v0__open-loop.json"):
+        s = sc.record_scores(_load(name))
+        assert abs(s["score"]) < 0.5 and abs(s["score_dbmean"]) < 0.5
+
+
+def test_duffing_top_entry_is_on_the_floor():
+    rec = _load("Duffing-v0__mpc-ukf-robust.json")
+    s = sc.record_scores(rec)
+    assert 90.0 <= s["score"] <= 110.0
+    assert 90.0 <= s["score_dbmean"] <= 110.0
+    # by hand from the record: 100 · suppression / open-loop dist./noise
+    f = rec["summary"]["scoring"]
+    assert s["score"] == pytest.approx(100 * f["suppression_tot"] / f["open_loop"]["dnr_tot"],
+                                       rel=1e-12)
+    assert 0.0 < s["score_std"] < 1.0
+
+
+def test_monotone_in_d_agent():
+    ol = {"d_tot": -15.0, "dnr_tot": 50.0, "n_odd": 70, "n_even": 280}
+    vals = [sc.band_score({"d_tot": d, "dnr_tot": d + 65.0, "n_odd": 70, "n_even": 280}, ol,
+                          10, 4)[0] for d in np.linspace(-70.0, -10.0, 25)]
+    assert np.all(np.diff(vals) < 0)
+    assert sc.band_score({"d_tot": -65.0, "dnr_tot": 0.0}, ol, 10, 4)[0] == pytest.approx(100)
+    assert sc.band_score({"d_tot": -15.0, "dnr_tot": 50.0}, ol, 10, 4)[0] == pytest.approx(0)
+
+
+def test_undefined_without_open_loop_above_its_floor():
+    assert sc.band_score({"d_tot": -20.0, "dnr_tot": 1.0}, {"d_tot": -20.0, "dnr_tot": 0.0},
+                         10, 4) == (None, None)
+    assert sc.band_score({"d_tot": -20.0}, None, 10, 4) == (None, None)
+    with pytest.raises(ValueError, match="convention"):
+        sc.band_score({}, {}, 10, 4, "median")
+
+
+def test_forged_stored_score_is_ignored_and_refused():
+    rec = _load("Duffing-v0__mpc-ukf-robust.json")
+    honest = sc.record_scores(rec)
+    forged = copy.deepcopy(rec)
+    forged["summary"]["scoring"]["score"] = 250.0
+    assert sc.record_scores(forged) == honest          # recomputed, the field is not read
+    assert get_metric("score").value(forged) == pytest.approx(honest["score"])
+    with pytest.raises(ValueError, match=r"summary\.scoring\.score"):
+        sc.check_stored(forged, "forged.json")
+    ok = copy.deepcopy(rec)
+    ok["summary"]["scoring"].update({k: honest[k] for k in ("score", "score_std")})
+    sc.check_stored(ok)
+
+
+def test_robustness_scores_per_plant_and_worst_case():
+    rec = _load("DuffingPerturbed-v0__mpc-ukf-robust.json")
+    ref = _load("DuffingPerturbed-v0__open-loop.json")
+    s = sc.record_scores(rec, reference=ref)
+    assert len(s["plants"]) == len(rec["plants"])
+    by_hand = [100 * p["scoring"]["suppression_tot"] / q["scoring"]["dnr_tot"]
+               for p, q in zip(rec["plants"], ref["plants"], strict=True)]
+    assert [p["score"] for p in s["plants"]] == pytest.approx(by_hand, rel=1e-12)
+    assert s["score"] == pytest.approx(min(by_hand))
+    assert s["worst_plant"] == rec["plants"][int(np.argmin(by_hand))]["name"]
+    assert sc.record_scores(ref, reference=ref)["score"] == pytest.approx(0.0, abs=1e-12)
+    bad = copy.deepcopy(ref)
+    bad["plants"][0]["scoring"]["d_tot"] += 1.0
+    with pytest.raises(ValueError, match="open-loop D_tot"):
+        sc.record_scores(rec, reference=bad)
