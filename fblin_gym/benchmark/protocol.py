@@ -42,6 +42,7 @@ from ..envs.spec import Protocol, TaskSpec
 from .agents import OpenLoopAgent
 from .results import RESULT_FORMAT, provenance
 from .rollout import Rollout, make_vec, rollout
+from .score import SCORE_KEYS, band_score
 
 __all__ = ["PROTOCOL_NAMES", "Evaluation", "Protocol", "evaluate", "get_protocol"]
 
@@ -106,6 +107,9 @@ def _summary_block(an, band, an_ol, target_frf) -> dict:
         sup = suppression(summarise(an_ol, band), summarise(an, band))
         for k in _SUPPRESSION_KEYS:
             s[f"suppression_{k}"] = sup[k]
+        for conv, keys in SCORE_KEYS.items():  # recomputed from these figures when read
+            score = band_score(s, s["open_loop"], an.n_realisations, an.n_periods, conv)
+            s.update(zip(keys, score, strict=True))
     s["linear_dynamics_deviation_db"] = linear_dynamics_deviation(an, target_frf, band)
     return s
 

@@ -124,6 +124,11 @@ class BandFigures(_Open):
     suppression_even_dbmean: Num = None
     suppression_tot_dbmean: Num = None
     linear_dynamics_deviation_db: Num = None
+    score: Num = Field(None, description="linearisation score (power mean); recomputed from "
+                       "the figures when read, never trusted")
+    score_std: Num = Field(None, description="standard uncertainty of `score`")
+    score_dbmean: Num = Field(None, description="linearisation score (line-dB mean)")
+    score_dbmean_std: Num = Field(None, description="standard uncertainty of `score_dbmean`")
 
 
 class BandSummary(BandFigures):
@@ -245,6 +250,8 @@ class Plant(_Open):
     params: dict[str, float]
     scoring: BandFigures
     open_loop_d_tot: Num = None
+    open_loop: BandFigures | None = Field(
+        None, description="open loop's figures on the plant the score is computed from")
     metrics: PlantMetrics
     sine: SineFigures | None = None
 
@@ -336,8 +343,10 @@ class Record(BaseModel):
     summary: Summary | None = Field(
         description="`scoring`, and `extended`/`resonance` where the protocol defines them "
         "(any other name: a band of a study): see below; robustness records: `scoring` holds "
-        "the worst case over the plants, `mean` the means, `worst_plant` the plant of worst "
-        "D_tot; `null` if the run ended too early")
+        "the worst case over the plants (the score: the lowest plant score with its own "
+        "uncertainty), `mean` the means, `worst_plant` the plant of worst D_tot; every band "
+        "block holds the linearisation `score`, `score_std`, `score_dbmean`, "
+        "`score_dbmean_std`; `null` if the run ended too early")
     summary_periods: int | None = Field(
         None, description="periods the distortion summary used (P, or fewer after an early "
         "end)")
@@ -359,7 +368,8 @@ class Record(BaseModel):
         "highest band edge")
     plants: list[Plant] | None = Field(
         None, description="robustness records: per plant `name`, `params`, `scoring` (the "
-        "band figures), `open_loop_d_tot`, `metrics`, `sine`")
+        "band figures, the line counts and the plant's score), `open_loop_d_tot`, "
+        "`open_loop` (open loop's figures on the plant), `metrics`, `sine`")
     analysis: dict[str, Any] | None = Field(
         None, description="`fblin-gym analyse` only: the full per-bin analysis (`freqs`, "
         "`level_y`, `noise_y`, `level_u`, `frf`, line sets; several hundred kB)")

@@ -25,10 +25,15 @@ import time
 from ..envs.registration import env_spec
 from .metrics import get_metric, view
 from .results import RESULT_FORMAT, provenance
+from .score import SCORE_KEYS, record_scores
 
 __all__ = ["evaluate_robustness", "plant_value"]
 
 _SCORING, _METRICS = "summary.scoring.", "metrics."
+# what a plant's score is computed from (fblin_gym.benchmark.score), and the score itself
+_OPEN_LOOP_FIGURES = ("d_tot", "dnr_tot", "d_tot_dbmean", "dnr_tot_dbmean")
+_SCORE_FIGURES = ("n_odd", "n_even", "dnr_tot_dbmean",
+                  *(k for pair in SCORE_KEYS.values() for k in pair))
 
 
 def _worst_case_metrics() -> tuple[list, list]:
@@ -71,9 +76,12 @@ def _plant_task(task, agent_factory, spec, proto, agent_info, sine: bool,
                   progress=progress, reset_options={"plant_params": params})
     rec = ev.record
     sc = (rec["summary"] or {}).get("scoring") or {}
+    ol = sc.get("open_loop") or {}
     return {"name": name, "params": params,
-            "scoring": {m.key: sc.get(m.key) for m in scoring},
-            "open_loop_d_tot": (sc.get("open_loop") or {}).get("d_tot"),
+            "scoring": {**{m.key: sc.get(m.key) for m in scoring},
+                        **{k: sc.get(k) for k in _SCORE_FIGURES}},
+            "open_loop_d_tot": ol.get("d_tot"),
+            "open_loop": {k: ol.get(k) for k in _OPEN_LOOP_FIGURES},
             "metrics": {k: rec["metrics"].get(k) for k in
                         (*(m.key for m in signal), "terminated", "terminated_at_step",
                          "agent_us_per_step")},
@@ -149,7 +157,7 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
     d_tot = get_metric("d_tot").key  # the ranking figure
     worst_plant = max(plants, key=lambda p: -math.inf if p["scoring"][d_tot] is None
                       else p["scoring"][d_tot])["name"]
-    return {
+    rec = {
         **RESULT_FORMAT, "kind": "robustness", "env_id": spec.env_id,
         "agent": dict(agent_info or {"name": getattr(agent_factory, "__name__", "agent")}),
         "protocol": {**proto.to_dict(), "robustness": rp.to_dict(),
@@ -160,3 +168,9 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
         "wall_seconds": time.perf_counter() - t0,
         "provenance": {**provenance(command),
                        "executor": executor_info() if parallel else {"kind": "local"}}}
+    # the worst (lowest) plant score with its own uncertainty; the mean over the plants
+    scores = record_scores(rec)
+    for k, ku in SCORE_KEYS.values():
+        worst[k], worst[ku] = scores[k], scores[ku]
+        mean[k] = _mean([p[k] for p in scores["plants"]])
+    return rec
