@@ -362,6 +362,6 @@ BEAM_PERTURBED = BEAM.replace(
     env_id="fblin_gym/BeamPerturbed-v0", perturbation=PERTURBATION,
     robustness=RobustnessProtocol(base="thesis", n_random=8, seed=2024,
                                   corners=({"kc": 0.8}, {"kc": 1.2})),
-    tags={"robustness", "realistic", "beam", "perturbed"},
+    track="robustness", tags={"robustness", "realistic", "beam", "perturbed"},
     description="Beam-v0 with kc ±20 %, mode frequencies ±5 %, damping ±20 % drawn at every "
                 "reset")

@@ -94,5 +94,5 @@ DUFFING_PERTURBED = DUFFING.replace(
     env_id="fblin_gym/DuffingPerturbed-v0", perturbation=PERTURBATION,
     robustness=RobustnessProtocol(base="thesis", n_random=8, seed=2024,
                                   corners=({"kc": 0.8}, {"kc": 1.2})),
-    tags={"robustness", "realistic", "duffing", "perturbed"},
+    track="robustness", tags={"robustness", "realistic", "duffing", "perturbed"},
     description="Duffing-v0 with kc, kq ±20 % and k, c ±10 % drawn at every reset")

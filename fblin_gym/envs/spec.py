@@ -365,6 +365,10 @@ def _frozen(m) -> MappingProxyType:
     return MappingProxyType(dict(m or {}))
 
 
+TRACKS = ("thesis", "robustness", "frontier")
+"""Suite tracks of a task (:attr:`TaskSpec.track`; the suite page groups tasks by track)."""
+
+
 @dataclass(frozen=True, eq=False)
 class TaskSpec:
     """Static description of an environment id (the single source of truth).
@@ -421,6 +425,8 @@ class TaskSpec:
         thesis model in :mod:`fblin_gym.ident.thesis_models` to re-score on the same data).
     description : str
         One line for listings.
+    track : str
+        The suite track the task belongs to (:data:`TRACKS`).
     """
 
     plant: LureSystem | BeamPlant
@@ -446,8 +452,11 @@ class TaskSpec:
     robustness: RobustnessProtocol | None = None
     reference: Mapping = field(default_factory=dict)
     description: str = ""
+    track: str = "thesis"
 
     def __post_init__(self):
+        if self.track not in TRACKS:
+            raise ValueError(f"track must be one of {list(TRACKS)}, got {self.track!r}")
         if not isinstance(self.plant, LureSystem | BeamPlant):
             raise TypeError(f"plant must be a LureSystem or a BeamPlant, got "
                             f"{type(self.plant).__name__}")
