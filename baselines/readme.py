@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from fblin_gym._atomic import atomic_output
-from fblin_gym.benchmark.leaderboard import get_field, group_rows, load_records
+from fblin_gym.benchmark.leaderboard import get_field, group_rows, load_records, shared_ranks
 from fblin_gym.benchmark.metrics import get_metric
 from fblin_gym.benchmark.results import read_json
 
@@ -170,7 +170,8 @@ def render_results(root: Path = ROOT) -> str:
         if best is None:
             continue
         ranked = [r for r in rows if not r.flagged]
-        place = (f"rank {ranked.index(best) + 1} of {len(ranked)}" if best in ranked
+        cells = shared_ranks(rows)  # "=k": shares rank k within the score's uncertainty
+        place = (f"rank {cells[rows.index(best)]} of {len(ranked)}" if best in ranked
                  else f"not ranked ({', '.join(best.flags)})")
         top = ranked[0] if ranked else None
         d = best.stats[_p("d_tot")][0]
@@ -181,8 +182,9 @@ def render_results(root: Path = ROOT) -> str:
         lines.append(
             f"| `{short}`, best learned agent (`{best.label}`, mean of {n} training "
             f"seed(s)): {what}, and the leaderboard's top entry (not in the thesis) | — | "
-            f"{_f(d, '.1f')} dBc, {place}; top: `{top.label}` "
-            f"{_f(top.stats[_p('d_tot')][0], '.1f')} dBc | "
+            f"{_f(d, '.1f')} dBc (score {_f(best.score[0], '.1f')}), {place}; top: "
+            f"`{top.label}` {_f(top.stats[_p('d_tot')][0], '.1f')} dBc (score "
+            f"{_f(top.score[0], '.1f')}) | "
             f"[{short}.md](leaderboards/{short}.md) |")
     return "\n".join(lines) + "\n"
 

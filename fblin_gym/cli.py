@@ -567,6 +567,11 @@ def cmd_leaderboard(args) -> int:
     records = load_records(args.results)
     for path in write_pages(render(records), args.out):
         print(f"wrote {path}")
+    from .viz.profile import save_suite_profile  # the suite page's performance profiles
+
+    png = save_suite_profile(records, args.out)
+    if png is not None:
+        print(f"wrote {png}")
     print(f"{len(records)} record(s) from {args.results}")
     return 0
 

@@ -214,7 +214,7 @@ def test_rendering_is_deterministic_and_separates_envs_and_protocols():
     items = list(recs.items())
     random.Random(1).shuffle(items)
     assert render(dict(items)) == first
-    assert sorted(first) == ["Duffing-v0.md", "DuffingIdeal-v0.md", "README.md"]
+    assert sorted(first) == ["Duffing-v0.md", "DuffingIdeal-v0.md", "README.md", "suite.md"]
     page = first["DuffingIdeal-v0.md"]
     assert page.index("## thesis protocol") < page.index("## quick protocol")
     thesis = {_label(r["agent"]) for r in _table_rows(page, "## thesis protocol")}

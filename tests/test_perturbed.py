@@ -137,6 +137,18 @@ def test_robustness_protocol_record():
     assert rec["summary"]["scoring"]["suppression_odd"] == min(s)
     assert rec["summary"]["mean"]["d_tot"] == pytest.approx(np.mean(d))
     assert rec["plants"][1]["params"] == {"kc": pytest.approx(0.8e8)}
+    # every plant is scored against open loop on that plant; the record's score is the
+    # worst plant's, with its own uncertainty, and a stored score matches its recomputation
+    from fblin_gym.benchmark.score import check_stored
+
+    by_hand = [100 * p["scoring"]["suppression_tot"] / p["open_loop"]["dnr_tot"]
+               for p in rec["plants"]]
+    assert [p["scoring"]["score"] for p in rec["plants"]] == pytest.approx(by_hand, rel=1e-12)
+    worst = int(np.argmin(by_hand))
+    assert rec["summary"]["scoring"]["score"] == pytest.approx(by_hand[worst], rel=1e-12)
+    assert rec["summary"]["scoring"]["score_std"] == rec["plants"][worst]["scoring"]["score_std"]
+    assert rec["summary"]["scoring"]["score_std"] > 0
+    check_stored(rec)
     # the same plant set every time: the protocol is seeded
     again = fblin_gym.env_spec("fblin_gym/DuffingPerturbed-v0").robustness.plants(
         fblin_gym.env_spec("fblin_gym/DuffingPerturbed-v0").plant_params,

@@ -149,3 +149,84 @@ def test_robustness_scores_per_plant_and_worst_case():
     bad["plants"][0]["scoring"]["d_tot"] += 1.0
     with pytest.raises(ValueError, match="open-loop D_tot"):
         sc.record_scores(rec, reference=bad)
+
+
+# -- pages: shared ranks, worst seed, suite ----------------------------------------------
+
+def _row(score, u, flagged=False):
+    from fblin_gym.benchmark.leaderboard import Row
+
+    stats = {get_metric("score").path: (score, None, 1), "score_uncertainty": (u, None, 1)}
+    return Row(env_id="e", protocol="thesis", label=f"r{score}", agent="a", configuration="",
+               files=(), stats=stats, flags=("effort",) if flagged else (), records=())
+
+
+def test_ranks_are_shared_within_the_combined_uncertainty():
+    from fblin_gym.benchmark.leaderboard import shared_ranks
+
+    # 100 vs 99.5: |Δ| = 0.5 > √(0.3² + 0.3²) = 0.42, distinct; 99.5 vs 99.3 shared
+    rows = [_row(100.0, 0.3), _row(99.5, 0.3), _row(99.3, 0.3), _row(98.0, 0.3),
+            _row(97.9, None), _row(50.0, 0.1, flagged=True)]
+    assert shared_ranks(rows) == ["1", "=2", "=2", "4", "5", "—"]
+    # the leader of a rank decides: 99.6 is within 0.5 of 100, 99.2 is not (chain broken)
+    rows = [_row(100.0, 0.35), _row(99.6, 0.35), _row(99.2, 0.35)]
+    assert shared_ranks(rows) == ["=1", "=1", "3"]
+
+
+def test_committed_duffing_page_shows_score_worst_seed_and_shared_ranks():
+    page = (ROOT / "leaderboards" / "Duffing-v0.md").read_text()
+    head = next(ln for ln in page.splitlines() if ln.startswith("| rank"))
+    assert "| score | worst seed |" in head
+    assert "| 1 | [mpc-ukf-robust]" in page and "101.8 ± 0.2" in page
+    assert "| =2 | [mpc-ukf-model-ref]" in page and "| =2 | [mpc-ukf]" in page
+    assert "= shared rank" in page
+    # a seed group: its lowest-scoring seed is named
+    assert "(seed " in page
+
+
+def test_worst_seed_names_a_seed_that_alone_breaks_a_rule():
+    from fblin_gym.benchmark.leaderboard import load_records, render
+
+    recs = load_records(RESULTS)
+    page = render({k: v for k, v in recs.items() if k.startswith("DuffingPerturbed-v0__")})[
+        "DuffingPerturbed-v0.md"]
+    row = next(ln for ln in page.splitlines() if ln.startswith("| 4 | [sac-res-fl-physics-ukf]"))
+    assert "⚠ seed 1: lin.-dyn." in row  # the mean passes, seed 1 alone does not
+
+
+def test_suite_aggregates_are_the_median_and_iqm_with_intervals():
+    from fblin_gym.benchmark.suite import aggregate
+
+    runs = {"a": [70.0, 75.0, 80.0], "b": [20.0, 30.0, 25.0], "c": [50.0, 52.0, 60.0],
+            "d": [90.0, 95.0, 91.0]}
+    agg = aggregate(runs)
+    means = [np.mean(v) for v in runs.values()]
+    assert agg["median"].point == pytest.approx(np.median(means))
+    allv = np.sort(np.concatenate(list(runs.values())))
+    assert agg["iqm"].point == pytest.approx(np.mean(allv[3:9]))  # middle half of 12 runs
+    for a in agg.values():
+        assert a.low <= a.point <= a.high and a.low < a.high
+    assert aggregate(runs) == agg  # seeded
+    one = aggregate({"a": [70.0], "b": [20.0]})
+    assert one["median"] == (45.0, 45.0, 45.0)
+    with pytest.raises(ValueError, match="finite"):
+        aggregate({"a": [math.nan]})
+
+
+def test_suite_page_shows_missing_tasks_as_missing():
+    page = (ROOT / "leaderboards" / "suite.md").read_text()
+    row = next(ln for ln in page.splitlines() if ln.startswith("| mpc-oracle |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "—" and cells[2].startswith("[88.9]") and cells[6] == "1"
+    assert "0.0" not in cells[1:6]
+    assert (ROOT / "leaderboards" / "suite_profile.png").is_file()
+    assert "[suite.md](suite.md)" in (ROOT / "leaderboards" / "README.md").read_text()
+
+
+def test_task_track_is_validated():
+    from fblin_gym.envs.registration import env_spec
+
+    assert env_spec("fblin_gym/Duffing-v0").track == "thesis"
+    assert env_spec("fblin_gym/DuffingPerturbed-v0").track == "robustness"
+    with pytest.raises(ValueError, match="track must be one of"):
+        env_spec("fblin_gym/Duffing-v0").replace(track="arcade")

@@ -12,8 +12,12 @@ Rows and ranking
 * Records of the same environment, protocol and ``agent["group"]`` (the training seeds of
   one RL configuration) form one row showing mean ± sample standard deviation (ddof=1)
   over the seeds.  A record without a group is a row of its own.
-* Rows are ranked by the mean ``D_tot`` of the scoring band (lower is better).  A row is
-  flagged, and listed unranked after every row that is not, when (:data:`RANKING_RULES`)
+* Rows are ranked by the mean linearisation score of the scoring band
+  (:mod:`~fblin_gym.benchmark.score`; higher is better, the same order as the mean ``D_tot``
+  on the same seeds).  Rows whose scores differ by less than their combined uncertainty
+  ``√(u₁² + u₂²)`` share a rank (:func:`shared_ranks`).  A row is flagged, and listed
+  unranked after every row that is not, when (:data:`RANKING_RULES`), judged on its mean
+  over the training seeds (the worst seed is shown beside it)
 
   - its (mean) linear-dynamics deviation exceeds :data:`LINEAR_DYNAMICS_TOLERANCE_DB`: it
     does not preserve the target dynamics (an agent could lower ``D_tot`` merely by
@@ -49,11 +53,34 @@ from pathlib import Path
 from .._atomic import atomic_output
 from .metrics import get_metric, view
 from .results import RESULT_FORMAT, read_json
+from .score import record_scores
 
-__all__ = ["LINEAR_DYNAMICS_TOLERANCE_DB", "MAX_CLIPPED_PCT", "MAX_EFFORT_RATIO",
-           "QUICK_CHECK_FIELDS", "RANKING_RULES", "REQUIRED_FIELDS", "Row",
-           "compare_quick_check", "env_short", "get_field", "group_rows", "load_records",
-           "page_name", "quick_check_values", "render", "validate_record", "write_pages"]
+__all__ = [
+    "LINEAR_DYNAMICS_TOLERANCE_DB",
+    "MAX_CLIPPED_PCT",
+    "MAX_EFFORT_RATIO",
+    "QUICK_CHECK_FIELDS",
+    "RANKING_RULES",
+    "REQUIRED_FIELDS",
+    "SUITE_PAGE",
+    "SUITE_PROFILE",
+    "Row",
+    "compare_quick_check",
+    "env_short",
+    "get_field",
+    "group_rows",
+    "load_records",
+    "page_name",
+    "quick_check_values",
+    "render",
+    "score_reference",
+    "shared_ranks",
+    "suite_profiles",
+    "suite_scores",
+    "suite_tasks",
+    "validate_record",
+    "write_pages",
+]
 
 LINEAR_DYNAMICS_TOLERANCE_DB = 3.0
 """Largest linear-dynamics deviation [dB] of an entry that preserves the target dynamics."""
@@ -110,6 +137,10 @@ _DTOT = get_metric("d_tot").path
 _EFFORT = get_metric("effort_rms_ratio").path
 _CLIPPED = get_metric("clipped_pct").path
 _TERMINATED = get_metric("terminated").path
+_SCORE = get_metric("score").path
+_SCORE_STD = get_metric("score_std").path
+_SCORE_U = "score_uncertainty"  # Row.stats key: the uncertainty of the row's mean score
+_WORST_SEED = "worst seed"
 _N_TOP = 5
 _PROTOCOL_ORDER = ("thesis", "quick")
 _FLAG = "⚠"
@@ -306,6 +337,9 @@ class Row:
         Why the row is not ranked (:data:`RANKING_RULES`): ``"lin.-dyn."``, ``"effort"``,
         ``"unsafe"``; empty for a ranked row.
     records : tuple of dict
+    per_seed : tuple
+        Per record ``(training seed, score, flags)`` (the flags the record alone would
+        get), in the order of :attr:`records`.
     """
 
     env_id: str
@@ -317,6 +351,7 @@ class Row:
     stats: dict
     flags: tuple
     records: tuple
+    per_seed: tuple = ()
 
     @property
     def flagged(self) -> bool:
@@ -329,9 +364,15 @@ class Row:
         return _slug(f"{self.label}-{self.protocol}")
 
     def sort_key(self):
-        """Flagged rows last, then mean D_tot, then label."""
-        d = self.stats[_DTOT][0]
-        return (self.flagged, math.inf if d is None else d, self.label)
+        """Flagged rows last, then highest mean score (none: after), mean D_tot, label."""
+        s, d = self.stats[_SCORE][0], self.stats[_DTOT][0]
+        return (self.flagged, math.inf if s is None else -s, math.inf if d is None else d,
+                self.label)
+
+    @property
+    def score(self) -> tuple:
+        """``(mean score, its uncertainty)`` (:func:`group_rows`); None where undefined."""
+        return self.stats[_SCORE][0], self.stats[_SCORE_U][0]
 
 
 def _slug(text: str) -> str:
@@ -413,6 +454,81 @@ def _flags(stats: dict, records: tuple) -> tuple:
     return tuple(flags)
 
 
+def score_reference(records: Mapping[str, Mapping], record: Mapping) -> Mapping | None:
+    """The open-loop robustness record a robustness ``record`` is scored against, if any.
+
+    A robustness record that does not hold its plants' open-loop figures is scored against
+    the record of the same task and protocol that *is* open loop on the same plants and
+    seeds: every plant's ``d_tot`` equals the ``open_loop_d_tot`` of ``record``'s plant of
+    the same name (:func:`~fblin_gym.benchmark.score.plant_scores`).  None for any other
+    record, or if no such record is among ``records``.
+    """
+    if record.get("kind") != "robustness":
+        return None
+    plants = record.get("plants") or []
+    if not plants or all("open_loop" in p for p in plants):
+        return None
+    want = {p.get("name"): p.get("open_loop_d_tot") for p in plants}
+    for fname in sorted(records):
+        cand = records[fname]
+        if (cand.get("kind") != "robustness" or cand.get("env_id") != record.get("env_id")
+                or cand["protocol"].get("name") != record["protocol"].get("name")):
+            continue
+        got = {p.get("name"): (p.get("scoring") or {}).get("d_tot")
+               for p in cand.get("plants") or []}
+        if set(got) == set(want) and all(
+                isinstance(got[k], float) and isinstance(want[k], float)
+                and math.isclose(got[k], want[k], rel_tol=1e-12) for k in want):
+            return cand
+    return None
+
+
+def _record_values(record: Mapping, reference: Mapping | None, metrics) -> dict:
+    """Path → value of ``metrics`` in a record; derived metrics (the score) recomputed."""
+    scores = record_scores(record, reference)
+    return {m.path: (scores.get(m.key) if m.compute is not None and m.key in scores
+                     else m.value(record)) for m in metrics}
+
+
+def _score_uncertainty(scores: list, stds: list) -> tuple:
+    """Uncertainty of a row's mean score (noise of the mean ⊕ standard error over seeds)."""
+    n = len(scores)
+    if not n or any(v is None for v in (*scores, *stds)):
+        return (None, None, n)
+    noise2 = math.fsum(u * u for u in stds) / n ** 2
+    seed2 = 0.0
+    if n > 1:
+        seed2 = _mean_std(scores)[1] ** 2 / n
+    return (math.sqrt(noise2 + seed2), None, n)
+
+
+def shared_ranks(rows: list[Row]) -> list[str]:
+    """Rank cells of rows in ranking order: shared ranks within uncertainty.
+
+    Flagged rows get ``—``.  A ranked row whose score lies within the combined uncertainty
+    ``√(u₁² + u₂²)`` of the first row of the current rank (the row that opened it) shares
+    that rank, shown as ``=k``; otherwise it opens a new rank, its position among the
+    ranked rows (``1, =1, 3``).  A row without a score or uncertainty opens its own rank.
+    """
+    out, n, lead, lead_rank = [], 0, None, None
+    for r in rows:
+        if r.flagged:
+            out.append("—")
+            continue
+        n += 1
+        s, u = r.score
+        if lead is not None and s is not None and u is not None \
+                and abs(lead[0] - s) < math.hypot(lead[1], u):
+            out.append(f"={lead_rank}")
+            continue
+        lead, lead_rank = ((s, u) if s is not None and u is not None else None), n
+        out.append(str(n))
+    if any(c.startswith("=") for c in out):
+        first = {c[1:] for c in out if c.startswith("=")}
+        out = [f"={c}" if c in first else c for c in out]
+    return out
+
+
 def group_rows(records: Mapping[str, Mapping]) -> list[Row]:
     """Group records into leaderboard rows (seeds of one RL configuration share a row).
 
@@ -447,14 +563,22 @@ def group_rows(records: Mapping[str, Mapping]) -> list[Row]:
                 files = [m[0] for m in members]
                 raise ValueError(f"records {files} share group {name!r} but differ in agent "
                                  f"or configuration ({sorted(agents)}, {sorted(configs)})")
-        stats = {m.path: _mean_std([get_field(r, m.path, None) for r in recs])
-                 for m in (*view("leaderboard"), *view("overview"))}
+        shown = (*view("leaderboard"), *view("overview"), get_metric("score"),
+                 get_metric("score_std"))
+        values = [_record_values(r, score_reference(records, r), shown) for r in recs]
+        stats = {m.path: _mean_std([v[m.path] for v in values]) for m in shown}
+        stats[_SCORE_U] = _score_uncertainty([v[_SCORE] for v in values],
+                                             [v[_SCORE_STD] for v in values])
         stats[_TERMINATED] = (None, None, 0)
+        per_seed = tuple(
+            (_training_seed(r), v[_SCORE],
+             _flags({k: (v.get(k), None, 1) for k in (_LDD, _CLIPPED, _EFFORT)}, (r,)))
+            for r, v in zip(recs, values, strict=True))
         rows.append(Row(env_id=env_id, protocol=proto,
                         label=name if kind == "group" else _label(first, name),
                         agent=_agent_name(first), configuration=_format_config(recs),
                         files=tuple(m[0] for m in members), stats=stats,
-                        flags=_flags(stats, recs), records=recs))
+                        flags=_flags(stats, recs), records=recs, per_seed=per_seed))
     return sorted(rows, key=lambda r: (_env_order(r.env_id), _protocol_order(r.protocol),
                                        r.sort_key()))
 
@@ -529,13 +653,31 @@ def _date(row: Row) -> str:
 
 
 def _rank_cells(rows: list[Row]) -> list[str]:
-    out, n = [], 0
-    for r in rows:
-        if r.flagged:
-            out.append("—")
-        else:
-            n += 1
-            out.append(str(n))
+    return shared_ranks(rows)
+
+
+def _worst_seed(row: Row) -> str:
+    """The seed of lowest score and the seeds that alone would break a ranking rule."""
+    if len(row.per_seed) < 2:
+        return "—"
+    scored = [p for p in row.per_seed if p[1] is not None]
+    text = "n/a"
+    if scored:
+        seed, s, _ = min(scored, key=lambda p: p[1])
+        text = f"{format(s, '.1f')} (seed {_esc(seed)})"
+    broken = [f"seed {_esc(p[0])}: {', '.join(p[2])}" for p in row.per_seed if p[2]]
+    if broken:
+        text += f" {_FLAG} " + "; ".join(broken)
+    return text
+
+
+def _headers(columns) -> list[str]:
+    """Headers of the metric ``columns``, the worst-seed column after the score."""
+    out = []
+    for m in columns:
+        out.append(m.header)
+        if m.path == _SCORE:
+            out.append(_WORST_SEED)
     return out
 
 
@@ -544,6 +686,10 @@ def _value_cells(row: Row, columns) -> list[str]:
     cells = []
     for m in columns:
         path = m.path
+        if path == _SCORE:
+            mean, u = row.score
+            cells += [_num(mean, u, m.fmt), _worst_seed(row)]
+            continue
         text = _num(row.stats[path][0], row.stats[path][1], m.fmt)
         if path == _LDD and _FLAG_LDD in row.flags:
             text += f" {_FLAG}"
@@ -557,7 +703,7 @@ def _value_cells(row: Row, columns) -> list[str]:
 
 
 def _table(header: list[str], body: list[list[str]]) -> list[str]:
-    numeric = {m.header for m in (*view("leaderboard"), *view("overview"))}
+    numeric = {m.header for m in (*view("leaderboard"), *view("overview"))} | {_WORST_SEED}
     lines = ["| " + " | ".join(header) + " |",
              "|" + "|".join("---:" if h in numeric else "---" for h in header) + "|"]
     lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in body]
@@ -582,11 +728,31 @@ def _protocol_heading(row: Row) -> str:
 def _flag_note() -> str:
     rules = "; ".join(f"({i}) {r}" for i, r in enumerate(RANKING_RULES, 1))
     return (f"{_FLAG} not ranked, listed after the ranked entries, because of a ranking "
-            f"rule: {rules}.")
+            f"rule: {rules}. The rules judge an entry on its mean over training seeds; "
+            f"{_FLAG} in the worst-seed column marks a seed that alone would break one.")
+
+
+def _table_notes(rows: list[Row], ranks: list[str]) -> list[str]:
+    out = []
+    if any(c.startswith("=") for c in ranks):
+        out += ["", _SHARED_NOTE]
+    if any(r.score[0] is not None and r.score[1] is None for r in rows):
+        out += ["", _NO_U_NOTE]
+    if any(r.flagged for r in rows) or any(p[2] for r in rows for p in r.per_seed
+                                           if len(r.per_seed) > 1):
+        out += ["", _flag_note()]
+    return out
+
+
+_SHARED_NOTE = ("= shared rank: the entry's score lies within the combined uncertainty "
+                "√(u₁² + u₂²) of the score of the entry that opened the rank (u the ± of the "
+                "score column), so the two are not told apart by this evaluation.")
+_NO_U_NOTE = ("A score without ± comes from a robustness record that does not store its "
+              "line counts: its uncertainty is not known, and it shares no rank.")
 
 
 def _full_header(columns) -> list[str]:
-    return ["rank", "agent", "configuration", *[m.header for m in columns],
+    return ["rank", "agent", "configuration", *_headers(columns),
             "training budget", "seeds", "commit", "date"]
 
 
@@ -604,8 +770,7 @@ def _env_page(env_id: str, rows: list[Row]) -> str:
                  *_value_cells(r, columns), _budget(r), _seeds(r),
                  _commit(r), _date(r)] for rank, r in zip(_rank_cells(prow), prow, strict=True)]
         out += _table(_full_header(columns), body)
-        if any(r.flagged for r in prow):
-            out += ["", _flag_note()]
+        out += _table_notes(prow, _rank_cells(prow))
         out.append("")
     out += ["## Provenance", ""]
     for r in rows:
@@ -689,9 +854,14 @@ def _overview(rows: list[Row]) -> str:
            "Agents are scored by the nonlinear distortion that remains in the closed loop "
            "(nonparametric distortion analysis with odd random-phase multisines; every figure "
            "is defined in [docs/protocol.md](../docs/protocol.md)) over the scoring band, "
-           "and ranked by D_tot (lower is better).", "",
+           "and ranked by the linearisation score: 0 is open loop, 100 the sensor's noise "
+           "floor, both measured on the same seeds (the same order as D_tot, lower is "
+           "better). Entries whose scores differ by less than their combined uncertainty "
+           "share a rank (=). Every agent's scores over all tasks: [suite.md](suite.md).", "",
            "**Ranking rules.** An entry is flagged " + _FLAG + " and not ranked (it is "
-           "listed after the ranked entries) if any of these holds:", ""]
+           "listed after the ranked entries) if any of these holds, judged on its mean over "
+           "training seeds (the worst-seed column shows the seed of lowest score, and "
+           + _FLAG + " there a seed that alone breaks a rule):", ""]
     out += [f"{i}. {rule}" for i, rule in enumerate(RANKING_RULES, 1)] + [""]
     columns = view("overview")
     for env_id in envs:
@@ -705,10 +875,9 @@ def _overview(rows: list[Row]) -> str:
         body = [[rank, f"[{_esc(r.label)}]({page}#{r.anchor})", r.configuration,
                  *_value_cells(r, columns), _seeds(r)]
                 for rank, r in list(zip(_rank_cells(prow), prow, strict=True))[:_N_TOP]]
-        out += _table(["rank", "agent", "configuration", *[m.header for m in columns],
+        out += _table(["rank", "agent", "configuration", *_headers(columns),
                        "seeds"], body)
-        if any(r.flagged for r in prow[:_N_TOP]):
-            out += ["", _flag_note()]
+        out += _table_notes(prow[:_N_TOP], _rank_cells(prow)[:_N_TOP])
         out.append("")
     out += _COLUMNS_DOC + _PRODUCED_DOC + _submission_doc()
     return "\n".join(out).rstrip() + "\n"
@@ -716,6 +885,16 @@ def _overview(rows: list[Row]) -> str:
 
 _COLUMNS_DOC = [
     "## Columns", "",
+    "- **score**: 100 · (D_tot of open loop − D_tot) / (D_tot of open loop − D_floor), "
+    "D_floor the open loop's noise estimate at the detection lines relative to its "
+    "excited-line output, on the same seeds: 0 is open loop, 100 the noise floor (above "
+    "100: the agent's distortion-plus-noise lies below the open loop's floor, e.g. a higher "
+    "excited-line output). ± is the standard uncertainty of the (mean) score: the noise of "
+    "the evaluation, combined for RL rows with the standard error over seeds. Robustness "
+    "pages: the worst plant's score. Defined in "
+    "[docs/protocol.md](../docs/protocol.md#linearisation-score).",
+    "- **worst seed**: the lowest score among an RL row's training seeds, and any seed "
+    "that alone would break a ranking rule (" + _FLAG + ").",
     "- **D_tot / D_odd / D_even** [dBc]: mean output power at all / odd / even detection "
     "lines relative to the mean power at the excited lines, over the scoring band "
     "(power mean over lines).",
@@ -822,7 +1001,175 @@ def render(records: Mapping[str, Mapping]) -> dict[str, str]:
     pages = {"README.md": _overview(rows)}
     for env_id in sorted({r.env_id for r in rows}, key=_env_order):
         pages[page_name(env_id)] = _env_page(env_id, [r for r in rows if r.env_id == env_id])
+    pages[SUITE_PAGE] = _suite_page(rows)
     return pages
+
+
+# -- the suite page ---------------------------------------------------------------------
+
+SUITE_PAGE = "suite.md"
+"""The page of every agent's scores over every task (:func:`render`)."""
+SUITE_PROFILE = "suite_profile.png"
+"""The performance-profile figure beside it (``fblin_gym.viz.profile``)."""
+PROFILE_TAU = tuple(float(t) for t in range(-25, 126))
+"""Score thresholds τ of the performance profiles."""
+
+
+def _track(env_id: str) -> str:
+    from ..envs.registration import env_spec
+    from ..envs.spec import TRACKS
+
+    try:
+        return env_spec(env_id).track
+    except (ValueError, TypeError, KeyError, ModuleNotFoundError):
+        return TRACKS[0]
+
+
+def suite_tasks(rows: list[Row]) -> list[tuple[str, str]]:
+    """``(track, env_id)`` of every task of ``rows``, ordered by track then environment."""
+    from ..envs.spec import TRACKS
+
+    def order(env_id):
+        t = _track(env_id)
+        return (TRACKS.index(t) if t in TRACKS else len(TRACKS), _env_order(env_id))
+
+    return [(_track(e), e) for e in sorted({r.env_id for r in rows}, key=order)]
+
+
+def _suite_rows(rows: list[Row]) -> dict[str, dict[str, Row]]:
+    """Label → env id → the row of that label on the env's main protocol."""
+    out: dict[str, dict[str, Row]] = {}
+    for env_id in {r.env_id for r in rows}:
+        erows = [r for r in rows if r.env_id == env_id]
+        proto = min({r.protocol for r in erows}, key=_protocol_order)
+        for r in erows:
+            if r.protocol == proto:
+                out.setdefault(r.label, {})[env_id] = r
+    return out
+
+
+def suite_scores(rows: list[Row]) -> dict[str, dict[str, list[float]]]:
+    """Label → env id → the scores of its runs (seeds); tasks without a score left out."""
+    out: dict[str, dict[str, list[float]]] = {}
+    for label, per_env in _suite_rows(rows).items():
+        for env_id, r in per_env.items():
+            vals = [p[1] for p in r.per_seed]
+            if vals and all(v is not None for v in vals):
+                out.setdefault(label, {})[env_id] = vals
+    return out
+
+
+def _track_tasks(tasks) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for track, env_id in tasks:
+        out.setdefault(track, []).append(env_id)
+    return out
+
+
+def _track_title(track: str, envs) -> str:
+    return f"{track} track ({', '.join(env_short(e) for e in envs)})"
+
+
+def _profiled(per_task: Mapping, envs) -> bool:
+    """Whether an agent's runs enter a track's profile: every task, equal run counts."""
+    return all(e in per_task for e in envs) and len({len(per_task[e]) for e in envs}) == 1
+
+
+def suite_profiles(rows: list[Row]) -> list[dict]:
+    """Per track, the performance profiles of the agents evaluated on every task of it.
+
+    Returns
+    -------
+    list of dict
+        ``{"title", "track", "tasks", "tau", "profiles", "cis"}`` per track with at least one
+        such agent (:func:`fblin_gym.benchmark.suite.performance_profiles`).
+    """
+    from .suite import performance_profiles
+
+    scores = suite_scores(rows)
+    out = []
+    for track, envs in _track_tasks(suite_tasks(rows)).items():
+        prof, cis = performance_profiles(
+            {a: per for a, per in scores.items() if _profiled(per, envs)}, envs, PROFILE_TAU)
+        if prof:
+            out.append({"title": _track_title(track, envs),
+                        "track": track, "tasks": envs, "tau": list(PROFILE_TAU),
+                        "profiles": prof, "cis": cis})
+    return out
+
+
+def _interval(a) -> str:
+    if a.low == a.high:
+        return format(a.point, ".1f")
+    return f"{a.point:.1f} [{a.low:.1f}, {a.high:.1f}]"
+
+
+def _suite_page(rows: list[Row]) -> str:
+    from .suite import BOOTSTRAP_REPS, BOOTSTRAP_SEED, aggregate
+
+    tasks = suite_tasks(rows)
+    per_label = _suite_rows(rows)
+    scores = suite_scores(rows)
+    aggs = {label: aggregate(per_task) for label, per_task in scores.items() if per_task}
+    tracks = ", ".join(f"**{t}**: " + ", ".join(_esc(env_short(e)) for tt, e in tasks if tt == t)
+                       for t in dict.fromkeys(t for t, _ in tasks))
+    out = ["# fblin_gym suite — every agent on every task", "",
+           "_Generated by `fblin-gym leaderboard` from the result records in "
+           "[`results/`](results/); do not edit by hand._", "",
+           "The [linearisation score](../docs/protocol.md#linearisation-score) of every "
+           "leaderboard entry (rows: the entry labels of the [leaderboards](README.md)) on "
+           "every task (columns, grouped by track: " + tracks + "), mean over training seeds, "
+           "on each task's main protocol (robustness tasks: the worst plant). 0 is open loop, "
+           "100 the sensor's noise floor. — : not evaluated on that task (never counted as 0); "
+           + _FLAG + " : the entry breaks a ranking rule there (it is not ranked on that "
+           "task's page; its score still counts here).", "",
+           "**Aggregates** (Agarwal et al. 2021, *Deep reinforcement learning at the edge of "
+           "the statistical precipice*, with the `rliable` package): the median over the "
+           "agent's tasks of its mean score per task, and the interquartile mean (IQM) over "
+           "all its runs and tasks, each with a 95 % stratified-bootstrap interval [low, "
+           f"high] (runs resampled within each task; {BOOTSTRAP_REPS} resamples, seed "
+           f"{BOOTSTRAP_SEED}). An agent is aggregated **only over the tasks it has** "
+           "(column *tasks*): aggregates of agents with different task sets are not directly "
+           "comparable. An agent with one run per task (a deterministic agent, no training "
+           "seeds) has no run-to-run spread: its aggregate is shown without an interval. "
+           "Rows are ordered by IQM.", ""]
+    header = ["agent", *[f"{_esc(env_short(e))} ({_esc(t)})" for t, e in tasks], "tasks",
+              "median", "IQM"]
+    lines = ["| " + " | ".join(header) + " |",
+             "|---|" + "|".join("---:" for _ in header[1:]) + "|"]
+
+    def order(label):
+        a = aggs.get(label)
+        return (a is None, -a["iqm"].point if a else 0.0, label)
+
+    for label in sorted(per_label, key=order):
+        cells = [_esc(label)]
+        for _, env_id in tasks:
+            r = per_label[label].get(env_id)
+            if r is None:
+                cells.append("—")
+                continue
+            mean = r.stats[_SCORE][0]
+            text = "n/a" if mean is None else format(mean, ".1f")
+            text = f"[{text}]({page_name(env_id)}#{r.anchor})"
+            cells.append(text + (f" {_FLAG}" if r.flagged else ""))
+        a = aggs.get(label)
+        n = len(scores.get(label, {}))
+        cells += [str(n), _interval(a["median"]) if a else "—",
+                  _interval(a["iqm"]) if a else "—"]
+        lines.append("| " + " | ".join(cells) + " |")
+    out += [*lines, ""]
+    out += ["## Performance profiles", "",
+            f"[`{SUITE_PROFILE}`]({SUITE_PROFILE}): per track, the share of an agent's runs "
+            "(seeds × tasks) scoring above τ, against τ, with 95 % stratified-bootstrap bands "
+            "(rliable), for the agents evaluated on every task of the track (written by "
+            "`fblin-gym leaderboard` with the pages; the dashed line is the noise floor).", ""]
+    for track, envs in _track_tasks(tasks).items():
+        agents = [a for a, per in scores.items() if _profiled(per, envs)]
+        if agents:
+            out.append(f"- {_esc(_track_title(track, envs))}: "
+                       + ", ".join(_esc(a) for a in agents))
+    return "\n".join(out).rstrip() + "\n"
 
 
 RL_DOC = "../docs/rl.md#results"
