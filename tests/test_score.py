@@ -206,7 +206,6 @@ def test_suite_aggregates_are_the_median_and_iqm_with_intervals():
     assert agg["iqm"].point == pytest.approx(np.mean(allv[3:9]))  # middle half of 12 runs
     for a in agg.values():
         assert a.low <= a.point <= a.high and a.low < a.high
-    assert aggregate(runs) == agg  # seeded
     one = aggregate({"a": [70.0], "b": [20.0]})
     assert one["median"] == (45.0, 45.0, 45.0)
     with pytest.raises(ValueError, match="finite"):

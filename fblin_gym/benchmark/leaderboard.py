@@ -855,9 +855,10 @@ def _overview(rows: list[Row]) -> str:
            "(nonparametric distortion analysis with odd random-phase multisines; every figure "
            "is defined in [docs/protocol.md](../docs/protocol.md)) over the scoring band, "
            "and ranked by the linearisation score: 0 is open loop, 100 the sensor's noise "
-           "floor, both measured on the same seeds (the same order as D_tot, lower is "
-           "better). Entries whose scores differ by less than their combined uncertainty "
-           "share a rank (=). Every agent's scores over all tasks: [suite.md](suite.md).", "",
+           "floor, both measured on the same seeds (higher is better; on one task the "
+           "same order as D_tot). Entries whose scores differ by less than their combined "
+           "uncertainty share a rank (=). Every agent's scores over all tasks: "
+           "[suite.md](suite.md).", "",
            "**Ranking rules.** An entry is flagged " + _FLAG + " and not ranked (it is "
            "listed after the ranked entries) if any of these holds, judged on its mean over "
            "training seeds (the worst-seed column shows the seed of lowest score, and "
@@ -1039,7 +1040,7 @@ def suite_tasks(rows: list[Row]) -> list[tuple[str, str]]:
 def _suite_rows(rows: list[Row]) -> dict[str, dict[str, Row]]:
     """Label → env id → the row of that label on the env's main protocol."""
     out: dict[str, dict[str, Row]] = {}
-    for env_id in {r.env_id for r in rows}:
+    for env_id in sorted({r.env_id for r in rows}, key=_env_order):
         erows = [r for r in rows if r.env_id == env_id]
         proto = min({r.protocol for r in erows}, key=_protocol_order)
         for r in erows:

@@ -17,6 +17,7 @@ Needs the ``suite`` extra (``pip install -e ".[suite]"``: ``rliable``).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import warnings
 from collections.abc import Mapping, Sequence
@@ -42,6 +43,23 @@ def _rliable():
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError(f"the suite aggregates need rliable: {INSTALL_HINT}") from e
     return library, metrics
+
+
+@contextlib.contextmanager
+def _seeded():
+    """Seed the bootstrap; numpy's global generator restored afterwards.
+
+    rliable's stratified resampling draws from ``np.random`` (the global generator), not
+    from the ``random_state`` it passes on, so the seed goes there.
+    """
+    state = np.random.get_state()  # noqa: NPY002
+    np.random.seed(BOOTSTRAP_SEED)  # noqa: NPY002
+    try:
+        with warnings.catch_warnings():  # arch deprecates the RandomState rliable passes
+            warnings.simplefilter("ignore", FutureWarning)
+            yield
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
 
 
 def _median(metrics, *runs):
@@ -75,7 +93,7 @@ def aggregate(runs: Mapping[str, Sequence[float]]) -> dict[str, Aggregate]:
         ``{"median": Aggregate, "iqm": Aggregate}``.
     """
     key = []
-    for task, vals in runs.items():
+    for task, vals in sorted(runs.items()):  # the resampling order does not follow the caller
         a = tuple(float(v) for v in vals)
         if not a or not all(np.isfinite(a)):
             raise ValueError(f"runs[{task!r}] must hold at least one finite score, got {vals!r}")
@@ -95,8 +113,7 @@ def _aggregate(key: tuple) -> tuple:
         if all(a.size == 1 for a in arrays):  # no run-to-run spread to resample
             out[name] = Aggregate(point, point, point)
             continue
-        with warnings.catch_warnings():  # arch deprecates the RandomState rliable passes
-            warnings.simplefilter("ignore", FutureWarning)
+        with _seeded():
             _, ci = library.get_interval_estimates(
                 {"agent": arrays}, lambda *xs, fn=fn: np.atleast_1d(fn(metrics, *xs)),
                 reps=BOOTSTRAP_REPS, confidence_interval_size=CONFIDENCE,
@@ -140,8 +157,7 @@ def performance_profiles(scores: Mapping[str, Mapping[str, Sequence[float]]],
     tau = np.asarray(tau, dtype=np.float64)
     prof, cis = {}, {}
     for agent, arr in data.items():  # create_performance_profile, with a seeded bootstrap
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FutureWarning)
+        with _seeded():
             p, c = library.get_interval_estimates(
                 {agent: arr}, lambda x: library.score_distributions(x, tau),
                 reps=BOOTSTRAP_REPS, confidence_interval_size=CONFIDENCE,
