@@ -230,7 +230,7 @@ def test_page_names_are_sanitised_and_values_escaped():
     evil = "x|y</td><script>alert(1)</script>\n## injected"
     rec = _rec(evil, -50.0, env="user/Ev|l<b>-v0", config={"k": "a|b"})
     pages = render({"e.json": rec})
-    assert sorted(pages) == ["Ev_l_b_-v0.md", "README.md"]
+    assert sorted(pages) == ["Ev_l_b_-v0.md", "README.md", "suite.md"]
     for text in pages.values():
         assert "<script>" not in text and "</td>" not in text
         assert "\n## injected" not in text
