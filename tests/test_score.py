@@ -129,6 +129,10 @@ def test_forged_stored_score_is_ignored_and_refused():
     assert get_metric("score").value(forged) == pytest.approx(honest["score"])
     with pytest.raises(ValueError, match=r"summary\.scoring\.score"):
         sc.check_stored(forged, "forged.json")
+    from fblin_gym.benchmark.leaderboard import validate_record
+
+    with pytest.raises(ValueError, match=r"forged\.json: stored"):
+        validate_record(forged, "forged.json")  # the leaderboard refuses it
     ok = copy.deepcopy(rec)
     ok["summary"]["scoring"].update({k: honest[k] for k in ("score", "score_std")})
     sc.check_stored(ok)

@@ -53,7 +53,7 @@ from pathlib import Path
 from .._atomic import atomic_output
 from .metrics import get_metric, view
 from .results import RESULT_FORMAT, read_json
-from .score import record_scores
+from .score import check_stored, record_scores
 
 __all__ = [
     "LINEAR_DYNAMICS_TOLERANCE_DB",
@@ -194,6 +194,9 @@ def get_field(record: Mapping, path: str, default=_MISSING):
 def validate_record(record, where: str = "record") -> None:
     """Raise ``ValueError`` naming ``where`` if ``record`` lacks a :data:`REQUIRED_FIELDS` entry.
 
+    Also if it stores a linearisation score that differs from its recomputation from the
+    raw figures (:func:`~fblin_gym.benchmark.score.check_stored`).
+
     Parameters
     ----------
     record : dict
@@ -241,6 +244,7 @@ def validate_record(record, where: str = "record") -> None:
     w = record.get("wall_seconds")
     if w is not None and (isinstance(w, bool) or not isinstance(w, int | float)):
         raise ValueError(f"{where}: wall_seconds must be a number, got {w!r}")
+    check_stored(record, where)  # a stored score must be its recomputation (never read)
 
 
 def load_records(folder) -> dict[str, dict]:
