@@ -70,7 +70,9 @@ def register_spec(spec: TaskSpec, overwrite: bool = False) -> str:
 
 def register_all() -> None:
     """Register the built-in tasks (idempotent)."""
-    for spec in _builtin_specs():
+    from .frontier_plants import FRONTIER_PLANT_SPECS
+
+    for spec in (*_builtin_specs(), *FRONTIER_PLANT_SPECS):
         if spec.env_id not in gym.registry:
             register_spec(spec)
 

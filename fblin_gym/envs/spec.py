@@ -420,6 +420,9 @@ class TaskSpec:
         thesis model in :mod:`fblin_gym.ident.thesis_models` to re-score on the same data).
     description : str
         One line for listings.
+    track : str
+        ``"thesis"`` (the thesis' tasks), ``"robustness"`` or ``"frontier"`` (tasks beyond
+        the thesis, e.g. plants outside the PNLSS model class).
     """
 
     plant: Plant | None
@@ -445,6 +448,7 @@ class TaskSpec:
     robustness: RobustnessProtocol | None = None
     reference: Mapping = field(default_factory=dict)
     description: str = ""
+    track: str = "thesis"
 
     def __post_init__(self):
         self._resolve_plant()
@@ -465,6 +469,9 @@ class TaskSpec:
                 if not isinstance(p, cls):
                     raise TypeError(f"{name}[{k!r}] must be {what}")
         object.__setattr__(self, "tags", frozenset(self.tags))
+        if self.track not in ("thesis", "robustness", "frontier"):
+            raise ValueError(f"track must be 'thesis', 'robustness' or 'frontier', got "
+                             f"{self.track!r}")
         self._check_perturbation()
         self.substeps()  # a plant too stiff for dt is refused here, not at the first step
 

@@ -1,0 +1,121 @@
+"""Frontier tasks whose plants lie outside the PNLSS model class of the benchmark.
+
+``fblin_gym/DuffingHysteretic-v0``: the Duffing-v0 task with half of the linear spring
+replaced by a Bouc–Wen hysteretic element (:mod:`fblin_gym.systems.bouc_wen`; α = 0.5,
+A_bw = 1, n = 1, β = γ = 1000 1/m, so the hysteretic displacement saturates at 0.5 mm, about
+the task's RMS displacement).  The restoring force depends on the displacement's history,
+which no static output nonlinearity represents; the target is the small-amplitude plant
+(stiffness k = 500 N/m, the Duffing target).  Noise, rates, input, protocols and baseline
+tuning are those of ``fblin_gym/Duffing-v0``; every plant parameter is a ``gym.make``
+keyword (``gym.make("fblin_gym/DuffingHysteretic-v0", alpha=0.8)``).  Identification:
+Duffing-v0's protocols with model order 2 and basis ``[y², y³]`` (the mechanical order; the
+hysteretic state is what the model class lacks).
+
+Version history: v0 — initial release.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ..systems.bouc_wen import BoucWenPlant, bouc_wen, bouc_wen_rk4, rk4_bouc_wen_soa
+from ..systems.family import PlantFamily
+from ._kernels import (
+    I_CLIP,
+    I_U,
+    I_V,
+    I_YMEAS,
+    I_YREF,
+    I_YTRUE,
+    clip_inputs,
+    obs_row,
+    preview,
+    register_plant_kernel,
+    status_code,
+    tick,
+)
+from .duffing import DUFFING
+from .layout import IT_I, IT_K, IT_K_OUTER, IT_NCLIP, IT_NOISE, IT_T, ST_U_PREV, ST_Y_FB, ST_Y_MEAS
+
+__all__ = ["BOUC_WEN_FAMILY", "DUFFING_HYSTERETIC", "FRONTIER_PLANT_SPECS", "bouc_wen_kernel",
+           "step_bouc_wen"]
+
+
+@njit(cache=True)
+def step_bouc_wen(plant, consts, state, io):
+    """One agent sample of a batch of Bouc–Wen plants (RK4, ZOH input).
+
+    Same calling convention, bundles and return code as
+    :func:`fblin_gym.envs._kernels.step_lure` with a
+    :class:`~fblin_gym.systems.bouc_wen.BoucWenRK4` plant; the output is the displacement
+    ``XS[0]``.
+    """
+    Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal = consts
+    XS, XR, ST, IT, V, YR, NB = state
+    U, active, OBS, REW, TERM, TRUNC, INFO, UE, _, FIN = io
+    if not clip_inputs(U, u_max, UE, INFO):
+        return -1
+    tmp = np.empty(XR.shape[1])
+    inv_scale = 1.0 / y_scale
+    rk4_bouc_wen_soa(plant, XS, UE, active, FIN)
+    # the bookkeeping of envs/_kernels.py::step_lure_kernel, kept in step with it
+    for b in range(XS.shape[1]):
+        if not active[b]:
+            continue
+        u = UE[b]
+        if INFO[I_CLIP, b] > 0.0:
+            IT[b, IT_NCLIP] += 1
+        y = XS[0, b]
+        t = IT[b, IT_T]
+        i = IT[b, IT_I]
+        k = IT[b, IT_K_OUTER]
+        v = V[k, b] if k < IT[b, IT_K] else 0.0
+        y_ref = YR[b, i]
+        e = (y - y_ref) * inv_scale
+        t += 1
+        IT[b, IT_T] = t
+        i = tick(IT, b, i, k, np_max)
+        if i == 0:
+            k_new = k + 1
+            v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+            preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
+        ym = y + noise_std * NB[IT[b, IT_NOISE], b]
+        IT[b, IT_NOISE] += 1
+        ST[b, ST_U_PREV] = u
+        ST[b, ST_Y_MEAS] = ym
+        ST[b, ST_Y_FB] = ym
+        unsafe = (not FIN[b]) or abs(y) > y_max
+        TERM[b] = unsafe
+        TRUNC[b] = t >= IT[b, IT_K] * np_max
+        REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
+        INFO[I_YTRUE, b] = y
+        INFO[I_YMEAS, b] = ym
+        INFO[I_YREF, b] = y_ref
+        INFO[I_V, b] = v
+        INFO[I_U, b] = u
+        obs_row(b, state, np_max, ideal, OBS)
+    return status_code(IT, NB, 1, TERM, TRUNC)
+
+
+def bouc_wen_kernel(spec):
+    """``(step_bouc_wen, BoucWenRK4, 1, step_bouc_wen)`` for a :class:`BoucWenPlant` spec."""
+    return step_bouc_wen, bouc_wen_rk4(spec.plant, spec.dt, spec.substeps()), 1, step_bouc_wen
+
+
+register_plant_kernel(BoucWenPlant, bouc_wen_kernel)
+
+BOUC_WEN_FAMILY = PlantFamily("duffing-bouc-wen", bouc_wen, {
+    "m": 1.0, "c": 1.0, "k": 500.0, "kq": 5e4, "kc": 1e8, "alpha": 0.5, "A_bw": 1.0,
+    "beta": 1000.0, "gamma": 1000.0, "n": 1.0})
+
+DUFFING_HYSTERETIC = DUFFING.replace(
+    plant=None, family=BOUC_WEN_FAMILY, plant_params={},
+    env_id="fblin_gym/DuffingHysteretic-v0",
+    ident={k: p.replace(order=2, basis=DUFFING.model_basis()) for k, p in DUFFING.ident.items()},
+    default_model=None, reference={}, track="frontier",
+    tags={"frontier", "realistic", "duffing", "hysteretic"},
+    description="Duffing oscillator on a Bouc–Wen hysteretic spring, noisy displacement only")
+
+FRONTIER_PLANT_SPECS = (DUFFING_HYSTERETIC,)
+"""The tasks of this module, in registration order."""
