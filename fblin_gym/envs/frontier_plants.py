@@ -113,7 +113,7 @@ DUFFING_HYSTERETIC = DUFFING.replace(
     plant=None, family=BOUC_WEN_FAMILY, plant_params={},
     env_id="fblin_gym/DuffingHysteretic-v0",
     ident={k: p.replace(order=2, basis=DUFFING.model_basis()) for k, p in DUFFING.ident.items()},
-    default_model=None, reference={}, track="frontier",
+    default_model="data/models/duffing_hysteretic_pnlss.json", reference={}, track="frontier",
     tags={"frontier", "realistic", "duffing", "hysteretic"},
     description="Duffing oscillator on a Bouc–Wen hysteretic spring, noisy displacement only")
 
