@@ -20,7 +20,9 @@ import numpy as np
 from numba import njit
 
 from ..systems.bouc_wen import BoucWenPlant, bouc_wen, bouc_wen_rk4, rk4_bouc_wen_soa
+from ..systems.deadzone import DeadZonePlant, dead_zone, dead_zone_duffing, dead_zone_rk4
 from ..systems.family import PlantFamily
+from ..systems.simulate import rk4_hold_soa
 from ._kernels import (
     I_CLIP,
     I_U,
@@ -38,8 +40,9 @@ from ._kernels import (
 from .duffing import DUFFING
 from .layout import IT_I, IT_K, IT_K_OUTER, IT_NCLIP, IT_NOISE, IT_T, ST_U_PREV, ST_Y_FB, ST_Y_MEAS
 
-__all__ = ["BOUC_WEN_FAMILY", "DUFFING_HYSTERETIC", "FRONTIER_PLANT_SPECS", "bouc_wen_kernel",
-           "step_bouc_wen"]
+__all__ = ["BOUC_WEN_FAMILY", "DEAD_ZONE_FAMILY", "DUFFING_DEADZONE", "DUFFING_HYSTERETIC",
+           "FRONTIER_PLANT_SPECS", "bouc_wen_kernel", "dead_zone_kernel", "step_bouc_wen",
+           "step_dead_zone"]
 
 
 @njit(cache=True)
@@ -105,6 +108,79 @@ def bouc_wen_kernel(spec):
 
 register_plant_kernel(BoucWenPlant, bouc_wen_kernel)
 
+@njit(cache=True)
+def step_dead_zone(plant, consts, state, io):
+    """One agent sample of a batch of Lur'e plants behind an actuator dead zone.
+
+    Same calling convention, bundles and return code as
+    :func:`fblin_gym.envs._kernels.step_lure` with a
+    :class:`~fblin_gym.systems.deadzone.DeadZoneRK4` plant: the clipped command (observed
+    as ``u_prev``, reported as ``info["u"]``) passes the dead zone, then the inner plant is
+    integrated with :func:`~fblin_gym.systems.rk4_hold_soa`.
+    """
+    inner, width = plant
+    Cp, Dp = inner.C, inner.D
+    Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal = consts
+    XS, XR, ST, IT, V, YR, NB = state
+    U, active, OBS, REW, TERM, TRUNC, INFO, UE, _, FIN = io
+    if not clip_inputs(U, u_max, UE, INFO):
+        return -1
+    n, nb = XS.shape
+    UA = np.empty(nb)
+    for b in range(nb):
+        UA[b] = dead_zone(UE[b], width)
+    rk4_hold_soa(inner, XS, UA, 0, nb, active, FIN)
+    tmp = np.empty(XR.shape[1])
+    inv_scale = 1.0 / y_scale
+    # the bookkeeping of envs/_kernels.py::step_lure_kernel, kept in step with it
+    for b in range(nb):
+        if not active[b]:
+            continue
+        u = UE[b]
+        if INFO[I_CLIP, b] > 0.0:
+            IT[b, IT_NCLIP] += 1
+        y = Dp * UA[b]
+        for a in range(n):
+            y += Cp[a] * XS[a, b]
+        t = IT[b, IT_T]
+        i = IT[b, IT_I]
+        k = IT[b, IT_K_OUTER]
+        v = V[k, b] if k < IT[b, IT_K] else 0.0
+        y_ref = YR[b, i]
+        e = (y - y_ref) * inv_scale
+        t += 1
+        IT[b, IT_T] = t
+        i = tick(IT, b, i, k, np_max)
+        if i == 0:
+            k_new = k + 1
+            v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+            preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
+        ym = y + noise_std * NB[IT[b, IT_NOISE], b]
+        IT[b, IT_NOISE] += 1
+        ST[b, ST_U_PREV] = u
+        ST[b, ST_Y_MEAS] = ym
+        ST[b, ST_Y_FB] = ym
+        unsafe = (not FIN[b]) or abs(y) > y_max
+        TERM[b] = unsafe
+        TRUNC[b] = t >= IT[b, IT_K] * np_max
+        REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
+        INFO[I_YTRUE, b] = y
+        INFO[I_YMEAS, b] = ym
+        INFO[I_YREF, b] = y_ref
+        INFO[I_V, b] = v
+        INFO[I_U, b] = u
+        obs_row(b, state, np_max, ideal, OBS)
+    return status_code(IT, NB, 1, TERM, TRUNC)
+
+
+def dead_zone_kernel(spec):
+    """``(step_dead_zone, DeadZoneRK4, 1, step_dead_zone)`` for a :class:`DeadZonePlant`."""
+    return (step_dead_zone, dead_zone_rk4(spec.plant, spec.dt, spec.substeps()), 1,
+            step_dead_zone)
+
+
+register_plant_kernel(DeadZonePlant, dead_zone_kernel)
+
 BOUC_WEN_FAMILY = PlantFamily("duffing-bouc-wen", bouc_wen, {
     "m": 1.0, "c": 1.0, "k": 500.0, "kq": 5e4, "kc": 1e8, "alpha": 0.5, "A_bw": 1.0,
     "beta": 1000.0, "gamma": 1000.0, "n": 1.0})
@@ -117,5 +193,14 @@ DUFFING_HYSTERETIC = DUFFING.replace(
     tags={"frontier", "realistic", "duffing", "hysteretic"},
     description="Duffing oscillator on a Bouc–Wen hysteretic spring, noisy displacement only")
 
-FRONTIER_PLANT_SPECS = (DUFFING_HYSTERETIC,)
+DEAD_ZONE_FAMILY = PlantFamily("duffing-deadzone", dead_zone_duffing, {
+    "m": 1.0, "c": 1.0, "k": 500.0, "kq": 5e4, "kc": 1e8, "width": 0.05})
+
+DUFFING_DEADZONE = DUFFING.replace(
+    plant=None, family=DEAD_ZONE_FAMILY, plant_params={},
+    env_id="fblin_gym/DuffingDeadzone-v0", default_model=None, reference={},
+    track="frontier", tags={"frontier", "realistic", "duffing", "deadzone"},
+    description="Duffing oscillator behind a 0.05 N actuator dead zone, noisy displacement only")
+
+FRONTIER_PLANT_SPECS = (DUFFING_HYSTERETIC, DUFFING_DEADZONE)
 """The tasks of this module, in registration order."""
