@@ -171,3 +171,58 @@ def test_hysteretic_family_keywords_and_bad_parameters():
         bouc_wen(beta=100.0, gamma=500.0)
     with pytest.raises(ValueError, match="track"):
         env_spec(HYST).replace(track="bogus")
+
+
+DZ = "fblin_gym/DuffingDeadzone-v0"
+
+
+def test_dead_zone_plant_matches_solve_ivp_on_the_dead_zoned_input():
+    spec = env_spec(DZ)
+    p = spec.plant
+    w = p.width
+    u = _task_input()
+    env = gym.make(DZ, n_points=len(u) // spec.np_max).unwrapped
+    env.reset(seed=0)
+    y_env = np.array([env.step(np.array([x]))[4]["y_true"] for x in u])
+
+    def rhs(uk):
+        ua = np.sign(uk) * max(abs(uk) - w, 0.0)  # the dead zone on the held input
+
+        def f(_t, x):  # m ÿ + c ẏ + k y + kq y² + kc y³ = u_act (Table 3.1)
+            y, v = x
+            return [v, ua - 1.0 * v - 500.0 * y - 5e4 * y ** 2 - 1e8 * y ** 3]
+        return f
+
+    y_ref, _ = _ivp_zoh(rhs, u, spec.dt, [0.0, 0.0])
+    scale = np.sqrt(np.mean(y_ref ** 2))
+    # the environment's y_true at t is the output after sample t: compare y_ref[1:]
+    assert np.max(np.abs(y_env[:-1] - y_ref[1:])) <= 1e-7 * scale
+    # the dead zone matters: the plant without it is far off
+    y_free, _ = _ivp_zoh(lambda uk: rhs(uk + np.sign(uk) * w), u, spec.dt, [0.0, 0.0])
+    assert np.max(np.abs(y_free - y_ref)) > 0.1 * scale
+
+
+def test_dead_zone_width_against_the_task_input():
+    spec = env_spec(DZ)
+    u = _task_input(4000)
+    w = spec.plant.width
+    assert w == 0.05
+    # the width is ≈ 0.4 of the task's input RMS (0.12 N): about a third of the commands
+    # of the open loop fall inside it
+    assert np.std(u) == pytest.approx(0.12, rel=0.05)
+    assert 0.25 < np.mean(np.abs(u) < w) < 0.4
+
+
+def test_dead_zone_env_is_deterministic_and_observes_the_command():
+    spec = env_spec(DZ)
+    assert spec.track == "frontier" and spec.plant.exact_lure is False
+    env = gym.make(DZ, n_points=40).unwrapped
+    u = np.repeat(env.task_signal, spec.np_max) * 0.3  # mostly inside the dead zone
+    a = _meas(env, 3, u)
+    assert np.array_equal(a, _meas(env, 3, u))
+    env.reset(seed=3)
+    info = env.step(np.array([0.04]))[4]
+    assert info["u"] == 0.04 and info["y_true"] == 0.0  # commanded, not actuated
+    assert gym.make(DZ, width=0.1).unwrapped.task_spec.plant.width == 0.1
+    with pytest.raises(ValueError, match="width"):
+        gym.make(DZ, width=-1.0)
