@@ -198,7 +198,8 @@ DEAD_ZONE_FAMILY = PlantFamily("duffing-deadzone", dead_zone_duffing, {
 
 DUFFING_DEADZONE = DUFFING.replace(
     plant=None, family=DEAD_ZONE_FAMILY, plant_params={},
-    env_id="fblin_gym/DuffingDeadzone-v0", default_model=None, reference={},
+    env_id="fblin_gym/DuffingDeadzone-v0",
+    default_model="data/models/duffing_deadzone_pnlss.json", reference={},
     track="frontier", tags={"frontier", "realistic", "duffing", "deadzone"},
     description="Duffing oscillator behind a 0.05 N actuator dead zone, noisy displacement only")
 
