@@ -12,6 +12,7 @@ import fblin_gym  # noqa: F401  (registers the tasks)
 from fblin_gym.envs import env_spec
 from fblin_gym.systems import zoh
 from fblin_gym.systems.bouc_wen import BoucWenPlant, bouc_wen, simulate_bouc_wen
+from fblin_gym.systems.deadzone import simulate_dead_zone
 
 HYST = "fblin_gym/DuffingHysteretic-v0"
 
@@ -193,6 +194,9 @@ def test_dead_zone_plant_matches_solve_ivp_on_the_dead_zoned_input():
             return [v, ua - 1.0 * v - 500.0 * y - 5e4 * y ** 2 - 1e8 * y ** 3]
         return f
 
+    # the kernel maps the command, then runs the Lur'e RK4: bitwise simulate() of the map
+    assert np.array_equal(y_env[:-1], simulate_dead_zone(p, u, spec.dt,
+                                                         n_sub=spec.substeps())[1:])
     y_ref, _ = _ivp_zoh(rhs, u, spec.dt, [0.0, 0.0])
     scale = np.sqrt(np.mean(y_ref ** 2))
     # the environment's y_true at t is the output after sample t: compare y_ref[1:]
