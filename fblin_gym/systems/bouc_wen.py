@@ -20,7 +20,8 @@ output nonlinearity ``ζ(y)`` (the PNLSS model class of the benchmark) represent
 Defaults: the Duffing oscillator of thesis Table 3.1 (m = 1 kg, c = 1 N s/m, k = 500 N/m,
 kq = 5e4 N/m², kc = 1e8 N/m³) with half of its linear stiffness hysteretic (α = 0.5), A_bw = 1,
 n = 1 and β = γ = 1000 1/m, so ``z_max = 0.5 mm``: the Duffing task's displacement has an
-RMS of ≈ 0.37 mm and peaks of ≈ 1.2 mm, so its loops open across the whole range it covers
+RMS of ≈ 0.37 mm and peaks of ≈ 1.2 mm on the Duffing plant (≈ 0.25 mm and 0.8 mm on this
+one, whose loops dissipate), so the loops open across the whole range the task covers
 (at 1 mm the hysteretic force saturates at 0.125 N, the size of the input's RMS).  With
 β = γ the spring unloads elastically (stiffness k A_bw) and yields on loading.
 
