@@ -425,7 +425,9 @@ class TaskSpec:
     description : str
         One line for listings.
     track : str
-        The suite track the task belongs to (:data:`TRACKS`).
+        The suite track the task belongs to (:data:`TRACKS`): ``"thesis"`` (the thesis'
+        tasks), ``"robustness"`` (perturbed plants) or ``"frontier"`` (tasks beyond the
+        thesis, e.g. plants outside the PNLSS model class).
     """
 
     plant: Plant | None
