@@ -233,3 +233,16 @@ def test_task_track_is_validated():
     assert env_spec("fblin_gym/DuffingPerturbed-v0").track == "robustness"
     with pytest.raises(ValueError, match="track must be one of"):
         env_spec("fblin_gym/Duffing-v0").replace(track="arcade")
+
+
+def test_the_printed_summary_shows_the_score():
+    """`fblin-gym evaluate` prints the band's score with its uncertainty in both conventions."""
+    from fblin_gym.benchmark.results import format_record
+
+    rec = copy.deepcopy(json.loads((RESULTS / "Duffing-v0__mpc-ukf-robust.json").read_text()))
+    scores = sc.record_scores(rec)
+    rec["summary"]["scoring"].update(scores)
+    text = format_record(rec)
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("score "))
+    assert f"{scores['score']:.1f} ± {scores['score_std']:.1f} (power mean)" in line
+    assert 90 <= scores["score"] <= 110

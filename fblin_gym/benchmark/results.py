@@ -127,6 +127,13 @@ def _figure(rec: dict, metric) -> str:
     return f"{metric.label} {value}" + (f" {metric.unit}" if metric.unit else "")
 
 
+def _score(block: dict, key: str) -> str:
+    """``S ± u`` of a band block's score (``key``: ``score`` or ``score_dbmean``)."""
+    v, u = block.get(key), block.get(f"{key}_std")
+    if v is None:
+        return "n/a"
+    return f"{v:.1f}" + (f" ± {u:.1f}" if u is not None else "")
+
 def format_record(rec: dict) -> str:
     """Human-readable summary table of a result record (what ``fblin-gym evaluate`` prints)."""
     p = rec["protocol"]
@@ -166,6 +173,10 @@ def format_record(rec: dict) -> str:
                              f"{_fmt(s.get('suppression_tot_dbmean'))}            "
                              "(mean of per-line dB)")
         lines.append(f"    linear-dynamics deviation {s['linear_dynamics_deviation_db']:.2f} dB")
+        if s.get("score") is not None:
+            lines.append(f"    score {_score(s, 'score')} (power mean)   "
+                         f"{_score(s, 'score_dbmean')} (mean of per-line dB)   "
+                         "0 = open loop, 100 = noise floor")
     lines.append("  " + "   ".join(_figure(rec, mt) for mt in view("summary")))
     if "table_3_3" in m:
         t = m["table_3_3"]
