@@ -4,8 +4,8 @@ The physics lives in :mod:`fblin_gym.systems`; these kernels only sequence one a
 sample for a batch of independent environments so that the single and the vector
 environment run the very same code (and therefore agree bitwise).
 
-Arguments
----------
+Kernel arguments
+----------------
 A step kernel takes four named tuples, ``kernel(plant, consts, state, io)``:
 
 - ``plant``: the plant's arrays, one bundle type per plant kind
