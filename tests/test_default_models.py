@@ -1,9 +1,13 @@
-"""The committed default models reproduce bitwise from the command that made them.
+"""The committed default models are what their own identification command gives today.
 
 Each task's default model file (``fblin_gym/data/models``) stores its identification
-protocol and seed; identifying the task again with them must give exactly the committed
-matrices and fit figures (the refactors of the kernels, the spec and the FRF keep every
-number). Thesis-size identifications take a minute each, so the test is slow.
+protocol and seed; identifying the task again with them must give the committed model.
+The files were written by an earlier version of the subspace step (it kept r = 7 block rows
+where today's selection keeps 9 on the Duffing data), so they agree with a fresh fit to the
+identification's own accuracy, not to the bit: the matrices to 1e-6 of their scale (5e-8
+measured) and the validation errors to 1e-4 percentage points (1e-6 measured). Records
+name their model by its SHA-256, so replacing a file would orphan every record made with
+it. Thesis-size identifications take a minute each, so the test is slow.
 """
 
 import json
@@ -15,9 +19,7 @@ import pytest
 from fblin_gym import env_spec
 from fblin_gym.benchmark.identification import identify_task
 from fblin_gym.envs import benchmark_ids
-from fblin_gym.ident.io import model_to_dict
-
-ROOT = Path(__file__).resolve().parents[1]
+from fblin_gym.ident.io import load_model, model_to_dict
 
 
 def _tasks_with_committed_models():
@@ -37,14 +39,19 @@ def _tasks_with_committed_models():
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("env_id", "path"), _tasks_with_committed_models())
-def test_default_model_reidentifies_bitwise(env_id, path):
+def test_default_model_is_reidentified(env_id, path):
     committed = json.loads(path.read_text())
     data = committed["meta"]["data"]
-    proto = data["protocol"]
-    model, _, _ = identify_task(env_spec(env_id), quick=proto["name"] == "quick",
+    model, _, _ = identify_task(env_spec(env_id), quick=data["protocol"]["name"] == "quick",
                                 seed=data["seed"], progress=False)
     fresh = model_to_dict(model)
-    for key in ("order", "exponents", "dt", "A", "B", "C", "D", "E"):
+    assert fresh["order"] == committed["order"] and fresh["dt"] == committed["dt"]
+    assert model.basis.labels == load_model(path).basis.labels
+    for key in ("A", "B", "C", "D", "E"):
         a, b = np.asarray(fresh[key], dtype=float), np.asarray(committed[key], dtype=float)
-        assert a.shape == b.shape and np.array_equal(a, b), f"{path.name}: {key} differs"
-    assert fresh["fit"] == committed["fit"], f"{path.name}: fit figures differ"
+        assert a.shape == b.shape, f"{path.name}: {key} shape"
+        scale = max(np.max(np.abs(b)), 1e-300)
+        assert np.max(np.abs(a - b)) <= 1e-6 * scale, f"{path.name}: {key} differs"
+    for key in ("err_bla_pct", "err_nl_pct"):
+        assert abs(fresh["fit"][key] - committed["fit"][key]) <= 1e-4, f"{path.name}: {key}"
+    assert fresh["fit"]["accepted"] and committed["fit"]["accepted"]
