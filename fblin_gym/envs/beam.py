@@ -85,8 +85,8 @@ from .spec import (
 )
 from .tasks import TaskDefaults
 
-__all__ = ["BEAM", "BEAM_IDEAL", "BEAM_PERTURBED", "BEAM_TASK", "beam_kernel", "step_beam",
-           "step_beam_rows"]
+__all__ = ["BEAM", "BEAM_IDEAL", "BEAM_PERTURBED", "BEAM_TASK", "BEAM_WIDE", "beam_kernel",
+           "step_beam", "step_beam_rows"]
 
 
 @njit(cache=True)
@@ -362,6 +362,21 @@ BEAM_PERTURBED = BEAM.replace(
     env_id="fblin_gym/BeamPerturbed-v0", perturbation=PERTURBATION,
     robustness=RobustnessProtocol(base="thesis", n_random=8, seed=2024,
                                   corners=({"kc": 0.8}, {"kc": 1.2})),
-    tags={"robustness", "realistic", "beam", "perturbed"},
+    tags={"robustness", "realistic", "beam", "perturbed"}, track="robustness",
     description="Beam-v0 with kc ±20 %, mode frequencies ±5 %, damping ±20 % drawn at every "
                 "reset")
+
+WIDE_RMS = 0.02
+"""BeamWide-v0 multisine RMS [V] (4/3 of Beam-v0's): the level at which the wide band is not
+solved by the reference baseline (at 0.015 V it sits on the noise floor over (0, 50] Hz)."""
+
+BEAM_WIDE = BEAM.replace(
+    env_id="fblin_gym/BeamWide-v0", track="frontier", tags={"frontier", "realistic", "beam"},
+    protocols={k: p.replace(band=(0.0, 50.0)) for k, p in PROTOCOLS.items()}, reference={},
+    task=BEAM_TASK.replace(rms=WIDE_RMS),
+    ident={k: p.replace(rms=WIDE_RMS) for k, p in IDENT.items()},
+    default_model="data/models/beam_wide_pnlss.json",
+    description="Beam-v0 at 0.02 V RMS scored over (0, 50] Hz, the first flexible mode "
+                "included")
+"""Frontier track: the scoring band holds the first flexible mode (38.7 Hz), which the
+digital spring's one-sample delay destabilises at large displacements."""

@@ -46,8 +46,8 @@ from .spec import (
 )
 from .tasks import TaskDefaults
 
-__all__ = ["DUFFING", "DUFFING_FEEDTHROUGH", "DUFFING_IDEAL", "DUFFING_PERTURBED",
-           "DUFFING_TASK"]
+__all__ = ["DUFFING", "DUFFING_FEEDTHROUGH", "DUFFING_IDEAL", "DUFFING_LOW_NOISE",
+           "DUFFING_PERTURBED", "DUFFING_STRONG", "DUFFING_TASK", "DUFFING_WIDE"]
 
 DUFFING_TASK = TaskDefaults(fs_outer=100.0, n_points=4000, rms=0.12, f_max=None, n_f=4,
                             n_periods=1, lines_seed=0, sine_amplitude=0.5, sine_frequency=2.0)
@@ -94,5 +94,43 @@ DUFFING_PERTURBED = DUFFING.replace(
     env_id="fblin_gym/DuffingPerturbed-v0", perturbation=PERTURBATION,
     robustness=RobustnessProtocol(base="thesis", n_random=8, seed=2024,
                                   corners=({"kc": 0.8}, {"kc": 1.2})),
-    tags={"robustness", "realistic", "duffing", "perturbed"},
+    tags={"robustness", "realistic", "duffing", "perturbed"}, track="robustness",
     description="Duffing-v0 with kc, kq ±20 % and k, c ±10 % drawn at every reset")
+
+# -- frontier track: variants the reference baseline has not solved -----------------------
+
+STRONG_RMS = 0.4
+"""DuffingStrong-v0 multisine RMS [N]: 3.3× the default and 1.8× the thesis' largest level
+(0.22 N); the linear target then reaches ≈ 1.2 mm RMS, ≈ 4 mm peak, where the cubic force
+kc·y² rivals and exceeds the linear spring (see the module's frontier notes)."""
+
+LOW_NOISE = 3.8e-8
+"""Sensor noise of DuffingLowNoise-v0 and DuffingWide-v0 [m]: 100× below Duffing-v0's."""
+
+
+def _frontier(name: str, protocols: dict, description: str, **changes):
+    return DUFFING.replace(
+        env_id=f"fblin_gym/{name}", protocols=protocols, track="frontier",
+        tags={"frontier", "realistic", "duffing"}, reference={}, description=description,
+        **changes)
+
+
+def _protocols(band: tuple[float, float], rms: float | None = None) -> dict:
+    return {"thesis": PROTOCOLS["thesis"].replace(band=band, rms=rms),
+            "quick": PROTOCOLS["quick"].replace(band=band, rms=rms)}
+
+
+DUFFING_STRONG = _frontier(
+    "DuffingStrong-v0", _protocols((0.0, 14.0)),
+    "Duffing-v0 driven at 0.4 N RMS: the cubic force rivals the linear spring",
+    task=DUFFING_TASK.replace(rms=STRONG_RMS),
+    ident={k: p.replace(rms=STRONG_RMS) for k, p in IDENT.items()},
+    default_model="data/models/duffing_strong_pnlss.json")
+DUFFING_WIDE = _frontier(
+    "DuffingWide-v0", _protocols((0.0, 50.0)),
+    "Duffing-v0 scored over every excited line, (0, 50] Hz, with a 100× quieter sensor",
+    noise_std=LOW_NOISE, default_model="data/models/duffing_wide_pnlss.json")
+DUFFING_LOW_NOISE = _frontier(
+    "DuffingLowNoise-v0", _protocols((0.0, 14.0)),
+    "Duffing-v0 with a 100× quieter sensor (σ = 3.8e-8 m)",
+    noise_std=LOW_NOISE, default_model="data/models/duffing_lownoise_pnlss.json")

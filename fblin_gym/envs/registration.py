@@ -29,12 +29,20 @@ VECTOR_ENTRY_POINT = "fblin_gym.envs.core:LureVectorEnv"
 
 
 def _builtin_specs() -> tuple[TaskSpec, ...]:
-    from .beam import BEAM, BEAM_IDEAL, BEAM_PERTURBED
-    from .duffing import DUFFING, DUFFING_FEEDTHROUGH, DUFFING_IDEAL, DUFFING_PERTURBED
+    from .beam import BEAM, BEAM_IDEAL, BEAM_PERTURBED, BEAM_WIDE
+    from .duffing import (
+        DUFFING,
+        DUFFING_FEEDTHROUGH,
+        DUFFING_IDEAL,
+        DUFFING_LOW_NOISE,
+        DUFFING_PERTURBED,
+        DUFFING_STRONG,
+        DUFFING_WIDE,
+    )
 
     # registration order = benchmark order on the leaderboards
     return (DUFFING, DUFFING_IDEAL, DUFFING_FEEDTHROUGH, BEAM, BEAM_IDEAL, DUFFING_PERTURBED,
-            BEAM_PERTURBED)
+            BEAM_PERTURBED, DUFFING_STRONG, DUFFING_WIDE, DUFFING_LOW_NOISE, BEAM_WIDE)
 
 
 def register_spec(spec: TaskSpec, overwrite: bool = False) -> str:

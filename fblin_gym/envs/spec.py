@@ -419,6 +419,9 @@ class TaskSpec:
         thesis model in :mod:`fblin_gym.ident.thesis_models` to re-score on the same data).
     description : str
         One line for listings.
+    track : str
+        The leaderboard track: ``"thesis"`` (the thesis' tasks), ``"robustness"`` (perturbed
+        plants) or ``"frontier"`` (tasks the reference baseline has not solved).
     """
 
     plant: Plant | None
@@ -444,6 +447,7 @@ class TaskSpec:
     robustness: RobustnessProtocol | None = None
     reference: Mapping = field(default_factory=dict)
     description: str = ""
+    track: str = "thesis"
 
     def __post_init__(self):
         self._resolve_plant()
@@ -464,6 +468,9 @@ class TaskSpec:
                 if not isinstance(p, cls):
                     raise TypeError(f"{name}[{k!r}] must be {what}")
         object.__setattr__(self, "tags", frozenset(self.tags))
+        tracks = ("thesis", "robustness", "frontier")
+        if self.track not in tracks:
+            raise ValueError(f"track must be one of {list(tracks)}, got {self.track!r}")
         self._check_perturbation()
         self.substeps()  # a plant too stiff for dt is refused here, not at the first step
 
