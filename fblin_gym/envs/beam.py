@@ -16,6 +16,8 @@ output: displacement [m].  Between sensor samples the plant is linear and is ste
                                  linear part is observed (y = q₁ + q₂)
 ``fblin_gym/BeamPerturbed-v0``   Beam-v0 whose plant is drawn at every reset: kc ±20 %,
                                  mode frequencies ±5 %, damping ±20 %
+``fblin_gym/BeamWide-v0``        frontier: Beam-v0 at 0.02 V RMS scored over (0, 50] Hz
+                                 (docs/protocol.md, "The frontier track")
 ===============================  ========================================================
 
 Rates: agent 512 Hz, outer input held for 5 samples (102.4 Hz).  The observation at agent

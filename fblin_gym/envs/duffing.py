@@ -14,6 +14,10 @@ output displacement y [m].  Every parameter is a ``gym.make`` keyword
 ``fblin_gym/DuffingPerturbed-v0``     Duffing-v0 whose plant is drawn at every reset: kc, kq
                                       ±20 %, k, c ±10 % (uniform); agents see the nominal
                                       plant; the target is the drawn plant's linear part
+``fblin_gym/DuffingStrong-v0``        frontier: Duffing-v0 driven at 0.4 N RMS (the cubic
+                                      force rivals the linear spring)
+``fblin_gym/DuffingWide-v0``          frontier: scored over (0, 50] Hz, sensor σ = 3.8e-9 m
+``fblin_gym/DuffingLowNoise-v0``      frontier: Duffing-v0 with a sensor σ = 3.8e-9 m
 ====================================  ========================================================
 
 Rates: agent 1000 Hz, outer input held for 10 samples (100 Hz).  Action: plant input
@@ -28,6 +32,10 @@ Identification: 20 realisations × 5 periods of 40 000 samples of a full multisi
 RMS, every line up to 50 Hz (thesis 3.2.1); quick — 6 × 3 periods of 10 000 samples; model
 order and basis from the plant (n = 2, ζ = [y², y³]).  Baseline tuning (Table 3.2):
 Q = 1e12, R_Δ = 1, Q_UKF = 0.05·R_UKF·I.
+
+Frontier track (``track="frontier"``; why each is hard: docs/protocol.md, "The frontier
+track"): tasks on which the reference baseline is not on the noise floor, each with its own
+identified default model.
 
 Version history: v0 — initial release.
 """
@@ -104,8 +112,10 @@ STRONG_RMS = 0.4
 (0.22 N); the linear target then reaches ≈ 1.2 mm RMS, ≈ 4 mm peak, where the cubic force
 kc·y² rivals and exceeds the linear spring (see the module's frontier notes)."""
 
-LOW_NOISE = 3.8e-8
-"""Sensor noise of DuffingLowNoise-v0 and DuffingWide-v0 [m]: 100× below Duffing-v0's."""
+LOW_NOISE = 3.8e-9
+"""Sensor noise of DuffingLowNoise-v0 and DuffingWide-v0 [m]: 1000× below Duffing-v0's (at
+100× below, mpc-ukf-robust came within 7.2 dB (LowNoise) and 2.9 dB (Wide) of the noise
+floor: solved)."""
 
 
 def _frontier(name: str, protocols: dict, description: str, **changes):
@@ -128,9 +138,9 @@ DUFFING_STRONG = _frontier(
     default_model="data/models/duffing_strong_pnlss.json")
 DUFFING_WIDE = _frontier(
     "DuffingWide-v0", _protocols((0.0, 50.0)),
-    "Duffing-v0 scored over every excited line, (0, 50] Hz, with a 100× quieter sensor",
+    "Duffing-v0 scored over every excited line, (0, 50] Hz, with a 1000× quieter sensor",
     noise_std=LOW_NOISE, default_model="data/models/duffing_wide_pnlss.json")
 DUFFING_LOW_NOISE = _frontier(
     "DuffingLowNoise-v0", _protocols((0.0, 14.0)),
-    "Duffing-v0 with a 100× quieter sensor (σ = 3.8e-8 m)",
+    "Duffing-v0 with a 1000× quieter sensor (σ = 3.8e-9 m)",
     noise_std=LOW_NOISE, default_model="data/models/duffing_lownoise_pnlss.json")
