@@ -288,7 +288,8 @@ def test_entries_are_consistent():
     keys = [(e.env_id, e.label) for e in entries]
     assert len(keys) == len(set(keys))
     robust_ids = set(registered_ids("robustness"))
-    assert {e.env_id for e in entries} == set(benchmark_ids()) | robust_ids
+    frontier_ids = set(registered_ids("frontier"))
+    assert {e.env_id for e in entries} == set(benchmark_ids()) | robust_ids | frontier_ids
     for e in entries:
         # a perturbed task is scored by its robustness protocol, and only a perturbed one
         assert e.robustness == (e.env_id in robust_ids), e
