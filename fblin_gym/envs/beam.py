@@ -16,6 +16,8 @@ output: displacement [m].  Between sensor samples the plant is linear and is ste
                                  linear part is observed (y = q₁ + q₂)
 ``fblin_gym/BeamPerturbed-v0``   Beam-v0 whose plant is drawn at every reset: kc ±20 %,
                                  mode frequencies ±5 %, damping ±20 %
+``fblin_gym/BeamWide-v0``        frontier: Beam-v0 at 0.02 V RMS scored over (0, 50] Hz
+                                 (docs/protocol.md, "The frontier track")
 ===============================  ========================================================
 
 Rates: agent 512 Hz, outer input held for 5 samples (102.4 Hz).  The observation at agent
@@ -93,8 +95,8 @@ from .spec import (
 )
 from .tasks import TaskDefaults
 
-__all__ = ["BEAM", "BEAM_IDEAL", "BEAM_PERTURBED", "BEAM_TASK", "beam_kernel", "step_beam",
-           "step_beam_rows"]
+__all__ = ["BEAM", "BEAM_IDEAL", "BEAM_PERTURBED", "BEAM_TASK", "BEAM_WIDE", "beam_kernel",
+           "step_beam", "step_beam_rows"]
 
 
 # A compiled kernel: its loop nest stays whole (numba; complexity rule is for Python).
@@ -370,3 +372,18 @@ BEAM_PERTURBED = BEAM.replace(
     track="robustness", tags={"robustness", "realistic", "beam", "perturbed"},
     description="Beam-v0 with kc ±20 %, mode frequencies ±5 %, damping ±20 % drawn at every "
                 "reset")
+
+WIDE_RMS = 0.02
+"""BeamWide-v0 multisine RMS [V] (4/3 of Beam-v0's): the level at which the wide band is not
+solved by the reference baseline (at 0.015 V it sits on the noise floor over (0, 50] Hz)."""
+
+BEAM_WIDE = BEAM.replace(
+    env_id="fblin_gym/BeamWide-v0", track="frontier", tags={"frontier", "realistic", "beam"},
+    protocols={k: p.replace(band=(0.0, 50.0)) for k, p in PROTOCOLS.items()}, reference={},
+    task=BEAM_TASK.replace(rms=WIDE_RMS),
+    ident={k: p.replace(rms=WIDE_RMS) for k, p in IDENT.items()},
+    default_model="data/models/beam_wide_pnlss.json",
+    description="Beam-v0 at 0.02 V RMS scored over (0, 50] Hz, the first flexible mode "
+                "included")
+"""Frontier track: the scoring band holds the first flexible mode (38.7 Hz), which the
+digital spring's one-sample delay destabilises at large displacements."""
