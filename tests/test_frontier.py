@@ -17,11 +17,15 @@ from fblin_gym.ident import load_model
 REPO = Path(__file__).resolve().parents[1]
 FRONTIER = {"fblin_gym/DuffingStrong-v0", "fblin_gym/DuffingWide-v0",
             "fblin_gym/DuffingLowNoise-v0", "fblin_gym/BeamWide-v0"}
+"""Frontier variants of the thesis plants (tested here, with leaderboard entries)."""
+FRONTIER_PLANTS = {"fblin_gym/DuffingHysteretic-v0", "fblin_gym/DuffingDeadzone-v0"}
+"""Frontier tasks on plants outside the model class (tests/test_frontier_plants.py); they
+have no leaderboard entries yet."""
 
 
 def test_every_task_is_on_one_track():
     tracks = {i: fblin_gym.env_spec(i).track for i in fblin_gym.registered_ids()}
-    assert {i for i, t in tracks.items() if t == "frontier"} == FRONTIER
+    assert {i for i, t in tracks.items() if t == "frontier"} == FRONTIER | FRONTIER_PLANTS
     assert {i for i, t in tracks.items() if t == "robustness"} == {
         "fblin_gym/DuffingPerturbed-v0", "fblin_gym/BeamPerturbed-v0"}
     assert tracks["fblin_gym/Duffing-v0"] == tracks["fblin_gym/Beam-v0"] == "thesis"

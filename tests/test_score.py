@@ -218,10 +218,16 @@ def test_suite_aggregates_are_the_median_and_iqm_with_intervals():
 
 def test_suite_page_shows_missing_tasks_as_missing():
     page = (ROOT / "leaderboards" / "suite.md").read_text()
-    row = next(ln for ln in page.splitlines() if ln.startswith("| mpc-oracle |"))
-    cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[1] == "—" and cells[2].startswith("[88.9]") and cells[6] == "1"
-    assert "0.0" not in cells[1:6]
+    lines = page.splitlines()
+    header = [c.strip() for c in next(ln for ln in lines if ln.startswith("| agent |"))
+              .strip("|").split("|")]
+    row = next(ln for ln in lines if ln.startswith("| mpc-oracle |"))
+    cells = dict(zip(header, (c.strip() for c in row.strip("|").split("|")), strict=True))
+    tasks = [h for h in header if "(" in h]
+    assert cells["Duffing-v0 (thesis)"] == "—"
+    assert cells["DuffingIdeal-v0 (thesis)"].startswith("[88.9]") and cells["tasks"] == "1"
+    assert sum(cells[t] == "—" for t in tasks) == len(tasks) - 1
+    assert not any(cells[t].startswith("[0.0]") for t in tasks)
     assert (ROOT / "leaderboards" / "suite_profile.png").is_file()
     assert "[suite.md](suite.md)" in (ROOT / "leaderboards" / "README.md").read_text()
 
