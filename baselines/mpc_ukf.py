@@ -40,8 +40,8 @@ from fblin_gym.envs import TaskSpec
 from fblin_gym.ident import PNLSSModel
 from fblin_gym.systems import LureSystem, zoh, zoh_input_matrix
 
-__all__ = ["MPCUKFAgent", "exact_zoh_model", "load_model_arg", "make_mpc_ukf", "make_oracle",
-           "observer_noise"]
+__all__ = ["MPCUKFAgent", "check_model_observer", "exact_zoh_model", "load_model_arg",
+           "make_mpc_ukf", "make_oracle", "observer_noise"]
 
 
 def exact_zoh_model(spec: TaskSpec, plant: LureSystem | None = None) -> PNLSSModel:
@@ -80,6 +80,28 @@ def observer_noise(spec: TaskSpec) -> float:
     return t.observer_noise if t is not None and t.observer_noise is not None else spec.noise_std
 
 
+def check_model_observer(model: PNLSSModel, spec: TaskSpec, observer: str) -> dict:
+    """Check that a model-based agent's model and observer fit the task; its layout.
+
+    The model's sample time is the agent rate; ``observer`` is ``"ukf"`` or
+    ``"true-state"``, the latter only on an Ideal environment with the model in the plant's
+    state coordinates.  Returns the task's observation layout.
+    """
+    if abs(model.dt - spec.dt) > 1e-12 * spec.dt:
+        raise ValueError(f"model sample time {model.dt} s does not match the agent rate "
+                         f"of {spec.env_id} ({spec.dt} s)")
+    if observer not in ("ukf", "true-state"):
+        raise ValueError(f"observer must be 'ukf' or 'true-state', got {observer!r}")
+    lay = spec.observation_layout
+    if observer == "true-state" and "x_true" not in lay:
+        raise ValueError(f"observer='true-state' needs an Ideal environment; {spec.env_id} "
+                         "does not observe the state")
+    if observer == "true-state" and model.order != spec.plant.order:
+        raise ValueError(f"observer='true-state' needs the model in the plant's state "
+                         f"coordinates (order {spec.plant.order}), got order {model.order}")
+    return lay
+
+
 class MPCUKFAgent:
     """Batched MPC+UKF agent with SB3's ``predict`` interface.
 
@@ -108,20 +130,9 @@ class MPCUKFAgent:
                  name: str = "mpc-ukf"):
         if not isinstance(spec, TaskSpec):
             raise TypeError(f"spec must be a TaskSpec, got {type(spec).__name__}")
-        if abs(model.dt - spec.dt) > 1e-12 * spec.dt:
-            raise ValueError(f"model sample time {model.dt} s does not match the agent rate "
-                             f"of {spec.env_id} ({spec.dt} s)")
         if reference not in ("env", "model"):
             raise ValueError(f"reference must be 'env' or 'model', got {reference!r}")
-        if observer not in ("ukf", "true-state"):
-            raise ValueError(f"observer must be 'ukf' or 'true-state', got {observer!r}")
-        lay = spec.observation_layout
-        if observer == "true-state" and "x_true" not in lay:
-            raise ValueError(f"observer='true-state' needs an Ideal environment; {spec.env_id} "
-                             "does not observe the state")
-        if observer == "true-state" and model.order != spec.plant.order:
-            raise ValueError(f"observer='true-state' needs the model in the plant's state "
-                             f"coordinates (order {spec.plant.order}), got order {model.order}")
+        lay = check_model_observer(model, spec, observer)
         tuning = spec.tuning
         if tuning is None and (Q is None or R_delta is None or q_ratio is None):
             raise ValueError(f"{spec.env_id} has no baseline tuning: pass Q, R_delta and q_ratio")

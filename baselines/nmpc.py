@@ -29,7 +29,7 @@ from fblin_gym.control.nmpc import NonlinearMPC, import_casadi
 from fblin_gym.envs import TaskSpec
 from fblin_gym.ident import PNLSSModel
 
-from .mpc_ukf import exact_zoh_model, load_model_arg, observer_noise
+from .mpc_ukf import check_model_observer, exact_zoh_model, load_model_arg, observer_noise
 
 __all__ = ["NMPCAgent", "make_nmpc", "make_nmpc_oracle"]
 
@@ -65,18 +65,7 @@ class NMPCAgent:
             raise TypeError(f"spec must be a TaskSpec, got {type(spec).__name__}")
         if not isinstance(model, PNLSSModel):
             raise TypeError(f"model must be a PNLSSModel, got {type(model).__name__}")
-        if abs(model.dt - spec.dt) > 1e-12 * spec.dt:
-            raise ValueError(f"model sample time {model.dt} s does not match the agent rate "
-                             f"of {spec.env_id} ({spec.dt} s)")
-        if observer not in ("ukf", "true-state"):
-            raise ValueError(f"observer must be 'ukf' or 'true-state', got {observer!r}")
-        lay = spec.observation_layout
-        if observer == "true-state" and "x_true" not in lay:
-            raise ValueError(f"observer='true-state' needs an Ideal environment; {spec.env_id} "
-                             "does not observe the state")
-        if observer == "true-state" and model.order != spec.plant.order:
-            raise ValueError(f"observer='true-state' needs the model in the plant's state "
-                             f"coordinates (order {spec.plant.order}), got order {model.order}")
+        lay = check_model_observer(model, spec, observer)
         tuning = spec.tuning
         if tuning is None and (Q is None or R_delta is None or
                                (observer == "ukf" and q_ratio is None)):
