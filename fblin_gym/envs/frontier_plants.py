@@ -62,7 +62,8 @@ def step_bouc_wen(plant, consts, state, io):
     tmp = np.empty(XR.shape[1])
     inv_scale = 1.0 / y_scale
     rk4_bouc_wen_soa(plant, XS, UE, active, FIN)
-    # the bookkeeping of envs/_kernels.py::step_lure_kernel, kept in step with it
+    # the bookkeeping of envs/_kernels.py::step_lure_kernel, kept in step with it: a
+    # shared njit function (inline or not) made step_lure 3x slower at 1000 envs (measured)
     for b in range(XS.shape[1]):
         if not active[b]:
             continue
@@ -132,7 +133,8 @@ def step_dead_zone(plant, consts, state, io):
     rk4_hold_soa(inner, XS, UA, 0, nb, active, FIN)
     tmp = np.empty(XR.shape[1])
     inv_scale = 1.0 / y_scale
-    # the bookkeeping of envs/_kernels.py::step_lure_kernel, kept in step with it
+    # the bookkeeping of envs/_kernels.py::step_lure_kernel, kept in step with it: a
+    # shared njit function (inline or not) made step_lure 3x slower at 1000 envs (measured)
     for b in range(nb):
         if not active[b]:
             continue
