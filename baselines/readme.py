@@ -26,8 +26,9 @@ from fblin_gym.benchmark.results import read_json
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-BLOCKS = ("results", "versions")  # <!-- NAME:start --> … <!-- NAME:end --> in README.md
-FILE_BLOCKS = {"README.md": BLOCKS, "docs/rl.md": ("rl-results", "rl-runs")}
+BLOCKS = ("results", "frontier", "versions")  # <!-- NAME:start --> … <!-- NAME:end -->
+FILE_BLOCKS = {"README.md": BLOCKS, "docs/rl.md": ("rl-results", "rl-runs"),
+               "docs/benchmarks.md": ("nmpc",)}
 """Which generated blocks each file holds (paths relative to the repository root)."""
 _TRAINED = "baselines/trained"
 
@@ -319,8 +320,78 @@ def render_rl_results(root: Path = ROOT) -> str:
     return "\n".join(out) + "\n"
 
 
+_PEERS = (("mpc-oracle", "nmpc-oracle"), ("mpc-ukf", "nmpc"))
+"""(linearising MPC, its nonlinear-MPC peer): the same model and observer, another law."""
+
+
+def _rank_cells(rows) -> dict:
+    """Entry label → rank cell on its task's page, per task."""
+    out = {}
+    for env in dict.fromkeys(r.env_id for r in rows):
+        on = [r for r in rows if r.env_id == env]
+        out.update({(env, r.label): c for r, c in zip(on, shared_ranks(on), strict=True)})
+    return out
+
+
+def render_nmpc(root: Path = ROOT) -> str:
+    """Nonlinear MPC against linearising MPC on every task where both have an entry."""
+    rows = [r for r in group_rows(load_records(Path(root) / _RESULTS))
+            if r.protocol == "thesis"]
+    cells = _rank_cells(rows)
+    by = {(r.env_id, r.label): r for r in rows}
+    out = ["| task | linearising → nonlinear MPC | D_tot [dBc] | dist./noise [dB] | "
+           "score | rank on the page |", "|---|---|---:|---:|---:|---:|"]
+
+    def cell(r, path, spec=".1f"):
+        v = r.score[0] if path == "score" else r.stats[_p(path)][0]
+        return _f(v, spec) + (" ⚠" if r.flagged else "")
+
+    for env in dict.fromkeys(r.env_id for r in rows):
+        for lin, non in _PEERS:
+            a, b = by.get((env, lin)), by.get((env, non))
+            if a is None or b is None:
+                continue
+            worst = " (worst plant)" if a.records[0].get("kind") == "robustness" else ""
+            out.append(
+                f"| `{env.split('/')[-1]}`{worst} | `{lin}` → `{non}` | "
+                f"{cell(a, 'd_tot')} → {cell(b, 'd_tot')} | "
+                f"{cell(a, 'dnr_tot')} → {cell(b, 'dnr_tot')} | "
+                f"{cell(a, 'score')} → {cell(b, 'score')} | "
+                f"{cells[(env, lin)]} → {cells[(env, non)]} |")
+    return "\n".join(out) + "\n"
+
+
+def _frontier_ids() -> list[str]:
+    from fblin_gym import env_spec, registered_ids
+    return [i for i in registered_ids() if env_spec(i).track == "frontier"]
+
+
+def render_frontier(root: Path = ROOT) -> str:
+    """Per frontier task: open loop, the best ranked entry, and its headroom."""
+    rows = [r for r in group_rows(load_records(Path(root) / _RESULTS))
+            if r.protocol == "thesis"]
+    out = ["| task | open loop D_tot [dBc] | best ranked entry | D_tot [dBc] | "
+           "suppression [dB] | dist./noise (headroom) [dB] | score |",
+           "|---|---:|---|---:|---:|---:|---:|"]
+    for env in _frontier_ids():
+        on = [r for r in rows if r.env_id == env]
+        ranked = [r for r in on if not r.flagged and r.label != "open-loop"]
+        ol = next((r for r in on if r.label == "open-loop"), None)
+        if not ranked or ol is None:
+            continue
+        b = ranked[0]
+        out.append(
+            f"| [`{env.split('/')[-1]}`](leaderboards/{env.split('/')[-1]}.md) | "
+            f"{_f(ol.stats[_p('d_tot')][0], '.1f')} | `{b.label}` | "
+            f"{_f(b.stats[_p('d_tot')][0], '.1f')} | "
+            f"{_f(b.stats[_p('suppression_tot')][0], '.1f')} | "
+            f"{_f(b.stats[_p('dnr_tot')][0], '.1f')} | {_f(b.score[0], '.1f')} |")
+    return "\n".join(out) + "\n"
+
+
 RENDER = {"results": render_results, "versions": render_versions,
-          "rl-runs": render_rl_runs, "rl-results": render_rl_results}
+          "rl-runs": render_rl_runs, "rl-results": render_rl_results,
+          "nmpc": render_nmpc, "frontier": render_frontier}
 
 
 def render(root: Path = ROOT, names=BLOCKS) -> dict:

@@ -10,9 +10,14 @@ then the two controllers' ``step`` alone, without observer and observation handl
 The agents run through ``predict`` (not the fused env loop of ``mpc-ukf``), so both pay
 the same Python observation handling.
 
+With ``--all-tasks`` it times the same pairs, on their predict path, on every task where
+the nonlinear MPC has a leaderboard entry (the table "Nonlinear against linearising MPC,
+per task" in docs/benchmarks.md): ``nmpc`` against ``mpc-ukf`` with the task's own default
+model, ``nmpc-oracle`` against ``mpc-oracle`` on the ideal task.
+
 Usage::
 
-    python benchmarks/nmpc_speed.py [--steps 20000]
+    python benchmarks/nmpc_speed.py [--steps 20000] [--all-tasks]
 """
 
 from __future__ import annotations
@@ -79,13 +84,23 @@ def law_only(n_steps):
     return out
 
 
+ALL_TASKS = ("Duffing-v0", "Beam-v0", "DuffingPerturbed-v0", "BeamPerturbed-v0",
+             "DuffingStrong-v0", "DuffingWide-v0", "DuffingLowNoise-v0", "BeamWide-v0")
+"""Tasks with an ``nmpc`` leaderboard entry besides the ideal Duffing."""
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=20_000)
+    ap.add_argument("--all-tasks", action="store_true",
+                    help="every task with an nmpc entry, not only the two Duffing tasks")
     args = ap.parse_args()
     pairs = [("fblin_gym/DuffingIdeal-v0", ("nmpc-oracle", make_nmpc_oracle),
               ("mpc-oracle", make_oracle)),
              ("fblin_gym/Duffing-v0", ("nmpc", make_nmpc), ("mpc-ukf", make_mpc_ukf))]
+    if args.all_tasks:
+        pairs += [(f"fblin_gym/{t}", ("nmpc", make_nmpc), ("mpc-ukf", make_mpc_ukf))
+                  for t in ALL_TASKS[1:]]
     for env_id, *agents in pairs:
         med = {}
         for name, make in agents:

@@ -1,5 +1,6 @@
 """The frontier track: tasks the reference baseline has not solved (registered, modelled, run)."""
 
+import functools
 import json
 from pathlib import Path
 
@@ -101,6 +102,28 @@ def test_committed_records_cover_the_required_entries(env_id):
                          .read_text())
         assert rec["env_id"] == env_id and rec["provenance"]["git_dirty"] is False
 
+
+
+@functools.cache
+def _thesis_rows():
+    from fblin_gym.benchmark.leaderboard import group_rows, load_records
+
+    return [r for r in group_rows(load_records(REPO / "leaderboards/results"))
+            if r.protocol == "thesis"]
+
+
+@pytest.mark.parametrize("env_id", sorted(FRONTIER))
+def test_every_frontier_task_keeps_room_and_is_not_hopeless(env_id):
+    """From the committed records: the best ranked entry lies >= 10 dB above the noise
+    floor (dnr_tot, power mean) and some ranked entry beats open loop by >= 15 dB."""
+    rows = [r for r in _thesis_rows()
+            if r.env_id == env_id and not r.flagged
+            and r.label != "open-loop"]
+    assert rows, env_id
+    best = rows[0]  # ranking order: highest score first
+    assert best.score[0] == max(r.score[0] for r in rows)
+    assert best.stats["summary.scoring.dnr_tot"][0] >= 10.0, best.label
+    assert max(r.stats["summary.scoring.suppression_tot"][0] for r in rows) >= 15.0
 
 def test_quick_identification_and_evaluation_run_on_a_frontier_task():
     spec = fblin_gym.env_spec("fblin_gym/DuffingWide-v0")
