@@ -20,8 +20,7 @@ FRONTIER = {"fblin_gym/DuffingStrong-v0", "fblin_gym/DuffingWide-v0",
             "fblin_gym/DuffingLowNoise-v0", "fblin_gym/BeamWide-v0"}
 """Frontier variants of the thesis plants (tested here, with leaderboard entries)."""
 FRONTIER_PLANTS = {"fblin_gym/DuffingHysteretic-v0", "fblin_gym/DuffingDeadzone-v0"}
-"""Frontier tasks on plants outside the model class (tests/test_frontier_plants.py); they
-have no leaderboard entries yet."""
+"""Frontier tasks on plants outside the model class (plants: tests/test_frontier_plants.py)."""
 
 
 def test_every_task_is_on_one_track():
@@ -87,7 +86,7 @@ def test_default_model_is_identified_on_the_task_itself(env_id):
     assert Path(cmd[cmd.index("--out") + 1]).name == path.name
 
 
-@pytest.mark.parametrize("env_id", sorted(FRONTIER))
+@pytest.mark.parametrize("env_id", sorted(FRONTIER | FRONTIER_PLANTS))
 def test_committed_records_cover_the_required_entries(env_id):
     name = env_id.split("/")[1]
     entries = [e for e in json.loads((REPO / "leaderboards/entries.json").read_text())["entries"]
@@ -112,7 +111,7 @@ def _thesis_rows():
             if r.protocol == "thesis"]
 
 
-@pytest.mark.parametrize("env_id", sorted(FRONTIER))
+@pytest.mark.parametrize("env_id", sorted(FRONTIER | FRONTIER_PLANTS))
 def test_every_frontier_task_keeps_room_and_is_not_hopeless(env_id):
     """From the committed records: the best ranked entry lies >= 10 dB above the noise
     floor (dnr_tot, power mean) and some ranked entry beats open loop by >= 15 dB."""

@@ -283,7 +283,7 @@ def test_compare_quick_check_detects_a_change():
     assert any(m.startswith("sine.") for m in compare_quick_check(vals, rec))
 
 
-_FRONTIER_WITHOUT_ENTRIES = {"fblin_gym/DuffingHysteretic-v0", "fblin_gym/DuffingDeadzone-v0"}
+_FRONTIER_WITHOUT_ENTRIES: set = set()  # frontier tasks whose entries are not committed yet
 
 
 def test_entries_are_consistent():

@@ -6,10 +6,14 @@ A_bw = 1, n = 1, β = γ = 1000 1/m, so the hysteretic displacement saturates at
 the task's RMS displacement).  The restoring force depends on the displacement's history,
 which no static output nonlinearity represents; the target is the small-amplitude plant
 (stiffness k = 500 N/m, the Duffing target).  Noise, rates, input, protocols and baseline
-tuning are those of ``fblin_gym/Duffing-v0``; every plant parameter is a ``gym.make``
+tuning are those of ``fblin_gym/Duffing-v0``, with an actuator of ±1 N
+(:data:`ACTUATOR_BOUND`) instead of ±20 N; every plant parameter is a ``gym.make``
 keyword (``gym.make("fblin_gym/DuffingHysteretic-v0", alpha=0.8)``).  Identification:
 Duffing-v0's protocols with model order 2 and basis ``[y², y³]`` (the mechanical order; the
 hysteretic state is what the model class lacks).
+
+``fblin_gym/DuffingDeadzone-v0``: the Duffing-v0 task behind a 0.05 N actuator dead zone
+(:mod:`fblin_gym.systems.deadzone`), with the same ±1 N actuator.
 
 Version history: v0 — initial release.
 """
@@ -40,9 +44,9 @@ from ._kernels import (
 from .duffing import DUFFING
 from .layout import IT_I, IT_K, IT_K_OUTER, IT_NCLIP, IT_NOISE, IT_T, ST_U_PREV, ST_Y_FB, ST_Y_MEAS
 
-__all__ = ["BOUC_WEN_FAMILY", "DEAD_ZONE_FAMILY", "DUFFING_DEADZONE", "DUFFING_HYSTERETIC",
-           "FRONTIER_PLANT_SPECS", "bouc_wen_kernel", "dead_zone_kernel", "step_bouc_wen",
-           "step_dead_zone"]
+__all__ = ["ACTUATOR_BOUND", "BOUC_WEN_FAMILY", "DEAD_ZONE_FAMILY", "DUFFING_DEADZONE",
+           "DUFFING_HYSTERETIC", "FRONTIER_PLANT_SPECS", "bouc_wen_kernel", "dead_zone_kernel",
+           "step_bouc_wen", "step_dead_zone"]
 
 
 @njit(cache=True)
@@ -183,6 +187,13 @@ def dead_zone_kernel(spec):
 
 register_plant_kernel(DeadZonePlant, dead_zone_kernel)
 
+ACTUATOR_BOUND = 1.0
+"""Action bound of both tasks [N]: an actuator sized for the task, 2.5 times the open
+loop's peak force (0.4 N) instead of Duffing-v0's ±20 N.  With ±20 N an offset-free MPC
+(``mpc-ukf-robust`` estimating an input disturbance) absorbed the hysteretic force and the
+dead zone up to the noise floor, at 8–18 times the open loop's input effort (docs/protocol.md,
+"Frontier tasks")."""
+
 BOUC_WEN_FAMILY = PlantFamily("duffing-bouc-wen", bouc_wen, {
     "m": 1.0, "c": 1.0, "k": 500.0, "kq": 5e4, "kc": 1e8, "alpha": 0.5, "A_bw": 1.0,
     "beta": 1000.0, "gamma": 1000.0, "n": 1.0})
@@ -192,8 +203,9 @@ DUFFING_HYSTERETIC = DUFFING.replace(
     env_id="fblin_gym/DuffingHysteretic-v0",
     ident={k: p.replace(order=2, basis=DUFFING.model_basis()) for k, p in DUFFING.ident.items()},
     default_model="data/models/duffing_hysteretic_pnlss.json", reference={}, track="frontier",
-    tags={"frontier", "realistic", "duffing", "hysteretic"},
-    description="Duffing oscillator on a Bouc–Wen hysteretic spring, noisy displacement only")
+    u_max=ACTUATOR_BOUND, tags={"frontier", "realistic", "duffing", "hysteretic"},
+    description="Duffing oscillator on a Bouc–Wen hysteretic spring, noisy displacement only, "
+                "1 N actuator")
 
 DEAD_ZONE_FAMILY = PlantFamily("duffing-deadzone", dead_zone_duffing, {
     "m": 1.0, "c": 1.0, "k": 500.0, "kq": 5e4, "kc": 1e8, "width": 0.05})
@@ -202,8 +214,9 @@ DUFFING_DEADZONE = DUFFING.replace(
     plant=None, family=DEAD_ZONE_FAMILY, plant_params={},
     env_id="fblin_gym/DuffingDeadzone-v0",
     default_model="data/models/duffing_deadzone_pnlss.json", reference={},
-    track="frontier", tags={"frontier", "realistic", "duffing", "deadzone"},
-    description="Duffing oscillator behind a 0.05 N actuator dead zone, noisy displacement only")
+    track="frontier", u_max=ACTUATOR_BOUND, tags={"frontier", "realistic", "duffing", "deadzone"},
+    description="Duffing oscillator behind a 0.05 N actuator dead zone, noisy displacement only, "
+                "1 N actuator")
 
 FRONTIER_PLANT_SPECS = (DUFFING_HYSTERETIC, DUFFING_DEADZONE)
 """The tasks of this module, in registration order."""
