@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from fblin_gym._atomic import atomic_output
+from fblin_gym.benchmark.conditions import kept_base
 from fblin_gym.benchmark.leaderboard import get_field, group_rows, load_records, shared_ranks
 from fblin_gym.benchmark.metrics import get_metric
 from fblin_gym.benchmark.results import read_json
@@ -280,14 +281,21 @@ def render_rl_results(root: Path = ROOT) -> str:
 
     On a perturbed id the figures are the worst case over the drawn plants (the page's
     ranking key).  "gain" is the base law's ``D_tot`` minus the learned one's (positive:
-    the learned policy distorts less), for the seeds' mean and for the best seed.
+    the learned policy distorts less), for the seeds' mean and for the best seed.  "rank"
+    is the row's rank cell on its page (``—``: not ranked, the reason beside it), the
+    base law's beside it; "kept base law" counts the seeds whose evaluation equals the
+    base law's record (:func:`fblin_gym.benchmark.conditions.kept_base`).
     """
     recs = load_records(Path(root) / _RESULTS)
     rows = [r for r in group_rows(recs) if r.protocol == "thesis"]
+    ranks = {}
+    for env in {r.env_id for r in rows}:
+        erows = [r for r in rows if r.env_id == env]
+        ranks.update({id(r): c for r, c in zip(erows, shared_ranks(erows), strict=True)})
     out = ["| env | learned agent | seeds × steps | D_tot [dBc], mean ± std (best seed) | "
            "base law | base law D_tot [dBc] | gain over the base law, mean (best seed) "
-           "[dB] | ranked |",
-           "|---|---|---|---|---|---:|---|---|"]
+           "[dB] | seeds that kept the base law | rank (base law's rank) | ranked |",
+           "|---|---|---|---|---|---:|---|---:|---|---|"]
     key = _p("d_tot")
     for r in rows:
         members = [recs[f] for f in r.files]
@@ -310,11 +318,14 @@ def render_rl_results(root: Path = ROOT) -> str:
             gain, bd_txt = "—", "—"
         std_txt = "" if std is None else f" ± {std:.2f}"
         ranked = "no (" + ", ".join(r.flags) + ")" if r.flagged else "yes"
+        kept = kept_base(recs, members)
+        kept_txt = "—" if kept is None else f"{kept[0]} of {kept[1]}"
+        base_rank = ranks[id(base_row)] if base_row is not None else "—"
         out.append(f"| {r.env_id.split('/')[-1]} | `{r.label}` | {n} × "
                    f"{_f(steps, ',d') if isinstance(steps, int) else '—'} | "
                    f"{_f(mean, '.2f')}{std_txt} ({_f(best, '.2f')}) | "
                    f"`{base_row.label if base_row is not None else base['agent']}` | "
-                   f"{bd_txt} | {gain} | "
+                   f"{bd_txt} | {gain} | {kept_txt} | {ranks[id(r)]} ({base_rank}) | "
                    f"{ranked} |")
     return "\n".join(out) + "\n"
 

@@ -50,7 +50,8 @@ def test_a_registered_metric_is_a_column_of_the_leaderboard_pages(dummy_metric):
     assert [r["dummy score [dB]"] for r in rows] == ["4.250", "n/a"]
     # right of the last built-in column, before the training budget
     head = list(rows[0])
-    assert head.index("dummy score [dB]") == head.index("µs/step") + 1
+    assert head.index("dummy score [dB]") == \
+        head.index("µs/step, compiled loop (rollout difference)") + 1
     top = _table(pages["README.md"], "Top entries")
     assert sorted(r["dummy score [dB]"] for r in top) == ["4.250", "n/a"]
     # and in the summary `fblin-gym evaluate` prints

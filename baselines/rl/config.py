@@ -132,6 +132,16 @@ class CommonArgs:
         return {"kind": self.observer, "model": self.observer_model,
                 "history": int(self.history)}
 
+    def privileged_training(self) -> list[str]:
+        """Information the run uses in training only (never at run time).
+
+        The reward compares the noise-free output ``y_true`` with the target (the
+        environment's reward).
+        """
+        from fblin_gym.benchmark.conditions import Y_TRUE_REWARD
+
+        return [Y_TRUE_REWARD]
+
     def env_kwargs(self) -> dict:
         """``gym.make`` keyword arguments of the training task."""
         kw = {"n_points": int(self.n_points), "n_periods": int(self.n_periods)}

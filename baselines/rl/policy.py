@@ -23,6 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from fblin_gym._validate import as_float
+from fblin_gym.benchmark.conditions import base_model, observer_model
 from fblin_gym.benchmark.runs import (
     MODEL_FILE,
     NORMALISER_FILE,
@@ -106,6 +107,10 @@ class SB3Agent:
     observer : observer, optional
         Built for ``n_envs`` rows (:mod:`fblin_gym.envs.wrappers`).
     """
+
+    information: dict | None = None
+    """What the observer and the base law know about the plant (set by
+    :func:`load_sb3_agent`; :mod:`fblin_gym.benchmark.conditions`)."""
 
     def __init__(self, model, normaliser: ObsNormaliser, action_mode: str, action_scale: float,
                  layout: dict, n_envs: int, name: str = "sb3", base=None, observer=None):
@@ -346,6 +351,9 @@ def load_sb3_agent(model_path, spec, n_envs: int) -> SB3Agent:
                      name=f"sb3-{algo}", base=base, observer=observer)
     agent.config.update(algo=algo, run=path.parent.name,
                         base_spec=base_cfg, observer_spec=obs_cfg)
+    # what the observer and the base law know about the plant (the privileged-observer rule)
+    agent.information = {"observer_model": observer_model(obs_cfg),
+                         "base_model": base_model(agent.config)}
     return agent
 
 
@@ -392,7 +400,8 @@ def save_artifacts(out_dir: Path, model, normaliser: ObsNormaliser, args: Common
     In the format of :mod:`fblin_gym.benchmark.runs`.  ``config.json`` is written last, so
     a folder whose config says ``"status": "done"`` holds a complete run.  It names the
     base law and the observer (``base``, ``observer``): the ``sb3`` agent rebuilds them
-    from these entries.
+    from these entries; ``privileged_training`` lists what the run used in training only
+    (:meth:`CommonArgs.privileged_training`).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -406,5 +415,6 @@ def save_artifacts(out_dir: Path, model, normaliser: ObsNormaliser, args: Common
            "base": args.base_spec(), "observer": args.observer_spec(),
            "policy": policy_spec(algo, dataclasses.asdict(args)),
            "obs_dim": normaliser.obs_dim, "args": dataclasses.asdict(args),
+           "privileged_training": args.privileged_training(),
            "versions": versions(), **(extra or {})}
     write_run_config(out_dir, cfg)

@@ -24,9 +24,13 @@ Besides the :func:`~fblin_gym.benchmark.protocol.evaluate` record, each file hol
     Repository-relative model path and its SHA-256.
 ``agent.resolved_config``
     The agent's own ``config`` attribute (resolved weights, model metadata).
+``agent.information``
+    A learned agent's ``information`` attribute, if it has one: the plant models its
+    observer and base law use (:mod:`fblin_gym.benchmark.conditions`).
 ``training``
     ``algo``, ``total_timesteps``, ``seed`` … of a learned agent, read from its ``config`` or
-    from the ``config.json`` beside its model (``None`` otherwise).
+    from the ``config.json`` beside its model (``None`` otherwise); ``privileged``: what
+    the run used in training only (its ``privileged_training``).
 ``reproduce.command``
     The equivalent ``fblin-gym evaluate`` command.
 ``quick_check``
@@ -150,6 +154,8 @@ def training_info(agent, model_path: Path | None, root: Path) -> dict | None:
                 for k in ("status", "wall_seconds", "train_seconds"):
                     if data.get(k) is not None:
                         info[k] = data[k]
+                if isinstance(data.get("privileged_training"), list):
+                    info["privileged"] = [str(x) for x in data["privileged_training"]]
                 info["run_config"] = _rel(run_cfg, root)
     return info or None
 
@@ -279,6 +285,9 @@ def _finish_entry_record(rec, qrec, entry, root, built, quick, seed) -> dict:
     if model_path is not None:
         rec["agent"]["model_sha256"] = file_sha256(model_path)
     rec["agent"]["resolved_config"] = _jsonable_config(getattr(built[0], "config", None))
+    info = _jsonable_config(getattr(built[0], "information", None))
+    if info is not None:  # a learned agent: the plant models of its observer and base law
+        rec["agent"]["information"] = info
     rec["training"] = training_info(built[0], model_path, root)
     rec["reproduce"] = {"command": reproduce_command(entry, quick, seed)}
     rec["quick_check"] = {"protocol": qrec["protocol"], "values": quick_check_values(qrec)}

@@ -52,6 +52,7 @@ from pathlib import Path
 
 from .._atomic import atomic_output
 from ..envs.registration import env_name
+from . import conditions
 from .metrics import get_metric, view
 from .results import RESULT_FORMAT, read_json
 from .score import check_stored, record_scores
@@ -99,6 +100,7 @@ RANKING_RULES = (
     f"effort ratio RMS(u)/RMS(v) above {MAX_EFFORT_RATIO:g} (chattering at the bound is not "
     "linearisation)",
     "an episode left the safe range (unsafe: the figures cover only the samples before it)",
+    conditions.PRIVILEGED_RULE,
 )
 """The rules under which an entry is flagged and not ranked (stated on the overview)."""
 
@@ -139,6 +141,8 @@ _CLIPPED = get_metric("clipped_pct").path
 _TERMINATED = get_metric("terminated").path
 _SCORE = get_metric("score").path
 _SCORE_STD = get_metric("score_std").path
+_US = get_metric("agent_us_per_step").path
+_TIMING = (conditions.PREDICT, conditions.COMPILED)
 _SCORE_U = "score_uncertainty"  # Row.stats key: the uncertainty of the row's mean score
 _WORST_SEED = "worst seed"
 _N_TOP = 5
@@ -312,6 +316,7 @@ def compare_quick_check(expected: Mapping, record: Mapping, rtol: float = 1e-6,
 # -- rows -------------------------------------------------------------------------------
 
 _FLAG_LDD, _FLAG_EFFORT, _FLAG_UNSAFE = "lin.-dyn.", "effort", "unsafe"
+_FLAG_PRIVILEGED = conditions.PRIVILEGED_OBSERVER
 
 
 @dataclass(frozen=True)
@@ -334,11 +339,14 @@ class Row:
         ``None`` when no record defines the quantity.
     flags : tuple of str
         Why the row is not ranked (:data:`RANKING_RULES`): ``"lin.-dyn."``, ``"effort"``,
-        ``"unsafe"``; empty for a ranked row.
+        ``"unsafe"``, ``"privileged observer"``; empty for a ranked row.
     records : tuple of dict
     per_seed : tuple
         Per record ``(training seed, score, flags)`` (the flags the record alone would
         get), in the order of :attr:`records`.
+    conditions : str
+        The entry's conditions in words (plain text:
+        :func:`~fblin_gym.benchmark.conditions.conditions_text`).
     """
 
     env_id: str
@@ -351,6 +359,7 @@ class Row:
     flags: tuple
     records: tuple
     per_seed: tuple = ()
+    conditions: str = ""
 
     @property
     def flagged(self) -> bool:
@@ -451,6 +460,12 @@ def _flags(stats: dict, records: tuple) -> tuple:
     if any(get_field(r, _TERMINATED, False) for r in records):
         flags.append(_FLAG_UNSAFE)
     return tuple(flags)
+
+
+def _privileged(records: tuple) -> tuple:
+    """The privileged-observer flag of a row (:func:`.conditions.privileged_observer`)."""
+    return ((_FLAG_PRIVILEGED,) if any(conditions.privileged_observer(r) for r in records)
+            else ())
 
 
 def score_reference(records: Mapping[str, Mapping], record: Mapping) -> Mapping | None:
@@ -577,7 +592,9 @@ def group_rows(records: Mapping[str, Mapping]) -> list[Row]:
                         label=name if kind == "group" else _label(first, name),
                         agent=_agent_name(first), configuration=_format_config(recs),
                         files=tuple(m[0] for m in members), stats=stats,
-                        flags=_flags(stats, recs), records=recs, per_seed=per_seed))
+                        flags=_flags(stats, recs) + _privileged(recs), records=recs,
+                        per_seed=per_seed,
+                        conditions=conditions.conditions_text(records, recs)))
     return sorted(rows, key=lambda r: (_env_order(r.env_id), _protocol_order(r.protocol),
                                        r.sort_key()))
 
@@ -674,6 +691,9 @@ def _headers(columns) -> list[str]:
     """Headers of the metric ``columns``, the worst-seed column after the score."""
     out = []
     for m in columns:
+        if m.path == _US:
+            out += [conditions.TIMING_HEADERS[k] for k in _TIMING]
+            continue
         out.append(m.header)
         if m.path == _SCORE:
             out.append(_WORST_SEED)
@@ -689,6 +709,10 @@ def _value_cells(row: Row, columns) -> list[str]:
             mean, u = row.score
             cells += [_num(mean, u, m.fmt), _worst_seed(row)]
             continue
+        if path == _US:
+            t = conditions.timing(row.records)
+            cells += [conditions.timing_text(t[k][0], t[k][1], k, m.fmt) for k in _TIMING]
+            continue
         text = _num(row.stats[path][0], row.stats[path][1], m.fmt)
         if path == _LDD and _FLAG_LDD in row.flags:
             text += f" {_FLAG}"
@@ -702,7 +726,8 @@ def _value_cells(row: Row, columns) -> list[str]:
 
 
 def _table(header: list[str], body: list[list[str]]) -> list[str]:
-    numeric = {m.header for m in (*view("leaderboard"), *view("overview"))} | {_WORST_SEED}
+    numeric = ({m.header for m in (*view("leaderboard"), *view("overview"))} | {_WORST_SEED}
+               | set(conditions.TIMING_HEADERS.values()))
     lines = ["| " + " | ".join(header) + " |",
              "|" + "|".join("---:" if h in numeric else "---" for h in header) + "|"]
     lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in body]
@@ -746,13 +771,36 @@ def _table_notes(rows: list[Row], ranks: list[str]) -> list[str]:
 _SHARED_NOTE = ("= shared rank: the entry's score lies within the combined uncertainty "
                 "√(u₁² + u₂²) of the score of the entry that opened the rank (u the ± of the "
                 "score column), so the two are not told apart by this evaluation.")
+_CONDITIONS_NOTE = (
+    "Conditions: for a learned entry its base law (u = u_base + scale·a) and that law's "
+    "handicap, the observer that feeds the policy and the plant model its filter runs on, "
+    "the seeds that kept their base law (their evaluation equals the base-law record's "
+    f"within a relative {conditions.KEPT_BASE_RTOL:g}: no validation beat step 0), the "
+    "training budget, and the information used in training only (" + conditions.TRAINING_ONLY
+    + "); for any other entry the agent and its handicap. " + _FLAG + " "
+    + conditions.PRIVILEGED_OBSERVER + ": the observer uses a plant model the base law lacks; "
+    "the entry is listed, not ranked.")
+_TIMING_NOTE = (
+    "Timing: \"" + conditions.TIMING_HEADERS[conditions.PREDICT] + "\" is the wall time of "
+    "the agent's predict calls per plant step; \"" + conditions.TIMING_HEADERS[conditions.COMPILED]
+    + "\" is, for an agent compiled into the environment's loop, the closed-loop rollout's "
+    "time minus the open-loop rollout's, per plant step (\"below resolution\": the difference "
+    "was at most 0). The two methods are not comparable. n/a: the record holds no figure of "
+    "that method (robustness records written before the method was recorded do not name "
+    "it).")
 _NO_U_NOTE = ("A score without ± comes from a robustness record that does not store its "
               "line counts: its uncertainty is not known, and it shares no rank.")
 
 
 def _full_header(columns) -> list[str]:
-    return ["rank", "agent", "configuration", *_headers(columns),
+    return ["rank", "agent", "configuration", "conditions", *_headers(columns),
             "training budget", "seeds", "commit", "date"]
+
+
+def _conditions_cell(row: Row) -> str:
+    """The row's conditions in words, escaped; ⚠ first for a privileged observer."""
+    text = _esc(row.conditions)
+    return f"{_FLAG} {text}" if _FLAG_PRIVILEGED in row.flags else text
 
 
 def _env_page(env_id: str, rows: list[Row]) -> str:
@@ -765,11 +813,12 @@ def _env_page(env_id: str, rows: list[Row]) -> str:
     for proto in sorted({r.protocol for r in rows}, key=_protocol_order):
         prow = [r for r in rows if r.protocol == proto]
         out += [f"## {_protocol_heading(prow[0])}", ""]
-        body = [[rank, f"[{_esc(r.label)}](#{r.anchor})", r.configuration,
+        body = [[rank, f"[{_esc(r.label)}](#{r.anchor})", r.configuration, _conditions_cell(r),
                  *_value_cells(r, columns), _budget(r), _seeds(r),
                  _commit(r), _date(r)] for rank, r in zip(_rank_cells(prow), prow, strict=True)]
         out += _table(_full_header(columns), body)
         out += _table_notes(prow, _rank_cells(prow))
+        out += ["", _CONDITIONS_NOTE, "", _TIMING_NOTE]
         out.append("")
     out += ["## Provenance", ""]
     for r in rows:
@@ -794,6 +843,7 @@ def _provenance(row: Row) -> list[str]:
     out = [f'<a id="{row.anchor}"></a>', "",
            f"### {_esc(row.label)} ({_esc(row.protocol)} protocol)", "",
            f"- configuration: {row.configuration}",
+           f"- conditions: {_esc(row.conditions)}",
            f"- protocol: {_esc(p['name'])}, R = {int(p['n_realisations'])}, "
            f"P = {int(p['n_periods'])} (first {int(p.get('n_transient', 1))} dropped), "
            f"seed {int(p['seed'])}, outer samples per period {_n_points(row.env_id, p)}, "
@@ -873,9 +923,9 @@ def _overview(rows: list[Row]) -> str:
                 f"Top entries, {_protocol_heading(prow[0])}. Full table, all protocols and "
                 f"provenance: [{_esc(page)}]({page}).", ""]
         body = [[rank, f"[{_esc(r.label)}]({page}#{r.anchor})", r.configuration,
-                 *_value_cells(r, columns), _seeds(r)]
+                 _conditions_cell(r), *_value_cells(r, columns), _seeds(r)]
                 for rank, r in list(zip(_rank_cells(prow), prow, strict=True))[:_N_TOP]]
-        out += _table(["rank", "agent", "configuration", *_headers(columns),
+        out += _table(["rank", "agent", "configuration", "conditions", *_headers(columns),
                        "seeds"], body)
         out += _table_notes(prow[:_N_TOP], _rank_cells(prow)[:_N_TOP])
         out.append("")
@@ -912,7 +962,15 @@ _COLUMNS_DOC = [
     "- **clipped** [%]: share of agent samples whose input was clipped at the action "
     "bound (a high effort with clipping means the law chatters at the bound; the sampled "
     "output can still look linear).",
-    "- **µs/step**: agent wall time per plant step (machine in the provenance).",
+    "- **conditions**: the entry in words: base law and handicap, observer (⚠ "
+    + conditions.PRIVILEGED_OBSERVER + ": it uses a plant model the base law lacks, and the "
+    "entry is not ranked), seeds that kept their base law, training budget, and what was "
+    "used in training only (" + conditions.TRAINING_ONLY + ").",
+    "- **µs/step, predict calls** / **µs/step, compiled loop (rollout difference)**: agent "
+    "wall time per plant step, by how it was measured (machine in the provenance): the "
+    "agent's predict calls, or the closed-loop minus the open-loop rollout for an agent "
+    "compiled into the environment's loop (\"below resolution\" where that difference "
+    "was at most 0). The two are not comparable.",
     "- **training budget**, **seeds**: environment steps and training seeds of learned "
     "agents; RL rows show mean ± sample std (ddof = 1) over the seeds.",
     "- **commit**, **date**: code version and time of the evaluation (`+dirty`: "

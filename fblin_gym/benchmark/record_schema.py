@@ -47,6 +47,16 @@ class _Open(BaseModel):
     model_config = ConfigDict(extra="allow")
 
 
+class Information(_Open):
+    """What a learned agent's observer and base law know about the plant at run time."""
+
+    observer_model: str | None = Field(
+        None, description="plant model the observer's filter uses (`nominal plant`, "
+        "`identified model`, `assumed plant (…)`, `model file NAME`; null: none)")
+    base_model: str | None = Field(None, description="plant model the base law uses (the "
+                                   "same labels)")
+
+
 class Agent(_Open):
     """The agent: registry name, model file and configuration."""
 
@@ -58,6 +68,10 @@ class Agent(_Open):
     group: str | None = Field(None, description="training seeds sharing a leaderboard row")
     resolved_config: dict[str, Any] | None = Field(
         None, description="the agent's own, complete configuration")
+    information: Information | None = Field(
+        None, description="learned agents: the plant models the observer and the base law "
+        "use at run time (the privileged-observer rule; older records: derived from "
+        "`resolved_config`)")
 
 
 class RobustnessSet(_Open):
@@ -293,6 +307,9 @@ class Training(_Open):
     run_config: str | None = None
     train_seconds: Num = None
     wall_seconds: Num = None
+    privileged: list[str] | None = Field(
+        None, description="information used in training only (e.g. the reward from the "
+        "noise-free output); older records: the environment's reward")
 
 
 class Reproduce(_Open):
@@ -328,7 +345,8 @@ class Record(BaseModel):
     env_id: str = Field(description="the task id")
     agent: Agent = Field(description="`name`, `model` (file), `config`; leaderboard records add "
                          "`label`, `group`, `model_sha256`, `resolved_config` (the agent's "
-                         "own configuration)")
+                         "own configuration), and for learned agents `information` (the "
+                         "plant models its observer and base law use)")
     protocol: Protocol = Field(
         description="`name`, `n_realisations`, `n_periods`, `n_transient`, `seed`, `band`, "
         "`extended_band`, `resonance_band`, `n_points`, `rms`, `sine_seconds`, "
@@ -386,8 +404,8 @@ class Record(BaseModel):
         "`reproduce`: the equivalent `fblin-gym evaluate` command)")
     training: Training | None = Field(
         None, description="leaderboard records of learned agents: `algo`, `seed`, "
-        "`total_timesteps`, `status`, `run_config`, `train_seconds`, `wall_seconds` (`null` "
-        "for other agents)")
+        "`total_timesteps`, `status`, `run_config`, `train_seconds`, `wall_seconds`, "
+        "`privileged` (information used in training only) (`null` for other agents)")
     reproduce: Reproduce | None = Field(
         None, description="leaderboard records: the `fblin-gym evaluate` `command` that "
         "reproduces the record")

@@ -134,6 +134,24 @@ def _score(block: dict, key: str) -> str:
         return "n/a"
     return f"{v:.1f}" + (f" ± {u:.1f}" if u is not None else "")
 
+def _timing(metrics) -> str:
+    """The agent's time per plant step, named by how it was measured (never a clamped 0)."""
+    from .conditions import COMPILED, PREDICT, timing, timing_text
+
+    t = timing([{"metrics": metrics}])
+    if t[PREDICT][2]:
+        return f"{timing_text(t[PREDICT][0], None, PREDICT, '.2f')} µs per plant-step " \
+               "(predict calls)"
+    if t[COMPILED][2]:
+        text = timing_text(t[COMPILED][0], None, COMPILED, ".2f")
+        unit = "" if text == "below resolution" else " µs per plant-step"
+        return (f"time {text}{unit} (compiled with the environment: closed-loop minus "
+                "open-loop rollout time)")
+    us = metrics.get("agent_us_per_step")
+    return ("time per plant-step n/a" if us is None
+            else f"{us:.2f} µs per plant-step (timing method not recorded)")
+
+
 def format_record(rec: dict) -> str:
     """Human-readable summary table of a result record (what ``fblin-gym evaluate`` prints)."""
     p = rec["protocol"]
@@ -183,8 +201,7 @@ def format_record(rec: dict) -> str:
         lines.append(f"  Table 3.3 row: measured output {t['measured_output_rms_m']:.3e} m, "
                      f"MPC error {t['mpc_error_rms_m']:.3e} m ({t['mpc_error_pct']:.4f} %), "
                      f"UKF error {t['ukf_error_rms_m']:.3e} m ({t['ukf_error_pct']:.2f} %)")
-    lines.append(f"  agent {m['agent_us_per_step']:.2f} µs per plant-step; "
-                 f"wall {rec.get('wall_seconds', float('nan')):.1f} s")
+    lines.append(f"  agent {_timing(m)}; wall {rec.get('wall_seconds', float('nan')):.1f} s")
     if "sine" in rec:
         s = rec["sine"]
         extra = ""

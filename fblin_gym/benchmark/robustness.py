@@ -84,7 +84,7 @@ def _plant_task(task, agent_factory, spec, proto, agent_info, sine: bool,
             "open_loop": {k: ol.get(k) for k in _OPEN_LOOP_FIGURES},
             "metrics": {k: rec["metrics"].get(k) for k in
                         (*(m.key for m in signal), "terminated", "terminated_at_step",
-                         "agent_us_per_step")},
+                         "agent_us_per_step", "agent_time")},
             **({"sine": {"tracking_error_pct": rec["sine"]["tracking_error_pct"]}}
                if sine else {})}
 
@@ -154,6 +154,9 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
     mworst = {m.key: m.worst([p["metrics"][m.key] for p in plants]) for m in signal}
     mworst["terminated"] = any(p["metrics"]["terminated"] for p in plants)
     mworst["agent_us_per_step"] = _mean([p["metrics"]["agent_us_per_step"] for p in plants])
+    times = {p["metrics"].get("agent_time") for p in plants}
+    if len(times) == 1:  # how every plant's time was measured (one method: the same agent)
+        mworst["agent_time"] = times.pop()
     d_tot = get_metric("d_tot").key  # the ranking figure
     worst_plant = max(plants, key=lambda p: -math.inf if p["scoring"][d_tot] is None
                       else p["scoring"][d_tot])["name"]

@@ -1,0 +1,213 @@
+"""The conditions of the leaderboard entries: privileged observers, kept base laws, timing.
+
+Checked from the committed records against independent facts: the filters the observer and
+the base law actually build, the step each committed run selected (its ``config.json``), the
+pages as committed.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fblin_gym.benchmark import conditions as cond
+from fblin_gym.benchmark.leaderboard import group_rows, load_records
+from fblin_gym.benchmark.results import format_record
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "leaderboards" / "results"
+
+
+@pytest.fixture(scope="module")
+def records():
+    return load_records(RESULTS)
+
+
+@pytest.fixture(scope="module")
+def rows(records):
+    return group_rows(records)
+
+
+def _learned(records):
+    return {f: r for f, r in records.items() if r.get("training")}
+
+
+def test_no_ranked_entry_uses_a_privileged_observer(rows):
+    ranked = [r for r in rows if not r.flagged]
+    assert ranked
+    for row in ranked:
+        assert all(cond.privileged_observer(rec) is None for rec in row.records), row.label
+    flagged = {(r.env_id.split("/")[-1], r.label) for r in rows
+               if cond.PRIVILEGED_OBSERVER in r.flags}
+    # the residuals whose UKF observer runs on the exact nominal plant while the base law
+    # knows only its mis-modelled plant (Duffing-v0) or the identified model (BeamPerturbed)
+    assert flagged == {
+        ("Duffing-v0", f"{a}-res-fl-physics-ukf-kc0.8-kq0.8") for a in ("ppo", "sac", "td3")
+    } | {("BeamPerturbed-v0", f"{a}-res-mpc-ukf") for a in ("ppo", "sac", "td3")}
+
+
+def _ukf_model(agent):
+    """The PNLSS model of the UKF inside an agent or observer (None without one)."""
+    for obj in (agent, getattr(agent, "observer", None), getattr(agent, "ukf", None)):
+        ukf = getattr(obj, "ukf", None) if obj is not None else None
+        if ukf is not None and hasattr(ukf, "model"):
+            return ukf.model
+    return None
+
+
+def test_the_rule_matches_the_filters_the_agents_build(records):
+    """Privileged ⇔ the observer's filter model differs from every model the base law has.
+
+    Independent of the rule's labels: the observer and the base law are rebuilt from the
+    record's configuration, and their filter models compared numerically.
+    """
+    from baselines.rl.observers import build_observer
+    from fblin_gym.agents import make_agent
+    from fblin_gym.envs import env_spec
+
+    seen = {}
+    for rec in _learned(records).values():
+        rc = rec["agent"]["resolved_config"]
+        obs, base = rc.get("observer_spec"), rc.get("base_spec")
+        if not obs or "ukf" not in obs["kind"] or not base:
+            assert cond.privileged_observer(rec) is None
+            continue
+        key = (rec["env_id"], json.dumps(obs, sort_keys=True), json.dumps(base, sort_keys=True))
+        if key not in seen:
+            spec = env_spec(rec["env_id"])
+            o = build_observer(obs, spec, 1)
+            b = make_agent(base["agent"], spec, 1, **(base.get("config") or {}))
+            mo, mb = o.ukf.model, _ukf_model(b)
+            assert mo is not None and mb is not None, key
+            same = (mo.A.shape == mb.A.shape and np.allclose(mo.A, mb.A, rtol=1e-12, atol=0)
+                    and np.allclose(mo.E, mb.E, rtol=1e-12, atol=0))
+            seen[key] = same
+        assert (cond.privileged_observer(rec) is None) == seen[key], key
+    assert set(seen.values()) == {True, False}  # both cases occur among the records
+
+
+def _selected_step(rec) -> int:
+    cfg = json.loads((REPO / rec["training"]["run_config"]).read_text())
+    return int(cfg["selected"]["step"])
+
+
+def test_seeds_that_kept_their_base_law_are_those_that_selected_step_0(records, rows):
+    """kept_base (records equal within 1e-12) ⇔ the run saved its step-0 policy."""
+    checked = 0
+    for row in rows:
+        if not row.records[0].get("training"):
+            continue
+        for rec in row.records:
+            base = cond.base_record(records, rec)
+            if base is None:
+                continue
+            kept = cond.kept_base(records, [rec])
+            assert kept is not None
+            zero_init = (json.loads((REPO / rec["training"]["run_config"]).read_text())
+                         .get("args", {}).get("zero_init"))
+            if zero_init:
+                assert bool(kept[0]) == (_selected_step(rec) == 0), rec["agent"]["label"]
+                checked += 1
+    assert checked >= 30
+    row = next(r for r in rows if r.env_id.endswith("/Duffing-v0")
+               and r.label == "td3-res-fl-physics-ukf-kc0.8-kq0.8")
+    assert cond.kept_base(records, row.records) == (2, 3)
+    row = next(r for r in rows if r.env_id.endswith("/Beam-v0")
+               and r.label == "sac-res-fl-physics-ukf")
+    assert cond.kept_base(records, row.records) == (2, 3)
+
+
+def test_new_records_store_what_old_records_derive(records):
+    """The ``information`` a loaded policy reports equals the one derived from its record."""
+    pytest.importorskip("stable_baselines3")
+    from baselines.rl.policy import load_sb3_agent
+
+    for name in ("Duffing-v0__td3-res-fl-physics-ukf-kc0.8-kq0.8-s0.json",
+                 "BeamPerturbed-v0__ppo-res-mpc-ukf-s0.json",
+                 "DuffingIdeal-v0__sac-res-fl-physics-kc0.8-kq0.8-s0.json",
+                 "Beam-v0__ppo-s0.json"):
+        rec = records[name]
+        agent = load_sb3_agent(REPO / rec["agent"]["model"], rec["env_id"], 1)
+        stored = {**rec, "agent": {**rec["agent"], "information": agent.information}}
+        derived = cond.run_time_information(rec)
+        assert cond.run_time_information(stored) == derived, name
+        assert cond.privileged_observer(stored) == cond.privileged_observer(rec)
+
+
+def test_training_only_information_is_labelled(records):
+    for rec in records.values():
+        got = cond.training_privileges(rec)
+        assert got == ((cond.Y_TRUE_REWARD,) if rec.get("training") else ())
+    stored = {"training": {"privileged": ["a critic that sees the true state"]}}
+    assert cond.training_privileges(stored) == ("a critic that sees the true state",)
+
+
+def _rows_of(page: str) -> list[dict]:
+    out = []
+    lines = page.splitlines()
+    i = 0
+    while i < len(lines):
+        if lines[i].startswith("| rank |"):
+            head = [c.strip() for c in lines[i].strip("|").split("|")]
+            i += 2
+            while i < len(lines) and lines[i].startswith("|"):
+                cells = [c.strip() for c in re.split(r"(?<!\\)\|", lines[i].strip("|"))]
+                out.append(dict(zip(head, cells, strict=True)))
+                i += 1
+        i += 1
+    return out
+
+
+def test_pages_carry_conditions_seed_counts_and_labelled_timing(records, rows):
+    board = REPO / "leaderboards"
+    pages = sorted(board.glob("*-v0.md"))
+    assert pages
+    n_learned = 0
+    for page in pages:
+        table = _rows_of(page.read_text(encoding="utf-8"))
+        assert table, page.name
+        for r in table:
+            assert r["conditions"], (page.name, r["agent"])
+            assert cond.TIMING_HEADERS[cond.PREDICT] in r
+            assert cond.TIMING_HEADERS[cond.COMPILED] in r
+            assert "µs/step" not in r  # no column mixing the two methods
+            assert r[cond.TIMING_HEADERS[cond.COMPILED]] not in ("0", "0 ± 0")
+            if r["training budget"] != "—":
+                n_learned += 1
+                assert re.search(r"\d of 3 seeds kept their base law", r["conditions"])
+                assert "base law:" in r["conditions"] and "observer:" in r["conditions"]
+                assert cond.TRAINING_ONLY in r["conditions"]
+            if cond.PRIVILEGED_OBSERVER in r["conditions"]:
+                assert r["rank"] == "—"
+    assert n_learned == sum(1 for r in rows if r.records[0].get("training"))
+    duff = (board / "Duffing-v0.md").read_text(encoding="utf-8")
+    assert "with kc, kq 20 % low" in duff
+
+
+def test_the_summary_never_prints_a_clamped_zero(records):
+    fused = records["Duffing-v0__mpc-ukf-cubic-only.json"]
+    assert fused["metrics"]["agent_us_per_step"] == 0.0  # the clamped difference
+    text = format_record(fused)
+    assert "0.00 µs" not in text and "below resolution" in text
+    timed = records["Duffing-v0__mpc-ukf.json"]
+    assert "0.19 µs per plant-step (compiled with the environment" in format_record(timed)
+    text = format_record(records["Duffing-v0__fl-physics.json"])
+    assert "1.51 µs per plant-step (predict calls)" in text
+    old = json.loads(json.dumps(records["Duffing-v0__fl-physics.json"]))
+    del old["metrics"]["agent_time"]  # as in the robustness records: method not recorded
+    assert "1.51 µs per plant-step (timing method not recorded)" in format_record(old)
+
+
+def _outside_blocks(text: str) -> str:
+    return re.sub(r"<!-- ([\w-]+):start -->.*?<!-- \1:end -->", "", text, flags=re.S)
+
+
+@pytest.mark.parametrize("doc", ["docs/rl.md", "README.md"])
+def test_no_rank_is_typed_outside_the_generated_blocks(doc):
+    text = _outside_blocks((REPO / doc).read_text(encoding="utf-8"))
+    assert not re.search(r"\branks? (?:=|#)?\d", text), doc
+    assert not re.search(r"#\d+ on \[", text), doc
