@@ -211,3 +211,30 @@ def test_no_rank_is_typed_outside_the_generated_blocks(doc):
     text = _outside_blocks((REPO / doc).read_text(encoding="utf-8"))
     assert not re.search(r"\branks? (?:=|#)?\d", text), doc
     assert not re.search(r"#\d+ on \[", text), doc
+
+
+def test_committed_training_configs_are_judged_by_the_same_rule():
+    """The rule applied to a run's configuration before training (no record needed)."""
+    from baselines.rl import train_ppo, train_rppo, train_sac, train_td3
+    from baselines.rl.config import TRAINED_DIR, parse_args
+    from fblin_gym.agents import make_agent
+    from fblin_gym.envs import env_spec
+
+    scripts = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3, "rppo": train_rppo}
+    verdict = {}
+    for path in sorted((TRAINED_DIR.parent / "configs").glob("rl_*.json")):
+        args = parse_args(scripts[path.stem.split("_")[1]].Args, ["--config", str(path)])
+        spec = args.base_spec()
+        if not spec:
+            continue
+        base = make_agent(spec["agent"], env_spec(args.env_id), 1, **spec["config"])
+        info = {"observer_model": cond.observer_model(args.observer_spec()),
+                "base_model": cond.base_model({"base": base.config, "base_spec": spec})}
+        rec = {"training": {"algo": "x"}, "agent": {"information": info}}
+        verdict[path.name] = cond.privileged_observer(rec) is not None
+    assert verdict["rl_ppo_res_duffing_mismodelled.json"]
+    assert verdict["rl_ppo_res_beamperturbed.json"]
+    assert not verdict["rl_ppo_res_duffingperturbed.json"]
+    assert not verdict["rl_ppo_res_mpcukf_duffing.json"]
+    assert not verdict["rl_ppo_res_mpcukfrobust_duffing.json"]
+    assert not verdict["rl_rppo_res_duffingperturbed.json"]

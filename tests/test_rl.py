@@ -154,7 +154,9 @@ def test_run_name_carries_the_base_configuration():
 
 def test_committed_configs_parse():
     cfgs = sorted((TRAINED_DIR.parent / "configs").glob("rl_*.json"))
-    scripts = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}
+    from baselines.rl import train_rppo
+
+    scripts = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3, "rppo": train_rppo}
     for path in cfgs:
         algo = path.stem.split("_")[1]
         args = parse_args(scripts[algo].Args, ["--config", str(path)])

@@ -25,18 +25,21 @@ from fblin_gym.envs import env_spec
 from fblin_gym.envs.registration import env_name
 from fblin_gym.envs.wrappers import ACTION_MODES
 
-__all__ = ["ALGOS", "OBSERVERS", "REPO_ROOT", "RUNS_DIR", "TRAINED_DIR", "TRAIN_SEED_OFFSET",
-           "VEC_ENVS", "CommonArgs", "arg_field", "parse_args", "resolve_file", "run_name",
-           "train_seed"]
+__all__ = ["ALGOS", "OBSERVERS", "REPO_ROOT", "REWARDS", "RUNS_DIR", "TRAINED_DIR",
+           "TRAIN_SEED_OFFSET", "VEC_ENVS", "CommonArgs", "arg_field", "parse_args",
+           "resolve_file", "run_name", "train_seed"]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 TRAINED_DIR = REPO_ROOT / "baselines" / "trained"
 RUNS_DIR = Path("runs") / "rl"
 """Default artefact and log folder of a run: ``runs/rl/{run}`` (relative to the cwd)."""
-ALGOS = ("ppo", "sac", "td3")
+ALGOS = ("ppo", "sac", "td3", "rppo")  # rppo: sb3-contrib's RecurrentPPO (LSTM policy)
 OBSERVERS = ("", "ukf", "ukf-err", "err", "history", "ukf+history", "ukf-err+history",
              "err+history")
 VEC_ENVS = ("native", "dummy")
+REWARDS = ("tracking", "relative-to-base")
+"""The ``reward`` options (:mod:`baselines.rl.rewards`): the environment's reward, or that
+minus the base law's on the same episode."""
 # Training episodes draw their phases from seeds far from the evaluation seeds
 # (protocol seed 0 → sub-environments 0, 1, …; periodic validation
 # baselines.rl.callbacks.VALIDATION_SEED …).
@@ -85,6 +88,15 @@ class CommonArgs:
                                     "coordinates), 'task' (the task's identified model) or a "
                                     "model file", "exact-zoh")
     history: int = arg_field("samples of measurement/input history ('history' observer)", 10)
+    reward: str = arg_field("training reward: 'tracking' (the environment's, from the "
+                            "noise-free output) or 'relative-to-base' (minus the base law's "
+                            "reward on the same episode, from a shadow copy of the training "
+                            "environments; twice the stepping cost)", "tracking")
+    smooth_penalty: float = arg_field("reward penalty per (a_t - a_{t-1})^2 of the normalised "
+                                      "action (0: none): against a chattering residual",
+                                      0.0)
+    gain_penalty: float = arg_field("reward penalty per a_t^2 of the normalised action "
+                                    "(0: none): a low-gain residual", 0.0)
     zero_init: bool = arg_field("zero the policy's output layer: the initial deterministic "
                                 "action is a = 0 (the base law)", True)
     gamma: float = arg_field("discount factor (also used by the reward normalisation)", 0.99)
@@ -136,11 +148,16 @@ class CommonArgs:
         """Information the run uses in training only (never at run time).
 
         The reward compares the noise-free output ``y_true`` with the target (the
-        environment's reward).
+        environment's reward); ``relative-to-base`` also uses the base law's noise-free
+        output on the same episode.
         """
         from fblin_gym.benchmark.conditions import Y_TRUE_REWARD
 
-        return [Y_TRUE_REWARD]
+        out = [Y_TRUE_REWARD]
+        if self.reward == "relative-to-base":
+            out.append("reward relative to the base law's noise-free tracking error on the "
+                       "same episode")
+        return out
 
     def env_kwargs(self) -> dict:
         """``gym.make`` keyword arguments of the training task."""
@@ -148,6 +165,17 @@ class CommonArgs:
         if self.rms > 0:
             kw["rms"] = float(self.rms)
         return kw
+
+    def _validate_reward(self) -> None:
+        """Raise ValueError for out-of-range reward options."""
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
+        if self.reward == "relative-to-base" and self.action_mode != "residual":
+            raise ValueError("reward 'relative-to-base' needs action_mode='residual' (the "
+                             "base law is a = 0)")
+        for name in ("smooth_penalty", "gain_penalty"):
+            if not float(getattr(self, name)) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
     def validate(self) -> None:
         """Raise ValueError for out-of-range fields."""
@@ -174,6 +202,7 @@ class CommonArgs:
         if (self.base_model or self.base_config) and not self.base_agent:
             raise ValueError("base_model/base_config need base_agent")
         self.base_spec()  # validates base_config
+        self._validate_reward()
         if not 0 < self.gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
         if self.eval_freq < 0 or self.eval_points < 0:

@@ -135,6 +135,7 @@ class SB3Agent:
         self._v = int(layout["v"].start)
         self.base = base
         self.observer = observer
+        self._lstm_state = None  # a recurrent policy's hidden state (None: not started)
         self._law = (ResidualLaw(base, self.action_scale, self.n_envs, layout, np.inf)
                      if base is not None else None)
         self.config = {"agent": name, "action_mode": action_mode,
@@ -145,16 +146,29 @@ class SB3Agent:
         if observer is not None:
             self.config["observer"] = {"dim": extra, "labels": list(observer.labels)}
 
-    def policy_action(self, observation: np.ndarray) -> np.ndarray:
-        """Normalised policy action for policy observations, (n_envs, obs_dim) → (n_envs, 1)."""
-        a = deterministic_actions(getattr(self.model, "policy", self.model),
-                                  self.normaliser(observation))
+    def policy_action(self, observation: np.ndarray, episode_start=None) -> np.ndarray:
+        """Normalised policy action for policy observations, (n_envs, obs_dim) → (n_envs, 1).
+
+        A recurrent policy (RecurrentPPO's LSTM) keeps its hidden state per row, reset in
+        the rows flagged by ``episode_start``.
+        """
+        policy = getattr(self.model, "policy", self.model)
+        obs_n = self.normaliser(observation)
+        if getattr(policy, "lstm_actor", None) is not None:  # sb3-contrib recurrent policy
+            start = (np.zeros(self.n_envs, dtype=bool) if episode_start is None
+                     else np.asarray(episode_start, dtype=bool).reshape(self.n_envs))
+            if self._lstm_state is None:
+                start = np.ones(self.n_envs, dtype=bool)
+            a, self._lstm_state = policy.predict(obs_n, state=self._lstm_state,
+                                                 episode_start=start, deterministic=True)
+        else:
+            a = deterministic_actions(policy, obs_n)
         return np.asarray(a, dtype=np.float64).reshape(self.n_envs, 1)
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         """Plant inputs for raw observations, shape (n_envs, obs_dim) → (n_envs, 1).
 
-        The policy is an MLP; the base law and the observer keep their own state, reset in
+        The base law, the observer and a recurrent policy keep their own state, reset in
         the rows flagged by ``episode_start``.  ``state`` is passed through;
         ``deterministic`` is ignored (always the deterministic action).
         """
@@ -166,7 +180,7 @@ class SB3Agent:
         if self.observer is not None:
             f = np.asarray(self.observer.observe(obs, episode_start), dtype=np.float64)
             pobs = np.concatenate([obs, f], axis=1)
-        a = np.clip(self.policy_action(pobs), -1.0, 1.0)
+        a = np.clip(self.policy_action(pobs, episode_start), -1.0, 1.0)
         if self._law is not None:
             return self._law(obs, a, episode_start), state
         u = self.action_scale * a
@@ -191,10 +205,13 @@ def policy_spec(algo: str, args: dict) -> dict:
     their ``args``: ``net_arch`` and, for PPO, ``log_std_init``).
     """
     kw = {"net_arch": [int(x) for x in args.get("net_arch", [64, 64])]}
-    if algo == "ppo" and "log_std_init" in args:
+    if algo in ("ppo", "rppo") and "log_std_init" in args:
         kw["log_std_init"] = float(args["log_std_init"])
     if algo in ("ppo", "sac") and args.get("use_sde"):
         kw["use_sde"] = True
+    if algo == "rppo":
+        kw["lstm_hidden_size"] = int(args.get("lstm_hidden_size", 64))
+        return {"class": "MlpLstmPolicy", "policy_kwargs": kw}
     return {"class": "MlpPolicy", "policy_kwargs": kw}
 
 
@@ -206,12 +223,14 @@ def _build_policy(algo: str, obs_dim: int, pspec: dict):
     """A fresh SB3 policy with the training architecture (weights loaded separately)."""
     from gymnasium import spaces
 
-    if pspec.get("class") != "MlpPolicy":
-        raise ValueError(f"policy class must be 'MlpPolicy', got {pspec.get('class')!r}")
+    want = "MlpLstmPolicy" if algo == "rppo" else "MlpPolicy"
+    if pspec.get("class") != want:
+        raise ValueError(f"policy class must be {want!r}, got {pspec.get('class')!r}")
     kw = pspec.get("policy_kwargs", {})
-    if not isinstance(kw, dict) or set(kw) - {"net_arch", "log_std_init", "use_sde"}:
-        raise ValueError(f"policy_kwargs may hold net_arch, log_std_init and use_sde only, "
-                         f"got {kw!r}")
+    allowed = {"net_arch", "log_std_init", "use_sde"} | (
+        {"lstm_hidden_size"} if algo == "rppo" else set())
+    if not isinstance(kw, dict) or set(kw) - allowed:
+        raise ValueError(f"policy_kwargs may hold {sorted(allowed)} only, got {kw!r}"[:300])
     sde = {"use_sde": True} if kw.get("use_sde") is True else {}
     net = kw.get("net_arch", [64, 64])
     if not (isinstance(net, list) and 1 <= len(net) <= MAX_LAYERS
@@ -235,6 +254,17 @@ def _build_policy(algo: str, obs_dim: int, pspec: dict):
         from stable_baselines3.td3 import MlpPolicy
 
         return MlpPolicy(obs_space, act_space, lr, net_arch=list(net))
+    if algo == "rppo":
+        from sb3_contrib.ppo_recurrent import MlpLstmPolicy
+
+        hidden = kw.get("lstm_hidden_size", 64)
+        if not (isinstance(hidden, int) and not isinstance(hidden, bool) and
+                1 <= hidden <= 4096):
+            raise ValueError(f"lstm_hidden_size must be an integer in [1, 4096], got "
+                             f"{hidden!r}"[:200])
+        extra = {"log_std_init": float(kw["log_std_init"])} if "log_std_init" in kw else {}
+        return MlpLstmPolicy(obs_space, act_space, lr, net_arch=list(net),
+                             lstm_hidden_size=hidden, **extra)
     raise ValueError(f"algorithm must be one of {list(ALGOS)}, got {algo!r}")
 
 

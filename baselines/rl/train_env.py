@@ -50,6 +50,31 @@ def make_base_factory(base: dict | None, roots: tuple[Path, ...] = ()):
     return factory
 
 
+def _raw_train_env(args: CommonArgs, obs_f):
+    """The training VecEnv of ``args`` before reward options and normalisation."""
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    kwargs = args.env_kwargs()
+    base = make_base_factory(args.base_spec())
+    if args.vec_env == "native":
+        from .vec_env import LureSB3VecEnv
+
+        def law(spec, n):
+            return action_law(args.action_mode, args.action_scale, spec, n, base=base)
+
+        return LureSB3VecEnv(args.env_id, args.n_envs, kwargs, law=law, observer=obs_f)
+
+    def one():
+        env = wrap_action(gym.make(args.env_id, **kwargs), args.action_mode,
+                          args.action_scale, base=base)
+        if obs_f is not None:
+            env = ObserverObservation(env, obs_f)
+        return Monitor(env)
+
+    return DummyVecEnv([one for _ in range(args.n_envs)])
+
+
 def make_train_env(args: CommonArgs):
     """Training environments under :class:`VecNormalize`.
 
@@ -58,33 +83,25 @@ def make_train_env(args: CommonArgs):
     ``DummyVecEnv([Monitor(ObserverObservation(action wrapper(gym.make(…))))] × n_envs)``.
     Both give the same trajectories.  Sub-environment ``j`` draws its episodes from seed
     ``TRAIN_SEED_OFFSET + 1000·args.seed + j`` (disjoint from the evaluation seeds).
+    ``args.reward`` and the action penalties wrap the reward
+    (:mod:`baselines.rl.rewards`).
 
     Returns
     -------
     stable_baselines3.common.vec_env.VecNormalize
     """
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    from stable_baselines3.common.vec_env import VecNormalize
 
-    kwargs = args.env_kwargs()
-    base = make_base_factory(args.base_spec())
-    obs_f = observer_factory(args.observer_spec())
-    if args.vec_env == "native":
-        from .vec_env import LureSB3VecEnv
+    venv = _raw_train_env(args, observer_factory(args.observer_spec()))
+    if args.reward == "relative-to-base":
+        from .rewards import RelativeToBase
 
-        def law(spec, n):
-            return action_law(args.action_mode, args.action_scale, spec, n, base=base)
+        # the base law alone (a = 0) on the same episodes: no observer needed
+        venv = RelativeToBase(venv, _raw_train_env(args, None))
+    if args.smooth_penalty or args.gain_penalty:
+        from .rewards import ActionPenalty
 
-        venv = LureSB3VecEnv(args.env_id, args.n_envs, kwargs, law=law, observer=obs_f)
-    else:
-        def one():
-            env = wrap_action(gym.make(args.env_id, **kwargs), args.action_mode,
-                              args.action_scale, base=base)
-            if obs_f is not None:
-                env = ObserverObservation(env, obs_f)
-            return Monitor(env)
-
-        venv = DummyVecEnv([one for _ in range(args.n_envs)])
+        venv = ActionPenalty(venv, float(args.smooth_penalty), float(args.gain_penalty))
     venv.seed(train_seed(args))
     return VecNormalize(venv, norm_obs=True, norm_reward=bool(args.norm_reward),
                         gamma=float(args.gamma))

@@ -37,6 +37,10 @@ def _script(algo: str):
     from baselines.rl import train_ppo, train_sac, train_td3
 
     scripts = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}
+    if algo == "rppo":  # sb3-contrib, imported only when used
+        from baselines.rl import train_rppo
+
+        scripts["rppo"] = train_rppo
     if algo not in scripts:
         raise ValueError(f"--algo must be one of {sorted(scripts)}, got {algo!r}")
     return scripts[algo]
@@ -61,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     """Command line (see the module docstring); returns the exit status."""
     ap = argparse.ArgumentParser(prog="python -m baselines.rl.train_many",
                                  description=__doc__.splitlines()[0])
-    ap.add_argument("--algo", required=True, choices=["ppo", "sac", "td3"])
+    ap.add_argument("--algo", required=True, choices=["ppo", "sac", "td3", "rppo"])
     ap.add_argument("--config", action="append", required=True,
                     help="training configuration (JSON); repeat for several")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])

@@ -34,11 +34,12 @@ __all__ = ["planned_timesteps", "train", "zero_init_policy"]
 def planned_timesteps(algo: str, args: CommonArgs) -> int:
     """Environment steps ``learn(total_timesteps)`` will really take.
 
-    SB3 stops at the first whole rollout that reaches ``total_timesteps``: PPO collects
+    SB3 stops at the first whole rollout that reaches ``total_timesteps``: PPO (and
+    RecurrentPPO) collects
     ``n_steps · n_envs`` steps per rollout, SAC/TD3 ``train_freq · n_envs`` (e.g. 2000 →
     4096 for PPO with ``n_steps=512``, 8 envs).
     """
-    per = int(args.n_envs) * (int(args.n_steps) if algo == "ppo" else
+    per = int(args.n_envs) * (int(args.n_steps) if algo in ("ppo", "rppo") else
                               int(getattr(args, "train_freq", 1)))
     return per * math.ceil(int(args.total_timesteps) / per)
 
@@ -46,15 +47,15 @@ def planned_timesteps(algo: str, args: CommonArgs) -> int:
 def zero_init_policy(model, algo: str, log_std_init: float | None = None) -> None:
     """Zero the output layer of the policy: the initial deterministic action is exactly 0.
 
-    PPO: the mean layer (``action_net``); SAC: the mean layer ``mu`` (``tanh(0) = 0``) and,
-    with ``log_std_init``, a state-independent initial log std; TD3: the last linear layer
-    of the actor (``tanh(0) = 0``), copied to the target actor.  In residual mode ``a = 0``
-    is the base law, so training starts from it.
+    PPO and RecurrentPPO: the mean layer (``action_net``); SAC: the mean layer ``mu``
+    (``tanh(0) = 0``) and, with ``log_std_init``, a state-independent initial log std;
+    TD3: the last linear layer of the actor (``tanh(0) = 0``), copied to the target actor.
+    In residual mode ``a = 0`` is the base law, so training starts from it.
     """
     import torch
 
     with torch.no_grad():
-        if algo == "ppo":
+        if algo in ("ppo", "rppo"):
             layer = model.policy.action_net
         elif algo == "sac":
             mu = model.actor.mu
@@ -116,7 +117,7 @@ def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=N
 
     Parameters
     ----------
-    algo : {"ppo", "sac", "td3"}
+    algo : {"ppo", "sac", "td3", "rppo"}
     args : CommonArgs
         (An algorithm's ``Args``.)
     build_model : callable
