@@ -26,7 +26,11 @@ Rows and ranking
     effort ratio RMS(u)/RMS(v) exceeds :data:`MAX_EFFORT_RATIO`: chattering at the bound is
     not linearisation, however linear the sampled output looks;
   - an episode left the safe range (``metrics.terminated``): the figures cover only the
-    samples before it.
+    samples before it;
+  - a learned agent's run-time observer uses a plant model its base law lacks (a
+    privileged observer, :func:`.conditions.privileged_observer`, any seed).
+* Every row states its conditions in words (:func:`.conditions.conditions_text`), and the
+  agent time per plant step in two columns, by timing method.
 * Every value taken from a record is escaped for Markdown and HTML before it is put on a
   page, and page file names come from a sanitised id (:func:`page_name`).
 * Protocols are never mixed in one table (``thesis`` first, then ``quick``).
