@@ -238,3 +238,12 @@ def test_committed_training_configs_are_judged_by_the_same_rule():
     assert not verdict["rl_ppo_res_mpcukf_duffing.json"]
     assert not verdict["rl_ppo_res_mpcukfrobust_duffing.json"]
     assert not verdict["rl_rppo_res_duffingperturbed.json"]
+
+
+def test_malformed_fields_give_words_not_errors(records):
+    rec = json.loads(json.dumps(records["Duffing-v0__td3-res-fl-physics-ukf-kc0.8-kq0.8-s0.json"]))
+    rec["agent"]["resolved_config"] = "not an object"
+    rec["training"] = {"total_timesteps": [1], "seed": 0}
+    text = cond.conditions_text({"a.json": rec}, [rec])
+    assert "base law: none" in text and "training budget not recorded" in text
+    assert cond.privileged_observer(rec) is None  # nothing recorded that it uses

@@ -230,7 +230,9 @@ def _build_policy(algo: str, obs_dim: int, pspec: dict):
     allowed = {"net_arch", "log_std_init", "use_sde"} | (
         {"lstm_hidden_size"} if algo == "rppo" else set())
     if not isinstance(kw, dict) or set(kw) - allowed:
-        raise ValueError(f"policy_kwargs may hold {sorted(allowed)} only, got {kw!r}"[:300])
+        names = ("net_arch, log_std_init, use_sde and lstm_hidden_size" if algo == "rppo"
+                 else "net_arch, log_std_init and use_sde")
+        raise ValueError(f"policy_kwargs may hold {names} only, got {kw!r}"[:300])
     sde = {"use_sde": True} if kw.get("use_sde") is True else {}
     net = kw.get("net_arch", [64, 64])
     if not (isinstance(net, list) and 1 <= len(net) <= MAX_LAYERS

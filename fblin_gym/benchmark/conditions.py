@@ -127,6 +127,11 @@ _OBSERVER_PARTS = {
 _SCALES = (("kc_scale", "kc"), ("kq_scale", "kq"))
 
 
+def _map(value) -> Mapping:
+    """``value`` if it is a mapping, else an empty one (a malformed record field)."""
+    return value if isinstance(value, Mapping) else {}
+
+
 def _get(record: Mapping, path: str, default=None):
     node = record
     for part in path.split("."):
@@ -181,15 +186,19 @@ def base_model(resolved: Mapping) -> str | None:
     ``resolved`` holds ``base`` (the base agent's own configuration) and ``base_spec``
     (``{"agent", "model", "config"}``), as ``agent.resolved_config`` records them.
     """
+    resolved = _map(resolved)
     base = resolved.get("base")
-    spec = resolved.get("base_spec") or {}
+    spec = _map(resolved.get("base_spec"))
     if not isinstance(base, Mapping):
         return None
     model = base.get("model")
     source = model.get("source") if isinstance(model, Mapping) else None
     if source == "exact ZOH of the assumed plant" or (
             model is None and any(k in base for k, _ in _SCALES)):
-        return assumed_plant_label(base.get("kq_scale", 1.0), base.get("kc_scale", 1.0))
+        try:
+            return assumed_plant_label(base.get("kq_scale", 1.0), base.get("kc_scale", 1.0))
+        except (TypeError, ValueError):
+            return "assumed plant (coefficients not recorded)"
     if spec.get("model"):
         return model_file_label(spec["model"])
     if model is not None:
@@ -209,7 +218,7 @@ def run_time_information(record: Mapping) -> dict | None:
     if isinstance(stored, Mapping) and "observer_model" in stored:
         return {"observer_model": stored.get("observer_model"),
                 "base_model": stored.get("base_model")}
-    rc = _get(record, "agent.resolved_config") or {}
+    rc = _map(_get(record, "agent.resolved_config"))
     return {"observer_model": observer_model(rc.get("observer_spec")),
             "base_model": base_model(rc)}
 
@@ -278,11 +287,11 @@ def _base_spec(record: Mapping) -> dict | None:
     """
     if not is_learned(record):
         return None
-    rc = _get(record, "agent.resolved_config") or {}
+    rc = _map(_get(record, "agent.resolved_config"))
     spec = rc.get("base_spec")
     if isinstance(spec, Mapping) and spec.get("agent"):
-        return {"agent": spec["agent"], "model": spec.get("model"),
-                "config": dict(spec.get("config") or {})}
+        return {"agent": str(spec["agent"]), "model": spec.get("model"),
+                "config": dict(_map(spec.get("config")))}
     if rc.get("action_mode") == "residual":
         return {"agent": "open-loop", "model": None, "config": {}}
     return None
@@ -291,8 +300,8 @@ def _base_spec(record: Mapping) -> dict | None:
 def base_law_text(record: Mapping) -> str:
     """The base law of a record in words (for a record that is not learned: the agent)."""
     if not is_learned(record):
-        ag = record.get("agent") or {}
-        return _law_text(str(ag.get("name")), ag.get("config"), None)
+        ag = _map(record.get("agent"))
+        return _law_text(str(ag.get("name")), _map(ag.get("config")), None)
     spec = _base_spec(record)
     if spec is None:
         return "none (the policy sets u)"
@@ -310,13 +319,13 @@ def base_record(records: Mapping[str, Mapping], record: Mapping) -> Mapping | No
         return None
     for fname in sorted(records):
         cand = records[fname]
-        ag = cand.get("agent") or {}
+        ag = _map(cand.get("agent"))
         if (is_learned(cand) or cand.get("env_id") != record.get("env_id")
-                or (cand.get("protocol") or {}).get("name")
-                != (record.get("protocol") or {}).get("name")
+                or _map(cand.get("protocol")).get("name")
+                != _map(record.get("protocol")).get("name")
                 or cand.get("kind") != record.get("kind")
                 or ag.get("name") != spec["agent"]
-                or dict(ag.get("config") or {}) != spec["config"]):
+                or dict(_map(ag.get("config"))) != spec["config"]):
             continue
         if spec.get("model") and Path(str(ag.get("model") or "")).name != \
                 Path(str(spec["model"])).name:
@@ -420,8 +429,9 @@ def timing_text(mean, std, method: str, fmt: str = ".3g") -> str:
 
 
 def _budget(members: Sequence[Mapping]) -> str:
-    steps = sorted({_get(m, "training.total_timesteps") for m in members} - {None})
-    steps = [s for s in steps if isinstance(s, int | float) and not isinstance(s, bool)]
+    steps = sorted({s for m in members for s in [_get(m, "training.total_timesteps")]
+                    if isinstance(s, int | float) and not isinstance(s, bool)
+                    and math.isfinite(s)})
     if not steps:
         return "training budget not recorded"
     text = " / ".join(f"{int(s):,}" for s in steps)
