@@ -16,8 +16,9 @@ from fblin_gym.ident import load_model
 
 REPO = Path(__file__).resolve().parents[1]
 FRONTIER = {"fblin_gym/DuffingStrong-v0", "fblin_gym/DuffingWide-v0",
-            "fblin_gym/DuffingLowNoise-v0", "fblin_gym/BeamWide-v0"}
-"""Frontier variants of the thesis plants (tested here, with leaderboard entries)."""
+            "fblin_gym/DuffingLowNoise-v0", "fblin_gym/BeamWide-v0", "fblin_gym/BeamDelay-v0"}
+"""Frontier tasks with leaderboard entries: variants of the thesis plants and the delayed
+three-mode beam (tests/test_beam_delay.py)."""
 FRONTIER_PLANTS = {"fblin_gym/DuffingHysteretic-v0", "fblin_gym/DuffingDeadzone-v0"}
 """Frontier tasks on plants outside the model class (tests/test_frontier_plants.py); they
 have no leaderboard entries yet."""
@@ -76,7 +77,8 @@ def test_default_model_is_identified_on_the_task_itself(env_id):
     spec = fblin_gym.env_spec(env_id)
     path = spec.default_model_path()
     m = load_model(path)
-    assert m.dt == spec.dt and m.order == spec.plant.order
+    # the model class's order (the plant's, but for a plant outside the class)
+    assert m.dt == spec.dt and m.order == spec.ident_protocol().order
     assert m.basis.labels == spec.model_basis().labels
     data = m.meta["data"]
     assert data["env_id"] == env_id and data["u_rms"] == pytest.approx(spec.ident["thesis"].rms)

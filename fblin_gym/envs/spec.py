@@ -573,9 +573,15 @@ class TaskSpec:
         """Target linear dynamics ``(Ad, Bd, C)`` at the agent rate (no D).
 
         ``params``: family parameters of the plant actually run (a perturbed task's draw,
-        :meth:`plant_for`); its own linear part is the target.
+        :meth:`plant_for`); its own linear part is the target: the ZOH of ``(A, B)``, or the
+        plant's own ``discrete_target(dt)`` if it has one (a linear part that is not a
+        continuous state space, such as one with an input delay).
         """
         plant = self.plant_for(params)
+        own = getattr(plant, "discrete_target", None)
+        if own is not None:
+            Ad, Bd, Cr = own(self.dt)
+            return np.asarray(Ad), np.asarray(Bd), np.asarray(Cr)
         Ad, Bd = zoh(plant.A, plant.B, self.dt)
         return Ad, Bd, np.array(plant.C)
 

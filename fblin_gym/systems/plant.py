@@ -51,6 +51,13 @@ class Plant(Protocol):
         approximation of it (False: the exact-ZOH reference model is refused).
     order : int
         State dimension n (property).
+
+    Notes
+    -----
+    Optional: ``discrete_target(dt) -> (Ad, Bd, C)``, the target at the agent rate when
+    the linear part is not the ZOH of ``(A, B, C)`` (an input delay of whole samples,
+    :class:`~fblin_gym.systems.input_delay.InputDelayPlant`); the task spec's
+    :meth:`~fblin_gym.envs.spec.TaskSpec.target` uses it when present.
     """
 
     A: np.ndarray
