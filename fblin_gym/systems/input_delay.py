@@ -54,8 +54,8 @@ BEAM_THIRD_MODE = (46.4, 0.01554, 0.3)
 mode in the beam's lateral plane (1.2 × the in-plane 38.68 Hz, a cross-section 1.2 times
 wider than thick), with the in-plane flexible mode's structural damping, seen by the pair
 through an 11° misalignment of the actuator and sensor axes (residue sin²11° ≈ 0.036 of the
-in-plane mode's 8.455, positive: collocated).  At 25° (r = 1.5) no stable 4-state linear
-model fits the delayed beam's data (the identification fails)."""
+in-plane mode's 8.455, positive: collocated).  Measured at 25° (r = 1.5) with a two-sample
+delay: no stable 4-state linear model could be fitted to the task's data."""
 
 
 def _pad(inner, d: int):
