@@ -29,6 +29,7 @@ from __future__ import annotations
 import base64
 import contextlib
 import copy
+import hashlib
 import io
 import json
 import math
@@ -1445,8 +1446,10 @@ def _record(**kw) -> dict:
            "training": None,
            "provenance": {"git_commit": "0123456789abcdef", "git_dirty": False,
                           "date": "2026-01-02T03:04:05+00:00", "versions": {"numpy": "2"},
-                          "command": ["fblin-gym", "leaderboard", "--rerun"]},
-           "quick_check": {"protocol": {"name": "quick"}, "values": {}},
+                          "command": ["fblin-gym", "leaderboard", "--rerun"],
+                          "python": "3.11.7", "machine": {"platform": "Linux", "cpu_count": 2}},
+           "quick_check": {"protocol": {"name": "quick", "n_realisations": 3, "n_periods": 3,
+                                        "seed": 0, "band": [0.0, 14.0]}, "values": {}},
            "wall_seconds": 1.0}
     rec.update(kw)
     return rec
@@ -1514,15 +1517,10 @@ PAGE_CASES = [
     ("provenance.versions-key", _put("provenance.versions", {EVIL: "1"}), None, "&lt;script&gt;"),
     ("provenance.versions-value", _put("provenance.versions", {"numpy": EVIL}), None,
      "numpy x\\|y&lt;/td&gt;"),
-    ("provenance.machine", _put("provenance.machine", {"platform": EVIL, "cpu_count": EVIL}),
+    ("provenance.machine", _put("provenance.machine", {"platform": EVIL, "cpu_count": 2}),
      None, "&lt;script&gt;"),
-    ("training.seed", _put("training.seed", EVIL), None, "&lt;script&gt;"),
     ("training.algo", _put("training.algo", EVIL), None, "&lt;script&gt;"),
-    ("training.total_timesteps", _put("training.total_timesteps", EVIL), None, "—"),
     ("protocol.name", _put("protocol.name", EVIL), None, "&lt;script&gt;"),
-    ("protocol.n_points", _put("protocol.n_points", EVIL), None, "&lt;script&gt;"),
-    ("metrics.terminated_at_step", _put("metrics.terminated_at_step", EVIL), None,
-     "&lt;script&gt;"),
     ("agent.name", _put("agent.name", EVIL), None, "&lt;script&gt;"),
     ("agent.resolved_config.agent", _put("agent.resolved_config", {"agent": EVIL}), None,
            "&lt;script&gt;"),
@@ -1563,22 +1561,69 @@ def test_pages_escape_record_file_names(case, fname, exc, fragment):
 
 
 PAGE_NAME_CASES = [
+    # a registered fblin_gym task: its own name; any other id: task-<slug>-<hash>
     ("builtin", "fblin_gym/Duffing-v0", None, "Duffing-v0.md"),
-    ("module-form", "mypkg.envs:user/My Plant<1>-v0", None, "My_Plant_1_-v0.md"),
-    ("traversal", "user/../../etc-v0", None, "etc-v0.md"),
-    ("dotdot", "user/..", None, "env.md"),
-    ("hidden", "user/.bashrc", None, "bashrc.md"),
-    ("script", "fblin_gym/<script>alert(1)</script>", None, "script_.md"),
-    ("newline", "a/b\n# x", None, "b___x.md"),
-    ("unicode", "user/Düffing-v0", None, "D_ffing-v0.md"),
-    ("very-long", "user/" + "x" * 500, None, "x" * 100 + ".md"),
-    ("backslash", "user\\..\\evil", None, "user_.._evil.md"),
+    ("builtin-beam", BEAM, None, "Beam-v0.md"),
+    ("module-form", "mypkg.envs:user/My Plant<1>-v0", None, "task-mypkg.envs_user_My_Plant_1_-v0-"),
+    ("module-form-of-a-builtin", "fblin_gym.envs:fblin_gym/Beam-v0", None,
+     "task-fblin_gym.envs_fblin_gym_Beam-v0-"),
+    ("traversal", "user/../../etc-v0", None, "task-user_.._.._etc-v0-"),
+    ("dotdot", "user/..", None, "task-user-"),
+    ("hidden", "user/.bashrc", None, "task-user_.bashrc-"),
+    ("script", "fblin_gym/<script>alert(1)</script>", None, "task-fblin_gym__script_alert_1___"),
+    ("newline", "a/b\n# x", None, "task-a_b___x-"),
+    ("unicode", "user/Düffing-v0", None, "task-user_D_ffing-v0-"),
+    ("very-long", "user/" + "x" * 500, None, "task-user_" + "x" * 75 + "-"),
+    ("backslash", "user\\..\\evil", None, "task-user_.._evil-"),
+    # names of the other pages of the folder, and other tasks' pages
+    ("overview", "fblin_gym/README", None, "task-fblin_gym_README-"),
+    ("overview-lower-case", "fblin_gym/readme", None, "task-fblin_gym_readme-"),
+    ("overview-bare", "README", None, "task-README-"),
+    ("overview-with-suffix", "x/README.md", None, "task-x_README.md-"),
+    ("suite", "fblin_gym/suite", None, "task-fblin_gym_suite-"),
+    ("studies", "fblin_gym/studies", None, "task-fblin_gym_studies-"),
+    ("other-namespace-of-a-builtin", "other/Beam-v0", None, "task-other_Beam-v0-"),
+    ("no-namespace-of-a-builtin", "Beam-v0", None, "task-Beam-v0-"),
+    ("unregistered-fblin_gym", "fblin_gym/Nope-v0", None, "task-fblin_gym_Nope-v0-"),
+    ("builtin-wrong-case", "fblin_gym/beam-v0", None, "task-fblin_gym_beam-v0-"),
+    ("prefix-lookalike", "x/task-Beam-v0", None, "task-x_task-Beam-v0-"),
+    ("empty", "", None, "task-env-"),
+    ("nul", "a\x00b", None, "task-a_b-"),
 ]
 
 
 @pytest.mark.parametrize(("case", "env_id", "exc", "fragment"), _params(PAGE_NAME_CASES))
 def test_page_names_are_sanitised(case, env_id, exc, fragment):
-    assert exc is None and page_name(env_id) == fragment
+    """Finding: ``fblin_gym/README``, ``other/Beam-v0`` and ``fblin_gym/studies`` named the
+    overview, the real Beam-v0 page and studies.md.  Only a registered fblin_gym task keeps
+    its name; any other id gets a prefixed slug with a hash of the whole id."""
+    assert exc is None
+    name = page_name(env_id)
+    assert re.fullmatch(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*\.md", name), name
+    if fragment.endswith(".md"):
+        assert name == fragment
+    else:
+        digest = hashlib.sha256(env_id.encode()).hexdigest()[:10]
+        assert name.startswith(fragment) and name.endswith(f"-{digest}.md"), name
+        assert name.casefold() not in {"readme.md", "suite.md", "studies.md"}
+
+
+def test_no_record_overwrites_another_page(tmp_path):
+    """Hostile ids beside real records: every page keeps its content, none is shared."""
+    hostile = ["fblin_gym/README", "other/Beam-v0", "fblin_gym/studies", "fblin_gym/suite",
+               "Beam-v0", "user/a b", "user/a_b", "user/a:b"]
+    recs = {"real.json": _record(env_id=BEAM, agent={**_record()["agent"], "label": "real"})}
+    recs |= {f"h{i}.json": _record(env_id=e, agent={**_record()["agent"], "label": f"h{i}"})
+             for i, e in enumerate(hostile)}
+    pages = render(recs)
+    assert len(pages) == 2 + 1 + len(hostile)  # overview, suite, Beam-v0, one per id
+    assert pages["README.md"].startswith("# ")
+    assert "[real](Beam-v0.md#real-thesis)" in pages["README.md"]
+    beam = pages["Beam-v0.md"]
+    assert "real" in beam and not any(f"[h{i}]" in beam for i in range(len(hostile)))
+    written = write_pages(pages, tmp_path)
+    assert {p.name for p in written} == set(pages)
+    assert not (tmp_path / "studies.md").exists()
 
 
 def test_page_file_names_decided_by_env_id_stay_inside_the_folder(tmp_path):
@@ -1628,6 +1673,240 @@ RECORD_CASES = [
 def test_record_validation(case, change, exc, fragment):
     rec = change(_record())
     _expect(lambda: (validate_record(rec, "r.json"), render({"r.json": rec})), exc, fragment)
+
+
+def _chg(path, value):
+    """Set a dotted path of a record, nothing else (``[i]`` indexes a list)."""
+
+    def mut(rec):
+        node = rec
+        *parents, leaf = path.split(".")
+        for p in parents:
+            node = node[int(p)] if isinstance(node, list) else node.setdefault(p, {})
+        node[int(leaf) if isinstance(node, list) else leaf] = copy.deepcopy(value)
+    return mut
+
+
+def _all(*muts):
+    def mut(rec):
+        for m in muts:
+            m(rec)
+    return mut
+
+
+def _deep(n):
+    v = 1
+    for _ in range(n):
+        v = [v]
+    return v
+
+
+_SC = "summary.scoring."
+_POWERS = _all(_chg(_SC + "p_exc", 1e-9), _chg(_SC + "p_det", 1e-14), _chg(_SC + "d_tot", -50.0))
+_TRAIN = _chg("training", {"algo": "ppo", "seed": 0, "total_timesteps": 1000})
+
+# every class of forged or nonsense figure, refused before rendering with the field named
+FORGED_CASES = [
+    # the ranking flag: a deviation is a largest |dB|, never negative
+    ("ldd-minus-1e308", _chg(_SC + "linear_dynamics_deviation_db", -1e308), ValueError,
+     "summary.scoring.linear_dynamics_deviation_db: input should be greater than or equal to 0"),
+    ("ldd-negative", _chg(_SC + "linear_dynamics_deviation_db", -0.1), ValueError,
+     "linear_dynamics_deviation_db: input should be greater than or equal to 0"),
+    ("ldd-huge", _chg(_SC + "linear_dynamics_deviation_db", 1e300), ValueError,
+     "linear_dynamics_deviation_db: input should be less than or equal to 3100"),
+    ("ldd-str", _chg(_SC + "linear_dynamics_deviation_db", "0.1"), ValueError,
+     "linear_dynamics_deviation_db must be a finite number, got '0.1'"),
+    ("ldd-extended-negative", _chg("summary.extended", {"band": [0.0, 50.0],
+                                                        "linear_dynamics_deviation_db": -5.0}),
+     ValueError, "summary.extended.linear_dynamics_deviation_db: input should be greater"),
+    # dB figures
+    ("d_tot-minus-1e308", _chg(_SC + "d_tot", -1e308), ValueError,
+     "summary.scoring.d_tot: input should be greater than or equal to -3100"),
+    ("d_tot-plus-1e308", _chg(_SC + "d_tot", 1e308), ValueError,
+     "summary.scoring.d_tot: input should be less than or equal to 3100"),
+    ("d_odd-nan", _chg(_SC + "d_odd", math.nan), ValueError,
+     "summary.scoring.d_odd must be a finite number, got nan"),
+    ("d_odd-inf", _chg(_SC + "d_odd", math.inf), ValueError,
+     "summary.scoring.d_odd must be a finite number, got inf"),
+    ("d_odd-str-1e999", _chg(_SC + "d_odd", "1e999"), ValueError,
+     "summary.scoring.d_odd: input should be a valid number, got '1e999'"),
+    ("d_odd-str-abc", _chg(_SC + "d_odd", "abc"), ValueError,
+     "summary.scoring.d_odd: input should be a valid number, got 'abc'"),
+    ("d_even-bool", _chg(_SC + "d_even", True), ValueError,
+     "summary.scoring.d_even: input should be a valid number, got True"),
+    ("d_even-list", _chg(_SC + "d_even", [1.0]), ValueError,
+     "summary.scoring.d_even: input should be a valid number"),
+    ("dnr_tot-huge", _chg(_SC + "dnr_tot", 1e30), ValueError,
+     "summary.scoring.dnr_tot: input should be less than or equal to 3100"),
+    ("suppression-huge", _chg(_SC + "suppression_tot", -1e9), ValueError,
+     "summary.scoring.suppression_tot: input should be greater than or equal to -3100"),
+    ("open-loop-d_tot-nan", _chg(_SC + "open_loop", {"band": [0.0, 14.0], "d_tot": math.nan}),
+     ValueError, "summary.scoring.open_loop.d_tot must be a finite number"),
+    ("other-band-d_tot-str", _chg("summary.extended", {"band": [0.0, 50.0], "d_tot": "1e999"}),
+     ValueError, "summary.extended.d_tot: input should be a valid number"),
+    ("other-band-not-a-block", _chg("summary.extended", 5), ValueError,
+     "summary.extended: input should be a valid dictionary or instance of BandSummary"),
+    ("power-negative", _chg(_SC + "p_exc", -1e-9), ValueError,
+     "summary.scoring.p_exc: input should be greater than or equal to 0"),
+    ("count-negative", _chg(_SC + "n_excited", -3), ValueError,
+     "summary.scoring.n_excited: input should be greater than or equal to 0"),
+    ("count-fraction", _chg(_SC + "n_excited", 2.5), ValueError,
+     "summary.scoring.n_excited: input should be a valid integer, got 2.5"),
+    ("score_std-negative", _chg(_SC + "score_std", -1.0), ValueError,
+     "summary.scoring.score_std: input should be greater than or equal to 0"),
+    # figures recomputed from the raw figures of the same block
+    ("d_tot-not-its-powers", _all(_POWERS, _chg(_SC + "d_tot", -90.0)), ValueError,
+     "summary.scoring.d_tot = -90.0 differs from 10 log10(p_det/p_exc) = -50"),
+    ("d_odd-not-its-powers", _all(_POWERS, _chg(_SC + "p_odd", 1e-14)), ValueError,
+     "summary.scoring.d_odd = -49.0 differs from 10 log10(p_odd/p_exc)"),
+    ("open-loop-d_tot-not-its-powers",
+     _chg(_SC + "open_loop", {"band": [0.0, 14.0], "d_tot": -10.0, "p_det": 1e-12,
+                              "p_exc": 1e-9}), ValueError,
+     "summary.scoring.open_loop.d_tot = -10.0 differs from 10 log10(p_det/p_exc)"),
+    ("scoring-band-not-the-protocol-band", _chg(_SC + "band", [0.0, 50.0]), ValueError,
+     "summary.scoring.band [0.0, 50.0] differs from protocol.band [0.0, 14.0]"),
+    ("not-terminated-but-a-step", _chg("metrics.terminated_at_step", 5), ValueError,
+     "metrics.terminated is False but metrics.terminated_at_step is 5"),
+    ("not-terminated-but-rows", _chg("metrics.terminated_rows", [0]), ValueError,
+     "metrics.terminated is False but"),
+    ("terminated-without-a-step", _chg("metrics.terminated", True), ValueError,
+     "metrics.terminated is True but metrics.terminated_at_step is None"),
+    ("summary_periods-above-P", _chg("summary_periods", 99), ValueError,
+     "summary_periods = 99 exceeds protocol.n_periods = 5"),
+    # protocol
+    ("seed-minus-1", _chg("protocol.seed", -1), ValueError,
+     "protocol.seed: input should be greater than or equal to 0, got -1"),
+    ("seed-huge", _chg("protocol.seed", 2**70), ValueError, "protocol.seed: input should be less"),
+    ("seed-float", _chg("protocol.seed", 1.0), ValueError,
+     "protocol.seed must be an integer, got 1.0"),
+    ("band-reversed", _chg("protocol.band", [14.0, 0.0]), ValueError,
+     "protocol.band: a band must satisfy 0 <= low < high, got [14.0, 0.0]"),
+    ("band-empty-interval", _chg("protocol.band", [5.0, 5.0]), ValueError,
+     "protocol.band: a band must satisfy 0 <= low < high"),
+    ("band-negative", _chg("protocol.band", [-1.0, 14.0]), ValueError,
+     "a band must satisfy 0 <= low < high, got [-1.0, 14.0]"),
+    ("band-three", _chg("protocol.band", [0.0, 14.0, 20.0]), ValueError,
+     "protocol.band must be two numbers"),
+    ("extended-band-reversed", _chg("protocol.extended_band", [50.0, 0.0]), ValueError,
+     "protocol.extended_band: a band must satisfy 0 <= low < high"),
+    ("R-1e30-float", _chg("protocol.n_realisations", 1e30), ValueError,
+     "protocol.n_realisations must be an integer, got 1e+30"),
+    ("R-10-to-the-30", _chg("protocol.n_realisations", 10**30), ValueError,
+     "protocol.n_realisations: input should be less than or equal to 1000000"),
+    ("R-zero", _chg("protocol.n_realisations", 0), ValueError,
+     "protocol.n_realisations: input should be greater than or equal to 1"),
+    ("P-negative", _chg("protocol.n_periods", -5), ValueError,
+     "protocol.n_periods: input should be greater than or equal to 1"),
+    ("n_transient-negative", _chg("protocol.n_transient", -1), ValueError,
+     "protocol.n_transient: input should be greater than or equal to 0"),
+    ("n_points-str", _chg("protocol.n_points", EVIL), ValueError,
+     "protocol.n_points: input should be a valid integer, got 'x|y</td>"),
+    ("rms-zero", _chg("protocol.rms", 0.0), ValueError,
+     "protocol.rms: input should be greater than 0"),
+    ("quick-check-protocol-seed", _chg("quick_check.protocol.seed", -1), ValueError,
+     "quick_check.protocol.seed: input should be greater than or equal to 0"),
+    ("quick-check-value-str", _chg("quick_check.values", {"summary.scoring.d_tot": "x"}),
+     ValueError, "quick_check.values.summary.scoring.d_tot: input should be a valid number"),
+    # times and signal metrics
+    ("wall_seconds-negative", _chg("wall_seconds", -1.0), ValueError,
+     "wall_seconds: input should be greater than or equal to 0, got -1.0"),
+    ("wall_seconds-inf", _chg("wall_seconds", math.inf), ValueError,
+     "wall_seconds must be a finite number, got inf"),
+    ("us-per-step-negative", _chg("metrics.agent_us_per_step", -12.0), ValueError,
+     "metrics.agent_us_per_step: input should be greater than or equal to 0"),
+    ("rollout-seconds-negative", _chg("metrics.rollout_seconds", -1.0), ValueError,
+     "metrics.rollout_seconds: input should be greater than or equal to 0"),
+    ("clipped-above-100", _chg("metrics.clipped_pct", 150.0), ValueError,
+     "metrics.clipped_pct: input should be less than or equal to 100"),
+    ("clipped-negative", _chg("metrics.clipped_pct", -1.0), ValueError,
+     "metrics.clipped_pct: input should be greater than or equal to 0"),
+    ("effort-negative", _chg("metrics.effort_rms_ratio", -1.0), ValueError,
+     "metrics.effort_rms_ratio: input should be greater than or equal to 0"),
+    ("effort-str", _chg("metrics.effort_rms_ratio", "1"), ValueError,
+     "metrics.effort_rms_ratio: input should be a valid number, got '1'"),
+    ("tracking-negative", _chg("metrics.linear_tracking_error_pct", -1.0), ValueError,
+     "metrics.linear_tracking_error_pct: input should be greater than or equal to 0"),
+    ("u_max_abs-nan", _chg("metrics.u_max_abs", math.nan), ValueError,
+     "metrics.u_max_abs must be a finite number, got nan"),
+    ("terminated-str", _chg("metrics.terminated", "false"), ValueError,
+     "metrics.terminated: input should be a valid boolean, got 'false'"),
+    ("terminated-int", _chg("metrics.terminated", 0), ValueError,
+     "metrics.terminated: input should be a valid boolean, got 0"),
+    ("terminated-at-step-str", _all(_chg("metrics.terminated", True),
+                                    _chg("metrics.terminated_at_step", EVIL)), ValueError,
+     "metrics.terminated_at_step: input should be a valid integer"),
+    ("terminated-rows-negative", _all(_chg("metrics.terminated", True),
+                                      _chg("metrics.terminated_at_step", 3),
+                                      _chg("metrics.terminated_rows", [-1])), ValueError,
+     "metrics.terminated_rows[0]: input should be greater than or equal to 0"),
+    ("sine-frequency-zero", _chg("sine", {"amplitude": 0.1, "frequency": 0.0, "seconds": 10.0,
+                                          "tracking_error_pct": 1.0}), ValueError,
+     "sine.frequency: input should be greater than 0"),
+    # training
+    ("training-seed-minus-1", _all(_TRAIN, _chg("training.seed", -1)), ValueError,
+     "training.seed: input should be greater than or equal to 0, got -1"),
+    ("training-seed-str", _all(_TRAIN, _chg("training.seed", "3")), ValueError,
+     "training.seed: input should be a valid integer, got '3'"),
+    ("training-seed-script", _all(_TRAIN, _chg("training.seed", EVIL)), ValueError,
+     "training.seed: input should be a valid integer"),
+    ("training-seed-fraction", _all(_TRAIN, _chg("training.seed", 1.5)), ValueError,
+     "training.seed: input should be a valid integer, got 1.5"),
+    ("training-steps-str", _all(_TRAIN, _chg("training.total_timesteps", EVIL)), ValueError,
+     "training.total_timesteps: input should be a valid integer"),
+    ("training-steps-negative", _all(_TRAIN, _chg("training.total_timesteps", -10)), ValueError,
+     "training.total_timesteps: input should be greater than or equal to 0"),
+    ("training-seconds-negative", _all(_TRAIN, _chg("training.train_seconds", -60.0)),
+     ValueError, "training.train_seconds: input should be greater than or equal to 0"),
+    ("training-not-an-object", _chg("training", "ppo"), ValueError,
+     "training: input should be a valid dictionary or instance of Training"),
+    # types of the text fields and the open blocks
+    ("agent-name-int", _chg("agent.name", 5), ValueError,
+     "agent.name: input should be a valid string, got 5"),
+    ("agent-label-list", _chg("agent.label", ["a"]), ValueError,
+     "agent.label: input should be a valid string"),
+    ("agent-config-list", _chg("agent.config", [1]), ValueError,
+     "agent.config: input should be a valid dictionary"),
+    ("agent-config-nan", _chg("agent.config", {"k": math.nan}), ValueError,
+     "agent.config.k must be a finite number, got nan"),
+    ("agent-config-deep", _chg("agent.config", {"k": _deep(100)}), ValueError,
+     "is nested more than 64 levels deep"),
+    ("env-overrides-inf", _chg("env_overrides", {"noise_std": math.inf}), ValueError,
+     "env_overrides.noise_std must be a finite number, got inf"),
+    ("provenance-command-str", _chg("provenance.command", "fblin-gym evaluate"), ValueError,
+     "provenance.command: input should be a valid list"),
+    ("provenance-versions-int", _chg("provenance.versions", {"numpy": 2}), ValueError,
+     "provenance.versions.numpy: input should be a valid string, got 2"),
+    ("provenance-cpu-count-zero", _chg("provenance.machine", {"platform": "x", "cpu_count": 0}),
+     ValueError, "provenance.machine.cpu_count: input should be greater than or equal to 1"),
+    ("provenance-python-missing", lambda r: r["provenance"].pop("python"), ValueError,
+     "provenance.python is missing"),
+    ("unknown-top-level-key", _chg("ranked", True), ValueError,
+     "ranked: extra inputs are not permitted, got True"),
+    ("kind-unknown", _chg("kind", "evaluation"), ValueError,
+     "kind: input should be 'robustness', got 'evaluation'"),
+]
+
+
+@pytest.mark.parametrize(("case", "mutate", "exc", "fragment"), _params(FORGED_CASES))
+def test_forged_records_are_refused_before_rendering(case, mutate, exc, fragment, tmp_path):
+    """Finding: ``linear_dynamics_deviation_db = -1e308`` cleared the ranking flag; NaN,
+    ``"1e999"``, negative wall times, ``seed=-1``, a ``[14, 0]`` band, ``n_realisations=1e30``
+    were printed as given.  Each is refused in one line naming the field, by
+    ``validate_record`` and by ``render``; read from a file, by ``load_records``; no page is
+    written."""
+    rec = _record()
+    mutate(rec)
+    err = _expect(validate_record, exc, fragment, rec, "r.json")
+    assert "\n" not in str(err) and str(err).startswith("r.json: ")
+    _expect(render, exc, fragment, {"r.json": rec})
+    folder = tmp_path / "results"
+    folder.mkdir()
+    try:
+        text = json.dumps(rec)  # NaN/inf are written as JSON's NaN/Infinity
+    except (TypeError, ValueError):
+        return
+    (folder / "r.json").write_text(text)
+    _expect(load_records, exc, fragment, folder)
 
 
 def _rfile(content, name="r.json"):

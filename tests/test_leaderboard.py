@@ -74,8 +74,10 @@ def _rec(label, d_tot, ldd=0.5, env=ENV, agent="agent-x", group=None, seed=None,
            "training": training,
            "provenance": {"git_commit": "0123456789abcdef", "git_dirty": False,
                           "date": "2026-01-02T03:04:05+00:00", "versions": {"numpy": "2"},
-                          "command": ["fblin-gym", "leaderboard", "--rerun"]},
-           "quick_check": {"protocol": {"name": "quick"}, "values": {}},
+                          "command": ["fblin-gym", "leaderboard", "--rerun"],
+                          "python": "3.11.7", "machine": {"platform": "Linux", "cpu_count": 2}},
+           "quick_check": {"protocol": {"name": "quick", "n_realisations": 3, "n_periods": 3,
+                                        "seed": 0, "band": [0.0, 14.0]}, "values": {}},
            "wall_seconds": 1.0}
     return rec
 
@@ -224,18 +226,22 @@ def test_rendering_is_deterministic_and_separates_envs_and_protocols():
 
 def test_page_names_are_sanitised_and_values_escaped():
     assert page_name("fblin_gym/Duffing-v0") == "Duffing-v0.md"
-    assert page_name("mypkg.envs:user/My Plant<1>-v0") == "My_Plant_1_-v0.md"
-    assert page_name("user/../../etc-v0") == "etc-v0.md"
-    assert page_name("user/..") == "env.md"
+    other = page_name("mypkg.envs:user/My Plant<1>-v0")  # not a registered fblin_gym task
+    digest = hashlib.sha256(b"mypkg.envs:user/My Plant<1>-v0").hexdigest()[:10]
+    assert other == f"task-mypkg.envs_user_My_Plant_1_-v0-{digest}.md"
+    assert page_name("user/../../etc-v0").startswith("task-user_.._.._etc-v0-")
+    assert page_name("user/..").startswith("task-user-")
     evil = "x|y</td><script>alert(1)</script>\n## injected"
     rec = _rec(evil, -50.0, env="user/Ev|l<b>-v0", config={"k": "a|b"})
     pages = render({"e.json": rec})
-    assert sorted(pages) == ["Ev_l_b_-v0.md", "README.md", "suite.md"]
+    evil_page = page_name("user/Ev|l<b>-v0")
+    assert evil_page.startswith("task-user_Ev_l_b_-v0-")
+    assert sorted(pages) == ["README.md", "suite.md", evil_page]
     for text in pages.values():
         assert "<script>" not in text and "</td>" not in text
         assert "\n## injected" not in text
         assert "&lt;script&gt;" in text
-    row = _table_rows(pages["Ev_l_b_-v0.md"])[0]  # the pipes did not split the row
+    row = _table_rows(pages[evil_page])[0]  # the pipes did not split the row
     assert "k=a\\|b" in row["configuration"]
 
 

@@ -27,8 +27,15 @@ Rows and ranking
     not linearisation, however linear the sampled output looks;
   - an episode left the safe range (``metrics.terminated``): the figures cover only the
     samples before it.
+* Records are validated strictly against the record schema
+  (:func:`~fblin_gym.benchmark.record_schema.validate`: types, finite numbers, ranges) and
+  their figures checked against the raw figures they derive from before anything is
+  rendered; the flags are computed from those figures, never read from a field.
 * Every value taken from a record is escaped for Markdown and HTML before it is put on a
-  page, and page file names come from a sanitised id (:func:`page_name`).
+  page.  A registered ``fblin_gym/…`` task's page is named after the task
+  (``Duffing-v0.md``); any other id gets a slug of the whole id with a hash of it
+  (``task-other_Beam-v0-1a2b3c4d5e.md``, :func:`page_name`), so no record can name the
+  overview, the suite or the studies page, or another task's page.
 * Protocols are never mixed in one table (``thesis`` first, then ``quick``).
 
 Reproduction check
@@ -43,6 +50,7 @@ floating-point round-off; :func:`compare_quick_check` reports any difference bey
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import urllib.parse
@@ -51,7 +59,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .._atomic import atomic_output
-from ..envs.registration import env_name
+from ..analysis.distortion import power_db
+from ..envs.registration import env_name, registered_ids
+from . import record_schema
 from .metrics import get_metric, view
 from .results import RESULT_FORMAT, read_json
 from .score import check_stored, record_scores
@@ -63,6 +73,7 @@ __all__ = [
     "QUICK_CHECK_FIELDS",
     "RANKING_RULES",
     "REQUIRED_FIELDS",
+    "RESERVED_PAGES",
     "SUITE_PAGE",
     "SUITE_PROFILE",
     "Row",
@@ -147,11 +158,33 @@ _FLAG = "⚠"
 _MISSING = object()
 
 
+RESERVED_PAGES = ("README.md", "suite.md", "studies.md")
+"""Pages of the leaderboard folder that no task's page may be named (case ignored)."""
+_OTHER_PREFIX = "task-"
+
+
+def _plain_name(text: str) -> str:
+    return "".join(c if c.isascii() and (c.isalnum() or c in "-_.") else "_" for c in text)
+
+
 def page_name(env_id: str) -> str:
-    """Sanitised page file name of an id: letters, digits, ``.``, ``-``, ``_`` only."""
-    stem = "".join(c if c.isascii() and (c.isalnum() or c in "-_.") else "_"
-                   for c in env_name(env_id)).lstrip(".") or "env"
-    return f"{stem[:100]}.md"
+    """Page file name of a task id: letters, digits, ``.``, ``-``, ``_`` only.
+
+    A registered ``fblin_gym/`` task: its name (``fblin_gym/Duffing-v0`` → ``Duffing-v0.md``).
+    Any other id (another namespace, a module prefix, an unregistered name): ``task-``, the
+    sanitised whole id (shortened) and 10 hex digits of its SHA-256, so that two ids never
+    share a page and no id names a registered task's page or one of :data:`RESERVED_PAGES`.
+    """
+    env_id = str(env_id)
+    name = env_name(env_id)
+    reserved = {p.casefold() for p in RESERVED_PAGES}
+    if (env_id.startswith("fblin_gym/") and env_id in registered_ids()
+            and _plain_name(name) == name and not name.startswith((".", _OTHER_PREFIX))
+            and f"{name}.md".casefold() not in reserved and len(name) <= 100):
+        return f"{name}.md"
+    digest = hashlib.sha256(env_id.encode("utf-8", "surrogatepass")).hexdigest()[:10]
+    stem = _plain_name(env_id.replace("/", "_").replace(":", "_")).strip("._") or "env"
+    return f"{_OTHER_PREFIX}{stem[:80]}-{digest}.md"
 
 
 def _esc(text) -> str:
@@ -239,7 +272,54 @@ def validate_record(record, where: str = "record") -> None:
     w = record.get("wall_seconds")
     if w is not None and (isinstance(w, bool) or not isinstance(w, int | float)):
         raise ValueError(f"{where}: wall_seconds must be a number, got {w!r}")
+    record_schema.validate(record, where)  # types, finite numbers, ranges, nesting
+    _check_consistent(record, where)
     check_stored(record, where)  # a stored score must be its recomputation (never read)
+
+
+_RATIOS = (("d_tot", "p_det", "p_exc"), ("d_odd", "p_odd", "p_exc"),
+           ("d_even", "p_even", "p_exc"))
+
+
+def _check_consistent(record: Mapping, where: str) -> None:
+    """Refuse figures that disagree with the raw figures they are computed from.
+
+    ``D_tot``, ``D_odd``, ``D_even`` of every band block (and its open loop) against the
+    powers of the block, where stored; ``metrics.terminated`` against the step and rows of
+    the end; ``summary_periods`` against the protocol; the scoring band against the
+    protocol's band.
+    """
+    summary = record.get("summary") or {}
+    blocks = [(f"summary.{b}", blk) for b, blk in summary.items() if isinstance(blk, Mapping)]
+    blocks += [(f"{p}.open_loop", blk["open_loop"]) for p, blk in list(blocks)
+               if isinstance(blk.get("open_loop"), Mapping)]
+    for path, blk in blocks:
+        for d, num, den in _RATIOS:
+            if all(blk.get(k) is not None for k in (d, num, den)):
+                want = power_db(blk[num]) - power_db(blk[den])
+                if not math.isclose(blk[d], want, rel_tol=1e-9, abs_tol=1e-9):
+                    raise ValueError(f"{where}: {path}.{d} = {blk[d]!r} differs from "
+                                     f"10 log10({num}/{den}) = {want!r} of the same block")
+    scoring = summary.get("scoring")
+    if isinstance(scoring, Mapping) and list(scoring["band"]) != list(
+            record["protocol"]["band"]):
+        raise ValueError(f"{where}: summary.scoring.band {scoring['band']!r} differs from "
+                         f"protocol.band {record['protocol']['band']!r}")
+    m = record["metrics"]
+    ended = m.get("terminated_at_step") is not None or bool(m.get("terminated_rows"))
+    if bool(m["terminated"]) != ended:
+        raise ValueError(f"{where}: metrics.terminated is {m['terminated']!r} but "
+                         f"metrics.terminated_at_step is {m.get('terminated_at_step')!r} and "
+                         f"metrics.terminated_rows {_short(m.get('terminated_rows'))}")
+    sp = record.get("summary_periods")
+    if sp is not None and sp > record["protocol"]["n_periods"]:
+        raise ValueError(f"{where}: summary_periods = {sp} exceeds protocol.n_periods = "
+                         f"{record['protocol']['n_periods']}")
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def load_records(folder) -> dict[str, dict]:
@@ -999,8 +1079,14 @@ def render(records: Mapping[str, Mapping]) -> dict[str, str]:
         validate_record(rec, fname)
     rows = group_rows(records)
     pages = {"README.md": _overview(rows)}
+    taken = {p.casefold(): "" for p in RESERVED_PAGES}
     for env_id in sorted({r.env_id for r in rows}, key=_env_order):
-        pages[page_name(env_id)] = _env_page(env_id, [r for r in rows if r.env_id == env_id])
+        name = page_name(env_id)
+        if name.casefold() in taken:  # (page_name makes this impossible; never overwrite)
+            raise ValueError(f"the page {name} of {env_id!r} is already the page of "
+                             f"{taken[name.casefold()] or 'the leaderboard itself'!r}")
+        taken[name.casefold()] = env_id
+        pages[name] = _env_page(env_id, [r for r in rows if r.env_id == env_id])
     pages[SUITE_PAGE] = _suite_page(rows)
     return pages
 

@@ -23,14 +23,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
 
-__all__ = ["DOCS_FILE", "SCHEMA_FILE", "Record", "check", "json_schema", "load_schema",
-           "record_table", "update", "updated_docs"]
+__all__ = ["DOCS_FILE", "MAX_DEPTH", "SCHEMA_FILE", "Record", "check", "json_schema",
+           "load_schema", "record_table", "update", "updated_docs", "validate"]
 
 SCHEMA_FILE = Path(__file__).with_name("record.schema.json")
 """The committed JSON Schema of a result record (package data)."""
@@ -38,13 +39,37 @@ DOCS_FILE = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"
 """The document holding the generated record table (in a source checkout)."""
 _MARK = "record-table"
 
+MAX_DB = 3100.0
+"""Largest magnitude of a figure in dB (a float64 power ratio stays within ±3083 dB)."""
+MAX_COUNT = 10**6
+"""Largest realisation or period count of a protocol."""
+
+
+def _ordered(band: list[float]) -> list[float]:
+    if not 0 <= band[0] < band[1]:
+        raise ValueError(f"a band must satisfy 0 <= low < high, got {band!r}")
+    return band
+
+
 Num = float | None
+NonNeg = Annotated[float, Field(ge=0)]
+NonNegNum = NonNeg | None
+Pct = Annotated[float, Field(ge=0, le=100)]
+Db = Annotated[float, Field(ge=-MAX_DB, le=MAX_DB)]
+DbNum = Db | None
+Count = Annotated[int, Field(ge=0)]
+CountNum = Count | None
+Deviation = Annotated[float, Field(ge=0, le=MAX_DB)]  # a largest |dB| deviation
+Seed = Annotated[int, Field(ge=0, le=2**64 - 1)]
 Band = Annotated[list[float], Field(min_length=2, max_length=2,
-                                    description="(low, high] frequencies [Hz]")]
+                                    description="(low, high] frequencies [Hz]"),
+                 AfterValidator(_ordered)]
+
+_CONFIG = {"allow_inf_nan": False}  # no NaN or infinity anywhere
 
 
 class _Open(BaseModel):
-    model_config = ConfigDict(extra="allow")
+    model_config = ConfigDict(extra="allow", **_CONFIG)
 
 
 class Agent(_Open):
@@ -64,8 +89,8 @@ class RobustnessSet(_Open):
     """The fixed set of perturbed plants of a robustness record."""
 
     base: str
-    n_random: int
-    seed: int
+    n_random: Count
+    seed: Seed
     corners: list[dict[str, float]]
 
 
@@ -73,17 +98,17 @@ class Protocol(_Open):
     """The distortion protocol the record was scored with."""
 
     name: str
-    n_realisations: int
-    n_periods: int
-    n_transient: int = 1
-    seed: int
+    n_realisations: Annotated[int, Field(ge=1, le=MAX_COUNT)]
+    n_periods: Annotated[int, Field(ge=1, le=MAX_COUNT)]
+    n_transient: Annotated[int, Field(ge=0, le=MAX_COUNT)] = 1
+    seed: Seed
     band: Band
     extended_band: Band | None = None
     resonance_band: Band | None = None
-    n_points: int | None = None
-    rms: Num = None
-    sine_seconds: Num = None
-    sine_transient_seconds: Num = None
+    n_points: Annotated[int, Field(ge=4, le=10**8)] | None = None
+    rms: Annotated[float, Field(gt=0)] | None = None
+    sine_seconds: Annotated[float, Field(gt=0)] | None = None
+    sine_transient_seconds: NonNegNum = None
     robustness: RobustnessSet | None = None
     perturbation: dict[str, Band] | None = Field(
         None, description="parameter -> (low, high) factor range of the drawn plants")
@@ -92,43 +117,43 @@ class Protocol(_Open):
 class BandFigures(_Open):
     """Distortion figures over a band (every one ``null`` over an empty line set)."""
 
-    n_excited: int | None = None
-    n_odd: int | None = None
-    n_even: int | None = None
-    p_exc: Num = None
-    p_odd: Num = None
-    p_even: Num = None
-    p_det: Num = None
-    p_noise: Num = None
-    p_noise_odd: Num = None
-    p_noise_even: Num = None
-    p_noise_exc: Num = None
-    d_odd: Num = None
-    d_even: Num = None
-    d_tot: Num = None
-    dnr_tot: Num = None
-    dnr_odd: Num = None
-    dnr_even: Num = None
-    output_level_db: Num = None
-    noise_level_db: Num = None
-    d_odd_dbmean: Num = None
-    d_even_dbmean: Num = None
-    d_tot_dbmean: Num = None
-    dnr_tot_dbmean: Num = None
-    dnr_odd_dbmean: Num = None
-    dnr_even_dbmean: Num = None
-    suppression_odd: Num = None
-    suppression_even: Num = None
-    suppression_tot: Num = None
-    suppression_odd_dbmean: Num = None
-    suppression_even_dbmean: Num = None
-    suppression_tot_dbmean: Num = None
-    linear_dynamics_deviation_db: Num = None
+    n_excited: CountNum = None
+    n_odd: CountNum = None
+    n_even: CountNum = None
+    p_exc: NonNegNum = None
+    p_odd: NonNegNum = None
+    p_even: NonNegNum = None
+    p_det: NonNegNum = None
+    p_noise: NonNegNum = None
+    p_noise_odd: NonNegNum = None
+    p_noise_even: NonNegNum = None
+    p_noise_exc: NonNegNum = None
+    d_odd: DbNum = None
+    d_even: DbNum = None
+    d_tot: DbNum = None
+    dnr_tot: DbNum = None
+    dnr_odd: DbNum = None
+    dnr_even: DbNum = None
+    output_level_db: DbNum = None
+    noise_level_db: DbNum = None
+    d_odd_dbmean: DbNum = None
+    d_even_dbmean: DbNum = None
+    d_tot_dbmean: DbNum = None
+    dnr_tot_dbmean: DbNum = None
+    dnr_odd_dbmean: DbNum = None
+    dnr_even_dbmean: DbNum = None
+    suppression_odd: DbNum = None
+    suppression_even: DbNum = None
+    suppression_tot: DbNum = None
+    suppression_odd_dbmean: DbNum = None
+    suppression_even_dbmean: DbNum = None
+    suppression_tot_dbmean: DbNum = None
+    linear_dynamics_deviation_db: Deviation | None = None
     score: Num = Field(None, description="linearisation score (power mean); recomputed from "
                        "the figures when read, never trusted")
-    score_std: Num = Field(None, description="standard uncertainty of `score`")
+    score_std: NonNegNum = Field(None, description="standard uncertainty of `score`")
     score_dbmean: Num = Field(None, description="linearisation score (line-dB mean)")
-    score_dbmean_std: Num = Field(None, description="standard uncertainty of `score_dbmean`")
+    score_dbmean_std: NonNegNum = Field(None, description="standard uncertainty of `score_dbmean`")
 
 
 class BandSummary(BandFigures):
@@ -141,14 +166,14 @@ class BandSummary(BandFigures):
 class ScoringBand(BandSummary):
     """``summary.scoring``: the leaderboard's ranking figures are numbers."""
 
-    d_tot: float
-    linear_dynamics_deviation_db: float
+    d_tot: Db
+    linear_dynamics_deviation_db: Deviation
 
 
 class Summary(BaseModel):
     """Distortion summary per band; robustness records add ``mean`` and ``worst_plant``."""
 
-    model_config = ConfigDict(extra="allow")
+    model_config = ConfigDict(extra="allow", **_CONFIG)
     __pydantic_extra__: dict[str, BandSummary]
 
     scoring: ScoringBand
@@ -159,58 +184,58 @@ class Summary(BaseModel):
 class Table33(_Open):
     """Thesis Table 3.3 figures of an agent with a filtered output."""
 
-    measured_output_rms_m: float
-    mpc_error_rms_m: float
-    mpc_error_pct: float
-    ukf_error_rms_m: float
-    ukf_error_pct: float
+    measured_output_rms_m: NonNeg
+    mpc_error_rms_m: NonNeg
+    mpc_error_pct: NonNeg
+    ukf_error_rms_m: NonNeg
+    ukf_error_pct: NonNeg
 
 
 class SignalMetrics(_Open):
     """Signal metrics over the steady periods."""
 
-    linear_tracking_error_pct: Num
-    effort_rms_ratio: Num
-    u_max_abs: float
-    clipped_pct: float
+    linear_tracking_error_pct: NonNegNum
+    effort_rms_ratio: NonNegNum
+    u_max_abs: NonNeg
+    clipped_pct: Pct
     terminated: bool
-    terminated_at_step: int | None = None
-    terminated_rows: list[int] | None = None
-    n_clipped: int | None = None
-    output_rms_m: Num = None
-    true_output_rms_m: Num = None
-    samples_scored: int | None = None
+    terminated_at_step: CountNum = None
+    terminated_rows: list[Count] | None = None
+    n_clipped: CountNum = None
+    output_rms_m: NonNegNum = None
+    true_output_rms_m: NonNegNum = None
+    samples_scored: CountNum = None
 
 
 class Metrics(SignalMetrics):
     """The agent's signal metrics and timing."""
 
-    agent_us_per_step: Num
-    agent_seconds: Num = None
+    agent_us_per_step: NonNegNum
+    agent_seconds: NonNegNum = None
     agent_time: str | None = None
-    rollout_seconds: Num = None
+    rollout_seconds: NonNegNum = None
     table_3_3: Table33 | None = None
 
 
 class SineFigures(_Open):
     """Figures of the sine test."""
 
-    tracking_error_pct: Num
-    u_max_abs: float | None = None
-    output_rms_m: Num = None
+    tracking_error_pct: NonNegNum
+    u_max_abs: NonNegNum = None
+    output_rms_m: NonNegNum = None
     terminated: bool | None = None
-    terminated_at_step: int | None = None
-    filtered_tracking_error_pct: Num = None
-    observer_error_pct: Num = None
+    terminated_at_step: CountNum = None
+    filtered_tracking_error_pct: NonNegNum = None
+    observer_error_pct: NonNegNum = None
 
 
 class Sine(SineFigures):
     """The sine test of the agent, with open loop's."""
 
-    amplitude: float
+    amplitude: NonNeg
     amplitude_unit: str | None = None
-    frequency: float
-    seconds: float
+    frequency: Annotated[float, Field(gt=0)]
+    seconds: Annotated[float, Field(gt=0)]
     open_loop: SineFigures | None = None
 
 
@@ -240,7 +265,7 @@ class Spectra(_Open):
 class PlantMetrics(SignalMetrics):
     """Signal metrics of the agent on one perturbed plant."""
 
-    agent_us_per_step: Num = None
+    agent_us_per_step: NonNegNum = None
 
 
 class Plant(_Open):
@@ -249,7 +274,7 @@ class Plant(_Open):
     name: str
     params: dict[str, float]
     scoring: BandFigures
-    open_loop_d_tot: Num = None
+    open_loop_d_tot: DbNum = None
     open_loop: BandFigures | None = Field(
         None, description="open loop's figures on the plant the score is computed from")
     metrics: PlantMetrics
@@ -260,7 +285,7 @@ class Machine(_Open):
     """The machine of the run."""
 
     platform: str
-    cpu_count: int | None
+    cpu_count: Annotated[int, Field(ge=1)] | None
 
 
 class Executor(_Open):
@@ -287,12 +312,12 @@ class Training(_Open):
     """Training of a learned agent."""
 
     algo: str | None = None
-    seed: int | None = None
-    total_timesteps: int | None = None
+    seed: Seed | None = None
+    total_timesteps: CountNum = None
     status: str | None = None
     run_config: str | None = None
-    train_seconds: Num = None
-    wall_seconds: Num = None
+    train_seconds: NonNegNum = None
+    wall_seconds: NonNegNum = None
 
 
 class Reproduce(_Open):
@@ -318,7 +343,7 @@ class Artefact(_Open):
 class Record(BaseModel):
     """A result record (``fblin_gym.result``, version 2)."""
 
-    model_config = ConfigDict(extra="forbid", title="fblin_gym.result")
+    model_config = ConfigDict(extra="forbid", title="fblin_gym.result", **_CONFIG)
 
     format: Literal["fblin_gym.result"] = Field(description='`"fblin_gym.result"`')
     version: Literal[2] = Field(description="`2`")
@@ -347,7 +372,7 @@ class Record(BaseModel):
         "uncertainty), `mean` the means, `worst_plant` the plant of worst D_tot; every band "
         "block holds the linearisation `score`, `score_std`, `score_dbmean`, "
         "`score_dbmean_std`; `null` if the run ended too early")
-    summary_periods: int | None = Field(
+    summary_periods: CountNum = Field(
         None, description="periods the distortion summary used (P, or fewer after an early "
         "end)")
     metrics: Metrics = Field(
@@ -375,7 +400,7 @@ class Record(BaseModel):
         "`level_y`, `noise_y`, `level_u`, `frf`, line sets; several hundred kB)")
     artefacts: dict[str, Artefact] | None = Field(
         None, description="figure files of the run → `file`, `sha256`")
-    wall_seconds: float = Field(description="wall time of the whole evaluation [s]")
+    wall_seconds: NonNeg = Field(description="wall time of the whole evaluation [s]")
     provenance: Provenance = Field(
         description="`command`, `git_commit`, `git_dirty` (a tracked file of the repository "
         "changed; the generated `leaderboards/` and `runs/` do not count), `versions` of the "
@@ -394,6 +419,94 @@ class Record(BaseModel):
     quick_check: QuickCheck | None = Field(
         None, description="leaderboard records: the quick `protocol` and the `values` of a "
         "quick-protocol re-evaluation the tests compare against")
+
+
+MAX_DEPTH = 64
+"""Deepest nesting of objects and arrays in a record (committed records: 6)."""
+
+
+def _suspect(node, depth: int = 0) -> bool:
+    """Whether ``node`` nests :data:`MAX_DEPTH` deep or holds a non-finite float (fast)."""
+    if depth >= MAX_DEPTH:
+        return True
+    for v in (node.values() if type(node) is dict else node):
+        t = type(v)
+        if t is float:
+            if not -math.inf < v < math.inf:
+                return True
+        elif (t is dict or t is list or t is tuple) and _suspect(v, depth + 1):
+            return True
+    return False
+
+
+def _plain(record, where: str) -> None:
+    """Refuse nesting deeper than :data:`MAX_DEPTH` and a non-finite number anywhere.
+
+    The open blocks (agent configuration, plant keywords) included, which the models accept
+    with any content.
+    """
+    if not isinstance(record, dict | list | tuple) or not _suspect(record):
+        return
+    stack = [(record, 0, "")]
+    while stack:  # find the field to name
+        node, depth, path = stack.pop()
+        if isinstance(node, float) and not math.isfinite(node):
+            raise ValueError(f"{where}: {path or 'the record'} must be a finite number, got "
+                             f"{node!r}")
+        if isinstance(node, dict | list | tuple):
+            if depth >= MAX_DEPTH:
+                raise ValueError(f"{where}: {path or 'the record'} is nested more than "
+                                 f"{MAX_DEPTH} levels deep")
+            items = node.items() if isinstance(node, dict) else enumerate(node)
+            for k, v in items:
+                sub = f"{path}[{k}]" if isinstance(k, int) else f"{path}.{k}" if path else str(k)
+                stack.append((v, depth + 1, sub))
+
+
+def _loc(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif "[" in str(part) or "function-" in str(part):
+            continue  # a union branch or validator tag, not a field
+        else:
+            out += f".{part}" if out else str(part)
+    return out or "the record"
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def validate(record, where: str = "record") -> Record:
+    """Validate a record against :class:`Record` strictly; ``ValueError`` naming the field.
+
+    Strict: no conversion (a string is not a number, a float not an integer, a bool not a
+    number), no NaN or infinity anywhere, every range of the models (counts and seeds
+    >= 0, percentages in [0, 100], dB figures within ±:data:`MAX_DB`, ordered bands), and
+    nesting at most :data:`MAX_DEPTH` deep.
+
+    Raises
+    ------
+    ValueError
+        One line: ``where``, the dotted field, what it must be and (shortened) what it is.
+    """
+    _plain(record, where)
+    try:
+        return Record.model_validate(record, strict=True)
+    except ValidationError as exc:
+        errs = exc.errors(include_url=False)
+        e = errs[0]
+        more = f" (and {len(errs) - 1} more error(s))" if len(errs) > 1 else ""
+        msg = e["msg"][0].lower() + e["msg"][1:]
+        if e["type"] == "value_error":
+            msg = msg.removeprefix("value error, ")
+        if e["type"] == "missing":
+            raise ValueError(f"{where}: {_loc(e['loc'])} is missing{more}") from None
+        raise ValueError(f"{where}: {_loc(e['loc'])}: {msg}, got {_short(e['input'])}"
+                         f"{more}") from None
 
 
 def json_schema() -> dict:
