@@ -645,6 +645,135 @@ def test_rejected_step_with_a_noise_refill_pending_leaves_the_random_stream(env_
 # model: PNLSS model files
 # ========================================================================================
 
+# -- consistency and sizes at make time, and a closed env ------------------------------
+
+
+def _mkv(n, env_id=ENV, **kw):
+    return lambda: gym.make_vec(env_id, n, **kw)
+
+
+def _proto(name="thesis", env_id=ENV, overrides=None, **changes):
+    return lambda: env_spec(env_id).with_overrides(**(overrides or {})).protocol(name, **changes)
+
+
+_RATE = "must be 1 / (np_max × dt)"
+
+CONSISTENCY_CASES = [
+    # the task's outer rate against the agent rate (np_max agent samples per outer sample)
+    ("n_points-200-dt-1", _mk(n_points=200, dt=1.0), ValueError,
+     f"fs_outer = 100 Hz {_RATE} = 0.1 Hz"),
+    ("dt-0.002", _mk(dt=0.002), ValueError, f"fs_outer = 100 Hz {_RATE} = 50 Hz"),
+    ("dt-1e-9", _mk(dt=1e-9), ValueError, f"{_RATE} = 1e+08 Hz"),
+    ("dt-slightly-off", _mk(dt=1.001e-3), ValueError, _RATE),
+    ("np_max-alone", _mk(np_max=20), ValueError, f"{_RATE} = 50 Hz (np_max = 20"),
+    ("fs_outer-alone", _mk(fs_outer=50.0), ValueError, f"fs_outer = 50 Hz {_RATE} = 100 Hz"),
+    ("beam-dt-alone", _mk(BEAM, dt=1 / 1024), ValueError, f"fs_outer = 102.4 Hz {_RATE}"),
+    ("ideal-dt-alone", _mk(IDEAL, dt=5e-4), ValueError, _RATE),
+    ("perturbed-dt-alone", _mk(PERT, dt=5e-4), ValueError, _RATE),
+    ("vector-dt-alone", _mkv(2, dt=0.002), ValueError, f"{_RATE} = 50 Hz"),
+    # sizes, checked before anything is allocated
+    ("num_envs-1e7", _mkv(10**7), ValueError, "the state of 10000000 sub-environments needs"),
+    ("num_envs-1e7-beam", _mkv(10**7, BEAM), ValueError, "use fewer sub-environments"),
+    ("beam-fs_sensor-1e12", _mk(BEAM, fs_sensor=1e12), ValueError,
+     "fs_sensor = 1e+12 Hz gives 1953125000 sensor samples per agent sample"),
+    ("beam-fs_sensor-above-the-substep-cap", _mk(BEAM, fs_sensor=512.0 * 20_000), ValueError,
+     "at most 10000 are stepped per agent sample"),
+    ("protocol-dt-1e-9", _proto(overrides={"dt": 1e-9, "fs_outer": 1e8}), ValueError,
+     "the 'thesis' protocol needs episodes of 1e+10 agent samples"),
+    ("protocol-quick-dt-1e-9", _proto("quick", overrides={"dt": 1e-9, "fs_outer": 1e8}),
+     ValueError, "the 'quick' protocol needs episodes of"),
+    ("protocol-long-task", _proto(overrides={"n_points": 10**7}), ValueError,
+     "n_points = 10000000, n_periods = 5"),
+    ("protocol-long-sine", _proto(sine_seconds=1e6, sine_transient_seconds=1.0), ValueError,
+     "a 1e+06 s sine test"),
+    ("protocol-points-change", _proto(n_points=10**7), ValueError, "needs episodes of 5e+08"),
+    ("protocol-realisations-memory", _proto(n_realisations=10**7), ValueError,
+     "episodes of 200000 agent samples) needs about"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(CONSISTENCY_CASES))
+def test_make_consistency_and_size(case, call, exc, fragment):
+    """Findings: ``gym.make(ID, n_points=200, dt=1.0)`` built a task at another rate than the
+    env runs it; ``make_vec(num_envs=10**7)``, ``dt=1e-9`` and a beam ``fs_sensor=1e12`` ran
+    into MemoryError or a hang.  Each is refused at make (or protocol) time."""
+    _expect(call, exc, fragment)
+
+
+def test_consistent_rates_and_sizes_are_accepted():
+    env = gym.make(ENV, dt=0.002, fs_outer=50.0, n_points=8)
+    assert env.unwrapped.task_spec.task.fs_outer == 50.0
+    env.close()
+    gym.make(ENV, dt=5e-4, np_max=20, n_points=8).close()
+    gym.make(BEAM, fs_sensor=8192.0, n_points=8).close()
+    assert env_spec(ENV).protocol("thesis").n_realisations == 10
+
+
+def _closed(make, then):
+    def call():
+        env = make()
+        env.reset(seed=0)
+        env.close()
+        return then(env)
+    return call
+
+
+_ONE = np.array([0.1])
+_THREE = np.zeros((3, 1))
+
+CLOSED_CASES = [
+    ("step", _closed(_single(), lambda e: e.step(_ONE)), RuntimeError,
+     "the environment is closed"),
+    ("reset", _closed(_single(), lambda e: e.reset(seed=1)), RuntimeError,
+     "the environment is closed"),
+    ("step-after-two-closes", _closed(_single(), lambda e: (e.close(), e.step(_ONE))),
+     RuntimeError, "the environment is closed"),
+    ("step-bad-action", _closed(_single(), lambda e: e.step(np.array([np.nan]))),
+     RuntimeError, "the environment is closed"),
+    ("vector-step", _closed(_vector(), lambda e: e.step(_THREE)), RuntimeError,
+     "the environment is closed"),
+    ("vector-reset", _closed(_vector(), lambda e: e.reset(seed=1)), RuntimeError,
+     "the environment is closed"),
+    ("beam-step", _closed(_single(BEAM), lambda e: e.step(np.array([0.01]))), RuntimeError,
+     "the environment is closed"),
+    ("unwrapped-step", _closed(_single(), lambda e: e.unwrapped.step(_ONE)), RuntimeError,
+     "the environment is closed"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(CLOSED_CASES))
+def test_closed_env_refuses_step_and_reset(case, call, exc, fragment):
+    """Finding: ``step()`` after ``close()`` worked."""
+    _expect(call, exc, fragment)
+
+
+TASK_SHAPE_CASES = [
+    ("three-rows-on-a-single-env", _opts(task=np.zeros((3, 80))), ValueError,
+     "options['task'] has 3 rows; a single environment takes one task"),
+    ("two-rows-on-a-single-env", _opts(task=[[0.0] * 80, [0.1] * 80]), ValueError,
+     "options['task'] has 2 rows"),
+    ("ragged-rows", _opts(task=[[0.0] * 80, [0.0] * 70]), ValueError,
+     "options['task'] array must be rectangular"),
+    ("ragged-scalars-and-rows", _opts(task=[0.0, [0.0, 1.0]]), ValueError,
+     "options['task'] array must be rectangular"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(TASK_SHAPE_CASES))
+def test_reset_task_shapes(case, call, exc, fragment):
+    """Findings: a 3-row ``options["task"]`` on a single env silently used row 0; a ragged
+    task raised numpy's own error.  The env continues as its twin."""
+    _twin_check(_single(), call, exc, fragment)
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), [
+    pytest.param("ragged-rows", _opts(task=[[0.0] * 80, [0.0] * 70, [0.0] * 80]), ValueError,
+                 "options['task'] array must be rectangular", id="ragged-rows"),
+])
+def test_reset_vector_task_shapes(case, call, exc, fragment):
+    _twin_check(_vector(), call, exc, fragment)
+
+
 _DEFAULT_MODEL = env_spec(ENV).default_model_path()
 
 

@@ -49,7 +49,7 @@ from gymnasium.vector.utils import batch_space
 from .._jit import bound_call
 from . import _kernels as K
 from .layout import IT_K, IT_NCLIP, IT_NOISE, IT_T, N_IT, N_ST, ST_Y_MEAS
-from .spec import MAX_SUBSTEPS, TaskSpec
+from .spec import MAX_SUBSTEPS, TaskSpec, check_memory
 from .tasks import check_task_options, make_task
 
 __all__ = ["INFO_KEYS", "BatchSim", "LureEnv", "LureVectorEnv"]
@@ -68,6 +68,10 @@ class BatchSim:
         self.spec = spec
         self.n = int(n)
         p = spec.plant
+        per_row = 8 * (_NOISE_CHUNK + spec.obs_dim + spec.np_max + 4 * p.order + N_ST + N_IT
+                       + K.N_INFO + 16)
+        check_memory(f"the state of {self.n} sub-environments", self.n * per_row,
+                     "use fewer sub-environments (num_envs)")
         self._set_kernel()
         self.XS = np.zeros((p.order, n))  # structure-of-arrays plant states
         self.XR = np.zeros((n, p.order))
@@ -375,6 +379,13 @@ class LureEnv(gym.Env):
         self.action_space = spaces.Box(-s.u_max, s.u_max, (1,), np.float64)
         self.observation_layout = s.observation_layout
         self._needs_reset = True
+        self._closed = False
+
+    def close(self):
+        """End the environment: ``reset`` and ``step`` raise afterwards."""
+        self._closed = True
+        self._needs_reset = True
+        super().close()
 
     @property
     def task_lines(self):
@@ -393,8 +404,15 @@ class LureEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode; ``options`` selects the task (see :mod:`fblin_gym.envs.tasks`)."""
+        if self._closed:
+            raise RuntimeError("the environment is closed (make a new one)")
         seed = _check_seed(seed)
         options = check_task_options(self.task_spec.task, options, self.task_spec.u_max)
+        kind = options.get("task")
+        if kind is not None and not isinstance(kind, str) and np.ndim(kind) == 2 \
+                and np.shape(kind)[0] != 1:
+            raise ValueError(f"options['task'] has {np.shape(kind)[0]} rows; a single "
+                             "environment takes one task, of shape (K,) or (1, K)")
         _check_plant_option(self.task_spec, options)
         if options.get("x0") is not None:
             self._sim.check_x0(options["x0"])
@@ -410,6 +428,8 @@ class LureEnv(gym.Env):
     def step(self, action):
         """Apply the plant input ``action`` (shape (1,)) for one agent sample."""
         if self._needs_reset:
+            if self._closed:
+                raise RuntimeError("the environment is closed (make a new one)")
             raise RuntimeError("call reset() before step() (no episode is running)")
         if type(action) is np.ndarray and action.shape == (1,) and action.dtype == np.float64:
             u = action  # finiteness is checked by the kernel
@@ -469,6 +489,10 @@ class LureVectorEnv(gym.vector.VectorEnv):
         ones.setflags(write=False)
         self._masks = {"_" + k: ones for k in (*INFO_KEYS, "n_clipped", "unsafe")}
 
+    def close_extras(self, **kwargs):
+        """Closing ends the environment: ``reset`` and ``step`` raise afterwards."""
+        self._needs_reset = True
+
     @property
     def task_lines(self):
         """Line sets of the sub-environments' current multisine tasks (list)."""
@@ -481,6 +505,8 @@ class LureVectorEnv(gym.vector.VectorEnv):
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
         """Reset every sub-environment (``seed`` int → ``seed + j``, or a list)."""
+        if self.closed:
+            raise RuntimeError("the environment is closed (make a new one)")
         if seed is None:
             seeds = [None] * self.num_envs
         elif isinstance(seed, int | np.integer) and not isinstance(seed, bool):
@@ -518,6 +544,8 @@ class LureVectorEnv(gym.vector.VectorEnv):
     def step(self, actions):
         """Step every sub-environment; ``actions`` has shape (num_envs, 1) or (num_envs,)."""
         if self._needs_reset:
+            if self.closed:
+                raise RuntimeError("the environment is closed (make a new one)")
             raise RuntimeError("call reset() before step()")
         a = actions
         if not (type(a) is np.ndarray and a.dtype == np.float64 and a.shape == self._ashape):

@@ -39,8 +39,9 @@ from ..systems.plant import Plant, check_plant, same_plant
 from . import layout
 from .tasks import MAX_TASK_GAIN, TaskDefaults
 
-__all__ = ["MAX_MAGNITUDE", "MAX_SUBSTEPS", "MIN_MAGNITUDE", "BaselineTuning", "IdentProtocol",
-           "Perturbation", "Protocol", "RobustnessProtocol", "TaskSpec", "plant_description"]
+__all__ = ["MAX_EPISODE_SAMPLES", "MAX_MAGNITUDE", "MAX_SUBSTEPS", "MIN_MAGNITUDE",
+           "BaselineTuning", "IdentProtocol", "Perturbation", "Protocol", "RobustnessProtocol",
+           "TaskSpec", "check_memory", "memory_bytes", "plant_description"]
 
 MIN_MAGNITUDE = 1e-12
 MAX_MAGNITUDE = 1e12
@@ -50,6 +51,38 @@ rewards, penalties and targets cannot overflow."""
 
 MAX_SUBSTEPS = 10_000
 """Most RK4 substeps per agent sample (``n_sub``, or the number the stiffness rule needs)."""
+
+
+MAX_EPISODE_SAMPLES = 100_000_000
+"""Longest evaluation episode of a protocol, in agent samples (multisine or sine test)."""
+
+ROLLOUT_BYTES_PER_SAMPLE = 8 * 16
+"""Memory a recorded rollout takes per agent sample and sub-environment (the info block,
+reward, agent records and their copies, float64)."""
+
+
+def memory_bytes() -> int | None:
+    """Physical memory of the machine [bytes] (None where the platform does not say)."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def check_memory(what: str, nbytes: float, hint: str) -> None:
+    """Refuse ``what`` before allocating if it needs more than half the physical memory.
+
+    Raises
+    ------
+    MemoryError
+        No: a ``ValueError`` naming ``what``, the estimate, the memory and ``hint``.
+    """
+    mem = memory_bytes()
+    if mem is not None and nbytes > mem / 2:
+        raise ValueError(f"{what} needs about {nbytes / 2**30:.3g} GiB, more than half of "
+                         f"this machine's {mem / 2**30:.3g} GiB of memory; {hint}")
 
 
 def _band(name: str, band) -> tuple[float, float]:
@@ -478,6 +511,21 @@ class TaskSpec:
         object.__setattr__(self, "tags", frozenset(self.tags))
         self._check_perturbation()
         self.substeps()  # a plant too stiff for dt is refused here, not at the first step
+        self._check_rates()
+
+    def _check_rates(self) -> None:
+        """The task's outer rate is the agent rate over ``np_max``.
+
+        The environment holds each outer sample for ``np_max`` agent samples of ``dt``, and
+        the analysis reads the task's lines at ``1 / dt``: a task defined at another rate
+        would be scored at frequencies it does not have (refused here, before any run).
+        """
+        fs = 1.0 / (self.np_max * self.dt)
+        if not math.isclose(self.task.fs_outer, fs, rel_tol=1e-9):
+            raise ValueError(f"the task's outer rate fs_outer = {self.task.fs_outer:g} Hz must "
+                             f"be 1 / (np_max × dt) = {fs:g} Hz (np_max = {self.np_max} agent "
+                             f"samples of dt = {self.dt:g} s per outer sample); change dt, "
+                             "np_max and fs_outer together")
 
     def _resolve_plant(self) -> None:
         """Derive the plant from the family (or check that both agree)."""
@@ -607,7 +655,23 @@ class TaskSpec:
             raise ValueError(f"protocol must be one of {sorted(self.protocols)} for "
                              f"{self.env_id or 'this task'}, got {name!r}")
         p = self.protocols[name]
-        return p.replace(**changes) if changes else p
+        p = p.replace(**changes) if changes else p
+        self._check_size(name, p)
+        return p
+
+    def _check_size(self, name: str, p: Protocol) -> None:
+        """Refuse a protocol whose episodes are too long or too big for this machine."""
+        n = p.n_points or self.task.n_points
+        samples = max(n * p.n_periods * self.np_max, math.ceil(p.sine_seconds / self.dt))
+        if samples > MAX_EPISODE_SAMPLES:
+            raise ValueError(f"the {name!r} protocol needs episodes of {samples:.3g} agent "
+                             f"samples (n_points = {n}, n_periods = {p.n_periods}, np_max = "
+                             f"{self.np_max}, a {p.sine_seconds:g} s sine test at dt = "
+                             f"{self.dt:g} s); at most {MAX_EPISODE_SAMPLES:g} are allowed: "
+                             "use a longer dt or fewer points")
+        check_memory(f"the {name!r} protocol ({p.n_realisations} episodes of {samples} agent "
+                     "samples)", p.n_realisations * samples * ROLLOUT_BYTES_PER_SAMPLE,
+                     "use a longer dt, fewer points or fewer realisations")
 
     def model_basis(self) -> Basis:
         """Model basis derived from the plant (the continuous nonlinearity's terms)."""

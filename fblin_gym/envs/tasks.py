@@ -185,7 +185,11 @@ def check_task_options(defaults: TaskDefaults, options, u_max: float) -> dict:
                opts.get("n_samples", defaults.n_points * defaults.n_periods), ge=1,
                le=MAX_TASK_SAMPLES)
     else:
-        arr = np.asarray(opts["task"])
+        try:
+            arr = np.asarray(opts["task"])
+        except ValueError:  # ragged nested sequences
+            raise ValueError("options['task'] array must be rectangular: shape (K,) or "
+                             "(n_envs, K), every row of the same length K") from None
         if arr.dtype.kind not in "iuf":
             raise TypeError(f"options['task'] array must be real numbers, got dtype "
                             f"{arr.dtype}")

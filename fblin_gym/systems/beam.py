@@ -240,9 +240,14 @@ class BeamPlant:
     def substeps(self, dt: float, max_substeps: int | None = None) -> int:
         """0: the beam is stepped exactly, not integrated.
 
-        Raises ``ValueError`` if the agent rate ``1/dt`` does not divide ``fs_sensor``.
+        Raises ``ValueError`` if the agent rate ``1/dt`` does not divide ``fs_sensor``, or
+        if an agent sample holds more than ``max_substeps`` sensor samples.
         """
-        self.n_fast(1.0 / float(dt))
+        m = self.n_fast(1.0 / float(dt))
+        if max_substeps is not None and m > max_substeps:
+            raise ValueError(f"fs_sensor = {self.fs_sensor:g} Hz gives {m} sensor samples per "
+                             f"agent sample of {float(dt):g} s; at most {max_substeps} are "
+                             "stepped per agent sample (use a lower fs_sensor)")
         return 0
 
     def describe(self) -> dict:
