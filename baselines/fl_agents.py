@@ -203,9 +203,7 @@ def _resolve_model(spec: TaskSpec, model, plant: LureSystem) -> PNLSSModel:
     else:
         raise TypeError(f"model must be a PNLSSModel, a model file or 'exact-zoh', got "
                         f"{type(model).__name__}")
-    if abs(m.dt - spec.dt) > 1e-12 * spec.dt:
-        raise ValueError(f"model sample time {m.dt} s does not match the agent rate of "
-                         f"{spec.env_id} ({spec.dt} s)")
+    spec.check_model(m)  # rate, the plant its meta names, gains
     return m
 
 

@@ -87,9 +87,7 @@ def check_model_observer(model: PNLSSModel, spec: TaskSpec, observer: str) -> di
     ``"true-state"``, the latter only on an Ideal environment with the model in the plant's
     state coordinates.  Returns the task's observation layout.
     """
-    if abs(model.dt - spec.dt) > 1e-12 * spec.dt:
-        raise ValueError(f"model sample time {model.dt} s does not match the agent rate "
-                         f"of {spec.env_id} ({spec.dt} s)")
+    spec.check_model(model)  # rate, the plant its meta names, gains
     if observer not in ("ukf", "true-state"):
         raise ValueError(f"observer must be 'ukf' or 'true-state', got {observer!r}")
     lay = spec.observation_layout

@@ -137,9 +137,7 @@ class MPCUKFRobustAgent:
                  name: str = "mpc-ukf-robust"):
         if not isinstance(spec, TaskSpec):
             raise TypeError(f"spec must be a TaskSpec, got {type(spec).__name__}")
-        if abs(model.dt - spec.dt) > 1e-12 * spec.dt:
-            raise ValueError(f"model sample time {model.dt} s does not match the agent rate "
-                             f"of {spec.env_id} ({spec.dt} s)")
+        spec.check_model(model)  # rate, the plant its meta names, gains
         for k, v in (("disturbance", disturbance),
                      ("disturbance_feedforward", disturbance_feedforward)):
             if not isinstance(v, bool):

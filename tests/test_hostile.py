@@ -1018,6 +1018,121 @@ def test_save_model_refuses_unserialisable_meta_and_keeps_the_old_file(tmp_path)
 _R, _P, _N = 4, 3, 16
 
 
+# -- models an agent cannot use: unreachable output, absurd gains and scales, another plant
+
+
+def _scaled(key, factor):
+    return lambda d: d.__setitem__(key, (np.asarray(d[key]) * factor).tolist())
+
+
+MODEL_SANITY_CASES = [
+    ("B-zero", _mfile(_set("B", [0.0, 0.0])), ValueError,
+     "field 'B' is all zero (the input never reaches the state"),
+    ("C-times-1e-300", _mfile(_scaled("C", 1e-300)), ValueError,
+     "field 'C' has a nonzero entry of magnitude"),
+    ("B-times-1e-300", _mfile(_scaled("B", 1e-300)), ValueError,
+     "field 'B' has a nonzero entry of magnitude"),
+    ("A-tiny-entry", _mfile(lambda d: d["A"][0].__setitem__(1, 1e-200)), ValueError,
+     "field 'A' has a nonzero entry of magnitude 1e-200 < 1e-150"),
+    ("E-tiny-entry", _mfile(lambda d: d["E"][0].__setitem__(0, -1e-160)), ValueError,
+     "field 'E' has a nonzero entry of magnitude 1e-160"),
+    ("D-tiny", _mfile(_set("D", 1e-300)), ValueError, "field 'D' has a nonzero entry"),
+    ("input-unobservable", _mfile(lambda d: d.update(A=[[0.5, 0.0], [0.0, 0.4]], B=[1.0, 0.0],
+                                                     C=[0.0, 1.0])), ValueError,
+     "the input never reaches the output through the linear part"),
+    ("tanh-scale-1e-300", _mfile(_set("basis", [{"kind": "tanh", "scale": 1e-300},
+                                                {"kind": "pow", "p": 3}])), ValueError,
+     "the scale of a tanh term must be in [1e-12, 1e+12] (output unit), got 1e-300"),
+    ("tanh-scale-1e300", _mfile(_set("basis", [{"kind": "pow", "p": 2},
+                                               {"kind": "tanh", "scale": 1e300}])), ValueError,
+     "field 'basis'[1]: the scale of a tanh term must be in"),
+    ("basis-and-exponents", _mfile(_set("exponents", [2, 3])), ValueError,
+     "give either 'basis' (version 2) or 'exponents' (version 1), not both"),
+    ("basis-and-exponents-v1", _mfile(lambda d: d.update(version=1, exponents=[2, 3])),
+     ValueError, "not both"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(MODEL_SANITY_CASES))
+def test_model_file_sanity(case, call, exc, fragment, tmp_path):
+    """Findings: ``B=0`` or ``C×1e-300`` (the input never reaches the output), a tanh scale
+    of 1e-300 and a file with both ``basis`` and ``exponents`` were loaded."""
+    _expect(call, exc, fragment, tmp_path)
+
+
+def _use(agent, change=None, env_id=ENV, meta_env=None):
+    """Build ``agent`` on ``env_id`` with the default model changed (the model object)."""
+
+    def call():
+        from fblin_gym.agents import make_agent
+
+        m = load_model(_DEFAULT_MODEL)
+        if change is not None:
+            m = change(m)
+        if meta_env is not None:
+            m = m.replace(meta={**m.meta, "data": {**m.meta["data"], "env_id": meta_env}})
+        return make_agent(agent, env_spec(env_id), 1, model=m)
+
+    return call
+
+
+_OTHER_PLANT = "the model was identified on fblin_gym/Beam-v0 (a beam plant), not on a duffing"
+_MODEL_AGENTS = ("mpc-ukf", "nmpc", "mpc-ukf-robust", "fl-inverse", "fl-physics-ukf")
+_NEEDS_CASADI = pytest.mark.skipif(find_spec("casadi") is None, reason="needs casadi")
+
+
+def _agent_param(agent, *rest):
+    marks = [_NEEDS_CASADI] if agent == "nmpc" else []
+    return pytest.param(*rest, id=rest[0], marks=marks)
+
+
+MODEL_USE_CASES = [
+    *[_agent_param(a, f"{a}-meta-names-Beam-v0", _use(a, meta_env=BEAM), ValueError,
+                   _OTHER_PLANT) for a in _MODEL_AGENTS],
+    *[_agent_param(a, f"{a}-B-zero", _use(a, lambda m: m.replace(B=m.B * 0)), ValueError,
+                   "the model's input never reaches its output") for a in _MODEL_AGENTS],
+    *[_agent_param(a, f"{a}-C-times-1e-300", _use(a, lambda m: m.replace(C=m.C * 1e-300)),
+                   ValueError, "the model's dynamics have a peak gain of")
+      for a in _MODEL_AGENTS],
+    *[_agent_param(a, f"{a}-D-1e10", _use(a, lambda m: m.replace(D=1e10)), ValueError,
+                   "the model's feedthrough D = 1e+10 m/N exceeds 1e+03")
+      for a in _MODEL_AGENTS],
+    ("gain-times-1e9", _use("mpc-ukf", lambda m: m.replace(C=m.C * 1e9)), ValueError,
+     "the model's dynamics have a peak gain of"),
+    ("thesis-beam-model-on-the-duffing",
+     _use("mpc-ukf", lambda m: m.replace(meta={"source": "thesis Table B.2",
+                                              "system": "beam"})), ValueError,
+     "the model describes a beam plant, not the duffing plant of fblin_gym/Duffing-v0"),
+    ("meta-env_id-names-Beam-v0",
+     _use("mpc-ukf", lambda m: m.replace(meta={"env_id": BEAM})), ValueError, _OTHER_PLANT),
+    ("meta-names-a-deadzone-plant", _use("mpc-ukf", meta_env="fblin_gym/DuffingDeadzone-v0"),
+     ValueError, "(a duffing-deadzone plant), not on a duffing plant"),
+    ("wrong-rate", _use("mpc-ukf", lambda m: m.replace(dt=5e-4)), ValueError,
+     "model sample time 0.0005 s does not match the agent rate"),
+    ("basis-and-exponents-object", lambda: load_model(_DEFAULT_MODEL).replace(
+        basis=(2, 3), exponents=(2, 3)), TypeError, "give either basis or exponents"),
+    ("basis-and-exponents-constructor", lambda: PNLSSModel(
+        np.eye(2) * 0.5, [1.0, 0.0], [1.0, 0.0], 0.0, np.zeros((2, 2)), basis=(2, 3), dt=1e-3,
+        exponents=(2, 3)), TypeError, "give either basis or exponents"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(MODEL_USE_CASES))
+def test_model_used_on_an_env(case, call, exc, fragment):
+    """Findings: a model whose meta names Beam-v0 was used on the Duffing by 4 agents;
+    ``B=0``, ``C×1e-300`` gave 109–115 % tracking error and ``D=1e10`` 10¹³ %.  Every
+    model-based agent refuses them when it is built from the spec."""
+    _expect(call, exc, fragment)
+
+
+def test_models_of_the_same_plant_kind_are_accepted():
+    from fblin_gym.agents import make_agent
+
+    # the Duffing model on the tasks sharing its plant family (its meta names Duffing-v0)
+    for env_id in (ENV, PERT, "fblin_gym/DuffingStrong-v0", "fblin_gym/DuffingWide-v0"):
+        make_agent("mpc-ukf", env_spec(env_id), 1, model=load_model(_DEFAULT_MODEL))
+
+
 def _experiment():
     rng = np.random.default_rng(0)
     u = np.tile(rng.standard_normal((_R, 1, _N)), (1, _P, 1))
@@ -1281,6 +1396,34 @@ DATA_CASES = [
     ("dangling-link", _dspecial("dangling"), FileNotFoundError, "(a dangling symbolic link)"),
     ("missing", _dspecial(None), FileNotFoundError, "does not exist"),
 ]
+
+
+DATA_SIZE_CASES = [
+    ("fs-1e-300", _dfile("d.npz", _npz(fs=np.float64(1e-300))), ValueError,
+     "fs must be in [1e-06, 1e+12] Hz (a model's sample time 1/fs must lie in [1e-12, 1e6] s)"),
+    ("fs-1e308", _dfile("d.npz", _npz(fs=np.float64(1e308))), ValueError,
+     "fs must be in [1e-06, 1e+12] Hz"),
+    ("fs-argument-1e-300", _dfile("d.npz", _npz(fs=None), fs=1e-300), ValueError,
+     "fs must be in [1e-06, 1e+12] Hz"),
+    ("fs-csv-1e308", _dfile("d.csv", _csv(_PERIODIC_CSV), fs=1e308, period=4), ValueError,
+     "fs must be in [1e-06, 1e+12] Hz"),
+    ("y-times-1e150", _dfile("d.npz", _npz(y=lambda u, y: y * 1e150)), ValueError,
+     "y has an entry of magnitude"),
+    ("u-times-1e150", _dfile("d.npz", _npz(u=lambda u, y: u * 1e150)), ValueError,
+     "u has an entry of magnitude"),
+    ("y-1e31", _dfile("d.npz", _npz(y=lambda u, y: y + 1e31)), ValueError,
+     "> 1e+30 (its powers in a model basis overflow float64)"),
+    ("y_val-times-1e150", _dfile("d.npz", _npz(u_val=lambda u, y: u[0], y_val=lambda u, y:
+                                               y[0] * 1e150)), ValueError,
+     "y_val has an entry of magnitude"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(DATA_SIZE_CASES))
+def test_data_file_sizes(case, call, exc, fragment, tmp_path):
+    """Findings: ``identify --data`` with ``fs=1e-300`` wrote a model ``load_model`` refuses;
+    ``fs=1e308`` raised a RuntimeError; ``y × 1e150`` an OverflowError."""
+    _expect(call, exc, fragment, tmp_path)
 
 
 def _mat_without_y(u):

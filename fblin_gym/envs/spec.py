@@ -695,6 +695,65 @@ class TaskSpec:
             p = p.replace(basis=self.model_basis())
         return p
 
+    def plant_kind(self) -> str:
+        """What kind of plant the task has: its family's name, else the plant's type and name."""
+        if self.family is not None:
+            return self.family.name
+        return f"{type(self.plant).__name__} {self.plant.name!r}"
+
+    def check_model(self, model) -> None:
+        """Refuse a PNLSS model an agent cannot use on this task (``ValueError``).
+
+        * its sample time must be the agent rate ``dt``;
+        * the task its meta names (``env_id``, ``data.env_id``; a thesis model's
+          ``system``) must have a plant of this task's kind (:meth:`plant_kind`);
+        * its input must reach its output through the state
+          (:meth:`~fblin_gym.ident.PNLSSModel.input_reaches_output`), the peak gain of that
+          path must be within ``1e-6 … 1e6`` times the task's scale ``y_max / u_max`` and the
+          feedthrough ``|D|`` at most ``1e6`` times it: an input that cannot reach the
+          output, or a gain no plant of the task has, makes every model-based law
+          meaningless.
+        """
+        if abs(model.dt - self.dt) > 1e-12 * self.dt:
+            raise ValueError(f"model sample time {model.dt} s does not match the agent rate "
+                             f"of {self.env_id} ({self.dt} s)")
+        if not model.input_reaches_output():
+            raise ValueError("the model's input never reaches its output through the linear "
+                             "part (C A^k B = 0 for every k < order)")
+        meta = model.meta if isinstance(model.meta, Mapping) else {}
+        data = meta.get("data") if isinstance(meta.get("data"), Mapping) else {}
+        kind = self.plant_kind()
+        for named in dict.fromkeys((meta.get("env_id"), data.get("env_id"))):
+            if not isinstance(named, str) or named == self.env_id:
+                continue
+            from .registration import env_spec, registered_ids
+
+            if named in registered_ids() and env_spec(named).plant_kind() != kind:
+                raise ValueError(f"the model was identified on {named} (a "
+                                 f"{env_spec(named).plant_kind()} plant), not on a {kind} plant "
+                                 f"like {self.env_id or 'this task'}'s; identify one on this "
+                                 f"task (fblin-gym identify {self.env_id or 'ENV_ID'})")
+        system = meta.get("system")
+        if isinstance(system, str) and self.family is not None and system != kind:
+            raise ValueError(f"the model describes a {system} plant, not the {kind} plant of "
+                             f"{self.env_id or 'this task'}")
+        scale = self.y_max / self.u_max
+        nyq = 0.5 / self.dt
+        freqs = np.concatenate([[0.0], np.geomspace(nyq * 1e-5, nyq * 0.999, 400)])
+        with np.errstate(all="ignore"):
+            gain = float(np.max(np.abs(model.frf(freqs) - model.D)))  # through the state
+        lo, hi = 1e-6 * scale, 1e6 * scale
+        unit = f"{self.plant.output_unit}/{self.input_unit}"
+        where = self.env_id or "this task"
+        if not (math.isfinite(gain) and lo <= gain <= hi):
+            raise ValueError(f"the model's dynamics have a peak gain of {gain:.3g} {unit}; a "
+                             f"model of {where} needs one in [{lo:.3g}, {hi:.3g}] (1e-6 … 1e6 × "
+                             "y_max/u_max): its input hardly reaches its output, or its gains "
+                             "are absurd")
+        if abs(model.D) > hi:
+            raise ValueError(f"the model's feedthrough D = {model.D:.3g} {unit} exceeds "
+                             f"{hi:.3g} (1e6 × y_max/u_max of {where})")
+
     def default_model_path(self) -> Path | None:
         """Absolute path of the default model file (None if the task has none)."""
         if self.default_model is None:

@@ -116,12 +116,23 @@ def _real_array(x, name: str) -> np.ndarray:
     return a.astype(np.float64, copy=False)
 
 
+MAX_SAMPLE = 1e30
+"""Largest magnitude of a data sample: its powers in a model basis stay finite in float64."""
+FS_RANGE = (1e-6, 1e12)
+"""Accepted sample rates [Hz]: a model's sample time ``1/fs`` within [1e-12, 1e6] s."""
+
+
 def _check_finite(a: np.ndarray, name: str, where: str = "") -> None:
     bad = ~np.isfinite(a)
     if bad.any():
         first = tuple(int(i) for i in np.argwhere(bad)[0])
         raise ValueError(f"{where}{name} has {int(bad.sum())} non-finite entries (NaN or inf), "
                          f"the first at index {first}; all samples must be finite")
+    big = np.max(np.abs(a)) if a.size else 0.0
+    if big > MAX_SAMPLE:
+        raise ValueError(f"{where}{name} has an entry of magnitude {big:.3g} > {MAX_SAMPLE:g} "
+                         "(its powers in a model basis overflow float64); express the data "
+                         "in other units")
 
 
 def _check_fs(fs, name: str = "fs") -> float:
@@ -137,6 +148,10 @@ def _check_fs(fs, name: str = "fs") -> float:
     fs = float(fs)
     if not (math.isfinite(fs) and fs > 0):
         raise ValueError(f"{name} must be a finite number > 0 (sample rate in Hz), got {fs}")
+    lo, hi = FS_RANGE
+    if not lo <= fs <= hi:
+        raise ValueError(f"{name} must be in [{lo:g}, {hi:g}] Hz (a model's sample time 1/fs "
+                         f"must lie in [1e-12, 1e6] s), got {fs:g}")
     return fs
 
 

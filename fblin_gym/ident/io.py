@@ -123,12 +123,68 @@ def _matrix(d, key, shape, where):
     if a.size and np.max(np.abs(a)) > _MAX_ABS:
         raise ValueError(f"{where}: field {key!r} has an entry of magnitude "
                          f"{np.max(np.abs(a)):.3g} > {_MAX_ABS:g} (overflows in the observer)")
+    tiny = (a != 0) & (np.abs(a) < 1 / _MAX_ABS)
+    if tiny.any():
+        raise ValueError(f"{where}: field {key!r} has a nonzero entry of magnitude "
+                         f"{np.min(np.abs(a[tiny])):.3g} < {1 / _MAX_ABS:g} (underflows in the "
+                         "observer; write 0 for a zero)")
     return a
 
 
+def _check_paths(B, C, E, where) -> None:
+    """The model has an output, and the input reaches the state."""
+    if not np.any(C):
+        raise ValueError(f"{where}: field 'C' is all zero (the model has no output)")
+    if not np.any(B) and not np.any(E):
+        raise ValueError(f"{where}: fields 'B' and 'E' are all zero (the input never reaches "
+                         "the state)")
+    if not np.any(B):
+        raise ValueError(f"{where}: field 'B' is all zero (the input never reaches the state; "
+                         "only the output nonlinearity would drive it)")
+
+
+_TANH_SCALES = (1e-12, 1e12)  # a tanh term's scale [output unit]: neither a step nor linear
+
+
+def _check_paths(B, C, E, where) -> None:
+    """The model has an output, and the input reaches the state."""
+    if not np.any(C):
+        raise ValueError(f"{where}: field 'C' is all zero (the model has no output)")
+    if not np.any(B) and not np.any(E):
+        raise ValueError(f"{where}: fields 'B' and 'E' are all zero (the input never reaches "
+                         "the state)")
+    if not np.any(B):
+        raise ValueError(f"{where}: field 'B' is all zero (the input never reaches the state; "
+                         "only the output nonlinearity would drive it)")
+
+
+_TANH_SCALES = (1e-12, 1e12)  # a tanh term's scale [output unit]: neither a step nor linear
+
+
+def _reaches_output(A, B, C) -> bool:
+    """Whether some Markov parameter ``C A^k B`` (k < n) is nonzero relative to its scale."""
+    x, scale = B.copy(), np.linalg.norm(B)
+    a_norm = max(np.linalg.norm(A, 2), 1e-300)
+    c_norm = np.linalg.norm(C)
+    for _ in range(len(B)):
+        if abs(C @ x) > 1e-12 * c_norm * scale:
+            return True
+        x, scale = A @ x, scale * a_norm
+    return False
+
+
 def _basis_field(d, where) -> Basis:
+    if "basis" in d and "exponents" in d:
+        raise ValueError(f"{where}: give either 'basis' (version 2) or 'exponents' (version 1), "
+                         "not both (they could disagree)")
     if "basis" in d:
-        return Basis.from_list(d["basis"], where=f"{where}: field 'basis'")
+        bas = Basis.from_list(d["basis"], where=f"{where}: field 'basis'")
+        lo, hi = _TANH_SCALES
+        for i, term in enumerate(bas.terms):
+            if term.kind == "tanh" and not lo <= term.scale <= hi:
+                raise ValueError(f"{where}: field 'basis'[{i}]: the scale of a tanh term must "
+                                 f"be in [{lo:g}, {hi:g}] (output unit), got {term.scale:g}")
+        return bas
     exps = d.get("exponents")
     if not isinstance(exps, list) or not all(isinstance(p, int) and not isinstance(p, bool)
                                              and p >= 1 for p in exps):
@@ -186,11 +242,7 @@ def model_from_dict(d: dict, where: str = "model", allow_unstable: bool = False)
         if not (isinstance(e, list) and all(isinstance(r, list) and not r for r in e)):
             raise ValueError(f"{where}: field 'E' must be empty when the basis is empty")
         E = np.zeros((n, 0))
-    if not np.any(C):
-        raise ValueError(f"{where}: field 'C' is all zero (the model has no output)")
-    if not np.any(B) and not np.any(E):
-        raise ValueError(f"{where}: fields 'B' and 'E' are all zero (the input never reaches "
-                         "the state)")
+    _check_paths(B, C, E, where)
     rho = float(np.max(np.abs(np.linalg.eigvals(A))))
     if rho >= 1.0 and not allow_unstable:
         raise ValueError(f"{where}: the linear part is unstable (spectral radius of 'A' = "
@@ -207,7 +259,11 @@ def model_from_dict(d: dict, where: str = "model", allow_unstable: bool = False)
         meta["fit"] = fit
     if overrides:
         meta["env_overrides"] = overrides
-    return PNLSSModel(A=A, B=B, C=C, D=float(D), E=E, basis=basis, dt=float(dt), meta=meta)
+    model = PNLSSModel(A=A, B=B, C=C, D=float(D), E=E, basis=basis, dt=float(dt), meta=meta)
+    if not model.input_reaches_output():
+        raise ValueError(f"{where}: the input never reaches the output through the linear "
+                         "part (C A^k B = 0 for every k < order)")
+    return model
 
 
 def save_model(model: PNLSSModel, path) -> Path:

@@ -70,6 +70,9 @@ class PNLSSModel:
 
     def __init__(self, A, B, C, D, E, basis=(), dt=None, meta=None, *, exponents=None):
         if exponents is not None:
+            if not (isinstance(basis, tuple | list) and len(basis) == 0):
+                raise TypeError("give either basis or exponents (a keyword alias for "
+                                "monomials), not both")
             basis = exponents
         A = _real_array("A", A)
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
@@ -106,12 +109,35 @@ class PNLSSModel:
         return self.basis.exponents
 
     def replace(self, **changes) -> PNLSSModel:
-        """Copy with fields replaced."""
+        """Copy with fields replaced (``exponents`` replaces the basis)."""
+        if "exponents" in changes:
+            if "basis" in changes:
+                raise TypeError("give either basis or exponents (a keyword alias for "
+                                "monomials), not both")
+            changes["basis"] = changes.pop("exponents")
         return dataclasses.replace(self, **changes)
 
     def linear_part(self) -> PNLSSModel:
         """Return the model with E = 0 (same exponents)."""
         return self.replace(E=np.zeros_like(self.E))
+
+    def input_reaches_output(self) -> bool:
+        """Whether the input reaches the output through the linear part.
+
+        Some Markov parameter ``C A^k B`` (``k < n``) is nonzero relative to
+        ``‖C‖₁ ‖A‖∞^k ‖B‖∞`` (1e-12); the feedthrough ``D`` alone does not count (no state, no
+        dynamics to control).
+        """
+        x, scale = self.B.copy(), float(np.max(np.abs(self.B)))  # (max-abs: no underflow)
+        a_norm = max(float(np.max(np.sum(np.abs(self.A), axis=1))), 1e-300)
+        c_norm = float(np.sum(np.abs(self.C)))
+        for _ in range(self.order):
+            if scale == 0.0 or c_norm == 0.0:
+                return False
+            if abs(float(self.C @ x)) > 1e-12 * c_norm * scale:
+                return True
+            x, scale = self.A @ x, scale * a_norm
+        return False
 
     def is_stable(self) -> bool:
         """Whether the linear part is asymptotically stable (spectral radius of A < 1)."""
