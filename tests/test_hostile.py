@@ -1621,6 +1621,78 @@ POLICY_CASES = [
 ]
 
 
+def _cast_weights(dtype_name):
+    def raw(run, m):
+        import torch
+
+        state = torch.load(io.BytesIO(m["policy.pth"]), weights_only=True)
+        dtype = getattr(torch, dtype_name)
+        return _torch_bytes({k: v.to(dtype) for k, v in state.items()})
+    return raw
+
+
+def _stats(key, value):
+    return _edit_json("vecnormalize.json", lambda d: d.__setitem__(
+        key, [value] * len(d[key]) if key in ("mean", "var") else value))
+
+
+def _scale(value):
+    return _edit_json("config.json", lambda d: d["action"].__setitem__("scale", value))
+
+
+ARTEFACT_CASES = [
+    # the action scale against the task's bound (Duffing-v0: u_max = 20 N)
+    ("action-scale-1e9", _scale(1e9), ValueError,
+     "action.scale = 1e+09 exceeds the action bound u_max = 20 of fblin_gym/Duffing-v0"),
+    ("action-scale-50", _scale(50.0), ValueError, "action.scale = 50 exceeds the action bound"),
+    ("action-scale-just-above", _scale(20.001), ValueError, "action.scale = 20.001 exceeds"),
+    ("action-scale-negative", _scale(-0.1), ValueError, "action.scale must be > 0"),
+    ("action-scale-str", _scale("0.1"), ValueError, "action.scale must be a real number"),
+    # tensor dtypes: never cast
+    ("pth-int64", _replace_member("policy.pth", _cast_weights("int64")), ValueError,
+     "is torch.int64, the policy's is torch.float32"),
+    ("pth-int32", _replace_member("policy.pth", _cast_weights("int32")), ValueError,
+     "is torch.int32, the policy's is torch.float32"),
+    ("pth-float64", _replace_member("policy.pth", _cast_weights("float64")), ValueError,
+     "is torch.float64, the policy's is torch.float32"),
+    ("pth-float16", _replace_member("policy.pth", _cast_weights("float16")), ValueError,
+     "is torch.float16"),
+    ("pth-bool", _replace_member("policy.pth", _cast_weights("bool")), ValueError,
+     "is torch.bool"),
+    # vecnormalize.json statistics
+    ("stats-mean-1e300", _stats("mean", 1e300), ValueError,
+     "vecnormalize.json: mean has an entry of magnitude 1e+300 > 1e+12"),
+    ("stats-var-1e300", _stats("var", 1e300), ValueError,
+     "vecnormalize.json: var has an entry of 1e+300 > 1e+24"),
+    ("stats-epsilon-1e-300", _stats("epsilon", 1e-300), ValueError,
+     "vecnormalize.json: epsilon must be in [1e-12, 1], got 1e-300"),
+    ("stats-epsilon-10", _stats("epsilon", 10.0), ValueError, "epsilon must be in [1e-12, 1]"),
+    ("stats-clip-1e300", _stats("clip_obs", 1e300), ValueError,
+     "clip_obs must be in [0.01, 1e+06], got 1e+300"),
+    ("stats-clip-1e-9", _stats("clip_obs", 1e-9), ValueError, "clip_obs must be in [0.01"),
+    ("stats-count-negative", _stats("count", -5.0), ValueError,
+     "count must be in [0, 1e+15], got -5"),
+    ("stats-count-1e300", _stats("count", 1e300), ValueError, "count must be in [0, 1e+15]"),
+    # network-size budget, before anything is built
+    ("net_arch-4096x8", _policy_cfg(net_arch=[4096] * 8), ValueError,
+     "gives networks of 117"),
+    ("net_arch-4096x2", _policy_cfg(net_arch=[4096, 4096]), ValueError,
+     "more than the budget of 4000000"),
+    ("net_arch-2048x2", _policy_cfg(net_arch=[2048, 2048]), ValueError,
+     "more than the budget"),
+]
+
+
+@needs_sb3
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(ARTEFACT_CASES))
+def test_policy_artefacts(case, call, exc, fragment, tmp_path):
+    """Findings: ``action.scale`` 1e9 or 50 > u_max; int64 tensors silently cast (the policy
+    then equals open loop); absurd ``vecnormalize.json`` values; ``net_arch [4096]*8`` ran
+    for minutes.  Each is refused when the agent is built."""
+    _expect(_pcase(call), exc, fragment, tmp_path)
+
+
 @needs_sb3
 @pytest.mark.filterwarnings("ignore:Detected pickle protocol")
 @pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(POLICY_CASES))

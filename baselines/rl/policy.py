@@ -15,6 +15,7 @@ baselines/trained/{run}`` to commit one): the run-folder format of
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import zipfile
 from pathlib import Path
@@ -196,6 +197,17 @@ def policy_spec(algo: str, args: dict) -> dict:
 MAX_LAYERS = 8
 """Most hidden layers a policy file may ask for (``net_arch``), checked before building."""
 
+MAX_PARAMETERS = 4_000_000
+"""Most weights of one network (actor or critic) of a policy file, checked before building:
+the committed policies have ≈ 70 000 ([256, 256]); ``[4096] * 8`` would have 10⁸ and run
+for minutes per evaluation."""
+
+
+def _n_parameters(obs_dim: int, net: list[int]) -> int:
+    """Weights and biases of an MLP ``obs_dim → net… → 1`` (one network of the policy)."""
+    sizes = [obs_dim, *net, 1]
+    return sum((a + 1) * b for a, b in itertools.pairwise(sizes))
+
 
 def _build_policy(algo: str, obs_dim: int, pspec: dict):
     """A fresh SB3 policy with the training architecture (weights loaded separately)."""
@@ -214,6 +226,10 @@ def _build_policy(algo: str, obs_dim: int, pspec: dict):
                     for x in net)):
         raise ValueError(f"net_arch must be a list of 1 to {MAX_LAYERS} layer sizes in "
                          f"[1, 4096], got {net!r}"[:300])
+    n_par = _n_parameters(obs_dim, net)
+    if n_par > MAX_PARAMETERS:
+        raise ValueError(f"net_arch {net!r} gives networks of {n_par} weights, more than the "
+                         f"budget of {MAX_PARAMETERS}")
     obs_space = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float64)
     act_space = spaces.Box(-1.0, 1.0, (1,), np.float64)
     lr = lambda _progress: 0.0  # noqa: E731  (no optimiser steps: evaluation only)
@@ -275,6 +291,36 @@ def _policy_weights(path: Path) -> dict:
     return state
 
 
+# observation statistics a trained VecNormalize can have (SB3: epsilon 1e-8, clip_obs 10);
+# beyond them a policy sees saturated or meaningless inputs
+_STATS_RANGES = {"epsilon": (1e-12, 1.0), "clip_obs": (1e-2, 1e6), "count": (0.0, 1e15)}
+_MAX_MEAN, _MAX_VAR = 1e12, 1e24
+
+
+def _check_statistics(norm: ObsNormaliser, where: Path) -> None:
+    """Refuse observation statistics no training of an fblin_gym policy gives."""
+    for k, (lo, hi) in _STATS_RANGES.items():
+        v = getattr(norm, k)
+        if not lo <= v <= hi:
+            raise ValueError(f"{where}: {k} must be in [{lo:g}, {hi:g}], got {v:g}")
+    m, v = float(np.max(np.abs(norm.mean))), float(np.max(norm.var))
+    if m > _MAX_MEAN:
+        raise ValueError(f"{where}: mean has an entry of magnitude {m:.3g} > {_MAX_MEAN:g}")
+    if v > _MAX_VAR:
+        raise ValueError(f"{where}: var has an entry of {v:.3g} > {_MAX_VAR:g}")
+
+
+def _check_tensors(state: dict, policy, path: Path) -> None:
+    """Every tensor of ``policy.pth`` has the dtype of the policy's own (never cast)."""
+    own = policy.state_dict()
+    for name, t in state.items():
+        want = own.get(name)
+        if want is not None and t.dtype != want.dtype:
+            raise ValueError(f"model file {path}: policy.pth tensor {name!r} is {t.dtype}, "
+                             f"the policy's is {want.dtype} (a cast would change the "
+                             "weights)")
+
+
 def load_sb3_agent(model_path, spec, n_envs: int) -> SB3Agent:
     """Load a trained policy safely: weights from ``model.zip``, the rest from JSON beside it.
 
@@ -317,7 +363,12 @@ def load_sb3_agent(model_path, spec, n_envs: int) -> SB3Agent:
                          f"got {algo!r}")
     norm = ObsNormaliser.from_dict(read_run_json(path.parent / NORMALISER_FILE,
                                                  "observation statistics"))
+    _check_statistics(norm, path.parent / NORMALISER_FILE)
     spec = env_spec(spec)
+    if scale > spec.u_max:
+        raise ValueError(f"{path.parent / 'config.json'}: action.scale = {scale:g} exceeds the "
+                         f"action bound u_max = {spec.u_max:g} of {spec.env_id} (a unit "
+                         "action would be clipped)")
     base_cfg, obs_cfg = cfg.get("base"), cfg.get("observer")
     try:
         # the base law and the observer are rebuilt from names and configuration, for the
@@ -336,6 +387,7 @@ def load_sb3_agent(model_path, spec, n_envs: int) -> SB3Agent:
     pspec = cfg.get("policy") or policy_spec(algo, cfg.get("args") or {})
     policy = _build_policy(algo, norm.obs_dim, pspec)
     state = _policy_weights(path)
+    _check_tensors(state, policy, path)
     try:
         policy.load_state_dict(state, strict=True)
     except (RuntimeError, KeyError) as exc:
