@@ -15,10 +15,17 @@ import os
 import stat
 from pathlib import Path
 
-__all__ = ["MAX_JSON_BYTES", "check_regular_file", "parse_json", "read_limited"]
+__all__ = ["MAX_JSON_BYTES", "MAX_JSON_DEPTH", "check_depth", "check_regular_file",
+           "parse_json", "read_limited"]
 
 MAX_JSON_BYTES = 64 * 1024 * 1024
 """Cap on a JSON file (model file, record, configuration): 64 MiB."""
+
+MAX_JSON_DEPTH = 64
+"""Deepest nesting of objects and arrays in JSON the package reads (its own files: < 10)."""
+
+
+_PSEUDO = ("/proc/", "/sys/")  # kernel state, not user files: never read, never echoed
 
 
 def check_regular_file(path, what: str = "file", max_bytes: int | None = None) -> Path:
@@ -37,8 +44,9 @@ def check_regular_file(path, what: str = "file", max_bytes: int | None = None) -
     FileNotFoundError
         If nothing exists at ``path``.
     ValueError
-        If it is not a regular file (directory, device, FIFO, socket; links are followed)
-        or larger than ``max_bytes``.
+        If it is not a regular file (directory, device, FIFO, socket; links are followed),
+        is a file of ``/proc`` or ``/sys`` (the process environment, kernel state), or is
+        larger than ``max_bytes``.
     """
     p = Path(path)
     try:
@@ -52,6 +60,10 @@ def check_regular_file(path, what: str = "file", max_bytes: int | None = None) -
                 "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
                 "a FIFO" if stat.S_ISFIFO(st.st_mode) else "not a regular file")
         raise ValueError(f"{what} {p} is {kind}; a regular file is needed")
+    real = os.path.realpath(p)
+    if real.startswith(_PSEUDO):
+        raise ValueError(f"{what} {p} is a file of the system's {real.split('/')[1]} "
+                         "pseudo-filesystem, not a data file (its content is never read)")
     if max_bytes is not None and st.st_size > max_bytes:
         raise ValueError(f"{what} {p} is {st.st_size} bytes, more than the limit of "
                          f"{max_bytes} bytes")
@@ -87,18 +99,39 @@ def _unique_keys(pairs):
     return d
 
 
+def _too_deep(node, depth: int) -> bool:
+    if depth > MAX_JSON_DEPTH:
+        return True
+    for v in (node.values() if type(node) is dict else node):
+        if (type(v) is dict or type(v) is list) and _too_deep(v, depth + 1):
+            return True
+    return False
+
+
+def check_depth(value, where: str) -> None:
+    """Refuse a parsed JSON value nested deeper than :data:`MAX_JSON_DEPTH` (``ValueError``).
+
+    Code walking such a value recursively (conversion, validation, printing) would hit
+    Python's recursion limit.
+    """
+    if type(value) in (dict, list) and _too_deep(value, 1):
+        raise ValueError(f"{where}: nested more than {MAX_JSON_DEPTH} levels deep")
+
+
 def parse_json(text: str, where: str, constants: bool = True):
     """Parse JSON ``text`` strictly; every failure is a ``ValueError`` naming ``where``.
 
-    Duplicate keys in an object and nesting too deep for the parser are refused, and so are
-    ``NaN``/``Infinity`` unless ``constants``.
+    Duplicate keys in an object and nesting deeper than :data:`MAX_JSON_DEPTH` are refused,
+    and so are ``NaN``/``Infinity`` unless ``constants``.
     """
     kw = {} if constants else {"parse_constant": _reject_constant}
     try:
-        return json.loads(text, object_pairs_hook=_unique_keys, **kw)
+        data = json.loads(text, object_pairs_hook=_unique_keys, **kw)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{where}: not valid JSON (truncated or corrupt): {exc}") from None
     except RecursionError:
         raise ValueError(f"{where}: not valid JSON here (nested too deeply)") from None
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
+    check_depth(data, where)
+    return data

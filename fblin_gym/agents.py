@@ -66,7 +66,10 @@ class AgentEntry:
             mod, _, attr = f.partition(":")
             if not mod or not attr:
                 raise ValueError(f"agent {self.name!r}: factory must be 'module:attr', got {f!r}")
-            f = getattr(importlib.import_module(mod), attr)
+            try:
+                f = getattr(importlib.import_module(mod), attr)
+            except ModuleNotFoundError as exc:
+                raise _missing(self.name, exc) from None
         if not callable(f):
             raise TypeError(f"agent {self.name!r}: factory {f!r} is not callable")
         return f
@@ -163,7 +166,21 @@ def make_agent(name: str, spec, n_envs: int, model=None, **config):
     if entry.needs_model and model is None:
         raise ValueError(f"agent {name!r} needs a model (--model FILE)")
     check_config(name, config)
-    return entry.load()(env_spec(spec), n_envs, model=model, **config)
+    factory = entry.load()
+    try:
+        return factory(env_spec(spec), n_envs, model=model, **config)
+    except ModuleNotFoundError as exc:  # an optional dependency imported by the factory
+        raise _missing(name, exc) from None
+
+
+def _missing(agent: str, exc: ModuleNotFoundError) -> ModuleNotFoundError:
+    """``exc`` with the extra that installs the missing module named."""
+    from ._extras import install_hint
+
+    if exc.name is None or "pip install" in str(exc):
+        return exc
+    return ModuleNotFoundError(f"agent {agent!r} needs the {exc.name!r} module, which is not "
+                               f"installed: {install_hint(exc.name)}", name=exc.name)
 
 
 def _register_builtin() -> None:

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._files import check_depth
+
 __all__ = ["build_parser", "env_table_markdown", "main"]
 
 _EPILOG = """\
@@ -63,6 +65,12 @@ def _parse_kv(items: list[str] | None, option: str) -> dict:
             out[key] = json.loads(text)
         except json.JSONDecodeError:
             out[key] = text  # plain text, e.g. reference=model
+        except RecursionError:
+            raise UserError(f"{option} {key}: the value is nested too deeply") from None
+        try:
+            check_depth(out[key], f"{option} {key}")
+        except ValueError as e:
+            raise UserError(str(e)) from None
     return out
 
 
@@ -127,7 +135,7 @@ def cmd_list(args) -> int:
         s = env_spec(env_id)
         tags = ",".join(sorted(s.tags))
         print(f"  {env_id:34s} {s.description or s.plant.name}  [{tags}]")
-        fam = f"; plant {s.family.describe()}" if s.family is not None else ""
+        fam = f"; plant {s.family.describe(s.plant_params)}" if s.family is not None else ""
         print(f"  {'':34s} agent {1 / s.dt:g} Hz, outer {s.task.fs_outer:g} Hz, noise "
               f"σ={s.noise_std:g} m, |u| ≤ {s.u_max:g} {s.input_unit}{fam}")
     print("agents (--agent NAME; --config KEY=VALUE keys in brackets):")
@@ -184,6 +192,9 @@ def _check_rerun_path(path: str | None):
     p = Path(path)
     if p.suffix != ".rrd":
         raise UserError(f"--rerun must end in .rrd, got {path!r}")
+    from ._extras import require
+
+    require("rerun", "--rerun")  # before the evaluation, not after it
     from .benchmark.outputs import prepare_output
 
     prepare_output(p.with_suffix(".json"), force=True, what="--rerun")

@@ -3052,3 +3052,167 @@ def test_cli(case, argv, status, fragment, hostile, no_work, capsys):
     assert not re.search(r"evaluating|analysing|collecting|rollout|robustness", out), out
     assert seconds < 10, seconds  # (no work: the checks alone)
     assert not (hostile / "PWNED").exists()
+
+
+def _deep_value(n):
+    return "[" * n + "]" * n
+
+
+def _data_file(name, make):
+    """A data file written into the hostile folder on first use."""
+
+    def path(d):
+        p = d / name
+        if not p.exists() and not p.is_symlink():
+            make(p)
+        return p
+    return path
+
+
+def _npz_fs(fs):
+    def make(p):
+        u, y = _experiment()
+        p.write_bytes(_npz_bytes(u=u, y=y, fs=np.float64(fs)))
+    return make
+
+
+def _npz_scaled_y(factor):
+    def make(p):
+        u, y = _experiment()
+        p.write_bytes(_npz_bytes(u=u, y=y * factor, fs=np.float64(100.0)))
+    return make
+
+
+def _record_folder(name, mutate):
+    def path(d):
+        folder = d / f"records-{name}"
+        if not folder.exists():
+            folder.mkdir()
+            rec = _record()
+            mutate(rec)
+            (folder / "r.json").write_text(json.dumps(rec))
+        return folder
+    return path
+
+
+_LB = ("leaderboard", "--out")
+
+CLI_CASES_2 = [
+    # rates and sizes refused before the run
+    ("env-dt-0.002", _ev_out("--agent", "open-loop", "--quick", "--env", "dt=0.002"), 2,
+     "--env: the task's outer rate fs_outer = 100 Hz must be 1 / (np_max × dt) = 50 Hz"),
+    ("env-n_points-200-dt-1", _ev_out("--agent", "open-loop", "--quick", "--env",
+                                      "n_points=200", "dt=1.0"), 2, "must be 1 / (np_max × dt)"),
+    ("env-dt-1e-9-consistent", _ev_out("--agent", "open-loop", "--quick", "--env", "dt=1e-9",
+                                       "fs_outer=1e8"), 2,
+     "the 'quick' protocol needs episodes of"),
+    ("env-beam-fs_sensor-1e12", lambda d: ["evaluate", BEAM, "--agent", "open-loop", "--quick",
+                                           "--env", "fs_sensor=1e12", "--out",
+                                           d / f"o-{time.perf_counter_ns()}.json"], 2,
+     "--env: fs_sensor = 1e+12 Hz gives"),
+    # JSON values nested too deeply
+    ("config-20000-deep", _ev_out("--agent", "open-loop", "--quick", "--config",
+                                  "k=" + _deep_value(20_000)), 2,
+     "--config k: the value is nested too deeply"),
+    ("config-100-deep", _ev_out("--agent", "open-loop", "--quick", "--config",
+                                "k=" + _deep_value(100)), 2,
+     "--config k: nested more than 64 levels deep"),
+    ("env-20000-deep", _ev_out("--agent", "open-loop", "--quick", "--env",
+                               "kc=" + _deep_value(20_000)), 2,
+     "--env kc: the value is nested too deeply"),
+    # identification data: sample rates and magnitudes, before any fit or file is written
+    ("data-fs-1e-300", _id_out("--data", _data_file("fs-tiny.npz", _npz_fs(1e-300)),
+                               "--order", "2", "--basis", "y^3"), 2,
+     "fs must be in [1e-06, 1e+12] Hz"),
+    ("data-fs-1e308", _id_out("--data", _data_file("fs-huge.npz", _npz_fs(1e308)),
+                              "--order", "2", "--basis", "y^3"), 2, "fs must be in [1e-06"),
+    ("data-fs-option-1e-300", _id_out("--data", _f("valid.npz"), "--fs", "1e-300",
+                                      "--order", "2", "--basis", "y^3"), 2, "fs must be in"),
+    ("data-y-times-1e150", _id_out("--data", _data_file("y-huge.npz", _npz_scaled_y(1e150)),
+                                   "--order", "2", "--basis", "y^3"), 2,
+     "y has an entry of magnitude"),
+    pytest.param("data-csv-link-to-proc-environ",
+                 _id_out("--data", _data_file("env.csv", lambda p: p.symlink_to(
+                     "/proc/self/environ")), "--order", "2", "--basis", "y^3"), 2,
+                 "pseudo-filesystem, not a data file", marks=_NEEDS_PROC,
+                 id="data-csv-link-to-proc-environ"),
+    pytest.param("model-link-to-proc-environ",
+                 _ev_out("--agent", "mpc-ukf", "--quick", "--model", _data_file(
+                     "env.json", lambda p: p.symlink_to("/proc/self/environ"))), 2,
+                 "pseudo-filesystem", marks=_NEEDS_PROC, id="model-link-to-proc-environ"),
+    # forged records: one line naming the field, no page written
+    ("records-ldd-minus-1e308", lambda d: [*_LB, d / "lb-1", "--results", _record_folder(
+        "ldd", _chg(_SC + "linear_dynamics_deviation_db", -1e308))(d)], 2,
+     "summary.scoring.linear_dynamics_deviation_db: input should be greater than or equal"),
+    ("records-training-seed-str", lambda d: [*_LB, d / "lb-2", "--results", _record_folder(
+        "seed", _all(_TRAIN, _chg("training.seed", "3")))(d)], 2,
+     "training.seed: input should be a valid integer, got '3'"),
+    ("records-d_odd-abc", lambda d: [*_LB, d / "lb-3", "--results", _record_folder(
+        "dodd", _chg(_SC + "d_odd", "abc"))(d)], 2,
+     "summary.scoring.d_odd: input should be a valid number, got 'abc'"),
+    ("records-band-14-0", lambda d: [*_LB, d / "lb-4", "--results", _record_folder(
+        "band", _chg("protocol.band", [14.0, 0.0]))(d)], 2,
+     "protocol.band: a band must satisfy 0 <= low < high"),
+    ("records-wall-negative", lambda d: [*_LB, d / "lb-5", "--results", _record_folder(
+        "wall", _chg("wall_seconds", -3.0))(d)], 2, "wall_seconds: input should be greater"),
+]
+
+
+@pytest.mark.parametrize(("case", "argv", "status", "fragment"), _params(CLI_CASES_2))
+def test_cli_refuses_before_work(case, argv, status, fragment, hostile, no_work, capsys):
+    """Exit status 2, one line naming the field, no traceback, no work, no file contents
+    of a file that is not the user's (``/proc/self/environ``)."""
+    os.environ["FBLIN_GYM_HOSTILE_SECRET"] = "hunter2-do-not-echo"
+    try:
+        rc, out, err, seconds = _run_cli(argv(hostile), capsys)
+    finally:
+        del os.environ["FBLIN_GYM_HOSTILE_SECRET"]
+    assert rc == status, err
+    assert err.count("\n") == 1 and err.endswith("\n"), err
+    assert "Traceback" not in err and fragment in err, err
+    assert "hunter2" not in err and "hunter2" not in out
+    assert not re.search(r"evaluating|analysing|collecting|rollout|robustness", out), out
+    assert seconds < 10, seconds
+    assert not list(hostile.glob("lb-*/*.md"))  # no page of a forged record
+
+
+@pytest.mark.parametrize(("case", "missing", "argv", "fragment"), [
+    pytest.param("rerun-without-rerun-sdk", ("rerun",),
+                 _ev_out("--agent", "open-loop", "--quick", "--rerun", _f("x.rrd")),
+                 '--rerun needs the \'rerun\' module, which is not installed: pip install '
+                 '"fblin-gym[viz]"', id="rerun-without-rerun-sdk"),
+    pytest.param("sb3-without-torch", ("torch",),
+                 _ev_out("--agent", "sb3", "--quick", "--model", lambda d: _RUN / "model.zip"),
+                 'pip install "fblin-gym[rl]"', id="sb3-without-torch"),
+    pytest.param("sb3-without-stable-baselines3", ("stable_baselines3",),
+                 _ev_out("--agent", "sb3", "--quick", "--model", lambda d: _RUN / "model.zip"),
+                 'pip install "fblin-gym[rl]"', id="sb3-without-stable-baselines3"),
+])
+def test_cli_names_the_extra_of_a_missing_dependency(case, missing, argv, fragment, hostile,
+                                                     no_work, capsys, monkeypatch):
+    """Findings: without rerun-sdk, ``evaluate --rerun x.rrd`` ran the whole evaluation and
+    rewrote the record before failing; without SB3, ``--agent sb3`` said ``No module named
+    'stable_baselines3'`` with no install hint.  Both fail first, naming the extra."""
+    import sys
+
+    for m in missing:
+        monkeypatch.setitem(sys.modules, m, None)  # `import m` now fails
+    for name in [n for n in sys.modules if n.startswith("baselines.rl")]:
+        monkeypatch.delitem(sys.modules, name)  # imported afresh, without the module
+    rc, out, err, _ = _run_cli(argv(hostile), capsys)
+    assert rc == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err and fragment in err, err
+    assert not re.search(r"evaluating|rollout", out), out
+
+
+def test_list_shows_the_plant_parameters_of_the_task(capsys):
+    """Finding: ``fblin-gym list`` printed ``D=0.0 m/N`` for DuffingFeedthrough-v0 (its plant
+    has D = 2e-4 m/N): the family's defaults, not the task's parameters."""
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    i = next(k for k, ln in enumerate(lines) if "fblin_gym/DuffingFeedthrough-v0" in ln)
+    assert "D=0.0002 m/N" in lines[i + 1] and "D=0.0 m/N" not in lines[i + 1]
+    j = next(k for k, ln in enumerate(lines) if ln.strip().startswith("fblin_gym/Duffing-v0"))
+    assert "D=0.0 m/N" in lines[j + 1]
+    assert env_spec("fblin_gym/DuffingFeedthrough-v0").plant.D == 2e-4

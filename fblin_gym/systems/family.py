@@ -58,10 +58,11 @@ class PlantFamily:
                             f"{sorted(self.params)}")
         return self.build(**{**self.params, **params})
 
-    def describe(self) -> str:
-        """``name(p=default [unit], …)``."""
+    def describe(self, params: Mapping | None = None) -> str:
+        """``name(p=value [unit], …)``: the defaults, or ``params`` where given."""
+        values = {**self.params, **dict(params or {})}
         items = ", ".join(f"{k}={v!r}" + (f" {self.units[k]}" if self.units.get(k) else "")
-                          for k, v in self.params.items())
+                          for k, v in values.items())
         return f"{self.name}({items})"
 
 
