@@ -2213,7 +2213,7 @@ FORGED_CASES = [
     ("agent-config-nan", _chg("agent.config", {"k": math.nan}), ValueError,
      "agent.config.k must be a finite number, got nan"),
     ("agent-config-deep", _chg("agent.config", {"k": _deep(100)}), ValueError,
-     "is nested more than 64 levels deep"),
+     "nested more than 64 levels deep"),
     ("env-overrides-inf", _chg("env_overrides", {"noise_std": math.inf}), ValueError,
      "env_overrides.noise_std must be a finite number, got inf"),
     ("provenance-command-str", _chg("provenance.command", "fblin-gym evaluate"), ValueError,
@@ -3195,8 +3195,9 @@ def test_cli_names_the_extra_of_a_missing_dependency(case, missing, argv, fragme
     'stable_baselines3'`` with no install hint.  Both fail first, naming the extra."""
     import sys
 
-    for m in missing:
-        monkeypatch.setitem(sys.modules, m, None)  # `import m` now fails
+    for m in missing:  # `import m` (and of its submodules) now fails
+        for name in [n for n in sys.modules if n == m or n.startswith(m + ".")] + [m]:
+            monkeypatch.setitem(sys.modules, name, None)
     for name in [n for n in sys.modules if n.startswith("baselines.rl")]:
         monkeypatch.delitem(sys.modules, name)  # imported afresh, without the module
     rc, out, err, _ = _run_cli(argv(hostile), capsys)
