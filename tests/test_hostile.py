@@ -672,7 +672,7 @@ CONSISTENCY_CASES = [
     ("perturbed-dt-alone", _mk(PERT, dt=5e-4), ValueError, _RATE),
     ("vector-dt-alone", _mkv(2, dt=0.002), ValueError, f"{_RATE} = 50 Hz"),
     # sizes, checked before anything is allocated
-    ("num_envs-1e7", _mkv(10**7), ValueError, "the state of 10000000 sub-environments needs"),
+    ("num_envs-1e7", _mkv(10**7), ValueError, "the state of 10000000 sub-environments would need"),
     ("num_envs-1e7-beam", _mkv(10**7, BEAM), ValueError, "use fewer sub-environments"),
     ("beam-fs_sensor-1e12", _mk(BEAM, fs_sensor=1e12), ValueError,
      "fs_sensor = 1e+12 Hz gives 1953125000 sensor samples per agent sample"),
@@ -688,7 +688,7 @@ CONSISTENCY_CASES = [
      "a 1e+06 s sine test"),
     ("protocol-points-change", _proto(n_points=10**7), ValueError, "needs episodes of 5e+08"),
     ("protocol-realisations-memory", _proto(n_realisations=10**7), ValueError,
-     "episodes of 200000 agent samples) needs about"),
+     "episodes of 200000 agent samples) would need about"),
 ]
 
 
@@ -772,6 +772,18 @@ def test_reset_task_shapes(case, call, exc, fragment):
 ])
 def test_reset_vector_task_shapes(case, call, exc, fragment):
     _twin_check(_vector(), call, exc, fragment)
+
+
+@pytest.mark.parametrize(("case", "call", "fragment"), [
+    pytest.param("multisine", _opts(n_points=10**7, n_periods=10),
+                 "the tasks of 2000 sub-environments (100000000 outer samples each) would need",
+                 id="multisine"),
+    pytest.param("sine", _opts(task="sine", n_samples=10**8), "100000000 outer samples each",
+                 id="sine"),
+])
+def test_reset_vector_tasks_too_big_for_memory(case, call, fragment):
+    """2000 rows of 10⁸ outer samples (5 TB) are refused before a task is made."""
+    _twin_check(_vector(n=2000), call, ValueError, fragment, before=3, after=20)
 
 
 _DEFAULT_MODEL = env_spec(ENV).default_model_path()

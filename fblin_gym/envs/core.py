@@ -50,7 +50,7 @@ from .._jit import bound_call
 from . import _kernels as K
 from .layout import IT_K, IT_NCLIP, IT_NOISE, IT_T, N_IT, N_ST, ST_Y_MEAS
 from .spec import MAX_SUBSTEPS, TaskSpec, check_memory
-from .tasks import check_task_options, make_task
+from .tasks import check_task_options, make_task, task_kind
 
 __all__ = ["INFO_KEYS", "BatchSim", "LureEnv", "LureVectorEnv"]
 
@@ -191,6 +191,23 @@ class BatchSim:
         else:
             K.reset_rows(rows, self.state, self.consts, self._cp)
         K.write_obs(self.state, self.consts, self.OBS)
+
+    def check_task_memory(self, options: dict) -> None:
+        """Refuse tasks whose signals for every row would not fit in memory (before making them).
+
+        ``options`` are validated reset options (:func:`~fblin_gym.envs.tasks.check_task_options`).
+        """
+        t = self.spec.task
+        kind = task_kind(options)
+        if kind == "multisine":
+            k = int(options.get("n_points", t.n_points)) * int(options.get("n_periods",
+                                                                           t.n_periods))
+        elif kind == "sine":
+            k = int(options.get("n_samples", t.n_points * t.n_periods))
+        else:
+            k = int(np.shape(options["task"])[-1])
+        check_memory(f"the tasks of {self.n} sub-environments ({k} outer samples each)",
+                     3 * 8 * k * self.n, "use shorter tasks or fewer sub-environments")
 
     def check_x0(self, x0) -> np.ndarray:
         """``options['x0']`` as a finite float64 array of the plant's order (or an error).
@@ -416,6 +433,7 @@ class LureEnv(gym.Env):
         _check_plant_option(self.task_spec, options)
         if options.get("x0") is not None:
             self._sim.check_x0(options["x0"])
+        self._sim.check_task_memory(options)
         super().reset(seed=seed)
         self._sim.rngs[0] = self.np_random
         self._sim.reset_rows(np.zeros(1, dtype=np.int64), options)
@@ -527,6 +545,7 @@ class LureVectorEnv(gym.vector.VectorEnv):
                 and np.shape(kind)[0] != self.num_envs:
             raise ValueError(f"options['task'] has {np.shape(kind)[0]} rows, need "
                              f"{self.num_envs} (one per sub-environment)")
+        self._sim.check_task_memory(options)
         for j, sd in enumerate(seeds):
             if sd is not None or self._sim.rngs[j] is None:
                 self._sim.rngs[j], _ = seeding.np_random(sd)

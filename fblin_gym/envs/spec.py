@@ -81,7 +81,7 @@ def check_memory(what: str, nbytes: float, hint: str) -> None:
     """
     mem = memory_bytes()
     if mem is not None and nbytes > mem / 2:
-        raise ValueError(f"{what} needs about {nbytes / 2**30:.3g} GiB, more than half of "
+        raise ValueError(f"{what} would need about {nbytes / 2**30:.3g} GiB, more than half of "
                          f"this machine's {mem / 2**30:.3g} GiB of memory; {hint}")
 
 
