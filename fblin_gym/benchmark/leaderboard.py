@@ -161,6 +161,13 @@ _MISSING = object()
 RESERVED_PAGES = ("README.md", "suite.md", "studies.md")
 """Pages of the leaderboard folder that no task's page may be named (case ignored)."""
 _OTHER_PREFIX = "task-"
+_NAMESPACE = "fblin_gym"  # the package's own tasks keep their names
+
+
+def _namespace(env_id: str) -> str | None:
+    import gymnasium as gym
+
+    return gym.registry[env_id].namespace
 
 
 def _plain_name(text: str) -> str:
@@ -178,7 +185,7 @@ def page_name(env_id: str) -> str:
     env_id = str(env_id)
     name = env_name(env_id)
     reserved = {p.casefold() for p in RESERVED_PAGES}
-    if (env_id.startswith("fblin_gym/") and env_id in registered_ids()
+    if (env_id in registered_ids() and _namespace(env_id) == _NAMESPACE
             and _plain_name(name) == name and not name.startswith((".", _OTHER_PREFIX))
             and f"{name}.md".casefold() not in reserved and len(name) <= 100):
         return f"{name}.md"
