@@ -29,6 +29,7 @@ from __future__ import annotations
 import base64
 import contextlib
 import copy
+import hashlib
 import io
 import json
 import math
@@ -644,6 +645,147 @@ def test_rejected_step_with_a_noise_refill_pending_leaves_the_random_stream(env_
 # model: PNLSS model files
 # ========================================================================================
 
+# -- consistency and sizes at make time, and a closed env ------------------------------
+
+
+def _mkv(n, env_id=ENV, **kw):
+    return lambda: gym.make_vec(env_id, n, **kw)
+
+
+def _proto(name="thesis", env_id=ENV, overrides=None, **changes):
+    return lambda: env_spec(env_id).with_overrides(**(overrides or {})).protocol(name, **changes)
+
+
+_RATE = "must be 1 / (np_max × dt)"
+
+CONSISTENCY_CASES = [
+    # the task's outer rate against the agent rate (np_max agent samples per outer sample)
+    ("n_points-200-dt-1", _mk(n_points=200, dt=1.0), ValueError,
+     f"fs_outer = 100 Hz {_RATE} = 0.1 Hz"),
+    ("dt-0.002", _mk(dt=0.002), ValueError, f"fs_outer = 100 Hz {_RATE} = 50 Hz"),
+    ("dt-1e-9", _mk(dt=1e-9), ValueError, f"{_RATE} = 1e+08 Hz"),
+    ("dt-slightly-off", _mk(dt=1.001e-3), ValueError, _RATE),
+    ("np_max-alone", _mk(np_max=20), ValueError, f"{_RATE} = 50 Hz (np_max = 20"),
+    ("fs_outer-alone", _mk(fs_outer=50.0), ValueError, f"fs_outer = 50 Hz {_RATE} = 100 Hz"),
+    ("beam-dt-alone", _mk(BEAM, dt=1 / 1024), ValueError, f"fs_outer = 102.4 Hz {_RATE}"),
+    ("ideal-dt-alone", _mk(IDEAL, dt=5e-4), ValueError, _RATE),
+    ("perturbed-dt-alone", _mk(PERT, dt=5e-4), ValueError, _RATE),
+    ("vector-dt-alone", _mkv(2, dt=0.002), ValueError, f"{_RATE} = 50 Hz"),
+    # sizes, checked before anything is allocated
+    ("num_envs-1e7", _mkv(10**7), ValueError, "the state of 10000000 sub-environments would need"),
+    ("num_envs-1e7-beam", _mkv(10**7, BEAM), ValueError, "use fewer sub-environments"),
+    ("beam-fs_sensor-1e12", _mk(BEAM, fs_sensor=1e12), ValueError,
+     "fs_sensor = 1e+12 Hz gives 1953125000 sensor samples per agent sample"),
+    ("beam-fs_sensor-above-the-substep-cap", _mk(BEAM, fs_sensor=512.0 * 20_000), ValueError,
+     "at most 10000 are stepped per agent sample"),
+    ("protocol-dt-1e-9", _proto(overrides={"dt": 1e-9, "fs_outer": 1e8}), ValueError,
+     "the 'thesis' protocol needs episodes of 1e+10 agent samples"),
+    ("protocol-quick-dt-1e-9", _proto("quick", overrides={"dt": 1e-9, "fs_outer": 1e8}),
+     ValueError, "the 'quick' protocol needs episodes of"),
+    ("protocol-long-task", _proto(overrides={"n_points": 10**7}), ValueError,
+     "n_points = 10000000, n_periods = 5"),
+    ("protocol-long-sine", _proto(sine_seconds=1e6, sine_transient_seconds=1.0), ValueError,
+     "a 1e+06 s sine test"),
+    ("protocol-points-change", _proto(n_points=10**7), ValueError, "needs episodes of 5e+08"),
+    ("protocol-realisations-memory", _proto(n_realisations=10**7), ValueError,
+     "episodes of 200000 agent samples) would need about"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(CONSISTENCY_CASES))
+def test_make_consistency_and_size(case, call, exc, fragment):
+    """Findings: ``gym.make(ID, n_points=200, dt=1.0)`` built a task at another rate than the
+    env runs it; ``make_vec(num_envs=10**7)``, ``dt=1e-9`` and a beam ``fs_sensor=1e12`` ran
+    into MemoryError or a hang.  Each is refused at make (or protocol) time."""
+    _expect(call, exc, fragment)
+
+
+def test_consistent_rates_and_sizes_are_accepted():
+    env = gym.make(ENV, dt=0.002, fs_outer=50.0, n_points=8)
+    assert env.unwrapped.task_spec.task.fs_outer == 50.0
+    env.close()
+    gym.make(ENV, dt=5e-4, np_max=20, n_points=8).close()
+    gym.make(BEAM, fs_sensor=8192.0, n_points=8).close()
+    assert env_spec(ENV).protocol("thesis").n_realisations == 10
+
+
+def _closed(make, then):
+    def call():
+        env = make()
+        env.reset(seed=0)
+        env.close()
+        return then(env)
+    return call
+
+
+_ONE = np.array([0.1])
+_THREE = np.zeros((3, 1))
+
+CLOSED_CASES = [
+    ("step", _closed(_single(), lambda e: e.step(_ONE)), RuntimeError,
+     "the environment is closed"),
+    ("reset", _closed(_single(), lambda e: e.reset(seed=1)), RuntimeError,
+     "the environment is closed"),
+    ("step-after-two-closes", _closed(_single(), lambda e: (e.close(), e.step(_ONE))),
+     RuntimeError, "the environment is closed"),
+    ("step-bad-action", _closed(_single(), lambda e: e.step(np.array([np.nan]))),
+     RuntimeError, "the environment is closed"),
+    ("vector-step", _closed(_vector(), lambda e: e.step(_THREE)), RuntimeError,
+     "the environment is closed"),
+    ("vector-reset", _closed(_vector(), lambda e: e.reset(seed=1)), RuntimeError,
+     "the environment is closed"),
+    ("beam-step", _closed(_single(BEAM), lambda e: e.step(np.array([0.01]))), RuntimeError,
+     "the environment is closed"),
+    ("unwrapped-step", _closed(_single(), lambda e: e.unwrapped.step(_ONE)), RuntimeError,
+     "the environment is closed"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(CLOSED_CASES))
+def test_closed_env_refuses_step_and_reset(case, call, exc, fragment):
+    """Finding: ``step()`` after ``close()`` worked."""
+    _expect(call, exc, fragment)
+
+
+TASK_SHAPE_CASES = [
+    ("three-rows-on-a-single-env", _opts(task=np.zeros((3, 80))), ValueError,
+     "options['task'] has 3 rows; a single environment takes one task"),
+    ("two-rows-on-a-single-env", _opts(task=[[0.0] * 80, [0.1] * 80]), ValueError,
+     "options['task'] has 2 rows"),
+    ("ragged-rows", _opts(task=[[0.0] * 80, [0.0] * 70]), ValueError,
+     "options['task'] array must be rectangular"),
+    ("ragged-scalars-and-rows", _opts(task=[0.0, [0.0, 1.0]]), ValueError,
+     "options['task'] array must be rectangular"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(TASK_SHAPE_CASES))
+def test_reset_task_shapes(case, call, exc, fragment):
+    """Findings: a 3-row ``options["task"]`` on a single env silently used row 0; a ragged
+    task raised numpy's own error.  The env continues as its twin."""
+    _twin_check(_single(), call, exc, fragment)
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), [
+    pytest.param("ragged-rows", _opts(task=[[0.0] * 80, [0.0] * 70, [0.0] * 80]), ValueError,
+                 "options['task'] array must be rectangular", id="ragged-rows"),
+])
+def test_reset_vector_task_shapes(case, call, exc, fragment):
+    _twin_check(_vector(), call, exc, fragment)
+
+
+@pytest.mark.parametrize(("case", "call", "fragment"), [
+    pytest.param("multisine", _opts(n_points=10**7, n_periods=10),
+                 "the tasks of 2000 sub-environments (100000000 outer samples each) would need",
+                 id="multisine"),
+    pytest.param("sine", _opts(task="sine", n_samples=10**8), "100000000 outer samples each",
+                 id="sine"),
+])
+def test_reset_vector_tasks_too_big_for_memory(case, call, fragment):
+    """2000 rows of 10⁸ outer samples (5 TB) are refused before a task is made."""
+    _twin_check(_vector(n=2000), call, ValueError, fragment, before=3, after=20)
+
+
 _DEFAULT_MODEL = env_spec(ENV).default_model_path()
 
 
@@ -886,6 +1028,121 @@ def test_save_model_refuses_unserialisable_meta_and_keeps_the_old_file(tmp_path)
 # ========================================================================================
 
 _R, _P, _N = 4, 3, 16
+
+
+# -- models an agent cannot use: unreachable output, absurd gains and scales, another plant
+
+
+def _scaled(key, factor):
+    return lambda d: d.__setitem__(key, (np.asarray(d[key]) * factor).tolist())
+
+
+MODEL_SANITY_CASES = [
+    ("B-zero", _mfile(_set("B", [0.0, 0.0])), ValueError,
+     "field 'B' is all zero (the input never reaches the state"),
+    ("C-times-1e-300", _mfile(_scaled("C", 1e-300)), ValueError,
+     "field 'C' has a nonzero entry of magnitude"),
+    ("B-times-1e-300", _mfile(_scaled("B", 1e-300)), ValueError,
+     "field 'B' has a nonzero entry of magnitude"),
+    ("A-tiny-entry", _mfile(lambda d: d["A"][0].__setitem__(1, 1e-200)), ValueError,
+     "field 'A' has a nonzero entry of magnitude 1e-200 < 1e-150"),
+    ("E-tiny-entry", _mfile(lambda d: d["E"][0].__setitem__(0, -1e-160)), ValueError,
+     "field 'E' has a nonzero entry of magnitude 1e-160"),
+    ("D-tiny", _mfile(_set("D", 1e-300)), ValueError, "field 'D' has a nonzero entry"),
+    ("input-unobservable", _mfile(lambda d: d.update(A=[[0.5, 0.0], [0.0, 0.4]], B=[1.0, 0.0],
+                                                     C=[0.0, 1.0])), ValueError,
+     "the input never reaches the output through the linear part"),
+    ("tanh-scale-1e-300", _mfile(_set("basis", [{"kind": "tanh", "scale": 1e-300},
+                                                {"kind": "pow", "p": 3}])), ValueError,
+     "the scale of a tanh term must be in [1e-12, 1e+12] (output unit), got 1e-300"),
+    ("tanh-scale-1e300", _mfile(_set("basis", [{"kind": "pow", "p": 2},
+                                               {"kind": "tanh", "scale": 1e300}])), ValueError,
+     "field 'basis'[1]: the scale of a tanh term must be in"),
+    ("basis-and-exponents", _mfile(_set("exponents", [2, 3])), ValueError,
+     "give either 'basis' (version 2) or 'exponents' (version 1), not both"),
+    ("basis-and-exponents-v1", _mfile(lambda d: d.update(version=1, exponents=[2, 3])),
+     ValueError, "not both"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(MODEL_SANITY_CASES))
+def test_model_file_sanity(case, call, exc, fragment, tmp_path):
+    """Findings: ``B=0`` or ``C×1e-300`` (the input never reaches the output), a tanh scale
+    of 1e-300 and a file with both ``basis`` and ``exponents`` were loaded."""
+    _expect(call, exc, fragment, tmp_path)
+
+
+def _use(agent, change=None, env_id=ENV, meta_env=None):
+    """Build ``agent`` on ``env_id`` with the default model changed (the model object)."""
+
+    def call():
+        from fblin_gym.agents import make_agent
+
+        m = load_model(_DEFAULT_MODEL)
+        if change is not None:
+            m = change(m)
+        if meta_env is not None:
+            m = m.replace(meta={**m.meta, "data": {**m.meta["data"], "env_id": meta_env}})
+        return make_agent(agent, env_spec(env_id), 1, model=m)
+
+    return call
+
+
+_OTHER_PLANT = "the model was identified on fblin_gym/Beam-v0 (a beam plant), not on a duffing"
+_MODEL_AGENTS = ("mpc-ukf", "nmpc", "mpc-ukf-robust", "fl-inverse", "fl-physics-ukf")
+_NEEDS_CASADI = pytest.mark.skipif(find_spec("casadi") is None, reason="needs casadi")
+
+
+def _agent_param(agent, *rest):
+    marks = [_NEEDS_CASADI] if agent == "nmpc" else []
+    return pytest.param(*rest, id=rest[0], marks=marks)
+
+
+MODEL_USE_CASES = [
+    *[_agent_param(a, f"{a}-meta-names-Beam-v0", _use(a, meta_env=BEAM), ValueError,
+                   _OTHER_PLANT) for a in _MODEL_AGENTS],
+    *[_agent_param(a, f"{a}-B-zero", _use(a, lambda m: m.replace(B=m.B * 0)), ValueError,
+                   "the model's input never reaches its output") for a in _MODEL_AGENTS],
+    *[_agent_param(a, f"{a}-C-times-1e-300", _use(a, lambda m: m.replace(C=m.C * 1e-300)),
+                   ValueError, "the model's dynamics have a peak gain of")
+      for a in _MODEL_AGENTS],
+    *[_agent_param(a, f"{a}-D-1e10", _use(a, lambda m: m.replace(D=1e10)), ValueError,
+                   "the model's feedthrough D = 1e+10 m/N exceeds 1e+03")
+      for a in _MODEL_AGENTS],
+    ("gain-times-1e9", _use("mpc-ukf", lambda m: m.replace(C=m.C * 1e9)), ValueError,
+     "the model's dynamics have a peak gain of"),
+    ("thesis-beam-model-on-the-duffing",
+     _use("mpc-ukf", lambda m: m.replace(meta={"source": "thesis Table B.2",
+                                              "system": "beam"})), ValueError,
+     "the model describes a beam plant, not the duffing plant of fblin_gym/Duffing-v0"),
+    ("meta-env_id-names-Beam-v0",
+     _use("mpc-ukf", lambda m: m.replace(meta={"env_id": BEAM})), ValueError, _OTHER_PLANT),
+    ("meta-names-a-deadzone-plant", _use("mpc-ukf", meta_env="fblin_gym/DuffingDeadzone-v0"),
+     ValueError, "(a duffing-deadzone plant), not on a duffing plant"),
+    ("wrong-rate", _use("mpc-ukf", lambda m: m.replace(dt=5e-4)), ValueError,
+     "model sample time 0.0005 s does not match the agent rate"),
+    ("basis-and-exponents-object", lambda: load_model(_DEFAULT_MODEL).replace(
+        basis=(2, 3), exponents=(2, 3)), TypeError, "give either basis or exponents"),
+    ("basis-and-exponents-constructor", lambda: PNLSSModel(
+        np.eye(2) * 0.5, [1.0, 0.0], [1.0, 0.0], 0.0, np.zeros((2, 2)), basis=(2, 3), dt=1e-3,
+        exponents=(2, 3)), TypeError, "give either basis or exponents"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(MODEL_USE_CASES))
+def test_model_used_on_an_env(case, call, exc, fragment):
+    """Findings: a model whose meta names Beam-v0 was used on the Duffing by 4 agents;
+    ``B=0``, ``C×1e-300`` gave 109–115 % tracking error and ``D=1e10`` 10¹³ %.  Every
+    model-based agent refuses them when it is built from the spec."""
+    _expect(call, exc, fragment)
+
+
+def test_models_of_the_same_plant_kind_are_accepted():
+    from fblin_gym.agents import make_agent
+
+    # the Duffing model on the tasks sharing its plant family (its meta names Duffing-v0)
+    for env_id in (ENV, PERT, "fblin_gym/DuffingStrong-v0", "fblin_gym/DuffingWide-v0"):
+        make_agent("mpc-ukf", env_spec(env_id), 1, model=load_model(_DEFAULT_MODEL))
 
 
 def _experiment():
@@ -1153,6 +1410,34 @@ DATA_CASES = [
 ]
 
 
+DATA_SIZE_CASES = [
+    ("fs-1e-300", _dfile("d.npz", _npz(fs=np.float64(1e-300))), ValueError,
+     "fs must be in [1e-06, 1e+12] Hz (a model's sample time 1/fs must lie in [1e-12, 1e6] s)"),
+    ("fs-1e308", _dfile("d.npz", _npz(fs=np.float64(1e308))), ValueError,
+     "fs must be in [1e-06, 1e+12] Hz"),
+    ("fs-argument-1e-300", _dfile("d.npz", _npz(fs=None), fs=1e-300), ValueError,
+     "fs must be in [1e-06, 1e+12] Hz"),
+    ("fs-csv-1e308", _dfile("d.csv", _csv(_PERIODIC_CSV), fs=1e308, period=4), ValueError,
+     "fs must be in [1e-06, 1e+12] Hz"),
+    ("y-times-1e150", _dfile("d.npz", _npz(y=lambda u, y: y * 1e150)), ValueError,
+     "y has an entry of magnitude"),
+    ("u-times-1e150", _dfile("d.npz", _npz(u=lambda u, y: u * 1e150)), ValueError,
+     "u has an entry of magnitude"),
+    ("y-1e31", _dfile("d.npz", _npz(y=lambda u, y: y + 1e31)), ValueError,
+     "> 1e+30 (its powers in a model basis overflow float64)"),
+    ("y_val-times-1e150", _dfile("d.npz", _npz(u_val=lambda u, y: u[0], y_val=lambda u, y:
+                                               y[0] * 1e150)), ValueError,
+     "y_val has an entry of magnitude"),
+]
+
+
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(DATA_SIZE_CASES))
+def test_data_file_sizes(case, call, exc, fragment, tmp_path):
+    """Findings: ``identify --data`` with ``fs=1e-300`` wrote a model ``load_model`` refuses;
+    ``fs=1e308`` raised a RuntimeError; ``y × 1e150`` an OverflowError."""
+    _expect(call, exc, fragment, tmp_path)
+
+
 def _mat_without_y(u):
     import scipy.io
 
@@ -1348,6 +1633,78 @@ POLICY_CASES = [
 ]
 
 
+def _cast_weights(dtype_name):
+    def raw(run, m):
+        import torch
+
+        state = torch.load(io.BytesIO(m["policy.pth"]), weights_only=True)
+        dtype = getattr(torch, dtype_name)
+        return _torch_bytes({k: v.to(dtype) for k, v in state.items()})
+    return raw
+
+
+def _stats(key, value):
+    return _edit_json("vecnormalize.json", lambda d: d.__setitem__(
+        key, [value] * len(d[key]) if key in ("mean", "var") else value))
+
+
+def _scale(value):
+    return _edit_json("config.json", lambda d: d["action"].__setitem__("scale", value))
+
+
+ARTEFACT_CASES = [
+    # the action scale against the task's bound (Duffing-v0: u_max = 20 N)
+    ("action-scale-1e9", _scale(1e9), ValueError,
+     "action.scale = 1e+09 exceeds the action bound u_max = 20 of fblin_gym/Duffing-v0"),
+    ("action-scale-50", _scale(50.0), ValueError, "action.scale = 50 exceeds the action bound"),
+    ("action-scale-just-above", _scale(20.001), ValueError, "action.scale = 20.001 exceeds"),
+    ("action-scale-negative", _scale(-0.1), ValueError, "action.scale must be > 0"),
+    ("action-scale-str", _scale("0.1"), ValueError, "action.scale must be a real number"),
+    # tensor dtypes: never cast
+    ("pth-int64", _replace_member("policy.pth", _cast_weights("int64")), ValueError,
+     "is torch.int64, the policy's is torch.float32"),
+    ("pth-int32", _replace_member("policy.pth", _cast_weights("int32")), ValueError,
+     "is torch.int32, the policy's is torch.float32"),
+    ("pth-float64", _replace_member("policy.pth", _cast_weights("float64")), ValueError,
+     "is torch.float64, the policy's is torch.float32"),
+    ("pth-float16", _replace_member("policy.pth", _cast_weights("float16")), ValueError,
+     "is torch.float16"),
+    ("pth-bool", _replace_member("policy.pth", _cast_weights("bool")), ValueError,
+     "is torch.bool"),
+    # vecnormalize.json statistics
+    ("stats-mean-1e300", _stats("mean", 1e300), ValueError,
+     "vecnormalize.json: mean has an entry of magnitude 1e+300 > 1e+12"),
+    ("stats-var-1e300", _stats("var", 1e300), ValueError,
+     "vecnormalize.json: var has an entry of 1e+300 > 1e+24"),
+    ("stats-epsilon-1e-300", _stats("epsilon", 1e-300), ValueError,
+     "vecnormalize.json: epsilon must be in [1e-12, 1], got 1e-300"),
+    ("stats-epsilon-10", _stats("epsilon", 10.0), ValueError, "epsilon must be in [1e-12, 1]"),
+    ("stats-clip-1e300", _stats("clip_obs", 1e300), ValueError,
+     "clip_obs must be in [0.01, 1e+06], got 1e+300"),
+    ("stats-clip-1e-9", _stats("clip_obs", 1e-9), ValueError, "clip_obs must be in [0.01"),
+    ("stats-count-negative", _stats("count", -5.0), ValueError,
+     "count must be in [0, 1e+15], got -5"),
+    ("stats-count-1e300", _stats("count", 1e300), ValueError, "count must be in [0, 1e+15]"),
+    # network-size budget, before anything is built
+    ("net_arch-4096x8", _policy_cfg(net_arch=[4096] * 8), ValueError,
+     "gives networks of 117"),
+    ("net_arch-4096x2", _policy_cfg(net_arch=[4096, 4096]), ValueError,
+     "more than the budget of 4000000"),
+    ("net_arch-2048x2", _policy_cfg(net_arch=[2048, 2048]), ValueError,
+     "more than the budget"),
+]
+
+
+@needs_sb3
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
+@pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(ARTEFACT_CASES))
+def test_policy_artefacts(case, call, exc, fragment, tmp_path):
+    """Findings: ``action.scale`` 1e9 or 50 > u_max; int64 tensors silently cast (the policy
+    then equals open loop); absurd ``vecnormalize.json`` values; ``net_arch [4096]*8`` ran
+    for minutes.  Each is refused when the agent is built."""
+    _expect(_pcase(call), exc, fragment, tmp_path)
+
+
 @needs_sb3
 @pytest.mark.filterwarnings("ignore:Detected pickle protocol")
 @pytest.mark.parametrize(("case", "call", "exc", "fragment"), _params(POLICY_CASES))
@@ -1445,8 +1802,10 @@ def _record(**kw) -> dict:
            "training": None,
            "provenance": {"git_commit": "0123456789abcdef", "git_dirty": False,
                           "date": "2026-01-02T03:04:05+00:00", "versions": {"numpy": "2"},
-                          "command": ["fblin-gym", "leaderboard", "--rerun"]},
-           "quick_check": {"protocol": {"name": "quick"}, "values": {}},
+                          "command": ["fblin-gym", "leaderboard", "--rerun"],
+                          "python": "3.11.7", "machine": {"platform": "Linux", "cpu_count": 2}},
+           "quick_check": {"protocol": {"name": "quick", "n_realisations": 3, "n_periods": 3,
+                                        "seed": 0, "band": [0.0, 14.0]}, "values": {}},
            "wall_seconds": 1.0}
     rec.update(kw)
     return rec
@@ -1514,15 +1873,10 @@ PAGE_CASES = [
     ("provenance.versions-key", _put("provenance.versions", {EVIL: "1"}), None, "&lt;script&gt;"),
     ("provenance.versions-value", _put("provenance.versions", {"numpy": EVIL}), None,
      "numpy x\\|y&lt;/td&gt;"),
-    ("provenance.machine", _put("provenance.machine", {"platform": EVIL, "cpu_count": EVIL}),
+    ("provenance.machine", _put("provenance.machine", {"platform": EVIL, "cpu_count": 2}),
      None, "&lt;script&gt;"),
-    ("training.seed", _put("training.seed", EVIL), None, "&lt;script&gt;"),
     ("training.algo", _put("training.algo", EVIL), None, "&lt;script&gt;"),
-    ("training.total_timesteps", _put("training.total_timesteps", EVIL), None, "—"),
     ("protocol.name", _put("protocol.name", EVIL), None, "&lt;script&gt;"),
-    ("protocol.n_points", _put("protocol.n_points", EVIL), None, "&lt;script&gt;"),
-    ("metrics.terminated_at_step", _put("metrics.terminated_at_step", EVIL), None,
-     "&lt;script&gt;"),
     ("agent.name", _put("agent.name", EVIL), None, "&lt;script&gt;"),
     ("agent.resolved_config.agent", _put("agent.resolved_config", {"agent": EVIL}), None,
            "&lt;script&gt;"),
@@ -1563,22 +1917,69 @@ def test_pages_escape_record_file_names(case, fname, exc, fragment):
 
 
 PAGE_NAME_CASES = [
+    # a registered fblin_gym task: its own name; any other id: task-<slug>-<hash>
     ("builtin", "fblin_gym/Duffing-v0", None, "Duffing-v0.md"),
-    ("module-form", "mypkg.envs:user/My Plant<1>-v0", None, "My_Plant_1_-v0.md"),
-    ("traversal", "user/../../etc-v0", None, "etc-v0.md"),
-    ("dotdot", "user/..", None, "env.md"),
-    ("hidden", "user/.bashrc", None, "bashrc.md"),
-    ("script", "fblin_gym/<script>alert(1)</script>", None, "script_.md"),
-    ("newline", "a/b\n# x", None, "b___x.md"),
-    ("unicode", "user/Düffing-v0", None, "D_ffing-v0.md"),
-    ("very-long", "user/" + "x" * 500, None, "x" * 100 + ".md"),
-    ("backslash", "user\\..\\evil", None, "user_.._evil.md"),
+    ("builtin-beam", BEAM, None, "Beam-v0.md"),
+    ("module-form", "mypkg.envs:user/My Plant<1>-v0", None, "task-mypkg.envs_user_My_Plant_1_-v0-"),
+    ("module-form-of-a-builtin", "fblin_gym.envs:fblin_gym/Beam-v0", None,
+     "task-fblin_gym.envs_fblin_gym_Beam-v0-"),
+    ("traversal", "user/../../etc-v0", None, "task-user_.._.._etc-v0-"),
+    ("dotdot", "user/..", None, "task-user-"),
+    ("hidden", "user/.bashrc", None, "task-user_.bashrc-"),
+    ("script", "fblin_gym/<script>alert(1)</script>", None, "task-fblin_gym__script_alert_1___"),
+    ("newline", "a/b\n# x", None, "task-a_b___x-"),
+    ("unicode", "user/Düffing-v0", None, "task-user_D_ffing-v0-"),
+    ("very-long", "user/" + "x" * 500, None, "task-user_" + "x" * 75 + "-"),
+    ("backslash", "user\\..\\evil", None, "task-user_.._evil-"),
+    # names of the other pages of the folder, and other tasks' pages
+    ("overview", "fblin_gym/README", None, "task-fblin_gym_README-"),
+    ("overview-lower-case", "fblin_gym/readme", None, "task-fblin_gym_readme-"),
+    ("overview-bare", "README", None, "task-README-"),
+    ("overview-with-suffix", "x/README.md", None, "task-x_README.md-"),
+    ("suite", "fblin_gym/suite", None, "task-fblin_gym_suite-"),
+    ("studies", "fblin_gym/studies", None, "task-fblin_gym_studies-"),
+    ("other-namespace-of-a-builtin", "other/Beam-v0", None, "task-other_Beam-v0-"),
+    ("no-namespace-of-a-builtin", "Beam-v0", None, "task-Beam-v0-"),
+    ("unregistered-fblin_gym", "fblin_gym/Nope-v0", None, "task-fblin_gym_Nope-v0-"),
+    ("builtin-wrong-case", "fblin_gym/beam-v0", None, "task-fblin_gym_beam-v0-"),
+    ("prefix-lookalike", "x/task-Beam-v0", None, "task-x_task-Beam-v0-"),
+    ("empty", "", None, "task-env-"),
+    ("nul", "a\x00b", None, "task-a_b-"),
 ]
 
 
 @pytest.mark.parametrize(("case", "env_id", "exc", "fragment"), _params(PAGE_NAME_CASES))
 def test_page_names_are_sanitised(case, env_id, exc, fragment):
-    assert exc is None and page_name(env_id) == fragment
+    """Finding: ``fblin_gym/README``, ``other/Beam-v0`` and ``fblin_gym/studies`` named the
+    overview, the real Beam-v0 page and studies.md.  Only a registered fblin_gym task keeps
+    its name; any other id gets a prefixed slug with a hash of the whole id."""
+    assert exc is None
+    name = page_name(env_id)
+    assert re.fullmatch(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*\.md", name), name
+    if fragment.endswith(".md"):
+        assert name == fragment
+    else:
+        digest = hashlib.sha256(env_id.encode()).hexdigest()[:10]
+        assert name.startswith(fragment) and name.endswith(f"-{digest}.md"), name
+        assert name.casefold() not in {"readme.md", "suite.md", "studies.md"}
+
+
+def test_no_record_overwrites_another_page(tmp_path):
+    """Hostile ids beside real records: every page keeps its content, none is shared."""
+    hostile = ["fblin_gym/README", "other/Beam-v0", "fblin_gym/studies", "fblin_gym/suite",
+               "Beam-v0", "user/a b", "user/a_b", "user/a:b"]
+    recs = {"real.json": _record(env_id=BEAM, agent={**_record()["agent"], "label": "real"})}
+    recs |= {f"h{i}.json": _record(env_id=e, agent={**_record()["agent"], "label": f"h{i}"})
+             for i, e in enumerate(hostile)}
+    pages = render(recs)
+    assert len(pages) == 2 + 1 + len(hostile)  # overview, suite, Beam-v0, one per id
+    assert pages["README.md"].startswith("# ")
+    assert "[real](Beam-v0.md#real-thesis)" in pages["README.md"]
+    beam = pages["Beam-v0.md"]
+    assert "real" in beam and not any(f"[h{i}]" in beam for i in range(len(hostile)))
+    written = write_pages(pages, tmp_path)
+    assert {p.name for p in written} == set(pages)
+    assert not (tmp_path / "studies.md").exists()
 
 
 def test_page_file_names_decided_by_env_id_stay_inside_the_folder(tmp_path):
@@ -1628,6 +2029,240 @@ RECORD_CASES = [
 def test_record_validation(case, change, exc, fragment):
     rec = change(_record())
     _expect(lambda: (validate_record(rec, "r.json"), render({"r.json": rec})), exc, fragment)
+
+
+def _chg(path, value):
+    """Set a dotted path of a record, nothing else (``[i]`` indexes a list)."""
+
+    def mut(rec):
+        node = rec
+        *parents, leaf = path.split(".")
+        for p in parents:
+            node = node[int(p)] if isinstance(node, list) else node.setdefault(p, {})
+        node[int(leaf) if isinstance(node, list) else leaf] = copy.deepcopy(value)
+    return mut
+
+
+def _all(*muts):
+    def mut(rec):
+        for m in muts:
+            m(rec)
+    return mut
+
+
+def _deep(n):
+    v = 1
+    for _ in range(n):
+        v = [v]
+    return v
+
+
+_SC = "summary.scoring."
+_POWERS = _all(_chg(_SC + "p_exc", 1e-9), _chg(_SC + "p_det", 1e-14), _chg(_SC + "d_tot", -50.0))
+_TRAIN = _chg("training", {"algo": "ppo", "seed": 0, "total_timesteps": 1000})
+
+# every class of forged or nonsense figure, refused before rendering with the field named
+FORGED_CASES = [
+    # the ranking flag: a deviation is a largest |dB|, never negative
+    ("ldd-minus-1e308", _chg(_SC + "linear_dynamics_deviation_db", -1e308), ValueError,
+     "summary.scoring.linear_dynamics_deviation_db: input should be greater than or equal to 0"),
+    ("ldd-negative", _chg(_SC + "linear_dynamics_deviation_db", -0.1), ValueError,
+     "linear_dynamics_deviation_db: input should be greater than or equal to 0"),
+    ("ldd-huge", _chg(_SC + "linear_dynamics_deviation_db", 1e300), ValueError,
+     "linear_dynamics_deviation_db: input should be less than or equal to 3100"),
+    ("ldd-str", _chg(_SC + "linear_dynamics_deviation_db", "0.1"), ValueError,
+     "linear_dynamics_deviation_db must be a finite number, got '0.1'"),
+    ("ldd-extended-negative", _chg("summary.extended", {"band": [0.0, 50.0],
+                                                        "linear_dynamics_deviation_db": -5.0}),
+     ValueError, "summary.extended.linear_dynamics_deviation_db: input should be greater"),
+    # dB figures
+    ("d_tot-minus-1e308", _chg(_SC + "d_tot", -1e308), ValueError,
+     "summary.scoring.d_tot: input should be greater than or equal to -3100"),
+    ("d_tot-plus-1e308", _chg(_SC + "d_tot", 1e308), ValueError,
+     "summary.scoring.d_tot: input should be less than or equal to 3100"),
+    ("d_odd-nan", _chg(_SC + "d_odd", math.nan), ValueError,
+     "summary.scoring.d_odd must be a finite number, got nan"),
+    ("d_odd-inf", _chg(_SC + "d_odd", math.inf), ValueError,
+     "summary.scoring.d_odd must be a finite number, got inf"),
+    ("d_odd-str-1e999", _chg(_SC + "d_odd", "1e999"), ValueError,
+     "summary.scoring.d_odd: input should be a valid number, got '1e999'"),
+    ("d_odd-str-abc", _chg(_SC + "d_odd", "abc"), ValueError,
+     "summary.scoring.d_odd: input should be a valid number, got 'abc'"),
+    ("d_even-bool", _chg(_SC + "d_even", True), ValueError,
+     "summary.scoring.d_even: input should be a valid number, got True"),
+    ("d_even-list", _chg(_SC + "d_even", [1.0]), ValueError,
+     "summary.scoring.d_even: input should be a valid number"),
+    ("dnr_tot-huge", _chg(_SC + "dnr_tot", 1e30), ValueError,
+     "summary.scoring.dnr_tot: input should be less than or equal to 3100"),
+    ("suppression-huge", _chg(_SC + "suppression_tot", -1e9), ValueError,
+     "summary.scoring.suppression_tot: input should be greater than or equal to -3100"),
+    ("open-loop-d_tot-nan", _chg(_SC + "open_loop", {"band": [0.0, 14.0], "d_tot": math.nan}),
+     ValueError, "summary.scoring.open_loop.d_tot must be a finite number"),
+    ("other-band-d_tot-str", _chg("summary.extended", {"band": [0.0, 50.0], "d_tot": "1e999"}),
+     ValueError, "summary.extended.d_tot: input should be a valid number"),
+    ("other-band-not-a-block", _chg("summary.extended", 5), ValueError,
+     "summary.extended: input should be a valid dictionary or instance of BandSummary"),
+    ("power-negative", _chg(_SC + "p_exc", -1e-9), ValueError,
+     "summary.scoring.p_exc: input should be greater than or equal to 0"),
+    ("count-negative", _chg(_SC + "n_excited", -3), ValueError,
+     "summary.scoring.n_excited: input should be greater than or equal to 0"),
+    ("count-fraction", _chg(_SC + "n_excited", 2.5), ValueError,
+     "summary.scoring.n_excited: input should be a valid integer, got 2.5"),
+    ("score_std-negative", _chg(_SC + "score_std", -1.0), ValueError,
+     "summary.scoring.score_std: input should be greater than or equal to 0"),
+    # figures recomputed from the raw figures of the same block
+    ("d_tot-not-its-powers", _all(_POWERS, _chg(_SC + "d_tot", -90.0)), ValueError,
+     "summary.scoring.d_tot = -90.0 differs from 10 log10(p_det/p_exc) = -50"),
+    ("d_odd-not-its-powers", _all(_POWERS, _chg(_SC + "p_odd", 1e-14)), ValueError,
+     "summary.scoring.d_odd = -49.0 differs from 10 log10(p_odd/p_exc)"),
+    ("open-loop-d_tot-not-its-powers",
+     _chg(_SC + "open_loop", {"band": [0.0, 14.0], "d_tot": -10.0, "p_det": 1e-12,
+                              "p_exc": 1e-9}), ValueError,
+     "summary.scoring.open_loop.d_tot = -10.0 differs from 10 log10(p_det/p_exc)"),
+    ("scoring-band-not-the-protocol-band", _chg(_SC + "band", [0.0, 50.0]), ValueError,
+     "summary.scoring.band [0.0, 50.0] differs from protocol.band [0.0, 14.0]"),
+    ("not-terminated-but-a-step", _chg("metrics.terminated_at_step", 5), ValueError,
+     "metrics.terminated is False but metrics.terminated_at_step is 5"),
+    ("not-terminated-but-rows", _chg("metrics.terminated_rows", [0]), ValueError,
+     "metrics.terminated is False but"),
+    ("terminated-without-a-step", _chg("metrics.terminated", True), ValueError,
+     "metrics.terminated is True but metrics.terminated_at_step is None"),
+    ("summary_periods-above-P", _chg("summary_periods", 99), ValueError,
+     "summary_periods = 99 exceeds protocol.n_periods = 5"),
+    # protocol
+    ("seed-minus-1", _chg("protocol.seed", -1), ValueError,
+     "protocol.seed: input should be greater than or equal to 0, got -1"),
+    ("seed-huge", _chg("protocol.seed", 2**70), ValueError, "protocol.seed: input should be less"),
+    ("seed-float", _chg("protocol.seed", 1.0), ValueError,
+     "protocol.seed must be an integer, got 1.0"),
+    ("band-reversed", _chg("protocol.band", [14.0, 0.0]), ValueError,
+     "protocol.band: a band must satisfy 0 <= low < high, got [14.0, 0.0]"),
+    ("band-empty-interval", _chg("protocol.band", [5.0, 5.0]), ValueError,
+     "protocol.band: a band must satisfy 0 <= low < high"),
+    ("band-negative", _chg("protocol.band", [-1.0, 14.0]), ValueError,
+     "a band must satisfy 0 <= low < high, got [-1.0, 14.0]"),
+    ("band-three", _chg("protocol.band", [0.0, 14.0, 20.0]), ValueError,
+     "protocol.band must be two numbers"),
+    ("extended-band-reversed", _chg("protocol.extended_band", [50.0, 0.0]), ValueError,
+     "protocol.extended_band: a band must satisfy 0 <= low < high"),
+    ("R-1e30-float", _chg("protocol.n_realisations", 1e30), ValueError,
+     "protocol.n_realisations must be an integer, got 1e+30"),
+    ("R-10-to-the-30", _chg("protocol.n_realisations", 10**30), ValueError,
+     "protocol.n_realisations: input should be less than or equal to 1000000"),
+    ("R-zero", _chg("protocol.n_realisations", 0), ValueError,
+     "protocol.n_realisations: input should be greater than or equal to 1"),
+    ("P-negative", _chg("protocol.n_periods", -5), ValueError,
+     "protocol.n_periods: input should be greater than or equal to 1"),
+    ("n_transient-negative", _chg("protocol.n_transient", -1), ValueError,
+     "protocol.n_transient: input should be greater than or equal to 0"),
+    ("n_points-str", _chg("protocol.n_points", EVIL), ValueError,
+     "protocol.n_points: input should be a valid integer, got 'x|y</td>"),
+    ("rms-zero", _chg("protocol.rms", 0.0), ValueError,
+     "protocol.rms: input should be greater than 0"),
+    ("quick-check-protocol-seed", _chg("quick_check.protocol.seed", -1), ValueError,
+     "quick_check.protocol.seed: input should be greater than or equal to 0"),
+    ("quick-check-value-str", _chg("quick_check.values", {"summary.scoring.d_tot": "x"}),
+     ValueError, "quick_check.values.summary.scoring.d_tot: input should be a valid number"),
+    # times and signal metrics
+    ("wall_seconds-negative", _chg("wall_seconds", -1.0), ValueError,
+     "wall_seconds: input should be greater than or equal to 0, got -1.0"),
+    ("wall_seconds-inf", _chg("wall_seconds", math.inf), ValueError,
+     "wall_seconds must be a finite number, got inf"),
+    ("us-per-step-negative", _chg("metrics.agent_us_per_step", -12.0), ValueError,
+     "metrics.agent_us_per_step: input should be greater than or equal to 0"),
+    ("rollout-seconds-negative", _chg("metrics.rollout_seconds", -1.0), ValueError,
+     "metrics.rollout_seconds: input should be greater than or equal to 0"),
+    ("clipped-above-100", _chg("metrics.clipped_pct", 150.0), ValueError,
+     "metrics.clipped_pct: input should be less than or equal to 100"),
+    ("clipped-negative", _chg("metrics.clipped_pct", -1.0), ValueError,
+     "metrics.clipped_pct: input should be greater than or equal to 0"),
+    ("effort-negative", _chg("metrics.effort_rms_ratio", -1.0), ValueError,
+     "metrics.effort_rms_ratio: input should be greater than or equal to 0"),
+    ("effort-str", _chg("metrics.effort_rms_ratio", "1"), ValueError,
+     "metrics.effort_rms_ratio: input should be a valid number, got '1'"),
+    ("tracking-negative", _chg("metrics.linear_tracking_error_pct", -1.0), ValueError,
+     "metrics.linear_tracking_error_pct: input should be greater than or equal to 0"),
+    ("u_max_abs-nan", _chg("metrics.u_max_abs", math.nan), ValueError,
+     "metrics.u_max_abs must be a finite number, got nan"),
+    ("terminated-str", _chg("metrics.terminated", "false"), ValueError,
+     "metrics.terminated: input should be a valid boolean, got 'false'"),
+    ("terminated-int", _chg("metrics.terminated", 0), ValueError,
+     "metrics.terminated: input should be a valid boolean, got 0"),
+    ("terminated-at-step-str", _all(_chg("metrics.terminated", True),
+                                    _chg("metrics.terminated_at_step", EVIL)), ValueError,
+     "metrics.terminated_at_step: input should be a valid integer"),
+    ("terminated-rows-negative", _all(_chg("metrics.terminated", True),
+                                      _chg("metrics.terminated_at_step", 3),
+                                      _chg("metrics.terminated_rows", [-1])), ValueError,
+     "metrics.terminated_rows[0]: input should be greater than or equal to 0"),
+    ("sine-frequency-zero", _chg("sine", {"amplitude": 0.1, "frequency": 0.0, "seconds": 10.0,
+                                          "tracking_error_pct": 1.0}), ValueError,
+     "sine.frequency: input should be greater than 0"),
+    # training
+    ("training-seed-minus-1", _all(_TRAIN, _chg("training.seed", -1)), ValueError,
+     "training.seed: input should be greater than or equal to 0, got -1"),
+    ("training-seed-str", _all(_TRAIN, _chg("training.seed", "3")), ValueError,
+     "training.seed: input should be a valid integer, got '3'"),
+    ("training-seed-script", _all(_TRAIN, _chg("training.seed", EVIL)), ValueError,
+     "training.seed: input should be a valid integer"),
+    ("training-seed-fraction", _all(_TRAIN, _chg("training.seed", 1.5)), ValueError,
+     "training.seed: input should be a valid integer, got 1.5"),
+    ("training-steps-str", _all(_TRAIN, _chg("training.total_timesteps", EVIL)), ValueError,
+     "training.total_timesteps: input should be a valid integer"),
+    ("training-steps-negative", _all(_TRAIN, _chg("training.total_timesteps", -10)), ValueError,
+     "training.total_timesteps: input should be greater than or equal to 0"),
+    ("training-seconds-negative", _all(_TRAIN, _chg("training.train_seconds", -60.0)),
+     ValueError, "training.train_seconds: input should be greater than or equal to 0"),
+    ("training-not-an-object", _chg("training", "ppo"), ValueError,
+     "training: input should be a valid dictionary or instance of Training"),
+    # types of the text fields and the open blocks
+    ("agent-name-int", _chg("agent.name", 5), ValueError,
+     "agent.name: input should be a valid string, got 5"),
+    ("agent-label-list", _chg("agent.label", ["a"]), ValueError,
+     "agent.label: input should be a valid string"),
+    ("agent-config-list", _chg("agent.config", [1]), ValueError,
+     "agent.config: input should be a valid dictionary"),
+    ("agent-config-nan", _chg("agent.config", {"k": math.nan}), ValueError,
+     "agent.config.k must be a finite number, got nan"),
+    ("agent-config-deep", _chg("agent.config", {"k": _deep(100)}), ValueError,
+     "nested more than 64 levels deep"),
+    ("env-overrides-inf", _chg("env_overrides", {"noise_std": math.inf}), ValueError,
+     "env_overrides.noise_std must be a finite number, got inf"),
+    ("provenance-command-str", _chg("provenance.command", "fblin-gym evaluate"), ValueError,
+     "provenance.command: input should be a valid list"),
+    ("provenance-versions-int", _chg("provenance.versions", {"numpy": 2}), ValueError,
+     "provenance.versions.numpy: input should be a valid string, got 2"),
+    ("provenance-cpu-count-zero", _chg("provenance.machine", {"platform": "x", "cpu_count": 0}),
+     ValueError, "provenance.machine.cpu_count: input should be greater than or equal to 1"),
+    ("provenance-python-missing", lambda r: r["provenance"].pop("python"), ValueError,
+     "provenance.python is missing"),
+    ("unknown-top-level-key", _chg("ranked", True), ValueError,
+     "ranked: extra inputs are not permitted, got True"),
+    ("kind-unknown", _chg("kind", "evaluation"), ValueError,
+     "kind: input should be 'robustness', got 'evaluation'"),
+]
+
+
+@pytest.mark.parametrize(("case", "mutate", "exc", "fragment"), _params(FORGED_CASES))
+def test_forged_records_are_refused_before_rendering(case, mutate, exc, fragment, tmp_path):
+    """Finding: ``linear_dynamics_deviation_db = -1e308`` cleared the ranking flag; NaN,
+    ``"1e999"``, negative wall times, ``seed=-1``, a ``[14, 0]`` band, ``n_realisations=1e30``
+    were printed as given.  Each is refused in one line naming the field, by
+    ``validate_record`` and by ``render``; read from a file, by ``load_records``; no page is
+    written."""
+    rec = _record()
+    mutate(rec)
+    err = _expect(validate_record, exc, fragment, rec, "r.json")
+    assert "\n" not in str(err) and str(err).startswith("r.json: ")
+    _expect(render, exc, fragment, {"r.json": rec})
+    folder = tmp_path / "results"
+    folder.mkdir()
+    try:
+        text = json.dumps(rec)  # NaN/inf are written as JSON's NaN/Infinity
+    except (TypeError, ValueError):
+        return
+    (folder / "r.json").write_text(text)
+    _expect(load_records, exc, fragment, folder)
 
 
 def _rfile(content, name="r.json"):
@@ -2429,3 +3064,168 @@ def test_cli(case, argv, status, fragment, hostile, no_work, capsys):
     assert not re.search(r"evaluating|analysing|collecting|rollout|robustness", out), out
     assert seconds < 10, seconds  # (no work: the checks alone)
     assert not (hostile / "PWNED").exists()
+
+
+def _deep_value(n):
+    return "[" * n + "]" * n
+
+
+def _data_file(name, make):
+    """A data file written into the hostile folder on first use."""
+
+    def path(d):
+        p = d / name
+        if not p.exists() and not p.is_symlink():
+            make(p)
+        return p
+    return path
+
+
+def _npz_fs(fs):
+    def make(p):
+        u, y = _experiment()
+        p.write_bytes(_npz_bytes(u=u, y=y, fs=np.float64(fs)))
+    return make
+
+
+def _npz_scaled_y(factor):
+    def make(p):
+        u, y = _experiment()
+        p.write_bytes(_npz_bytes(u=u, y=y * factor, fs=np.float64(100.0)))
+    return make
+
+
+def _record_folder(name, mutate):
+    def path(d):
+        folder = d / f"records-{name}"
+        if not folder.exists():
+            folder.mkdir()
+            rec = _record()
+            mutate(rec)
+            (folder / "r.json").write_text(json.dumps(rec))
+        return folder
+    return path
+
+
+_LB = ("leaderboard", "--out")
+
+CLI_CASES_2 = [
+    # rates and sizes refused before the run
+    ("env-dt-0.002", _ev_out("--agent", "open-loop", "--quick", "--env", "dt=0.002"), 2,
+     "--env: the task's outer rate fs_outer = 100 Hz must be 1 / (np_max × dt) = 50 Hz"),
+    ("env-n_points-200-dt-1", _ev_out("--agent", "open-loop", "--quick", "--env",
+                                      "n_points=200", "dt=1.0"), 2, "must be 1 / (np_max × dt)"),
+    ("env-dt-1e-9-consistent", _ev_out("--agent", "open-loop", "--quick", "--env", "dt=1e-9",
+                                       "fs_outer=1e8"), 2,
+     "the 'quick' protocol needs episodes of"),
+    ("env-beam-fs_sensor-1e12", lambda d: ["evaluate", BEAM, "--agent", "open-loop", "--quick",
+                                           "--env", "fs_sensor=1e12", "--out",
+                                           d / f"o-{time.perf_counter_ns()}.json"], 2,
+     "--env: fs_sensor = 1e+12 Hz gives"),
+    # JSON values nested too deeply
+    ("config-20000-deep", _ev_out("--agent", "open-loop", "--quick", "--config",
+                                  "k=" + _deep_value(20_000)), 2,
+     "--config k: the value is nested too deeply"),
+    ("config-100-deep", _ev_out("--agent", "open-loop", "--quick", "--config",
+                                "k=" + _deep_value(100)), 2,
+     "--config k: nested more than 64 levels deep"),
+    ("env-20000-deep", _ev_out("--agent", "open-loop", "--quick", "--env",
+                               "kc=" + _deep_value(20_000)), 2,
+     "--env kc: the value is nested too deeply"),
+    # identification data: sample rates and magnitudes, before any fit or file is written
+    ("data-fs-1e-300", _id_out("--data", _data_file("fs-tiny.npz", _npz_fs(1e-300)),
+                               "--order", "2", "--basis", "y^3"), 2,
+     "fs must be in [1e-06, 1e+12] Hz"),
+    ("data-fs-1e308", _id_out("--data", _data_file("fs-huge.npz", _npz_fs(1e308)),
+                              "--order", "2", "--basis", "y^3"), 2, "fs must be in [1e-06"),
+    ("data-fs-option-1e-300", _id_out("--data", _f("valid.npz"), "--fs", "1e-300",
+                                      "--order", "2", "--basis", "y^3"), 2, "fs must be in"),
+    ("data-y-times-1e150", _id_out("--data", _data_file("y-huge.npz", _npz_scaled_y(1e150)),
+                                   "--order", "2", "--basis", "y^3"), 2,
+     "y has an entry of magnitude"),
+    pytest.param("data-csv-link-to-proc-environ",
+                 _id_out("--data", _data_file("env.csv", lambda p: p.symlink_to(
+                     "/proc/self/environ")), "--order", "2", "--basis", "y^3"), 2,
+                 "pseudo-filesystem, not a data file", marks=_NEEDS_PROC,
+                 id="data-csv-link-to-proc-environ"),
+    pytest.param("model-link-to-proc-environ",
+                 _ev_out("--agent", "mpc-ukf", "--quick", "--model", _data_file(
+                     "env.json", lambda p: p.symlink_to("/proc/self/environ"))), 2,
+                 "pseudo-filesystem", marks=_NEEDS_PROC, id="model-link-to-proc-environ"),
+    # forged records: one line naming the field, no page written
+    ("records-ldd-minus-1e308", lambda d: [*_LB, d / "lb-1", "--results", _record_folder(
+        "ldd", _chg(_SC + "linear_dynamics_deviation_db", -1e308))(d)], 2,
+     "summary.scoring.linear_dynamics_deviation_db: input should be greater than or equal"),
+    ("records-training-seed-str", lambda d: [*_LB, d / "lb-2", "--results", _record_folder(
+        "seed", _all(_TRAIN, _chg("training.seed", "3")))(d)], 2,
+     "training.seed: input should be a valid integer, got '3'"),
+    ("records-d_odd-abc", lambda d: [*_LB, d / "lb-3", "--results", _record_folder(
+        "dodd", _chg(_SC + "d_odd", "abc"))(d)], 2,
+     "summary.scoring.d_odd: input should be a valid number, got 'abc'"),
+    ("records-band-14-0", lambda d: [*_LB, d / "lb-4", "--results", _record_folder(
+        "band", _chg("protocol.band", [14.0, 0.0]))(d)], 2,
+     "protocol.band: a band must satisfy 0 <= low < high"),
+    ("records-wall-negative", lambda d: [*_LB, d / "lb-5", "--results", _record_folder(
+        "wall", _chg("wall_seconds", -3.0))(d)], 2, "wall_seconds: input should be greater"),
+]
+
+
+@pytest.mark.parametrize(("case", "argv", "status", "fragment"), _params(CLI_CASES_2))
+def test_cli_refuses_before_work(case, argv, status, fragment, hostile, no_work, capsys):
+    """Exit status 2, one line naming the field, no traceback, no work, no file contents
+    of a file that is not the user's (``/proc/self/environ``)."""
+    os.environ["FBLIN_GYM_HOSTILE_SECRET"] = "hunter2-do-not-echo"
+    try:
+        rc, out, err, seconds = _run_cli(argv(hostile), capsys)
+    finally:
+        del os.environ["FBLIN_GYM_HOSTILE_SECRET"]
+    assert rc == status, err
+    assert err.count("\n") == 1 and err.endswith("\n"), err
+    assert "Traceback" not in err and fragment in err, err
+    assert "hunter2" not in err and "hunter2" not in out
+    assert not re.search(r"evaluating|analysing|collecting|rollout|robustness", out), out
+    assert seconds < 10, seconds
+    assert not list(hostile.glob("lb-*/*.md"))  # no page of a forged record
+
+
+@pytest.mark.parametrize(("case", "missing", "argv", "fragment"), [
+    pytest.param("rerun-without-rerun-sdk", ("rerun",),
+                 _ev_out("--agent", "open-loop", "--quick", "--rerun", _f("x.rrd")),
+                 '--rerun needs the \'rerun\' module, which is not installed: pip install '
+                 '"fblin-gym[viz]"', id="rerun-without-rerun-sdk"),
+    pytest.param("sb3-without-torch", ("torch",),
+                 _ev_out("--agent", "sb3", "--quick", "--model", lambda d: _RUN / "model.zip"),
+                 'pip install "fblin-gym[rl]"', id="sb3-without-torch"),
+    pytest.param("sb3-without-stable-baselines3", ("stable_baselines3",),
+                 _ev_out("--agent", "sb3", "--quick", "--model", lambda d: _RUN / "model.zip"),
+                 'pip install "fblin-gym[rl]"', id="sb3-without-stable-baselines3"),
+])
+def test_cli_names_the_extra_of_a_missing_dependency(case, missing, argv, fragment, hostile,
+                                                     no_work, capsys, monkeypatch):
+    """Findings: without rerun-sdk, ``evaluate --rerun x.rrd`` ran the whole evaluation and
+    rewrote the record before failing; without SB3, ``--agent sb3`` said ``No module named
+    'stable_baselines3'`` with no install hint.  Both fail first, naming the extra."""
+    import sys
+
+    for m in missing:  # `import m` (and of its submodules) now fails
+        for name in [n for n in sys.modules if n == m or n.startswith(m + ".")] + [m]:
+            monkeypatch.setitem(sys.modules, name, None)
+    for name in [n for n in sys.modules if n.startswith("baselines.rl")]:
+        monkeypatch.delitem(sys.modules, name)  # imported afresh, without the module
+    rc, out, err, _ = _run_cli(argv(hostile), capsys)
+    assert rc == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err and fragment in err, err
+    assert not re.search(r"evaluating|rollout", out), out
+
+
+def test_list_shows_the_plant_parameters_of_the_task(capsys):
+    """Finding: ``fblin-gym list`` printed ``D=0.0 m/N`` for DuffingFeedthrough-v0 (its plant
+    has D = 2e-4 m/N): the family's defaults, not the task's parameters."""
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    i = next(k for k, ln in enumerate(lines) if "fblin_gym/DuffingFeedthrough-v0" in ln)
+    assert "D=0.0002 m/N" in lines[i + 1] and "D=0.0 m/N" not in lines[i + 1]
+    j = next(k for k, ln in enumerate(lines) if ln.strip().startswith("fblin_gym/Duffing-v0"))
+    assert "D=0.0 m/N" in lines[j + 1]
+    assert env_spec("fblin_gym/DuffingFeedthrough-v0").plant.D == 2e-4

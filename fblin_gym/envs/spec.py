@@ -39,8 +39,9 @@ from ..systems.plant import Plant, check_plant, same_plant
 from . import layout
 from .tasks import MAX_TASK_GAIN, TaskDefaults
 
-__all__ = ["MAX_MAGNITUDE", "MAX_SUBSTEPS", "MIN_MAGNITUDE", "BaselineTuning", "IdentProtocol",
-           "Perturbation", "Protocol", "RobustnessProtocol", "TaskSpec", "plant_description"]
+__all__ = ["MAX_EPISODE_SAMPLES", "MAX_MAGNITUDE", "MAX_SUBSTEPS", "MIN_MAGNITUDE",
+           "BaselineTuning", "IdentProtocol", "Perturbation", "Protocol", "RobustnessProtocol",
+           "TaskSpec", "check_memory", "memory_bytes", "plant_description"]
 
 MIN_MAGNITUDE = 1e-12
 MAX_MAGNITUDE = 1e12
@@ -50,6 +51,38 @@ rewards, penalties and targets cannot overflow."""
 
 MAX_SUBSTEPS = 10_000
 """Most RK4 substeps per agent sample (``n_sub``, or the number the stiffness rule needs)."""
+
+
+MAX_EPISODE_SAMPLES = 100_000_000
+"""Longest evaluation episode of a protocol, in agent samples (multisine or sine test)."""
+
+ROLLOUT_BYTES_PER_SAMPLE = 8 * 16
+"""Memory a recorded rollout takes per agent sample and sub-environment (the info block,
+reward, agent records and their copies, float64)."""
+
+
+def memory_bytes() -> int | None:
+    """Physical memory of the machine [bytes] (None where the platform does not say)."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def check_memory(what: str, nbytes: float, hint: str) -> None:
+    """Refuse ``what`` before allocating if it needs more than half the physical memory.
+
+    Raises
+    ------
+    MemoryError
+        No: a ``ValueError`` naming ``what``, the estimate, the memory and ``hint``.
+    """
+    mem = memory_bytes()
+    if mem is not None and nbytes > mem / 2:
+        raise ValueError(f"{what} would need about {nbytes / 2**30:.3g} GiB, more than half of "
+                         f"this machine's {mem / 2**30:.3g} GiB of memory; {hint}")
 
 
 def _band(name: str, band) -> tuple[float, float]:
@@ -478,6 +511,21 @@ class TaskSpec:
         object.__setattr__(self, "tags", frozenset(self.tags))
         self._check_perturbation()
         self.substeps()  # a plant too stiff for dt is refused here, not at the first step
+        self._check_rates()
+
+    def _check_rates(self) -> None:
+        """The task's outer rate is the agent rate over ``np_max``.
+
+        The environment holds each outer sample for ``np_max`` agent samples of ``dt``, and
+        the analysis reads the task's lines at ``1 / dt``: a task defined at another rate
+        would be scored at frequencies it does not have (refused here, before any run).
+        """
+        fs = 1.0 / (self.np_max * self.dt)
+        if not math.isclose(self.task.fs_outer, fs, rel_tol=1e-9):
+            raise ValueError(f"the task's outer rate fs_outer = {self.task.fs_outer:g} Hz must "
+                             f"be 1 / (np_max × dt) = {fs:g} Hz (np_max = {self.np_max} agent "
+                             f"samples of dt = {self.dt:g} s per outer sample); change dt, "
+                             "np_max and fs_outer together")
 
     def _resolve_plant(self) -> None:
         """Derive the plant from the family (or check that both agree)."""
@@ -613,7 +661,23 @@ class TaskSpec:
             raise ValueError(f"protocol must be one of {sorted(self.protocols)} for "
                              f"{self.env_id or 'this task'}, got {name!r}")
         p = self.protocols[name]
-        return p.replace(**changes) if changes else p
+        p = p.replace(**changes) if changes else p
+        self._check_size(name, p)
+        return p
+
+    def _check_size(self, name: str, p: Protocol) -> None:
+        """Refuse a protocol whose episodes are too long or too big for this machine."""
+        n = p.n_points or self.task.n_points
+        samples = max(n * p.n_periods * self.np_max, math.ceil(p.sine_seconds / self.dt))
+        if samples > MAX_EPISODE_SAMPLES:
+            raise ValueError(f"the {name!r} protocol needs episodes of {samples:.3g} agent "
+                             f"samples (n_points = {n}, n_periods = {p.n_periods}, np_max = "
+                             f"{self.np_max}, a {p.sine_seconds:g} s sine test at dt = "
+                             f"{self.dt:g} s); at most {MAX_EPISODE_SAMPLES:g} are allowed: "
+                             "use a longer dt or fewer points")
+        check_memory(f"the {name!r} protocol ({p.n_realisations} episodes of {samples} agent "
+                     "samples)", p.n_realisations * samples * ROLLOUT_BYTES_PER_SAMPLE,
+                     "use a longer dt, fewer points or fewer realisations")
 
     def model_basis(self) -> Basis:
         """Model basis derived from the plant (the continuous nonlinearity's terms)."""
@@ -636,6 +700,65 @@ class TaskSpec:
         if p.basis is None:
             p = p.replace(basis=self.model_basis())
         return p
+
+    def plant_kind(self) -> str:
+        """What kind of plant the task has: its family's name, else the plant's type and name."""
+        if self.family is not None:
+            return self.family.name
+        return f"{type(self.plant).__name__} {self.plant.name!r}"
+
+    def check_model(self, model) -> None:
+        """Refuse a PNLSS model an agent cannot use on this task (``ValueError``).
+
+        * its sample time must be the agent rate ``dt``;
+        * the task its meta names (``env_id``, ``data.env_id``; a thesis model's
+          ``system``) must have a plant of this task's kind (:meth:`plant_kind`);
+        * its input must reach its output through the state
+          (:meth:`~fblin_gym.ident.PNLSSModel.input_reaches_output`), the peak gain of that
+          path must be within ``1e-6 … 1e6`` times the task's scale ``y_max / u_max`` and the
+          feedthrough ``|D|`` at most ``1e6`` times it: an input that cannot reach the
+          output, or a gain no plant of the task has, makes every model-based law
+          meaningless.
+        """
+        if abs(model.dt - self.dt) > 1e-12 * self.dt:
+            raise ValueError(f"model sample time {model.dt} s does not match the agent rate "
+                             f"of {self.env_id} ({self.dt} s)")
+        if not model.input_reaches_output():
+            raise ValueError("the model's input never reaches its output through the linear "
+                             "part (C A^k B = 0 for every k < order)")
+        meta = model.meta if isinstance(model.meta, Mapping) else {}
+        data = meta.get("data") if isinstance(meta.get("data"), Mapping) else {}
+        kind = self.plant_kind()
+        for named in dict.fromkeys((meta.get("env_id"), data.get("env_id"))):
+            if not isinstance(named, str) or named == self.env_id:
+                continue
+            from .registration import env_spec, registered_ids
+
+            if named in registered_ids() and env_spec(named).plant_kind() != kind:
+                raise ValueError(f"the model was identified on {named} (a "
+                                 f"{env_spec(named).plant_kind()} plant), not on a {kind} plant "
+                                 f"like {self.env_id or 'this task'}'s; identify one on this "
+                                 f"task (fblin-gym identify {self.env_id or 'ENV_ID'})")
+        system = meta.get("system")
+        if isinstance(system, str) and self.family is not None and system != kind:
+            raise ValueError(f"the model describes a {system} plant, not the {kind} plant of "
+                             f"{self.env_id or 'this task'}")
+        scale = self.y_max / self.u_max
+        nyq = 0.5 / self.dt
+        freqs = np.concatenate([[0.0], np.geomspace(nyq * 1e-5, nyq * 0.999, 400)])
+        with np.errstate(all="ignore"):
+            gain = float(np.max(np.abs(model.frf(freqs) - model.D)))  # through the state
+        lo, hi = 1e-6 * scale, 1e6 * scale
+        unit = f"{self.plant.output_unit}/{self.input_unit}"
+        where = self.env_id or "this task"
+        if not (math.isfinite(gain) and lo <= gain <= hi):
+            raise ValueError(f"the model's dynamics have a peak gain of {gain:.3g} {unit}; a "
+                             f"model of {where} needs one in [{lo:.3g}, {hi:.3g}] (1e-6 … 1e6 × "
+                             "y_max/u_max): its input hardly reaches its output, or its gains "
+                             "are absurd")
+        if abs(model.D) > hi:
+            raise ValueError(f"the model's feedthrough D = {model.D:.3g} {unit} exceeds "
+                             f"{hi:.3g} (1e6 × y_max/u_max of {where})")
 
     def default_model_path(self) -> Path | None:
         """Absolute path of the default model file (None if the task has none)."""
