@@ -570,6 +570,8 @@ def cmd_leaderboard(args) -> int:
                     command=["fblin-gym", *sys.argv[1:]], progress=not args.no_progress,
                     parallel=args.ray, address=args.address, max_parallel=args.max_parallel)
     records = load_records(args.results)
+    if args.html:
+        return _write_site(records, args)
     for path in write_pages(render(records), args.out):
         print(f"wrote {path}")
     from .viz.profile import save_suite_profile  # the suite page's performance profiles
@@ -578,6 +580,25 @@ def cmd_leaderboard(args) -> int:
     if png is not None:
         print(f"wrote {png}")
     print(f"{len(records)} record(s) from {args.results}")
+    return 0
+
+
+def _write_site(records, args) -> int:
+    """``leaderboard --html DIR``: the static site (figures drawn from the records)."""
+    from .benchmark.site import INDEX, write_site
+    from .viz.profile import save_suite_profile
+    from .viz.site import save_record_figures
+
+    out = Path(args.html)
+    figures = save_record_figures(records, out / "figures")
+    rel = {f: {k: p.relative_to(out).as_posix() for k, p in kinds.items()}
+           for f, kinds in figures.items()}
+    save_suite_profile(records, out)
+    paths = write_site(records, out, args.results, rel,
+                       curves_dir=Path(args.out) / "curves")
+    n_fig = sum(len(k) for k in figures.values())
+    print(f"wrote {len(paths)} file(s) and {n_fig} figure(s) into {out} from {len(records)} "
+          f"record(s) of {args.results}; open {out / INDEX} in a browser")
     return 0
 
 
@@ -779,6 +800,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --rerun: only entries whose id, agent, label or record name "
                     "(e.g. Duffing-v0__mpc-ukf) contains it")
     sl.add_argument("--quick", action="store_true", help="with --rerun: quick protocol")
+    sl.add_argument("--html", metavar="DIR",
+                    help="write the static leaderboard site into DIR instead of the Markdown "
+                    "pages: sortable tables, each entry's figures and record, learning curves "
+                    "(curves from OUT/curves); open DIR/index.html, no server needed")
     sl.add_argument("--no-progress", action="store_true", help="no progress bars")
     _add_ray_options(sl, "--rerun", "entries")
     sl.set_defaults(func=cmd_leaderboard)

@@ -10,6 +10,7 @@ the axes, clear of the data.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,8 @@ from .._atomic import atomic_output
 from ..analysis.distortion import DistortionAnalysis, power_db
 from .style import COLORS, MARKERS, SAVE_DPI, new_figure, style_context
 
-__all__ = ["plot_distortion", "plot_distortion_comparison", "save_figure"]
+__all__ = ["plot_distortion", "plot_distortion_comparison", "plot_record_spectra",
+           "save_figure"]
 
 # Plotted range below the highest output line: exact zeros (floored at -3000 dB) and
 # round-off (~-300 dBc) would otherwise squash the interesting part of the plot.
@@ -148,6 +150,10 @@ def plot_distortion_comparison(before: DistortionAnalysis, after: DistortionAnal
     if len(titles) != 2:
         raise ValueError(f"titles must hold two strings, got {titles!r}")
     band = _default_band(before) if band is None else tuple(float(b) for b in band)
+    return _comparison(before, after, band, path, titles, suptitle, unit, score_band)
+
+
+def _comparison(before, after, band, path, titles, suptitle, unit, score_band) -> Figure:
     with style_context():
         fig, axes = new_figure(ncols=2, size="double", sharey=True)
         _draw(axes[0], before, band, titles[0], legend=False, unit=unit,
@@ -167,6 +173,78 @@ def plot_distortion_comparison(before: DistortionAnalysis, after: DistortionAnal
     if path is not None:
         save_figure(fig, path)
     return fig
+
+
+class _StoredLines:
+    """The per-line spectra of a result record, read like a :class:`DistortionAnalysis`.
+
+    ``record["spectra"][who]``: levels in dB back to powers, lines in ``(f_lo, f_hi]``.
+    """
+
+    def __init__(self, spectra: Mapping, who: str):
+        if not isinstance(spectra, Mapping):
+            raise ValueError(f"{who} spectra must be a mapping of line sets, got "
+                             f"{type(spectra).__name__}")
+        self._sets = {}
+        for kind in ("excited", "odd", "even"):
+            block = spectra.get(kind)
+            if not isinstance(block, Mapping):
+                raise ValueError(f"{who} spectra lack the {kind!r} line set")
+            cols = [np.asarray(block.get(k, []), dtype=float)
+                    for k in ("freq", "level_db", "noise_db")]
+            if len({c.shape for c in cols}) != 1 or cols[0].ndim != 1:
+                raise ValueError(f"{who} spectra: {kind} freq, level_db and noise_db must be "
+                                 "lists of one length")
+            self._sets[kind] = cols
+
+    def f_max(self) -> float | None:
+        """The highest stored line frequency [Hz] (None: no line)."""
+        f = np.concatenate([c[0] for c in self._sets.values()])
+        return float(f.max()) if f.size else None
+
+    def line_data(self, kind: str, band):
+        f, level_db, noise_db = self._sets[kind]
+        keep = (f > band[0]) & (f <= band[1])
+        return (np.flatnonzero(keep), f[keep], 10.0 ** (level_db[keep] / 10.0),
+                10.0 ** (noise_db[keep] / 10.0))
+
+
+def plot_record_spectra(record: Mapping, path=None, unit: str = "m",
+                        title: str | None = None) -> Figure | None:
+    """The before/after distortion spectra stored in a result record.
+
+    Drawn as :func:`plot_distortion_comparison` draws them from the analyses.
+
+    Parameters
+    ----------
+    record : dict
+        A result record (``fblin_gym.result``) whose ``spectra`` hold ``open_loop`` and
+        ``agent`` per-line levels [dB] (written by ``evaluate`` up to 1.5× the highest band
+        edge); its ``protocol.band`` is the scoring band marked on the plot.
+    path : str or os.PathLike, optional
+        If given, the figure is also written there with :func:`save_figure`.
+    unit : str
+        Output unit (the dB reference).
+    title : str, optional
+        Figure title.
+
+    Returns
+    -------
+    matplotlib.figure.Figure or None
+        None if the record stores no spectra of both (a robustness record, a run too short
+        for a distortion analysis).
+    """
+    spectra = record.get("spectra") or {}
+    if not isinstance(spectra, Mapping) or spectra.get("open_loop") is None \
+            or spectra.get("agent") is None:
+        return None
+    before = _StoredLines(spectra["open_loop"], "open_loop")
+    after = _StoredLines(spectra["agent"], "agent")
+    score_band = tuple(float(b) for b in record["protocol"]["band"])
+    f_hi = before.f_max() or score_band[1]
+    return _comparison(before, after, (0.0, f_hi), path,
+                       ("before: open loop", "after: agent"), title, unit, score_band)
+
 
 
 def save_figure(fig: Figure, path, dpi: float = SAVE_DPI) -> Path:
