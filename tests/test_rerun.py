@@ -13,7 +13,7 @@ from fblin_gym.agents import make_agent
 from fblin_gym.benchmark.protocol import evaluate, get_protocol
 from fblin_gym.envs import env_spec
 from fblin_gym.viz.rerun_log import (
-    FREQUENCY_TIMELINE,
+    SPECTRUM_SETS,
     TIME_TIMELINE,
     log_evaluation,
     open_viewer,
@@ -52,6 +52,18 @@ def _series(chunks, timeline):
     idx, val = np.concatenate(idx), np.concatenate(val)
     order = np.argsort(idx, kind="stable")
     return idx[order], val[order]
+
+
+def _bar_chart(chunks):
+    """Abscissa, values and widths of the static bar chart of one entity."""
+    for static, timelines, rb in chunks:
+        if static and "BarChart:values" in rb.schema.names:
+            assert timelines == []
+            freq, values = (np.asarray(rb.column(name)[0].as_py()[0]["buffer"], dtype=float)
+                            for name in ("BarChart:abscissa", "BarChart:values"))
+            widths = np.asarray(rb.column("BarChart:widths")[0].as_py(), dtype=float)
+            return freq, values, widths
+    raise AssertionError("no static bar chart")
 
 
 def _static_text(chunks):
@@ -94,12 +106,21 @@ def test_rrd_round_trip_entity_tree_and_whole_signals(ev, tmp_path):
     n_sine = ev.sine_rollout.n_steps
     assert _series(ents["/sine/agent/y_ref"], TIME_TIMELINE)[0].size == n_sine
 
-    # spectra: one point per odd detection line up to 1.5× the scoring band edge, in dB
+    # spectra: static bar charts (on no timeline: they draw whatever timeline is shown),
+    # one bar per odd detection line up to 1.5× the scoring band edge, in dB
     f_max = 1.5 * ev.record["summary"]["scoring"]["band"][1]
-    _, f, level, _ = ev.open_loop_analysis.line_data("odd", band=(0.0, f_max))
-    mhz, db = _series(ents["/spectra/open_loop/odd"], FREQUENCY_TIMELINE)
-    np.testing.assert_array_equal(mhz, np.rint(f * 1000).astype(np.int64))
+    _, f, level, noise = ev.open_loop_analysis.line_data("odd", band=(0.0, f_max))
+    freq, db, widths = _bar_chart(ents["/spectra/open_loop/odd"])
+    np.testing.assert_allclose(freq, f, rtol=1e-12)
     np.testing.assert_allclose(db, 10 * np.log10(level), rtol=1e-12)
+    np.testing.assert_allclose(widths, 0.9 * ev.open_loop_analysis.f_res, rtol=1e-6)
+    # the noise estimate at every line: at the odd lines the analysis' own noise
+    nf, ndb, _ = _bar_chart(ents["/spectra/open_loop/noise"])
+    at_odd = np.isin(np.round(nf, 9), np.round(f, 9))
+    assert at_odd.sum() == f.size
+    np.testing.assert_allclose(ndb[at_odd], 10 * np.log10(noise), rtol=1e-12)
+    for kind in SPECTRUM_SETS:
+        assert all(static for static, _, _ in ents[f"/spectra/agent/{kind}"])
     assert ev.record["env_id"] in _static_text(ents["/metadata/summary"])
     assert '"d_tot"' in _static_text(ents["/metadata/record"])
 

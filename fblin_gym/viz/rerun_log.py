@@ -17,14 +17,18 @@ Timelines
     and ``error = y_true − y_ref`` (outputs at ``t+1``) ``(t+1)·Δt``; the agent's filtered
     output ``y_filt[:, t]`` ``t·Δt``.  ``y_open_loop`` is open loop's true output on the
     same seed (the "before").
-``frequency_mHz`` (sequence, integer millihertz)
-    Spectral levels [dB re 1 m] of the distortion analysis at the excited, odd and even
-    detection lines and the noise estimate at every line, up to 1.5× the highest band
-    edge; open loop (before) and the agent (after).  A time-series view always plots
-    against the timeline selected in the time panel (rerun-io/rerun#6828), and rerun has
-    no float-valued non-time timeline, so the frequency axis is a sequence in mHz: select
-    ``frequency_mHz`` in the time panel to see the spectra (the blueprint opens on
-    ``time``).
+
+Spectra
+-------
+The distortion spectra are static bar charts (:class:`rerun.BarChart`, one per line set,
+frequency [Hz] as the abscissa): the levels [dB re 1 m] of the distortion analysis at the
+excited, odd and even detection lines and the noise estimate at every line (thinner, grey
+bars behind them), up to 1.5× the highest band edge; open loop (before) and the agent
+(after).  A bar hangs from 0 dB down to its level, so the bars' lower ends trace the
+spectrum.  Static data on no timeline draw as soon as the recording is opened, whatever
+timeline the time panel shows: a time-series view always plots against the selected
+timeline (rerun-io/rerun#8050), which would leave a spectrum on a frequency timeline empty
+until the reader switches to it.
 
 The blueprint puts one tab per realisation (inputs, outputs, tracking error), a sine-test
 tab, the two spectrum views and the run summary side by side.
@@ -53,12 +57,14 @@ from matplotlib.colors import to_rgb
 from ..analysis.distortion import power_db
 from .style import COLORS
 
-__all__ = ["FREQUENCY_TIMELINE", "TIME_TIMELINE", "build_blueprint", "log_evaluation",
+__all__ = ["SPECTRUM_SETS", "TIME_TIMELINE", "build_blueprint", "log_evaluation",
            "log_metadata", "log_signals", "log_sine", "log_spectra", "open_viewer"]
 
 TIME_TIMELINE = "time"
-FREQUENCY_TIMELINE = "frequency_mHz"
-_MHZ = 1000.0
+SPECTRUM_SETS = ("noise", "excited", "odd", "even")
+"""The line sets of a spectrum view, in drawing order (the noise behind the levels)."""
+# bar width as a share of the frequency resolution: the levels over the noise bars
+_BAR_WIDTH = {"noise": 0.45, "excited": 0.9, "odd": 0.9, "even": 0.9}
 # levels more than this far below the top line are clipped (exact zeros are floored at
 # -3000 dB by power_db), as in fblin_gym.viz.distortion
 _DB_RANGE = 350.0
@@ -82,13 +88,9 @@ _SIGNAL_STYLE = {
     "y_filt": ("ŷ (agent's filter)", "tab:cyan"),
     "error": ("y_true − y_ref", "tab:red"),
 }
-# line set → (legend, colour, marker, marker size)
-_SPECTRUM_STYLE = {
-    "excited": ("output (excited)", "goldenrod", "Circle", 3.0),
-    "odd": ("odd detection", COLORS["odd"], "Cross", 3.0),
-    "even": ("even detection", "dodgerblue", "Plus", 3.0),
-    "noise": ("noise", COLORS["noise"], "Circle", 1.5),
-}
+# line set → bar colour (the legend names the entity: excited, odd, even, noise)
+_SPECTRUM_COLOUR = {"excited": "goldenrod", "odd": COLORS["odd"], "even": "dodgerblue",
+                    "noise": COLORS["noise"]}
 _INPUTS = ("v", "u")
 _OUTPUTS = ("y_meas", "y_true", "y_ref", "y_open_loop", "y_filt")
 
@@ -191,7 +193,7 @@ def _spectrum_series(analysis, f_max: float) -> dict[str, tuple[np.ndarray, np.n
 
 
 def log_spectra(rec: rr.RecordingStream, ev, f_max: float) -> list[str]:
-    """``/spectra/{agent,open_loop}/{excited,odd,even,noise}`` on the frequency timeline.
+    """``/spectra/{agent,open_loop}/{excited,odd,even,noise}``: static bar charts.
 
     Parameters
     ----------
@@ -212,19 +214,16 @@ def log_spectra(rec: rr.RecordingStream, ev, f_max: float) -> list[str]:
             continue
         series = _spectrum_series(an, f_max)
         top = max(float(np.max(lv)) for _, lv in series.values() if lv.size)
-        for kind, (f, level) in series.items():
+        for kind in SPECTRUM_SETS:
+            f, level = series[kind]
             if f.size == 0:
                 continue
-            mhz = np.rint(f * _MHZ).astype(np.int64)
-            if np.unique(mhz).size != mhz.size:
-                raise ValueError(f"frequency resolution {an.f_res} Hz is below 1 mHz: lines "
-                                 "would share a frequency_mHz stamp")
-            path = f"/spectra/{who}/{kind}"
-            _send_series(rec, path, mhz, np.maximum(level, top - _DB_RANGE),
-                         FREQUENCY_TIMELINE, duration=False)
-            legend, colour, marker, size = _SPECTRUM_STYLE[kind]
-            rec.log(path, rr.SeriesPoints(names=legend, colors=_rgb(colour), markers=marker,
-                                          marker_sizes=size), static=True)
+            colour = _SPECTRUM_COLOUR[kind]
+            rec.log(f"/spectra/{who}/{kind}",
+                    rr.BarChart(np.maximum(level, top - _DB_RANGE), abscissa=f,
+                                widths=np.full(f.shape, _BAR_WIDTH[kind] * float(an.f_res)),
+                                color=_rgb(colour)),
+                    static=True)
         paths.append(f"/spectra/{who}")
     return paths
 
@@ -275,9 +274,9 @@ def build_blueprint(signal_paths: list[str], sine_paths: list[str],
     tabs = [_signal_views(p, f"realisation {p.rsplit('_', 1)[-1]}") for p in signal_paths]
     tabs += [_signal_views(p, f"sine test, {p.rsplit('/', 1)[-1].replace('_', ' ')}")
              for p in sine_paths]
-    right = [rrb.TimeSeriesView(
-        name=f"spectrum, {p.rsplit('/', 1)[-1].replace('_', ' ')} [dB] "
-             f"(timeline {FREQUENCY_TIMELINE})", origin=p,
+    right = [rrb.BarChartView(
+        name=f"spectrum, {p.rsplit('/', 1)[-1].replace('_', ' ')} [dB re 1 m] vs "
+             "frequency [Hz]", origin=p,
         plot_legend=rrb.PlotLegend(visible=True)) for p in spectra_paths]
     right.append(rrb.TextDocumentView(name="run summary", origin="/metadata/summary"))
     return rrb.Blueprint(
