@@ -96,6 +96,28 @@ def _relink(body: str, pages: set[str], local) -> str:
     return _LINK.sub(fix, body)
 
 
+_HEADING = re.compile(r"<h([1-6])>(.*?)</h\1>", re.S)
+
+
+def _heading_ids(body: str) -> str:
+    """Give headings the ids GitHub gives them, which the pages' links use.
+
+    ``## Columns`` → ``columns``; a repeated one gets ``-1``, ``-2``, ….
+    """
+    seen: dict[str, int] = {}
+
+    def add(m):
+        text = html.unescape(re.sub(r"<[^>]+>", "", m.group(2))).strip().lower()
+        slug = re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+        n = seen.get(slug, 0)
+        seen[slug] = n + 1
+        ident = slug if n == 0 else f"{slug}-{n}"
+        level = m.group(1)
+        return f'<h{level} id="{html.escape(ident, quote=True)}">{m.group(2)}</h{level}>'
+
+    return _HEADING.sub(add, body)
+
+
 def _slim_record(record: Mapping) -> str:
     return json.dumps({k: v for k, v in record.items() if k != "spectra"}, indent=1,
                       default=str, ensure_ascii=False)
@@ -116,7 +138,7 @@ def _entry_block(row, figures: Mapping[str, Mapping[str, str]]) -> str:
             out.append(f'<figure class="{html.escape(kind, quote=True)}"><img src="'
                        f'{html.escape(urllib.parse.quote(src), quote=True)}" alt="'
                        f'{html.escape(title, quote=True)}: {html.escape(fname, quote=True)}"'
-                       f' loading="lazy"><figcaption>{html.escape(title)}</figcaption>'
+                       f'><figcaption>{html.escape(title)}</figcaption>'
                        "</figure>")
         if not figs:
             out.append("<p>This record holds no spectra and no sine test to draw.</p>")
@@ -225,7 +247,7 @@ def site_pages(records: Mapping[str, Mapping], site_dir,
     for name, text in pages.items():
         text = curve_link(text, name, site_dir)
         body = markdown_to_html(text)
-        body = _relink(body, names, local)
+        body = _heading_ids(_relink(body, names, local))
         body = body.replace("<table>", '<table class="sortable">')
         body = _add_entries(body, by_page.get(name, []), figures)
         body = _add_pictures(body)

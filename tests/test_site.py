@@ -1,0 +1,184 @@
+"""The static leaderboard site (``fblin-gym leaderboard --html DIR``), in a real browser.
+
+The site is built once from a few committed records (a seed group, robustness records) by
+the CLI; the page checks run in headless Chromium (Debian's package, Selenium): every page
+loads with no console error, a table holds one row per entry, clicking a header sorts,
+pictures load and a screenshot is not blank.
+"""
+
+import html.parser
+import io
+import json
+import shutil
+import urllib.parse
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("markdown_it")
+pytest.importorskip("rliable")  # the suite page's aggregates
+
+from fblin_gym.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "leaderboards" / "results"
+RECORDS = {
+    "Duffing-v0": ["open-loop", "fl-physics", "fl-inverse", "mpc-ukf", "ppo-s0", "ppo-s1",
+                   "ppo-s2"],
+    "BeamPerturbed-v0": ["open-loop", "mpc-ukf"],
+}
+# entries (rows): the three PPO seeds share one row
+ROWS = {"Duffing-v0": ["open-loop", "fl-physics", "fl-inverse", "mpc-ukf", "ppo"],
+        "BeamPerturbed-v0": ["open-loop", "mpc-ukf"]}
+PAGES = ["index.html", "Duffing-v0.html", "BeamPerturbed-v0.html", "suite.html"]
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("site")
+    res = tmp / "results"
+    res.mkdir()
+    for env, labels in RECORDS.items():
+        for label in labels:
+            shutil.copy(RESULTS / f"{env}__{label}.json", res)
+    out = tmp / "html"
+    assert main(["leaderboard", "--results", str(res), "--out", str(ROOT / "leaderboards"),
+                 "--html", str(out)]) == 0
+    return out
+
+
+class _Refs(html.parser.HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.refs, self.ids = [], set()
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if "id" in a:
+            self.ids.add(a["id"])
+        for k in ("href", "src"):
+            if a.get(k):
+                self.refs.append((tag, a[k]))
+
+
+def _parse(path):
+    p = _Refs()
+    p.feed(path.read_text(encoding="utf-8"))
+    return p
+
+
+def test_site_is_self_contained_and_every_link_resolves(site):
+    for page in PAGES:
+        assert (site / page).is_file()
+    for env, labels in RECORDS.items():
+        for label in labels:  # records copied byte for byte
+            name = f"{env}__{label}.json"
+            assert (site / "results" / name).read_bytes() == (RESULTS / name).read_bytes()
+    n_links = 0
+    for page in site.glob("*.html"):
+        parsed = _parse(page)
+        for tag, ref in parsed.refs:
+            parts = urllib.parse.urlsplit(ref)
+            if ref.startswith("data:"):
+                continue
+            assert not parts.scheme and not parts.netloc, f"{page.name}: {tag} {ref} leaves"
+            if parts.path:
+                target = site / urllib.parse.unquote(parts.path)
+                assert target.exists(), f"{page.name}: {ref} does not exist"
+                n_links += 1
+            if parts.fragment and (not parts.path or parts.path.endswith(".html")):
+                ids = _parse(target).ids if parts.path else parsed.ids
+                assert parts.fragment in ids, f"{page.name}: no anchor for {ref}"
+    assert n_links > 50
+
+
+def test_tables_hold_the_records_figures(site):
+    # independent truth: the D_tot and score of mpc-ukf straight from its JSON record
+    rec = json.loads((RESULTS / "Duffing-v0__mpc-ukf.json").read_text())
+    text = (site / "Duffing-v0.html").read_text(encoding="utf-8")
+    d_tot = f"{rec['summary']['scoring']['d_tot']:.2f}"
+    row = text[text.index('href="#mpc-ukf-thesis"'):]
+    row = row[:row.index("</tr>")]
+    assert "<td" in row and d_tot in row
+    # every record with spectra has its spectra and sine-test figures on its task's page
+    for label in RECORDS["Duffing-v0"]:
+        for kind in ("spectra", "sine"):
+            src = f"figures/Duffing-v0__{label}.{kind}.png"
+            assert src in text and (site / src).stat().st_size > 5000
+    beam = (site / "BeamPerturbed-v0.html").read_text(encoding="utf-8")
+    assert "figures/BeamPerturbed-v0__mpc-ukf.plants.png" in beam
+
+
+def _console_errors(drv):
+    return [e for e in drv.get_log("browser") if e["level"] == "SEVERE"]
+
+
+def _column(drv, table, col):
+    return drv.execute_script(
+        "return Array.from(arguments[0].tBodies[0].rows, r => r.cells[arguments[1]]"
+        ".textContent.trim());", table, col)
+
+
+def _headers(drv, table):
+    return drv.execute_script(
+        "return Array.from(arguments[0].tHead.rows[0].cells, c => c.textContent.trim());",
+        table)
+
+
+def _number(cell):
+    return float(cell.split()[0].lstrip("="))
+
+
+def test_pages_load_sort_and_draw_in_chromium(site, chromium):
+    from selenium.webdriver.common.by import By
+
+    drv = chromium
+    drv.get_log("browser")  # drop anything before the first page
+    for page in PAGES:
+        drv.get((site / page).as_uri())
+        assert drv.title, page
+        assert drv.find_elements(By.CSS_SELECTOR, "table.sortable"), page
+        # every picture loaded (a broken one has naturalWidth 0)
+        broken = drv.execute_script(
+            "return Array.from(document.images).filter(i => !(i.complete && i.naturalWidth"
+            " > 0)).map(i => i.getAttribute('src'));")
+        assert broken == [], (page, broken)
+        assert _console_errors(drv) == [], page
+
+    # one row per entry: the first table of each task page lists its entries
+    for env, labels in ROWS.items():
+        drv.get((site / f"{env}.html").as_uri())
+        table = drv.find_elements(By.CSS_SELECTOR, "table.sortable")[0]
+        col = _headers(drv, table).index("agent")
+        assert sorted(_column(drv, table, col)) == sorted(labels)
+
+    # sorting: by the agent label (text), then by D_tot (numbers), both ways
+    drv.get((site / "Duffing-v0.html").as_uri())
+    table = drv.find_elements(By.CSS_SELECTOR, "table.sortable")[0]
+    head = _headers(drv, table)
+    ths = table.find_elements(By.CSS_SELECTOR, "thead th")
+    col = head.index("agent")
+    before = _column(drv, table, col)
+    ths[col].click()
+    after = _column(drv, table, col)
+    assert after == sorted(before) and after != before  # the ranked order is not alphabetic
+    assert ths[col].get_attribute("aria-sort") == "ascending"
+    ths[col].click()
+    assert _column(drv, table, col) == sorted(before, reverse=True)
+    d = head.index("D_tot [dBc]")
+    ths[d].click()
+    vals = [_number(c) for c in _column(drv, table, d)]
+    assert vals == sorted(vals) and len(vals) == len(ROWS["Duffing-v0"])
+    ths[d].click()
+    assert [_number(c) for c in _column(drv, table, d)] == sorted(vals, reverse=True)
+    assert _console_errors(drv) == []
+
+    # a screenshot of an entry's figures is not blank
+    drv.get((site / "Duffing-v0.html").as_uri() + "#mpc-ukf-thesis")
+    from matplotlib.image import imread
+
+    img = imread(io.BytesIO(drv.get_screenshot_as_png()), format="png")[..., :3]
+    ink = (img.mean(axis=2) < 0.8).mean()  # share of non-background pixels
+    assert img.std() > 0.1 and 0.02 < ink < 0.9
+    assert np.unique((img * 255).astype(np.uint8).reshape(-1, 3), axis=0).shape[0] > 50
