@@ -182,3 +182,25 @@ def test_pages_load_sort_and_draw_in_chromium(site, chromium):
     ink = (img.mean(axis=2) < 0.8).mean()  # share of non-background pixels
     assert img.std() > 0.1 and 0.02 < ink < 0.9
     assert np.unique((img * 255).astype(np.uint8).reshape(-1, 3), axis=0).shape[0] > 50
+
+
+def test_record_spectra_plot_shows_the_stored_levels():
+    from fblin_gym.viz.distortion import plot_record_spectra
+    from fblin_gym.viz.site import plot_record_sine
+
+    rec = json.loads((RESULTS / "Duffing-v0__mpc-ukf.json").read_text())
+    fig = plot_record_spectra(rec)
+    before, after = fig.axes[:2]
+    for ax, who in ((before, "open_loop"), (after, "agent")):
+        lines = {ln.get_label(): ln for ln in ax.get_lines()}
+        for kind, label in (("odd", "odd detection"), ("excited", "output (excited)")):
+            stored = rec["spectra"][who][kind]
+            np.testing.assert_allclose(lines[label].get_xdata(), stored["freq"])
+            np.testing.assert_allclose(lines[label].get_ydata(), stored["level_db"],
+                                       atol=1e-9)
+    # the scoring band's edge is marked
+    assert any(ln.get_label().startswith("scoring band edge (14 Hz)")
+               for ln in before.get_lines())
+    assert plot_record_sine(rec) is not None
+    robust = json.loads((RESULTS / "BeamPerturbed-v0__mpc-ukf.json").read_text())
+    assert plot_record_spectra(robust) is None and plot_record_sine(robust) is None
