@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from baselines.mpc_ukf import load_model_arg, observer_noise
 from fblin_gym._validate import as_float
 from fblin_gym.control import (
     JointUKF,
@@ -35,6 +34,8 @@ from fblin_gym.control import (
 )
 from fblin_gym.envs import TaskSpec
 from fblin_gym.ident import PNLSSModel
+
+from .mpc_ukf import load_model_arg, observer_noise
 
 __all__ = ["MPCUKFRobustAgent", "make_mpc_ukf_robust", "robust_noise"]
 

@@ -31,12 +31,12 @@ import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 import fblin_gym
-from baselines.mpc_ukf import MPCUKFAgent, load_model_arg
 from fblin_gym.agents import make_agent
 from fblin_gym.benchmark.protocol import evaluate
 from fblin_gym.benchmark.rollout import make_vec, rollout
 from fblin_gym.benchmark.warmup import warm_up
 from fblin_gym.control import ukf_noise
+from fblin_gym_baselines.mpc_ukf import MPCUKFAgent, load_model_arg
 
 ENV = "fblin_gym/Duffing-v0"
 ROOT = Path(__file__).resolve().parents[1]

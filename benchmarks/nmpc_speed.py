@@ -24,11 +24,11 @@ import gymnasium as gym
 import numpy as np
 
 import fblin_gym  # noqa: F401  (registers the environments)
-from baselines.mpc_ukf import exact_zoh_model, make_mpc_ukf, make_oracle
-from baselines.nmpc import make_nmpc, make_nmpc_oracle
 from fblin_gym import env_spec
 from fblin_gym.control import LinearisingMPC
 from fblin_gym.control.nmpc import NonlinearMPC
+from fblin_gym_baselines.mpc_ukf import exact_zoh_model, make_mpc_ukf, make_oracle
+from fblin_gym_baselines.nmpc import make_nmpc, make_nmpc_oracle
 
 
 def per_step(make, env_id, n_steps):

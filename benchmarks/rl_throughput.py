@@ -30,10 +30,10 @@ import time
 import numpy as np
 import torch
 
-from baselines.rl import train_ppo, train_sac
-from baselines.rl.config import parse_args, train_seed
-from baselines.rl.train_env import make_train_env
-from baselines.rl.training import zero_init_policy
+from fblin_gym_baselines.rl import train_ppo, train_sac
+from fblin_gym_baselines.rl.config import parse_args, train_seed
+from fblin_gym_baselines.rl.train_env import make_train_env
+from fblin_gym_baselines.rl.training import zero_init_policy
 
 SETUPS = {"residual-v": [], "residual-mpc-ukf+ukf": ["--base-agent", "mpc-ukf",
                                                       "--observer", "ukf"]}

@@ -65,8 +65,8 @@ def parallel_capacity(n: int = 2) -> float:
 
 def _import_cell_modules(_):
     t0 = time.perf_counter()
-    import baselines.fl_agents  # noqa: F401
     import fblin_gym.benchmark.protocol  # noqa: F401
+    import fblin_gym_baselines.fl_agents  # noqa: F401
 
     return time.perf_counter() - t0
 

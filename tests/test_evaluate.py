@@ -231,9 +231,12 @@ def test_agent_registry_register_build_and_entry_points(monkeypatch, tmp_path):
     assert all(spec.plant_params["kc"] == 2e8 for spec, _, _ in built[1:])
     # gain 1 is the open loop: nothing suppressed
     assert rec["summary"]["scoring"]["suppression_tot"] == pytest.approx(0.0, abs=1e-9)
-    # the reference baselines are entry points naming baselines.* factories
+    # the reference baselines are entry points of the registry of baselines/ (installed as
+    # fblin_gym_baselines), naming factories in the package the registry was imported as
     eps = {ep.name: ep.value for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
     for name in ("mpc-ukf", "mpc-oracle", "sb3", "fl-physics", "fl-physics-ukf", "fl-io",
                  "fl-inverse"):
         assert name in eps and name in agent_names()
-        assert get_agent(name).factory.startswith("baselines.")
+        package = eps[name].split(".registry:")[0]
+        assert package in ("baselines", "fblin_gym_baselines")
+        assert get_agent(name).factory.startswith(package + ".")

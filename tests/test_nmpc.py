@@ -263,7 +263,7 @@ def test_pyproject_extra_and_entry_points():
     from baselines import registry
 
     for name, attr in (("nmpc", "NMPC"), ("nmpc-oracle", "NMPC_ORACLE")):
-        assert eps[name] == f"baselines.registry:{attr}"
+        assert eps[name] == f"fblin_gym_baselines.registry:{attr}"  # baselines/
         entry = getattr(registry, attr)
         assert entry.name == name and entry in registry.ALL
         assert entry.factory.startswith("baselines.nmpc:")

@@ -26,9 +26,10 @@ __all__ = ["ObsNormaliser", "build_observer", "observer_factory"]
 
 def _observer_ukf(spec, n_envs: int, model: str):
     """The UKF of the ``ukf`` observer: the fl-physics-ukf filter (or the task's model)."""
-    from baselines.fl_agents import assumed_plant, zoh_model
-    from baselines.mpc_ukf import load_model_arg, observer_noise
     from fblin_gym.control import UKF, ukf_noise
+
+    from ..fl_agents import assumed_plant, zoh_model
+    from ..mpc_ukf import load_model_arg, observer_noise
 
     if model == "exact-zoh":
         m = zoh_model(assumed_plant(spec), spec.dt,
@@ -74,7 +75,7 @@ def build_observer(obs: dict | None, spec, n_envs: int):
         ukf = _observer_ukf(spec, n_envs, str(obs.get("model", "exact-zoh")))
         parts.append(UKFObserver(ukf, lay, n_envs, reference="ukf-err" in kinds))
     if "err" in kinds:  # the true state of an Ideal task, exact ZOH model of the plant
-        from baselines.fl_agents import assumed_plant, zoh_model
+        from ..fl_agents import assumed_plant, zoh_model
 
         m = zoh_model(assumed_plant(spec), spec.dt)
         parts.append(TrueStateErrors(lay, n_envs, m.A, m.C, spec.dt))

@@ -34,7 +34,7 @@ __all__ = ["main", "train_one"]
 
 
 def _script(algo: str):
-    from baselines.rl import train_ppo, train_sac, train_td3
+    from . import train_ppo, train_sac, train_td3
 
     scripts = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}
     if algo not in scripts:
@@ -44,7 +44,7 @@ def _script(algo: str):
 
 def run_dir(algo: str, argv: list[str], out_root: str) -> Path:
     """Artefact folder of one run: ``OUT_ROOT/{run name}`` (the one-run command's name)."""
-    from baselines.rl.config import parse_args, run_name
+    from .config import parse_args, run_name
 
     mod = _script(algo)
     args = parse_args(mod.Args, argv)

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from baselines.rl.config import CommonArgs, arg_field, parse_args
-from baselines.rl.training import train
+from .config import CommonArgs, arg_field, parse_args
+from .training import train
 
 
 @dataclass

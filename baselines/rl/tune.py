@@ -51,11 +51,12 @@ import sys
 import time
 from pathlib import Path
 
-from baselines.rl import train_ppo, train_sac, train_td3
-from baselines.rl.config import RUNS_DIR, parse_args
-from baselines.rl.training import train
 from fblin_gym._atomic import atomic_output
 from fblin_gym.benchmark.executor import run_tasks
+
+from . import train_ppo, train_sac, train_td3
+from .config import RUNS_DIR, parse_args
+from .training import train
 
 SCRIPTS = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}
 NETS = {"small": [64, 64], "medium": [128, 128], "large": [256, 256]}
