@@ -105,7 +105,8 @@ def identify_task(env, quick: bool = False, seed: int = 0, env_kwargs: dict | No
     model : PNLSSModel
         With ``meta["report"]`` (validation errors, the thesis' figures, timings).
     report : dict
-        :func:`fblin_gym.ident.identify`'s report, with ``timing["collect"]``.
+        :func:`fblin_gym.ident.identify`'s report, with ``timing["collect"]`` and the
+        plant's ``input_unit`` and ``output_unit`` (for the figures).
     spec : TaskSpec
     """
     from ..ident import identify
@@ -124,6 +125,8 @@ def identify_task(env, quick: bool = False, seed: int = 0, env_kwargs: dict | No
                           n_transient=proto.n_transient, max_nfev=proto.max_nfev,
                           progress=True if progress else None, meta=meta)
     rep["timing"]["collect"] = t_collect
+    # the figures' units (measured data carry none)
+    rep["input_unit"], rep["output_unit"] = spec.plant.input_unit, spec.plant.output_unit
     rep["timing"]["total"] += t_collect
     ref = dict(spec.reference)
     b1 = None

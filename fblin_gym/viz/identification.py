@@ -13,6 +13,13 @@ def _db(x):
     return 20 * np.log10(np.maximum(np.abs(x), 1e-300))
 
 
+def _units(report: dict) -> tuple[str | None, str | None]:
+    """``(frf, output)`` units of a report: known for a task's plant, not for user data."""
+    out, inp = report.get("output_unit"), report.get("input_unit")
+    frf = report.get("frf_unit") or (f"{out}/{inp}" if out and inp else None)
+    return frf, out
+
+
 def plot_bla(report: dict, title: str | None = None):
     """Nonparametric vs parametric BLA with the total and noise standard deviations.
 
@@ -20,8 +27,11 @@ def plot_bla(report: dict, title: str | None = None):
     ----------
     report : dict
         The report of :func:`fblin_gym.ident.identify` (``freqs``, ``G_bla``,
-        ``G_param``, ``sigma_total``, ``sigma_noise``).
+        ``G_param``, ``sigma_total``, ``sigma_noise``), and optionally the plant's
+        ``input_unit`` and ``output_unit`` (the magnitude is in dB re 1 output/input unit;
+        without them, as for measured data, in plain dB).
     title : str, optional
+        Drawn above the legend (the figure's title).
 
     Returns
     -------
@@ -40,11 +50,12 @@ def plot_bla(report: dict, title: str | None = None):
             label="noise std")
     ax.set_xscale("log")
     ax.set_xlabel("frequency [Hz]")
-    ax.set_ylabel(f"magnitude [dB re 1 {report.get('frf_unit', 'm/N')}]")
+    frf_unit, _ = _units(report)
+    ax.set_ylabel(f"magnitude [dB re 1 {frf_unit}]" if frf_unit else "magnitude [dB]")
     ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, fontsize="small",
               borderaxespad=0.2)
-    if title:
-        ax.set_title(title)
+    if title:  # above the legend, which sits above the axes
+        fig.suptitle(title)
     return fig
 
 
@@ -59,9 +70,9 @@ def plot_validation(report: dict, fs: float, title: str | None = None):
               label=f"BLA error ({report['err_bla_pct']:.2f} %)")
     ax_t.plot(t, y - y_nl, color=COLORS["odd"], lw=0.6,
               label=f"PNLSS error ({report['err_nl_pct']:.2f} %)")
-    unit = report.get("output_unit", "m")
+    _, unit = _units(report)
     ax_t.set_xlabel("time [s]")
-    ax_t.set_ylabel(f"output [{unit}]")
+    ax_t.set_ylabel(f"output [{unit}]" if unit else "output")
     ax_t.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), fontsize="small",
                 borderaxespad=0.2)
     N = y.size
@@ -71,7 +82,7 @@ def plot_validation(report: dict, fs: float, title: str | None = None):
         ax_f.plot(f[1:], _db(np.fft.rfft(sig)[1:] / N), ".", ms=1.5, color=col, label=lab)
     ax_f.set_xlim(0, min(fs / 2, 1.5 * float(np.max(report["freqs"]))))
     ax_f.set_xlabel("frequency [Hz]")
-    ax_f.set_ylabel(f"level [dB re 1 {unit}]")
+    ax_f.set_ylabel(f"level [dB re 1 {unit}]" if unit else "level [dB]")
     ax_f.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, fontsize="small",
                 borderaxespad=0.2)
     if title:

@@ -31,6 +31,35 @@ def _axis_label(column: str) -> str:
     return m.axis_label + (" (scoring band)" if m.path.startswith("summary.scoring.") else "")
 
 
+# the unit of a task keyword that is not a plant parameter, from the plant's input and
+# output units ("in", "out") or fixed; counts and seeds have none
+_KEYWORD_UNITS = {"dt": "s", "noise_std": "out", "y_max": "out", "y_scale": "out",
+                  "u_max": "in", "rms": "in", "sine_amplitude": "in", "fs_outer": "Hz",
+                  "f_max": "Hz", "sine_frequency": "Hz"}
+
+
+def _keyword_unit(env_id: str, key: str) -> str | None:
+    """Unit of the environment keyword ``key`` of the task ``env_id`` (None: unknown)."""
+    from ..envs import env_spec
+
+    try:
+        spec = env_spec(env_id)
+    except (ValueError, KeyError, TypeError):
+        return None
+    if spec.family is not None and key in spec.family.params:
+        return spec.family.units.get(key)
+    unit = _KEYWORD_UNITS.get(key)
+    return {"in": spec.plant.input_unit, "out": spec.plant.output_unit}.get(unit, unit)
+
+
+def _x_label(xkey: str | None, env_ids: list[str]) -> str:
+    """``keyword [unit]`` when the tasks of the sweep agree on the keyword's unit."""
+    if xkey is None:
+        return "agent"
+    units = {_keyword_unit(e, xkey) for e in env_ids}
+    return f"{xkey} [{units.pop()}]" if len(units) == 1 and None not in units else xkey
+
+
 def _is_num(v) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
@@ -126,7 +155,7 @@ def plot_sweep(rows: list[dict], grid_keys: list[str], value: str = "d_tot_db",
             for i, (key, rs) in enumerate(series.items()):
                 _plot_series(ax, i, key, rs, xpos, value, reference)
             _x_scale(ax, rows, xkey, numeric, cats)
-            ax.set_xlabel(xkey if xkey else "agent")
+            ax.set_xlabel(_x_label(xkey, [env]))
             ax.set_title(env)
             if not ok:
                 ax.text(0.5, 0.5, "no finished cell", transform=ax.transAxes, ha="center")
