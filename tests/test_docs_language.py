@@ -11,7 +11,8 @@ DOCS = sorted([ROOT / "README.md", *(ROOT / "docs").glob("*.md"),
 # phrases about the tracker, the people or the sittings behind the work
 BANNED = re.compile(r"\b(the|this|that) issue\b|\bissue #?\d+|\banother developer\b|"
                     r"\bwhat was asked\b|\b(over|in) two sessions\b|\bthe lead\b|\bSPEC\.md\b|"
-                    r"\bshared/", re.IGNORECASE)
+                    r"\bshared/|\bsessions?\b|\btuning job\b|\b(\d+|two)-minute target\b|"
+                    r"\bdB asked\b|\bnot yet committed\b", re.IGNORECASE)
 
 
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
