@@ -1,9 +1,12 @@
-"""Regenerate every leaderboard record (the same as ``fblin-gym leaderboard --rerun``).
+"""Re-evaluate every leaderboard entry (the records of ``fblin-gym leaderboard --rerun``).
 
 Usage::
 
-    python -m baselines.run_all [--quick] [--only SUBSTRING] [--results DIR] [--list]
-                                [--ray [--address ADDR] [--max-parallel N]]
+    python -m baselines.run_all [--quick] [--only SUBSTRING] [--results DIR | --update]
+                                [--list] [--ray [--address ADDR] [--max-parallel N]]
+
+The records go to ``runs/leaderboard/results/`` (``--results DIR`` elsewhere); ``--update``
+writes them into ``leaderboards/results/``, replacing the committed records.
 
 The entries are ``leaderboards/entries.json`` (data, not code: documented in
 :mod:`fblin_gym.benchmark.entries`); every entry is evaluated with the thesis protocol
@@ -20,10 +23,11 @@ from pathlib import Path
 
 from fblin_gym.benchmark.entries import load_entries, run_entries, skip_reason
 
-__all__ = ["ENTRIES_FILE", "REPO", "RESULTS_DIR", "main"]
+__all__ = ["ENTRIES_FILE", "REPO", "RERUN_DIR", "RESULTS_DIR", "main"]
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS_DIR = REPO / "leaderboards" / "results"
+RERUN_DIR = REPO / "runs" / "leaderboard" / "results"
 ENTRIES_FILE = REPO / "leaderboards" / "entries.json"
 
 
@@ -33,7 +37,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="quick protocol (…__quick.json)")
     p.add_argument("--only", metavar="SUBSTRING",
                    help="only entries whose env id, agent or label contains SUBSTRING")
-    p.add_argument("--results", default=str(RESULTS_DIR), help="records folder")
+    p.add_argument("--results", help=f"records folder (default: {RERUN_DIR.relative_to(REPO)})")
+    p.add_argument("--update", action="store_true",
+                   help=f"write into {RESULTS_DIR.relative_to(REPO)}, replacing the committed "
+                        "records")
     p.add_argument("--entries", default=str(ENTRIES_FILE), help="entries file")
     p.add_argument("--seed", type=int, default=0, help="protocol base seed")
     p.add_argument("--progress", action="store_true", help="progress bars")
@@ -47,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if (args.address or args.max_parallel is not None) and not args.ray:
         p.error("--address and --max-parallel need --ray")
+    if args.update and args.results:
+        p.error("--update writes into the committed records' folder; it takes no --results")
+    results = RESULTS_DIR if args.update else Path(args.results or RERUN_DIR)
     try:
         entries = load_entries(args.entries)
         if args.list:
@@ -58,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
 
             if not ray_available():
                 raise ValueError(f"--ray needs Ray: {RAY_INSTALL_HINT}")
-        run_entries(entries, args.results, quick=args.quick, only=args.only, seed=args.seed,
+        run_entries(entries, results, quick=args.quick, only=args.only, seed=args.seed,
                     progress=args.progress, root=REPO,
                     command=["python", "-m", "baselines.run_all", *(argv or sys.argv[1:])],
                     parallel=args.ray, address=args.address, max_parallel=args.max_parallel)

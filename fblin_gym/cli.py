@@ -240,8 +240,11 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
                             **({"seed": args.seed} if args.seed is not None else {}))
     out = args.out or default_run_dir("evaluate", spec.env_id, args.agent,
                                       _settings(spec_o, args.agent, config, model_path, proto))
-    out_path, is_file = prepare_output(out, force=args.force)
     rerun = _check_rerun_path(getattr(args, "rerun", None))
+    # --rerun on a configuration already evaluated: log it, keep the record (same seeds)
+    keep = rerun is not None and not args.force and not getattr(args, "robustness", False) \
+        and _holds_record(out)
+    out_path, is_file = prepare_output(out, force=args.force or keep)
     if rerun is not None and args.rerun_stride < 1:
         raise UserError(f"--rerun-stride must be an integer >= 1, got {args.rerun_stride}")
     if getattr(args, "robustness", False) and spec_o.robustness is None:
@@ -269,6 +272,8 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
     rec = ev.record
     if analyse_only and ev.agent_analysis is not None:
         rec["analysis"] = ev.agent_analysis.to_dict()
+    if keep:
+        return _log_only(ev, rec, rerun, args, out_path if is_file else out_path / "record.json")
     run = RunOutput(out_path, is_file, force=args.force)
     try:
         if not args.no_plots:
@@ -291,6 +296,25 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
     print(f"record: {record_path}")
     for a in rec["artefacts"].values():
         print(f"plot:   {record_path.parent / a['file']}")
+    return 0
+
+
+def _holds_record(out) -> bool:
+    """Whether ``--out`` already holds a result record (a run folder's or a .json file)."""
+    p = Path(out)
+    return (p / "record.json").is_file() if p.suffix.lower() != ".json" else p.is_file()
+
+
+def _log_only(ev, rec, rerun: Path, args, record_path: Path) -> int:
+    """``evaluate --rerun`` where the record exists: the rerun recording only."""
+    from .benchmark.results import format_record
+    from .viz.rerun_log import log_evaluation
+
+    print(format_record(rec))
+    log_evaluation(ev, rerun, spawn=args.spawn, stride=args.rerun_stride)
+    print(f"rerun recording: {rerun}")
+    print(f"record: {record_path} (kept: it holds this configuration's result; --force "
+          "replaces it)")
     return 0
 
 
@@ -549,8 +573,13 @@ def cmd_compile(args) -> int:
 
     t0 = time.perf_counter()
     times = compile_all(workers=args.workers, progress=not args.no_progress)
+    short = {j: s for j, s in times.items() if s is not None and s < 1.0}
     for job, sec in times.items():
-        print(f"  {job.split(':', 1)[1]:44s} {sec:6.1f} s")
+        if sec is not None and job not in short:
+            print(f"  {job.split(':', 1)[1]:52s} {sec:6.1f} s")
+    skipped = sum(s is None for s in times.values())
+    print(f"  {len(short)} more job(s) under 1 s each (their kernels were cached by the others)"
+          + (f"; {skipped} skipped (the agent does not run on that task)" if skipped else ""))
     print(f"kernels compiled and cached in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -563,22 +592,72 @@ def cmd_leaderboard(args) -> int:
     from .benchmark.leaderboard import load_records, render, write_pages
 
     _check_ray_options(args, args.rerun, "--rerun")
+    if args.update and not args.rerun:
+        raise UserError("--update replaces the committed records with re-evaluated ones: it "
+                        "needs --rerun")
+    results, out = _leaderboard_folders(args)
+    written = []
     if args.rerun:
         from .benchmark.entries import load_entries, run_entries
         entries = load_entries(args.entries)
-        run_entries(entries, results=args.results, quick=args.quick, only=args.only,
-                    command=["fblin-gym", *sys.argv[1:]], progress=not args.no_progress,
-                    parallel=args.ray, address=args.address, max_parallel=args.max_parallel)
-    records = load_records(args.results)
-    for path in write_pages(render(records), args.out):
+        written = run_entries(entries, results=results, quick=args.quick, only=args.only,
+                              command=["fblin-gym", *sys.argv[1:]],
+                              progress=not args.no_progress, parallel=args.ray,
+                              address=args.address, max_parallel=args.max_parallel)
+    records = load_records(results)
+    for path in write_pages(render(records), out):
         print(f"wrote {path}")
     from .viz.profile import save_suite_profile  # the suite page's performance profiles
 
-    png = save_suite_profile(records, args.out)
+    png = save_suite_profile(records, out)
     if png is not None:
         print(f"wrote {png}")
-    print(f"{len(records)} record(s) from {args.results}")
+    print(f"{len(records)} record(s) from {results}")
+    if written and not args.update:
+        return _compare_with_committed(written, args.quick)
     return 0
+
+
+COMMITTED_RESULTS = Path("leaderboards/results")
+"""The committed records (``leaderboard --rerun --update`` replaces them)."""
+RERUN_DIR = Path("runs/leaderboard")
+"""Where ``leaderboard --rerun`` writes its records (``results/``) and pages."""
+
+
+def _leaderboard_folders(args) -> tuple[Path, Path]:
+    """``(records, pages)`` folders: the committed ones, or ``runs/`` for a plain rerun."""
+    into_runs = args.rerun and not args.update
+    results = Path(args.results) if args.results else (
+        RERUN_DIR / "results" if into_runs else COMMITTED_RESULTS)
+    out = Path(args.out) if args.out else (RERUN_DIR if into_runs else Path("leaderboards"))
+    return results, out
+
+
+def _compare_with_committed(written, quick: bool) -> int:
+    """Compare re-evaluated records with the committed ones (1 if any figure differs)."""
+    from .benchmark.leaderboard import compare_quick_check, quick_check_values
+    from .benchmark.results import read_json
+
+    differ = 0
+    print(f"against the committed records in {COMMITTED_RESULTS}/:")
+    for path in written:
+        name = path.name.removesuffix("__quick.json") + ".json" if quick else path.name
+        committed = COMMITTED_RESULTS / name
+        if not committed.is_file():
+            print(f"  {path.name}: no committed record {name}")
+            continue
+        old = read_json(committed)
+        # a quick rerun reproduces the committed record's stored quick check
+        expected = (old.get("quick_check") or {}).get("values") if quick else \
+            quick_check_values(old)
+        bad = compare_quick_check(expected or {}, read_json(path))
+        differ += bool(bad)
+        print(f"  {path.name}: " + ("reproduces " + name if not bad else
+                                    "differs from " + name + ": " + "; ".join(bad)))
+    if differ:
+        print(f"{differ} record(s) differ; `fblin-gym leaderboard --rerun --update` (same "
+              "options) replaces the committed ones", file=sys.stderr)
+    return 1 if differ else 0
 
 
 # -- sweep -----------------------------------------------------------------------------------
@@ -766,15 +845,23 @@ def build_parser() -> argparse.ArgumentParser:
                         help="render the leaderboards from result records",
                         description="Render leaderboards/*.md from the result records; with "
                                     "--rerun, first re-evaluate every leaderboard entry "
-                                    "(leaderboards/entries.json).")
-    sl.add_argument("--results", default="leaderboards/results",
-                    help="folder of the result records (default: leaderboards/results)")
-    sl.add_argument("--out", default="leaderboards",
-                    help="folder the pages are written to (default: leaderboards)")
+                                    "(leaderboards/entries.json) into runs/leaderboard/, "
+                                    "render the pages there and compare the records with "
+                                    "the committed ones; --rerun --update replaces the "
+                                    "committed records and pages instead.")
+    sl.add_argument("--results",
+                    help="folder of the result records (default: leaderboards/results; with "
+                         "--rerun and without --update: runs/leaderboard/results)")
+    sl.add_argument("--out",
+                    help="folder the pages are written to (default: leaderboards; with "
+                         "--rerun and without --update: runs/leaderboard)")
     sl.add_argument("--entries", default="leaderboards/entries.json",
                     help="the list of leaderboard entries (default: leaderboards/entries.json)")
     sl.add_argument("--rerun", action="store_true",
                     help="re-evaluate every entry first (thesis protocol, minutes each)")
+    sl.add_argument("--update", action="store_true",
+                    help="with --rerun: write the records into leaderboards/results and the "
+                         "pages into leaderboards/, replacing the committed ones")
     sl.add_argument("--only", metavar="SUBSTRING",
                     help="with --rerun: only entries whose id, agent, label or record name "
                     "(e.g. Duffing-v0__mpc-ukf) contains it")

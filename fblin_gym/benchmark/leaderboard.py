@@ -923,15 +923,20 @@ _PRODUCED_DOC = [
     "[`entries.json`](entries.json) lists the leaderboard entries (environment, agent, "
     "configuration, model, environment overrides, label); `fblin-gym leaderboard --rerun` "
     "evaluates each with the thesis protocol (`fblin_gym.benchmark.protocol.evaluate`), "
-    "writing `results/<env>__<label>.json` atomically, then renders these pages:",
-    "", "```sh", "fblin-gym leaderboard --rerun        # all entries, then the pages",
-    "fblin-gym leaderboard --rerun --only mpc-ukf", "fblin-gym leaderboard                "
-    "# the pages only", "```", "",
-    "(`--quick` writes `<env>__<label>__quick.json` with the quick protocol instead, shown "
-    "in separate tables.) Entries whose agent is not registered or whose model file is "
-    "missing are skipped with a note. Each record also stores a `quick_check`: the "
-    "quick-protocol result of the same agent and seed, which the test suite re-evaluates "
-    "to check that committed records are reproduced.", ""]
+    "writing `runs/leaderboard/results/<env>__<label>.json` atomically, renders the pages "
+    "from them in `runs/leaderboard/`, and compares each record with the committed one in "
+    "`results/` (exit status 1 if a figure differs). `--update` writes the records into "
+    "`results/` and the pages here instead, replacing the committed ones:",
+    "", "```sh", "fblin-gym leaderboard --rerun --only mpc-ukf      # check against results/",
+    "fblin-gym leaderboard --rerun --only mpc-ukf --update   # replace the committed records",
+    "fblin-gym leaderboard --rerun --update                  # all entries, then the pages",
+    "fblin-gym leaderboard                                   # the pages only", "```", "",
+    "(`--quick` writes `<env>__<label>__quick.json` with the quick protocol instead, "
+    "compared with the committed record's quick check, and shown in separate tables.) "
+    "Entries whose agent is not registered or whose model file is missing are skipped with "
+    "a note. Each record also stores a `quick_check`: the quick-protocol result of the same "
+    "agent and seed, which the test suite re-evaluates to check that committed records are "
+    "reproduced.", ""]
 
 
 def _submission_doc() -> list[str]:
@@ -966,7 +971,7 @@ def _submission_doc() -> list[str]:
         "[--config KEY=VALUE ...]",
         "   ```", "",
         "4. **Add an entry** to [`entries.json`](entries.json), run `fblin-gym leaderboard "
-        "--rerun --only LABEL`, and open a pull request with the record in "
+        "--rerun --only LABEL --update`, and open a pull request with the record in "
         "`leaderboards/results/` and the re-rendered pages (the tests check both).", "",
         "**What a record must contain** (JSON, format `fblin_gym.result` version "
         f"{RESULT_FORMAT['version']}, written by `evaluate`; `--rerun` adds `agent.label`, "
