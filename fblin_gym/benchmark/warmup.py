@@ -6,10 +6,12 @@ loop re-optimises the filter and the controller it calls), later runs load them 
 under a second.  Two helpers keep that from looking like a hang or slowing the main job:
 
 * :func:`warm_up` runs a one-sample-period rollout of the same agent on the same task
-  before a protocol, so the progress bars that follow count real work; if it takes more
-  than a second it prints ``compiling kernels (first run only) …`` while it runs.
-* :func:`compile_all` (``fblin-gym compile``) compiles the kernels of the benchmark tasks
-  and reference agents once, split over worker processes, e.g. right after installation.
+  before a protocol, so the progress bars that follow count real work; if it compiles a
+  kernel and takes more than a second, it prints ``compiling kernels (first run only) …``
+  while it runs (loading cached kernels prints nothing, however long it takes).
+* :func:`compile_all` (``fblin-gym compile``) compiles the kernels of every task with every
+  reference agent once, split over worker processes, e.g. right after installation; after
+  it, no command on a registered task prints that note.
 """
 
 from __future__ import annotations
@@ -20,33 +22,64 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 
-__all__ = ["compile_all", "warm_up"]
+__all__ = ["REFERENCE_AGENTS", "compile_all", "default_jobs", "warm_up"]
 
 _NOTE = "compiling kernels (first run only; they are cached on disk afterwards) …"
 
 
 class _Notice:
-    """Print a note if the block takes longer than ``delay`` seconds (from a timer thread)."""
+    """Print a note if the block compiles a kernel and takes longer than ``delay`` seconds.
+
+    numba reports every compilation (not a load from its cache) as a ``numba:compile``
+    event; a watcher thread prints the note once the block has run ``delay`` seconds and
+    one has started, so a slow load of cached kernels on a busy machine prints nothing.
+    """
 
     def __init__(self, text: str, delay: float = 1.0, stream=None):
         self.text, self.delay = text, delay
         self.stream = stream if stream is not None else sys.stderr
         self.printed = False
-        self._timer = None
+        self.compiles = 0
+        self._stop = threading.Event()
 
     def _show(self):
         self.printed = True
         print(self.text, file=self.stream, flush=True)
 
+    def _watch(self):
+        if self._stop.wait(self.delay):
+            return
+        while not self._stop.is_set():
+            if self.compiles:
+                self._show()
+                return
+            self._stop.wait(0.05)
+
     def __enter__(self):
+        from numba.core import event
+
+        notice = self
+
+        class _Compiles(event.Listener):
+            def on_start(self, ev):
+                notice.compiles += 1
+
+            def on_end(self, ev):
+                pass
+
+        self._listener = _Compiles()
+        event.register("numba:compile", self._listener)
         self.t0 = time.perf_counter()
-        self._timer = threading.Timer(self.delay, self._show)
-        self._timer.daemon = True
-        self._timer.start()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
         return self
 
     def __exit__(self, *exc):
-        self._timer.cancel()
+        from numba.core import event
+
+        self._stop.set()
+        self._thread.join()
+        event.unregister("numba:compile", self._listener)
         self.seconds = time.perf_counter() - self.t0
         if self.printed:
             print(f"kernels ready ({self.seconds:.0f} s)", file=self.stream, flush=True)
@@ -91,7 +124,12 @@ class _Null:
 
 # -- fblin-gym compile ---------------------------------------------------------------------
 
-def _job(job: str) -> tuple[str, float]:
+def _job(job: str) -> tuple[str, float | None]:
+    """Run one compile job; ``(job, seconds)``.
+
+    Seconds are ``None`` if the agent refuses the task (its factory's ``ValueError``:
+    nothing of it runs there, so there is nothing to compile).
+    """
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     t0 = time.perf_counter()
     from ..agents import make_agent
@@ -100,7 +138,12 @@ def _job(job: str) -> tuple[str, float]:
     kind, _, arg = job.partition(":")
     if kind == "agent":
         env_id, agent = arg.split("|")
-        warm_up(lambda s, n: make_agent(agent, s, n), env_spec(env_id), notice=False)
+        spec = env_spec(env_id)
+        try:
+            make_agent(agent, spec, 1)
+        except ValueError:
+            return job, None
+        warm_up(lambda s, n: make_agent(agent, s, n), spec, notice=False)
     elif kind == "ident":
         from .identification import identify_task
 
@@ -110,20 +153,50 @@ def _job(job: str) -> tuple[str, float]:
     return job, time.perf_counter() - t0
 
 
-DEFAULT_JOBS = ("agent:fblin_gym/Duffing-v0|mpc-ukf", "agent:fblin_gym/Beam-v0|mpc-ukf",
-                "agent:fblin_gym/DuffingIdeal-v0|mpc-oracle",
-                "agent:fblin_gym/Duffing-v0|fl-physics-ukf",
-                "ident:fblin_gym/Duffing-v0", "ident:fblin_gym/Beam-v0")
-"""What ``fblin-gym compile`` compiles: the reference agents on the benchmark tasks (with
-their environment kernels and the fused closed loops) and the identification kernels."""
+FIRST_JOBS = ("agent:fblin_gym/Duffing-v0|mpc-ukf", "agent:fblin_gym/Beam-v0|mpc-ukf",
+              "agent:fblin_gym/DuffingIdeal-v0|mpc-oracle",
+              "agent:fblin_gym/Duffing-v0|fl-physics-ukf",
+              "ident:fblin_gym/Duffing-v0", "ident:fblin_gym/Beam-v0")
+"""The jobs that compile most kernels, mostly different ones (so two workers share little
+work): the thesis baseline on both plants, the oracle, the UKF law, identification."""
+
+REFERENCE_AGENTS = {"ideal": ("mpc-oracle", "fl-physics"),
+                    "realistic": ("mpc-ukf", "mpc-ukf-robust", "fl-physics-ukf", "fl-physics")}
+"""The agents ``fblin-gym compile`` compiles on every task (open loop with each), by
+whether the task observes the true state: those with compiled kernels (laws, observers,
+fused closed loops).  Learned agents (``sb3``) run their base law and observer through
+these kernels."""
 
 
-def compile_all(jobs=DEFAULT_JOBS, workers: int | None = None, progress: bool = True) -> dict:
+def default_jobs() -> tuple[str, ...]:
+    """What ``fblin-gym compile`` compiles: :data:`FIRST_JOBS`, then the rest.
+
+    The rest is every reference agent on every registered fblin_gym task (each plant type,
+    perturbed or not, noisy or not, with its default model).
+    Tasks of one plant type share most kernels; numba compiles each once (the first job
+    that needs it writes it to the cache, later ones load it), so the later jobs compile
+    only what is their own.
+    """
+    from ..envs import env_spec, registered_ids
+
+    jobs = list(FIRST_JOBS)
+    for env_id in (i for i in registered_ids() if i.startswith("fblin_gym/")):
+        spec = env_spec(env_id)
+        for agent in REFERENCE_AGENTS["ideal" if spec.ideal else "realistic"]:
+            job = f"agent:{env_id}|{agent}"
+            if job not in jobs:
+                jobs.append(job)
+    return tuple(jobs)
+
+
+def compile_all(jobs=None, workers: int | None = None, progress: bool = True) -> dict:
     """Compile the kernels of ``jobs`` in ``workers`` processes (default: all cores).
 
-    Returns ``{job: seconds}``.  Kernels are cached on disk by numba, so the processes
-    share their work with every later run.
+    ``jobs`` defaults to :func:`default_jobs`.  Returns ``{job: seconds}`` (``None``: the
+    agent does not run on that task).  Kernels are cached on disk by numba, so the
+    processes share their work with every later run.
     """
+    jobs = default_jobs() if jobs is None else tuple(jobs)
     workers = max(1, min(len(jobs), workers or os.cpu_count() or 1))
     out: dict = {}
     bar = None
