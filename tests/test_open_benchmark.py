@@ -303,17 +303,21 @@ def test_readme_worked_example_runs(tmp_path, monkeypatch):
     """The README's "Bring your own plant and data" commands, exactly as written."""
     text = (REPO / "README.md").read_text()
     block = text.split("<!-- byo:start -->")[1].split("<!-- byo:end -->")[0]
-    py = block.split("```python\n")[1].split("```")[0]
-    sh = block.split("```bash\n")[1].split("```")[0]
+    blocks = re.findall(r"```(bash|python)\n(.*?)```", block, re.DOTALL)
+    assert [k for k, _ in blocks] == ["bash", "python", "bash"]
     monkeypatch.chdir(tmp_path)
-    exec(compile(py, "README byo block", "exec"), {})
-    for line in sh.splitlines():
-        line = line.split("#")[0].strip()
-        if not line:
+    for kind, code in blocks:  # in the order given
+        if kind == "python":
+            exec(compile(code, "README byo block", "exec"), {})
             continue
-        argv = shlex.split(line)
-        assert argv[0] == "fblin-gym"
-        assert main([*argv[1:], "--no-progress", "--no-plots"]) == 0, line
+        for line in code.splitlines():
+            line = line.split("#")[0].strip()
+            if not line:
+                continue
+            argv = shlex.split(line)
+            assert argv[0] == "fblin-gym"
+            assert main([*argv[1:], "--no-progress", "--no-plots"]) == 0, line
+    assert not (tmp_path / "my_data.npz").exists()  # the data go under runs/
     two_mass = load_model(tmp_path / "runs/two_mass.json")
     assert two_mass.order == 4 and two_mass.meta["fit"]["err_nl_pct"] < 3.0
     (rec,) = (tmp_path / "runs").glob("TwoMass-v0_mpc-ukf_*/record.json")
