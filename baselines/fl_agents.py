@@ -35,7 +35,7 @@ circle it chatters at the Nyquist frequency up to the action bound, which the sa
 metrics barely see — read its ``effort_rms_ratio`` and ``n_clipped`` beside its errors.
 
 Configurations (``fblin-gym evaluate --agent NAME --config KEY=VALUE …``)
-------------------------------------------------------------------------
+-------------------------------------------------------------------------
 ``kq_scale``, ``kc_scale`` (fl-physics, fl-physics-ukf, fl-io; default 1)
     The agent's belief of the plant's quadratic and cubic stiffness, relative to the true
     ones.  The belief is used everywhere the agent uses physics: in the law *and* in the
