@@ -445,7 +445,7 @@ needs_v2_records = pytest.mark.skipif(
     _VERSIONS != {2},
     reason=f"the committed records in leaderboards/results/ are version "
            f"{sorted(map(str, _VERSIONS)) or 'none'}, not 2: regenerate them with "
-           "`fblin-gym leaderboard --rerun` (these tests run again once they are)")
+           "`fblin-gym leaderboard --rerun --update` (these tests run again once they are)")
 
 
 def _committed():
