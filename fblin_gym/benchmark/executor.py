@@ -20,26 +20,47 @@ leaderboard --rerun``, ``python -m baselines.run_all --ray``)::
   with ``NUMBA_NUM_THREADS=1``, ``OMP_NUM_THREADS=1`` (and the BLAS equivalents) and
   ``torch.set_num_threads(1)``, so N workers use N cores.
 
+* **Retries** (``retries``, default 2): a task whose worker process died (killed, out of
+  memory) or whose node was lost is run again by Ray, up to ``retries`` more times
+  (``max_retries``; ``retry_exceptions`` stays off, so an error raised by the task itself is
+  never retried).  Every outcome says how many times its task started
+  (:attr:`Outcome.attempts`).
+* **Same code everywhere**: before the first task, one probe per alive node reports the
+  fblin_gym version, git commit and a digest of the package's source
+  (:func:`code_identity`); a node that differs from the driver is refused with
+  :class:`ClusterError` unless ``allow_mixed``.  ``runtime_env`` (Ray's ``working_dir``,
+  ``pip``, ``py_modules``, ``env_vars``; :func:`load_runtime_env` reads one from a file) is
+  given to every task and to the probes, so a shipped working directory is what is checked.
+
 A task that raises does not stop the others: its :class:`Outcome` carries the error (type,
-message, traceback text).  Ray is an optional dependency (``pip install -e ".[scale]"``);
-:func:`ray_available` says whether it is importable.
+message, traceback text).  Ray is started only when there is at least one task.  Ray is an
+optional dependency (``pip install -e ".[scale]"``); :func:`ray_available` says whether it
+is importable.
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
+import json
 import logging
 import os
 import socket
+import subprocess
 import sys
 import time
 import traceback
+import uuid
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
-__all__ = ["RAY_INSTALL_HINT", "THREAD_ENV", "Outcome", "executor_info", "ray_available",
-           "run_tasks"]
+__all__ = ["DEFAULT_RETRIES", "RAY_INSTALL_HINT", "THREAD_ENV", "ClusterError", "Outcome",
+           "code_identity", "executor_info", "load_runtime_env", "ray_available", "run_tasks"]
+
+DEFAULT_RETRIES = 2
+"""Default number of times a task whose worker or node died is run again."""
 
 RAY_INSTALL_HINT = 'pip install -e ".[scale]"  (or: pip install ray)'
 """How to install the optional Ray dependency."""
@@ -66,6 +87,12 @@ class Outcome:
         Text of the traceback (the remote one on Ray).
     seconds : float
         Wall time from submission (Ray) or start (sequential) to completion.
+    attempts : int or None
+        How many times the task started (more than 1 after a worker crash or a lost node
+        on Ray; None if Ray could not tell).
+    executor : dict
+        :func:`executor_info` of the driver while the task ran (``{"kind": "local"}`` when
+        sequential).
     """
 
     index: int
@@ -73,6 +100,8 @@ class Outcome:
     error: BaseException | None = None
     traceback: str | None = None
     seconds: float = 0.0
+    attempts: int | None = 1
+    executor: dict = field(default_factory=lambda: {"kind": "local"})
 
     @property
     def ok(self) -> bool:
@@ -91,6 +120,14 @@ class Outcome:
             return None
         text = str(self.error).strip()
         return text.splitlines()[0] if text else self.error_type
+
+
+class ClusterError(ValueError):
+    """The Ray cluster cannot be used (unreachable, or nodes running different code).
+
+    A ``ValueError``: the commands report it in one line with exit status 2, as every
+    problem found before any work starts.
+    """
 
 
 def ray_available() -> bool:
@@ -135,10 +172,147 @@ def _limit_threads() -> None:
             pass
 
 
-def _ray_call(fn, task):
+def _ray_call(fn, task, index=None, counter=None):
     """Body of every Ray task (module level, so workers import it by reference)."""
+    if counter is not None:  # count this attempt before any work (a crash still counts)
+        import ray
+
+        ray.get(counter.begin.remote(index))
     _limit_threads()
     return fn(task)
+
+
+class _AttemptCounter:
+    """Ray actor (0 CPUs): how many times each task started."""
+
+    def __init__(self):
+        self.n: dict = {}
+
+    def begin(self, index) -> int:
+        self.n[index] = self.n.get(index, 0) + 1
+        return self.n[index]
+
+    def get(self, index) -> int:
+        return self.n.get(index, 0)
+
+
+def _check_retries(retries) -> int:
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise ValueError(f"retries must be an int >= 0, got {retries!r}")
+    return retries
+
+
+# -- the code every node runs -----------------------------------------------------------------
+
+
+def code_identity() -> dict:
+    """What code this process runs: fblin_gym version, git commit, source digest, node.
+
+    ``git_commit`` is None outside a git checkout (an installed wheel, a shipped
+    ``working_dir``); ``source_sha256`` hashes every ``.py`` file of the package (path
+    and bytes), so it also tells apart uncommitted changes.
+    """
+    import fblin_gym
+
+    pkg = Path(fblin_gym.__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=5, cwd=pkg)
+        commit = out.stdout.strip() if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    h = hashlib.sha256()
+    for f in sorted(pkg.rglob("*.py")):
+        h.update(f.relative_to(pkg).as_posix().encode() + b"\0")
+        h.update(f.read_bytes())
+    return {"fblin_gym": getattr(fblin_gym, "__version__", None), "git_commit": commit,
+            "source_sha256": h.hexdigest(), "path": str(pkg), "host": socket.gethostname()}
+
+
+def _differences(mine: dict, theirs: dict) -> list[str]:
+    out = []
+    for k in ("fblin_gym", "git_commit", "source_sha256"):
+        a, b = mine.get(k), theirs.get(k)
+        if k == "git_commit" and (a is None or b is None):
+            continue  # unknown on one side (no checkout): the source digest decides
+        if a != b:
+            out.append(f"{k} {b!r} (driver: {a!r})")
+    return out
+
+
+def _check_code(ray, runtime_env: dict, allow_mixed: bool, timeout: float = 600.0) -> list:
+    """Probe every alive node; :class:`ClusterError` on a difference (unless allowed)."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    mine = code_identity()
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    probe = ray.remote(num_cpus=0, max_retries=1)(code_identity)
+    refs = {probe.options(runtime_env=runtime_env, scheduling_strategy=
+                          NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)).remote():
+            n for n in nodes}
+    try:
+        found = dict(zip(refs, ray.get(list(refs), timeout=timeout), strict=True))
+    except Exception as e:
+        raise ClusterError(f"could not check the code on the cluster's nodes: "
+                           f"{type(e).__name__}: {str(e).strip().splitlines()[0]}") from None
+    bad = []
+    for ref, node in refs.items():
+        diff = _differences(mine, found[ref])
+        if diff:
+            bad.append(f"node {node.get('NodeManagerAddress')} ({found[ref]['path']}): "
+                       + ", ".join(diff))
+    if bad and not allow_mixed:
+        raise ClusterError("the cluster's nodes do not all run the driver's fblin_gym: "
+                           + "; ".join(bad) + "; install the same version and commit on every "
+                           "node, ship it with --runtime-env (working_dir), or pass "
+                           "--allow-mixed")
+    return bad
+
+
+def load_runtime_env(path) -> dict:
+    """Read a Ray ``runtime_env`` (JSON, or YAML with PyYAML) from ``path``.
+
+    The object may hold Ray's ``working_dir``, ``py_modules``, ``pip``, ``conda``,
+    ``env_vars``, ``excludes`` keys (others are refused).  A relative ``working_dir`` or
+    ``py_modules`` entry is a folder relative to the current directory, as Ray reads it.
+
+    Raises
+    ------
+    ValueError
+        A missing or unreadable file, or not an object of those keys (names ``--runtime-env``).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"--runtime-env {path}: no such file")
+    text = p.read_text(encoding="utf-8", errors="replace")
+    try:
+        if p.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except Exception as e:
+        raise ValueError(f"--runtime-env {path}: not valid JSON/YAML ({type(e).__name__})") \
+            from None
+    allowed = ("working_dir", "py_modules", "pip", "conda", "env_vars", "excludes", "uv")
+    if not isinstance(data, dict):
+        raise ValueError(f"--runtime-env {path}: must hold an object with keys {list(allowed)}")
+    bad = sorted(set(data) - set(allowed))
+    if bad:
+        raise ValueError(f"--runtime-env {path}: unknown key(s) {bad}; accepted: "
+                         f"{list(allowed)}")
+    for key in ("working_dir",):
+        if key in data and not (isinstance(data[key], str) and (
+                "://" in data[key] or Path(data[key]).is_dir())):
+            raise ValueError(f"--runtime-env {path}: {key} {data[key]!r} is not a folder")
+    return data
+
+
+def _task_runtime_env(runtime_env: dict | None) -> dict:
+    env = dict(runtime_env or {})
+    env["env_vars"] = {**dict(THREAD_ENV), **dict(env.get("env_vars") or {})}
+    return env
 
 
 def _check_max_parallel(max_parallel) -> int | None:
@@ -157,13 +331,20 @@ def _progress_bar(progress, total: int, desc: str | None):
         return progress, False
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc=desc if desc else None, unit="task",
-                dynamic_ncols=True), True
+    return tqdm(total=total, desc=desc if desc else None, unit="task", dynamic_ncols=True,
+                bar_format=BAR_FORMAT), True
+
+
+BAR_FORMAT = ("{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, ETA {remaining}, "
+              "{rate_fmt}{postfix}]")
+"""tqdm layout of the executor's bars (and ``sweep``'s): done/total, elapsed time, ETA."""
 
 
 def run_tasks(fn: Callable, tasks: Iterable, parallel: bool = False, address: str | None = None,
               max_parallel: int | None = None, progress=False,
-              desc: str | None = None) -> Iterator[Outcome]:
+              desc: str | None = None, retries: int = DEFAULT_RETRIES,
+              runtime_env: dict | None = None,
+              allow_mixed: bool = False) -> Iterator[Outcome]:
     """Run ``fn(task)`` for every task; yield an :class:`Outcome` per task as each completes.
 
     Parameters
@@ -183,6 +364,12 @@ def run_tasks(fn: Callable, tasks: Iterable, parallel: bool = False, address: st
         Show a tqdm bar over the tasks, or update the given object (``.update(1)`` per task).
     desc : str, optional
         Label of the bar.
+    retries : int
+        On Ray: times a task whose worker or node died is run again (default 2).
+    runtime_env : dict, optional
+        On Ray: the tasks' ``runtime_env`` (the thread variables are added).
+    allow_mixed : bool
+        On Ray: go on when nodes run other code than the driver (only warned about).
 
     Yields
     ------
@@ -193,13 +380,17 @@ def run_tasks(fn: Callable, tasks: Iterable, parallel: bool = False, address: st
     ------
     ImportError
         ``parallel`` without Ray installed (the message says how to install it).
+    ClusterError
+        The cluster cannot be reached, or its nodes run other code (before any task).
     """
     tasks = list(tasks)
     max_parallel = _check_max_parallel(max_parallel)
+    retries = _check_retries(retries)
     if parallel:
         if not ray_available():
             raise ImportError(f"running on Ray needs the 'ray' package: {RAY_INSTALL_HINT}")
-        yield from _run_ray(fn, tasks, address, max_parallel, progress, desc)
+        yield from _run_ray(fn, tasks, address, max_parallel, progress, desc, retries,
+                            runtime_env, allow_mixed)
     else:
         yield from _run_sequential(fn, tasks, progress, desc)
 
@@ -234,7 +425,7 @@ def _check_reachable(address: str | None, timeout: float = 5.0) -> None:
     try:
         socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout).close()
     except OSError as e:
-        raise ConnectionError(f"cannot reach the Ray cluster at {address} ({e}); start it with "
+        raise ClusterError(f"cannot reach the Ray cluster at {address} ({e}); start it with "
                               "'ray start --head' or check the address") from None
 
 
@@ -251,7 +442,12 @@ def _start_ray(address, max_parallel):
         address = "local"
         if max_parallel is not None:
             kw["num_cpus"] = min(max_parallel, os.cpu_count() or max_parallel)
-    ray.init(address=address, **kw)
+    try:
+        ray.init(address=address, **kw)
+    except (ConnectionError, RuntimeError, TimeoutError) as e:
+        raise ClusterError(f"cannot join the Ray cluster at {address}: "
+                           f"{str(e).strip().splitlines()[0] if str(e).strip() else e}") \
+            from None
     return ray, True
 
 
@@ -264,22 +460,28 @@ def _unwrap_ray_error(ray, exc: BaseException) -> BaseException:
     return exc
 
 
-def _run_ray(fn, tasks, address, max_parallel, progress, desc) -> Iterator[Outcome]:
+def _run_ray(fn, tasks, address, max_parallel, progress, desc, retries=DEFAULT_RETRIES,
+             runtime_env=None, allow_mixed=False) -> Iterator[Outcome]:
     if not tasks:
         return
     ray, started = _start_ray(address, max_parallel)
-    bar, owned = _progress_bar(progress, len(tasks), desc)
-    remote = ray.remote(num_cpus=1, max_retries=0)(_ray_call).options(
-        runtime_env={"env_vars": dict(THREAD_ENV)})
-    window = max_parallel or max(1, int(ray.cluster_resources().get("CPU", 1)))
-    fn_ref = ray.put(fn)
+    bar = owned = counter = None
     pending: dict = {}  # ObjectRef -> (index, submitted at)
-    todo = list(enumerate(tasks))[::-1]
     try:
+        env = _task_runtime_env(runtime_env)
+        _check_code(ray, env, allow_mixed)
+        where = executor_info()
+        counter = _attempt_counter(ray)
+        bar, owned = _progress_bar(progress, len(tasks), desc)
+        remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(
+            _ray_call).options(runtime_env=env)
+        window = max_parallel or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        fn_ref = ray.put(fn)
+        todo = list(enumerate(tasks))[::-1]
         while todo or pending:
             while todo and len(pending) < window:
                 i, task = todo.pop()
-                pending[remote.remote(fn_ref, task)] = (i, time.perf_counter())
+                pending[remote.remote(fn_ref, task, i, counter)] = (i, time.perf_counter())
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:
                 i, t0 = pending.pop(ref)
@@ -291,6 +493,8 @@ def _run_ray(fn, tasks, address, max_parallel, progress, desc) -> Iterator[Outco
                                   seconds=time.perf_counter() - t0)
                 else:
                     out = Outcome(i, value=value, seconds=time.perf_counter() - t0)
+                out.attempts = _attempts(ray, counter, i)
+                out.executor = dict(where)
                 if bar is not None:
                     bar.update(1)
                 yield out
@@ -302,5 +506,28 @@ def _run_ray(fn, tasks, address, max_parallel, progress, desc) -> Iterator[Outco
                 pass
         if owned:
             bar.close()
+        if counter is not None:
+            try:
+                ray.kill(counter)
+            except Exception:  # pragma: no cover - already gone
+                pass
         if started:
             ray.shutdown()
+
+
+def _attempt_counter(ray):
+    """The attempt counter of this run (on the driver's node when possible)."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    node = ray.get_runtime_context().get_node_id()
+    actor = ray.remote(num_cpus=0, max_restarts=0)(_AttemptCounter)
+    return actor.options(name=f"fblin_gym-attempts-{uuid.uuid4().hex}",
+                         scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=True)
+                         ).remote()
+
+
+def _attempts(ray, counter, index) -> int | None:
+    try:
+        return int(ray.get(counter.get.remote(index), timeout=30)) or None
+    except Exception:  # pragma: no cover - the counter's node was lost
+        return None

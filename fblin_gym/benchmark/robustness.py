@@ -123,7 +123,7 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
     dict
         The robustness record.
     """
-    from .executor import executor_info, run_tasks
+    from .executor import run_tasks
 
     t0 = time.perf_counter()
     spec = env_spec(env)
@@ -141,12 +141,14 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
                            agent_info=agent_info, sine=sine,
                            progress=progress and not parallel)
     plants = [None] * len(tasks)
+    where = {"kind": "local"}
     for out in run_tasks(fn, tasks, parallel=parallel, address=address,
                          max_parallel=max_parallel, progress=progress and parallel,
                          desc="plants"):
         if not out.ok:
             raise out.error
         plants[out.index] = out.value
+        where = out.executor  # asked while the executor's Ray runs (it stops at the end)
     scoring, signal = _worst_case_metrics()
     worst = {m.key: m.worst([p["scoring"][m.key] for p in plants]) for m in scoring}
     mean = {m.key: _mean([p["scoring"][m.key] for p in plants]) for m in scoring}
@@ -167,7 +169,7 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
         "metrics": mworst, "plants": plants,
         "wall_seconds": time.perf_counter() - t0,
         "provenance": {**provenance(command),
-                       "executor": executor_info() if parallel else {"kind": "local"}}}
+                       "executor": where}}
     # the worst (lowest) plant score with its own uncertainty; the mean over the plants
     scores = record_scores(rec)
     for k, ku in SCORE_KEYS.values():
