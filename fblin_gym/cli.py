@@ -169,13 +169,13 @@ def _load_model_arg(model: str | None, allow_unstable: bool):
 
 def _settings(spec, agent, config, model_path, proto) -> dict:
     from .benchmark.outputs import file_sha256
+    from .benchmark.sweep import cell_settings  # the hash input a sweep cell has
 
     mp = Path(model_path) if model_path else None
     if mp is not None and mp.is_dir():  # a trained policy's run folder: its model.zip
         mp = mp / "model.zip"
-    return {"env_id": spec.env_id, "env_overrides": spec.overrides_json(), "agent": agent,
-            "config": config, "protocol": proto.to_dict(),
-            "model_sha256": file_sha256(mp) if mp is not None and mp.exists() else None}
+    return cell_settings(spec, agent, config,
+                         file_sha256(mp) if mp is not None and mp.exists() else None, proto)
 
 
 def _check_rerun_path(path: str | None):
@@ -586,20 +586,45 @@ def cmd_leaderboard(args) -> int:
 
 def cmd_sweep(args) -> int:
     """``fblin-gym sweep``: evaluate every cell of a sweep file (on Ray, or in this process)."""
-    from .benchmark.executor import RAY_INSTALL_HINT, ray_available
-    from .benchmark.sweep import load_sweep, prepare_sweep_dir, run_sweep
+    from .benchmark.executor import RAY_INSTALL_HINT, load_runtime_env, ray_available
+    from .benchmark.sweep import (
+        collect_sweep,
+        load_sweep,
+        parse_shard,
+        prepare_sweep_dir,
+        run_sweep,
+    )
 
     if args.max_parallel is not None and args.max_parallel < 1:
         raise UserError(f"--max-parallel must be >= 1, got {args.max_parallel}")
-    if args.no_ray and args.address:
-        raise UserError("--address joins a Ray cluster; it cannot be combined with --no-ray")
+    if args.retries < 0:
+        raise UserError(f"--retries must be an integer >= 0, got {args.retries}")
+    shard = parse_shard(args.shard) if args.shard is not None else None
+    no_ray = args.no_ray or shard is not None or args.collect
+    ray_only = [o for o, v in (("--address", args.address), ("--runtime-env", args.runtime_env),
+                               ("--allow-mixed", args.allow_mixed),
+                               ("--max-parallel", args.max_parallel)) if v]
+    if no_ray and ray_only:
+        mode = "--collect" if args.collect else "--shard" if shard else "--no-ray"
+        raise UserError(f"{', '.join(ray_only)} only apply on Ray; {mode} runs no Ray")
+    if args.collect and (args.force or shard):
+        raise UserError("--collect only writes the summary; it takes no --force or --shard")
     sweep = load_sweep(args.file)  # the whole file is validated before any work
     n = len(sweep.cells)
-    if not args.no_ray and not ray_available():
+    if args.collect:
+        res = collect_sweep(sweep, args.out, plot=not args.no_plots)
+        counts = {k: sum(r["status"] == k for r in res.rows) for k in ("ok", "failed",
+                                                                       "pending")}
+        print(f"{res.out}: {counts['ok']} cell(s) done, {counts['failed']} failed, "
+              f"{counts['pending']} not run yet; summary: {res.summary}")
+        return 1 if counts["failed"] or counts["pending"] else 0
+    if not no_ray and not ray_available():
         raise UserError(f"Ray is not installed: {RAY_INSTALL_HINT}; or pass --no-ray to run "
                         f"the {n} cell(s) one after another in this process")
+    runtime_env = load_runtime_env(args.runtime_env) if args.runtime_env else None
     out = prepare_sweep_dir(args.out)
-    where = ("in this process, one after another" if args.no_ray else
+    where = (f"shard {shard[0]}/{shard[1]} in this process" if shard else
+             "in this process, one after another" if no_ray else
              f"on the Ray cluster at {args.address}" if args.address else "on a local Ray")
     print(f"sweep {args.file}: {n} cell(s) ({len(sweep.envs)} env(s) × {len(sweep.agents)} "
           f"agent(s) × {n // max(1, len(sweep.envs) * len(sweep.agents) * len(sweep.seeds))} "
@@ -611,18 +636,22 @@ def cmd_sweep(args) -> int:
 
         tqdm.write(msg, file=sys.stderr)
 
-    res = run_sweep(sweep, out, parallel=not args.no_ray, address=args.address,
+    res = run_sweep(sweep, out, parallel=not no_ray, address=args.address,
                     max_parallel=args.max_parallel, progress=not args.no_progress,
                     force=args.force, retry_failed=not args.skip_failed,
-                    command=["fblin-gym", *sys.argv[1:]], plot=not args.no_plots, log=log)
-    failed = sum(r["status"] == "failed" for r in res.rows)
+                    command=["fblin-gym", *sys.argv[1:]], plot=not args.no_plots, log=log,
+                    retries=args.retries, runtime_env=runtime_env,
+                    allow_mixed=args.allow_mixed, shard=shard)
+    rows = [r for r in res.rows if shard is None or r["cell"] % shard[1] == shard[0]]
+    failed = sum(r["status"] == "failed" for r in rows)
     print(f"{res.evaluated} cell(s) evaluated, {res.skipped} skipped (already done), "
-          f"{res.failed} failed in this run; {res.seconds:.1f} s")
+          f"{res.claimed_elsewhere} left to other drivers, {res.failed} failed in this run; "
+          f"{res.seconds:.1f} s")
     print(f"summary: {res.summary}")
     if res.plot is not None:
         print(f"plot:    {res.plot}")
     if failed:
-        print(f"{failed} cell(s) failed: see the *.failed.json files in {out}",
+        print(f"{failed} cell(s) failed: see the *.failed.json files and logs/ in {out}",
               file=sys.stderr)
         return 1
     return 0
@@ -808,6 +837,8 @@ def build_parser() -> argparse.ArgumentParser:
               fblin-gym sweep sweep.json --out runs/s --max-parallel 2
               fblin-gym sweep sweep.json --out runs/s --address auto   # after 'ray start --head'
               fblin-gym sweep sweep.json --out runs/s --no-ray         # no Ray: in this process
+              fblin-gym sweep sweep.json --out runs/s --shard 0/4      # one of 4 batch jobs
+              fblin-gym sweep sweep.json --out runs/s --collect        # summary of the shards
             """))
     sw.add_argument("file", help="sweep file (.json, or .yaml/.yml with PyYAML)")
     sw.add_argument("--out", required=True, metavar="DIR",
@@ -824,6 +855,21 @@ def build_parser() -> argparse.ArgumentParser:
                     help="evaluate every cell again, replacing the records in --out")
     sw.add_argument("--skip-failed", action="store_true",
                     help="do not retry cells recorded as failed (default: retry them)")
+    sw.add_argument("--retries", type=int, default=2, metavar="N",
+                    help="on Ray: run a cell whose worker or node died up to N more times "
+                         "(errors of the cell itself are not retried)")
+    sw.add_argument("--runtime-env", metavar="FILE",
+                    help="on Ray: JSON/YAML runtime_env for the workers (working_dir, pip, "
+                         "py_modules, env_vars)")
+    sw.add_argument("--allow-mixed", action="store_true",
+                    help="on Ray: run even if nodes import another fblin_gym version or "
+                         "commit than this process (default: refuse)")
+    sw.add_argument("--shard", metavar="I/N",
+                    help="without Ray: only the cells whose index is I modulo N (0 <= I < N; "
+                         "a Slurm array task); cells are claimed with lock files, so any "
+                         "number of drivers can share --out")
+    sw.add_argument("--collect", action="store_true",
+                    help="run nothing: write summary.csv and the plot from what --out holds")
     sw.add_argument("--no-plots", action="store_true", help="no plot of D_tot over the grid")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
     sw.set_defaults(func=cmd_sweep)

@@ -40,7 +40,8 @@ def _results_only(rec: dict) -> dict:
 
 
 def _files(folder) -> dict:
-    return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(folder.iterdir())}
+    return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(folder.iterdir())
+            if p.is_file()}
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +49,8 @@ def ray_session():
     import ray
 
     started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+    if started:  # a Ray of its own, as the executor starts it, even if a cluster runs here
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
                  logging_level="WARNING")
     yield ray
     if started:

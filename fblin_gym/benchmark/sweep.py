@@ -43,7 +43,9 @@ cluster needs no shared file system (model files must exist at the same path on 
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import dataclasses
 import io
 import itertools
 import json
@@ -51,7 +53,9 @@ import math
 import os
 import re
 import shlex
+import socket
 import sys
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -90,10 +94,66 @@ def cell_settings(spec_o, agent: str, config: dict, model_sha256: str | None, pr
     """What determines a cell's record (its configuration hash input).
 
     The same dictionary ``fblin-gym evaluate`` hashes for its default run folder:
-    ``spec_o`` is the overridden spec, ``proto`` the protocol with its seed.
+    ``spec_o`` is the overridden spec, ``proto`` the protocol with its seed.  The overrides
+    are :func:`canonical_overrides`, so equal settings hash equally however they are
+    written.
     """
-    return {"env_id": spec_o.env_id, "env_overrides": spec_o.overrides_json(), "agent": agent,
-            "config": config, "protocol": proto.to_dict(), "model_sha256": model_sha256}
+    return {"env_id": spec_o.env_id, "env_overrides": canonical_overrides(spec_o),
+            "agent": agent, "config": config, "protocol": proto.to_dict(),
+            "model_sha256": model_sha256}
+
+
+_NO_DEFAULT = object()
+
+
+def _default_of(base, key):
+    """The value ``key`` has on the un-overridden spec (plant parameter, task or spec field)."""
+    if key == "plant":
+        return _NO_DEFAULT
+    if key in (base.plant_params or {}):
+        return base.plant_params[key]
+    for obj in (base.task, base):
+        if dataclasses.is_dataclass(obj) and key in {f.name for f in dataclasses.fields(obj)}:
+            return getattr(obj, key)
+    return _NO_DEFAULT
+
+
+def _same(v, d) -> bool:
+    if _is_number(v) and _is_number(d):
+        return float(v) == float(d)
+    return type(v) is type(d) and v == d
+
+
+def canonical_overrides(spec_o) -> dict:
+    """``spec_o``'s overrides as hashed: explicit defaults dropped, numbers in the default's type.
+
+    An override equal to the value the environment has without it is no override
+    (``kc=1e8`` on a task whose ``kc`` is ``1e8`` hashes as no ``kc``), and a number takes
+    the type of the field's default when that loses nothing (``kc=110000000`` hashes as
+    ``1.1e8``), so the same settings always give the same hash.  Overrides already in that
+    form are unchanged.
+    """
+    ov = spec_o.overrides_json()
+    if not ov:
+        return ov
+    from ..envs import env_spec
+
+    try:
+        base = env_spec(spec_o.env_id)
+    except (ValueError, TypeError, ModuleNotFoundError):
+        return ov
+    out = {}
+    for k, v in ov.items():
+        d = _default_of(base, k)
+        if d is not _NO_DEFAULT and _same(v, d):
+            continue
+        if _is_number(v) and _is_number(d) and type(v) is not type(d):
+            if isinstance(d, float) and float(v) == v:
+                v = float(v)
+            elif isinstance(d, int) and float(v).is_integer():
+                v = int(v)
+        out[k] = v
+    return out
 
 
 def _kv(k, v) -> str:
@@ -446,10 +506,15 @@ def _check_agent_on(j: int, a: dict, env_id: str, spec) -> None:
 def _build_cells(ctx: dict) -> list:
     grid, seeds, agents = ctx["env_grid"], ctx["seeds"], ctx["agents"]
     keys = list(grid)
+    # from the axes' lengths, before anything is expanded (a grid of 1e20 cells is a small file)
+    n_cells = len(ctx["envs"]) * len(agents) * math.prod(len(grid[k]) for k in keys) * len(seeds)
+    _require(n_cells <= MAX_CELLS,
+             f"{n_cells} cells ({len(ctx['envs'])} env(s) x {len(agents)} agent(s) x "
+             f"{' x '.join(str(len(grid[k])) for k in keys) or '1'} grid point(s) x "
+             f"{len(seeds)} seed(s)) is more than the limit of MAX_CELLS = {MAX_CELLS} cells "
+             "per sweep; split the sweep")
     points = [dict(zip(keys, combo, strict=True))
               for combo in itertools.product(*(grid[k] for k in keys))]
-    n_cells = len(ctx["envs"]) * len(agents) * len(points) * len(seeds)
-    _require(n_cells <= MAX_CELLS, f"{n_cells} cells is more than {MAX_CELLS}; split the sweep")
     cells, seen = [], {}
     for env_id in ctx["envs"]:
         overridden = _overridden_specs(env_id, ctx["specs"][env_id], ctx["env"], points)
@@ -511,6 +576,8 @@ def prepare_sweep_dir(out) -> Path:
     """
     import tempfile
 
+    if not isinstance(out, str | os.PathLike) or not str(out).strip():
+        raise ValueError(f"--out must name a folder, got {str(out)!r}")
     p = Path(out).expanduser()
     if p.exists() and not p.is_dir():
         raise ValueError(f"--out {p} exists and is not a folder")
@@ -590,15 +657,16 @@ def _existing_status(cell: Cell, out: Path) -> str | None:
 
 
 def _failure_record(cell: Cell, error_type: str, message: str, tb: str | None,
-                    command, parallel: bool, seconds: float) -> dict:
+                    command, executor: dict, seconds: float, attempts: int | None) -> dict:
     tb = _ANSI.sub("", tb or "")
     if len(tb) > 8000:
         tb = "…" + tb[-8000:]
     prov = provenance(command)
-    prov["executor"] = executor_info() if parallel else {"kind": "local"}
+    prov["executor"] = dict(executor)
     return {"format": FAILURE_FORMAT, "version": 1, "status": "failed",
             "error": {"type": error_type, "message": message, "traceback": tb},
-            "cell": cell.describe(), "reproduce": {"command": cell.reproduce_command()},
+            "attempts": attempts, "cell": cell.describe(),
+            "reproduce": {"command": cell.reproduce_command()},
             "wall_seconds": seconds, "provenance": prov}
 
 
@@ -610,31 +678,32 @@ def _get(d, path: str):
     return d
 
 
+def _summary_row(sweep: Sweep, c: Cell, out: Path) -> dict:
+    row = {"cell": c.index, "env_id": c.env_id, "agent": c.agent, "model": c.model or "",
+           "config": json.dumps(c.config, sort_keys=True) if c.config else "",
+           **{k: c.grid.get(k) for k in sweep.grid}, "seed": c.seed}
+    status, rec, err = _existing_status(c, out), None, ""
+    if status == "ok":
+        rec = read_json(out / c.record_name)
+    elif status == "failed":
+        try:
+            f = read_json(out / c.failure_name)
+            err = f"{f['error']['type']}: {f['error']['message']}"
+        except (ValueError, KeyError, TypeError):
+            err = "unreadable failure record"
+    row["status"] = status or "pending"
+    for m in view("sweep"):
+        row[m.column] = _get(rec, m.path) if rec is not None else None
+    row["record"] = c.record_name if status == "ok" else (
+        c.failure_name if status == "failed" else "")
+    row["error"] = err
+    return row
+
+
 def summary_rows(sweep: Sweep, out) -> list[dict]:
     """One row per cell from what the output folder holds (``status``: ok/failed/pending)."""
     out = Path(out)
-    rows = []
-    for c in sweep.cells:
-        row = {"cell": c.index, "env_id": c.env_id, "agent": c.agent, "model": c.model or "",
-               "config": json.dumps(c.config, sort_keys=True) if c.config else "",
-               **{k: c.grid.get(k) for k in sweep.grid}, "seed": c.seed}
-        status, rec, err = _existing_status(c, out), None, ""
-        if status == "ok":
-            rec = read_json(out / c.record_name)
-        elif status == "failed":
-            try:
-                f = read_json(out / c.failure_name)
-                err = f"{f['error']['type']}: {f['error']['message']}"
-            except (ValueError, KeyError, TypeError):
-                err = "unreadable failure record"
-        row["status"] = status or "pending"
-        for m in view("sweep"):
-            row[m.column] = _get(rec, m.path) if rec is not None else None
-        row["record"] = c.record_name if status == "ok" else (
-            c.failure_name if status == "failed" else "")
-        row["error"] = err
-        rows.append(row)
-    return rows
+    return [_summary_row(sweep, c, out) for c in sweep.cells]
 
 
 def write_summary(rows: list[dict], path) -> Path:
@@ -652,9 +721,191 @@ def write_summary(rows: list[dict], path) -> Path:
     return Path(path)
 
 
+# -- claims: several drivers on one output folder ------------------------------------------
+
+CLAIM_TIMEOUT = 600.0
+"""Seconds after which a claim whose driver stopped refreshing it expires."""
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"I/N"`` → ``(I, N)`` with ``0 <= I < N`` (``--shard``; a Slurm array's task id/count).
+
+    Raises
+    ------
+    ValueError
+        Anything else (names ``--shard`` and the accepted form).
+    """
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
+    if not m or not 0 <= int(m[1]) < int(m[2]):
+        raise ValueError(f"--shard must be I/N with integers 0 <= I < N (e.g. 0/4, or "
+                         f"$SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT), got {text!r}")
+    return int(m[1]), int(m[2])
+
+
+class Claims:
+    """Lock-file claims of cells, so any number of drivers can share one output folder.
+
+    A cell is claimed by creating ``claims/<cell name>.lock`` with ``O_CREAT | O_EXCL``
+    (atomic, also on NFS), released by removing it once its record or failure is written.
+    A background thread refreshes the modification time of every claim held, every quarter
+    of ``timeout``; a claim not refreshed for ``timeout`` seconds (its driver was killed,
+    its node lost) expires and may be taken over.  Taking over is serialised by a second
+    lock file (``.break``), so one driver wins.
+    """
+
+    def __init__(self, out, timeout: float = CLAIM_TIMEOUT):
+        self.dir = Path(out) / "claims"
+        self.dir.mkdir(exist_ok=True)
+        self.timeout = float(timeout)
+        self.owner = {"host": socket.gethostname(), "pid": os.getpid()}
+        self.held: dict[str, Path] = {}
+        self._mutex = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._refresh, daemon=True,
+                                        name="fblin_gym-claims")
+        self._thread.start()
+
+    def path(self, name: str) -> Path:
+        """The lock file of cell ``name``."""
+        return self.dir / f"{name}.lock"
+
+    def claim(self, name: str) -> bool:
+        """Claim cell ``name``; False if another driver holds a live claim on it."""
+        path = self.path(name)
+        for _ in range(3):
+            try:
+                fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                if not self._break_stale(path):
+                    return False
+                continue
+            with os.fdopen(fd, "w") as fh:
+                fh.write(json.dumps({**self.owner, "since": time.time()}) + "\n")
+            with self._mutex:
+                self.held[name] = path
+            return True
+        return False
+
+    def _age(self, path: Path) -> float | None:
+        try:
+            return time.time() - path.stat().st_mtime
+        except FileNotFoundError:
+            return None
+
+    def _break_stale(self, path: Path) -> bool:
+        """Remove ``path`` if it expired (True: try to claim again)."""
+        age = self._age(path)
+        if age is None:
+            return True  # released meanwhile
+        if age < self.timeout:
+            return False
+        brk = path.with_suffix(".break")
+        try:
+            os.close(os.open(brk, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+        except FileExistsError:  # another driver is taking it over (or crashed doing so)
+            b_age = self._age(brk)
+            if b_age is not None and b_age > self.timeout:
+                brk.unlink(missing_ok=True)
+            return False
+        try:
+            age = self._age(path)
+            if age is not None and age >= self.timeout:
+                path.unlink(missing_ok=True)
+                return True
+            return age is None
+        finally:
+            brk.unlink(missing_ok=True)
+
+    def release(self, name: str) -> None:
+        """Give up the claim on ``name`` (its record or failure is written)."""
+        with self._mutex:
+            path = self.held.pop(name, None)
+        if path is not None:
+            path.unlink(missing_ok=True)
+
+    def _refresh(self) -> None:
+        while not self._stop.wait(self.timeout / 4):
+            with self._mutex:
+                paths = list(self.held.values())
+            for path in paths:
+                with contextlib.suppress(OSError):
+                    os.utime(path)
+
+    def close(self) -> None:
+        """Stop refreshing and release every claim still held."""
+        self._stop.set()
+        for name in list(self.held):
+            self.release(name)
+
+
+# -- running a sweep ---------------------------------------------------------------------------
+
+
+def _cell_task(task: dict) -> dict:
+    """Executor task: :func:`run_cell` with its printed output captured (the cell's log)."""
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+            rec = run_cell(task)
+    except Exception as e:
+        e.cell_log = buf.getvalue()  # travels with the exception (pickled with its __dict__)
+        raise
+    return {"record": rec, "log": buf.getvalue(), "node": socket.gethostname()}
+
+
+def _write_log(out: Path, cell: Cell, o, text: str, node: str | None) -> Path:
+    from .._atomic import atomic_output
+
+    head = [f"cell {cell.index}: {cell.env_id} {cell.agent} grid {json.dumps(cell.grid)} "
+            f"seed {cell.seed}", f"reproduce: {cell.reproduce_command()}",
+            f"status: {'ok' if o.ok else 'failed'}; attempts: {o.attempts}; "
+            f"{o.seconds:.1f} s; executor: {json.dumps(o.executor)}"
+            + (f"; node {node}" if node else "")]
+    body = _ANSI.sub("", text or "")
+    if not o.ok:
+        body += "\n" + _ANSI.sub("", o.traceback or "")
+    path = out / "logs" / f"{cell.name}.log"
+    path.parent.mkdir(exist_ok=True)
+    with atomic_output(path, "w") as fh:
+        fh.write("\n".join(head) + "\n\n" + body.rstrip() + "\n")
+    return path
+
+
+def _claim(claims: Claims, cell: Cell, wanted) -> bool:
+    """Claim ``cell`` if it is still to do (False: another driver has or had it)."""
+    if not claims.claim(cell.name):
+        return False
+    if not wanted(cell):  # finished by another driver since the folder was read
+        claims.release(cell.name)
+        return False
+    return True
+
+
+def _store(out: Path, cell: Cell, o, command) -> bool:
+    """Write a cell's outcome (record or failure, and its log); whether it succeeded."""
+    if o.ok:
+        rec = o.value["record"]
+        rec["provenance"]["sweep"]["attempts"] = o.attempts
+        write_json_atomic(rec, out / cell.record_name)
+        (out / cell.failure_name).unlink(missing_ok=True)
+        _write_log(out, cell, o, o.value.get("log"), o.value.get("node"))
+        return True
+    tb = o.traceback or "".join(traceback.format_exception(o.error))
+    write_json_atomic(_failure_record(cell, o.error_type, o.error_message, tb, command,
+                                      o.executor, o.seconds, o.attempts),
+                      out / cell.failure_name)
+    _write_log(out, cell, o, getattr(o.error, "cell_log", ""), None)
+    return False
+
+
 @dataclass
 class SweepResult:
-    """What :func:`run_sweep` did."""
+    """What :func:`run_sweep` did.
+
+    ``evaluated`` cells ran here (``failed`` of them raised), ``skipped`` were already done,
+    ``claimed_elsewhere`` were left to (or finished by) another driver on the same folder,
+    ``other_shards`` belong to the other shards.
+    """
 
     out: Path
     rows: list
@@ -665,12 +916,17 @@ class SweepResult:
     plot: Path | None
     seconds: float
     executor: dict
+    claimed_elsewhere: int = 0
+    other_shards: int = 0
 
 
 def run_sweep(sweep: Sweep, out, parallel: bool = True, address: str | None = None,
               max_parallel: int | None = None, progress: bool = True, force: bool = False,
               retry_failed: bool = True, command: list[str] | None = None,
-              plot: bool = True, log=None) -> SweepResult:
+              plot: bool = True, log=None, retries: int | None = None,
+              runtime_env: dict | None = None, allow_mixed: bool = False,
+              shard: tuple[int, int] | None = None,
+              claim_timeout: float = CLAIM_TIMEOUT) -> SweepResult:
     """Evaluate every cell of ``sweep`` not finished in ``out``; write records and summary.
 
     Parameters
@@ -678,7 +934,8 @@ def run_sweep(sweep: Sweep, out, parallel: bool = True, address: str | None = No
     sweep : Sweep
         From :func:`load_sweep`.
     out : str or Path
-        Output folder (validated with :func:`prepare_sweep_dir`).
+        Output folder (validated with :func:`prepare_sweep_dir`; relative: to the current
+        directory of this process, which writes every file).
     parallel : bool
         On Ray (local with all cores, or the cluster at ``address``); False: in this
         process, one after another.
@@ -687,7 +944,7 @@ def run_sweep(sweep: Sweep, out, parallel: bool = True, address: str | None = No
     max_parallel : int, optional
         At most this many cells at once.
     progress : bool
-        A progress bar over the cells.
+        A progress bar over the cells (with the estimated time left).
     force : bool
         Evaluate every cell again, replacing existing records.
     retry_failed : bool
@@ -698,11 +955,25 @@ def run_sweep(sweep: Sweep, out, parallel: bool = True, address: str | None = No
         Write the plot of the main figure over the grid.
     log : callable, optional
         Receives one line per notable event (default: nothing).
+    retries : int, optional
+        On Ray: times a cell whose worker or node died is run again (default
+        :data:`~fblin_gym.benchmark.executor.DEFAULT_RETRIES`); errors of the cell itself
+        are not retried.
+    runtime_env : dict, optional
+        On Ray: the workers' ``runtime_env``.
+    allow_mixed : bool
+        On Ray: run even if nodes import other fblin_gym code than this process.
+    shard : (int, int), optional
+        ``(I, N)``: only the cells whose index is ``I`` modulo ``N`` (``--shard I/N``).
+    claim_timeout : float
+        Seconds after which a claim of a driver that stopped expires (:class:`Claims`).
 
     Returns
     -------
     SweepResult
     """
+    from .executor import DEFAULT_RETRIES
+
     if parallel and not ray_available():
         raise ValueError(f"running a sweep on Ray needs Ray: {RAY_INSTALL_HINT}; or pass "
                          "--no-ray to run the cells one after another in this process")
@@ -710,54 +981,97 @@ def run_sweep(sweep: Sweep, out, parallel: bool = True, address: str | None = No
     out = prepare_sweep_dir(out)
     command = list(sys.argv if command is None else command)
     log = log or (lambda _msg: None)
-    todo = []
-    for c in sweep.cells:
+    mine = [c for c in sweep.cells if shard is None or c.index % shard[1] == shard[0]]
+
+    def wanted(c) -> bool:
         status = None if force else _existing_status(c, out)
-        if status is None or (status == "failed" and retry_failed):
-            todo.append(c)
-    skipped = len(sweep.cells) - len(todo)
+        return status is None or (status == "failed" and retry_failed)
+
+    todo = [c for c in mine if wanted(c)]
+    skipped = len(mine) - len(todo)
     write_json_atomic(sweep.to_dict(), out / "sweep.json")
+    claims = Claims(out, claim_timeout)
+    elsewhere = 0
+    if parallel:  # claimed here, before Ray starts (the workers need no shared folder)
+        free = [c for c in todo if _claim(claims, c, wanted)]
+        elsewhere, todo = len(todo) - len(free), free
+        if elsewhere:
+            log(f"{elsewhere} cell(s) claimed by another driver on {out}: left to it")
     tasks = [{**c.describe(), "model_path": c.model_path, "command": command,
               "executor": "ray" if parallel else "local", "reproduce": c.reproduce_command(),
               "sweep_file": str(sweep.path) if sweep.path else None} for c in todo]
+    fn = _cell_task
+    if not parallel:  # claimed one at a time, just before each cell runs
+        def fn(task):
+            c = sweep.cells[task["index"]]
+            return _cell_task(task) if _claim(claims, c, wanted) else {"elsewhere": True}
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(sweep.cells), initial=skipped, desc="sweep", unit="cell",
-                   dynamic_ncols=True)
-    n_failed = 0
+        from .executor import BAR_FORMAT
+
+        bar = tqdm(total=len(mine), initial=skipped, desc="sweep", unit="cell",
+                   dynamic_ncols=True, bar_format=BAR_FORMAT)
+    n_failed = n_done = 0
     executor = {"kind": "local"}
+    rows = summary_rows(sweep, out)
+    summary = write_summary(rows, out / "summary.csv")
     try:
-        for o in run_tasks(run_cell, tasks, parallel=parallel, address=address,
-                           max_parallel=max_parallel, progress=bar):
+        for o in run_tasks(fn, tasks, parallel=parallel, address=address,
+                           max_parallel=max_parallel, progress=bar,
+                           retries=DEFAULT_RETRIES if retries is None else retries,
+                           runtime_env=runtime_env, allow_mixed=allow_mixed):
             cell = todo[o.index]
-            if parallel and executor["kind"] == "local":
-                executor = executor_info()
-            if o.ok:
-                write_json_atomic(o.value, out / cell.record_name)
-                (out / cell.failure_name).unlink(missing_ok=True)
-            else:
+            executor = o.executor
+            if o.ok and "elsewhere" in o.value:
+                elsewhere += 1
+                continue
+            n_done += 1
+            if not _store(out, cell, o, command):
                 n_failed += 1
-                write_json_atomic(_failure_record(cell, o.error_type, o.error_message,
-                                                  o.traceback or "".join(
-                                                      traceback.format_exception(o.error)),
-                                                  command, parallel, o.seconds),
-                                  out / cell.failure_name)
                 log(f"cell {cell.index} ({cell.env_id} {cell.agent} {cell.grid} seed "
-                    f"{cell.seed}) failed: {o.error_type}: {o.error_message}")
+                    f"{cell.seed}) failed after {o.attempts} attempt(s): {o.error_type}: "
+                    f"{o.error_message}")
                 if bar is not None:
                     bar.set_postfix(failed=n_failed)
+            claims.release(cell.name)
+            rows[cell.index] = _summary_row(sweep, cell, out)
+            write_summary(rows, out / "summary.csv")
     finally:
+        claims.close()
         if bar is not None:
             bar.close()
-        rows = summary_rows(sweep, out)
+        rows = summary_rows(sweep, out)  # also what other drivers finished meanwhile
         summary = write_summary(rows, out / "summary.csv")
-    plot_path = None
-    if plot:
-        from ..viz.sweep import save_sweep_plot
+    plot_path = save_plot(sweep, rows, out) if plot else None
+    return SweepResult(out, rows, n_done, skipped, n_failed, summary, plot_path,
+                       time.perf_counter() - t0, executor, elsewhere,
+                       len(sweep.cells) - len(mine))
 
-        plot_path = save_sweep_plot(rows, list(sweep.grid), out / "summary_d_tot.png",
-                                    title=sweep.description or None)
-    return SweepResult(out, rows, len(todo), skipped, n_failed, summary, plot_path,
-                       time.perf_counter() - t0, executor)
+
+def save_plot(sweep: Sweep, rows: list, out: Path) -> Path | None:
+    """The plot of the main figure over the grid (``summary_d_tot.png``)."""
+    from ..viz.sweep import save_sweep_plot
+
+    return save_sweep_plot(rows, list(sweep.grid), Path(out) / "summary_d_tot.png",
+                           title=sweep.description or None)
+
+
+def collect_sweep(sweep: Sweep, out, plot: bool = True) -> SweepResult:
+    """Write ``summary.csv`` (and the plot) from what ``out`` holds, running nothing.
+
+    For shards (``--shard``) once they are all done: ``fblin-gym sweep FILE --out DIR
+    --collect``.
+    """
+    t0 = time.perf_counter()
+    out = Path(out)
+    if not out.is_dir():
+        raise ValueError(f"--out {out} is not a folder (nothing to collect)")
+    out = out.resolve()
+    rows = summary_rows(sweep, out)
+    summary = write_summary(rows, out / "summary.csv")
+    plot_path = save_plot(sweep, rows, out) if plot else None
+    n_failed = sum(r["status"] == "failed" for r in rows)
+    return SweepResult(out, rows, 0, len(rows), n_failed, summary, plot_path,
+                       time.perf_counter() - t0, {"kind": "local"})
