@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -201,16 +202,23 @@ class DistortionEvalCallback(BaseCallback):
             if self.save_dir is not None and self.args.keep_best:
                 save_artifacts(self.save_dir, self.model, norm, self.args, self.algo,
                                extra={"selected": sc, "status": "training"})
-        if self.args.verbose or not self.args.progress:
-            dev = sc.get("linear_dynamics_deviation_db")
-            print(f"[eval] step {sc['step']}: D_tot {sc['d_tot']:.2f} dB, tracking "
-                  f"{sc['linear_tracking_error_pct']:.3g} %, lin.-dyn. deviation "
-                  f"{'n/a' if dev is None else format(dev, '.2f')} dB"
-                  f"{'' if ok else ' (not rankable: not kept)'} ({sc['seconds']:.1f} s)",
-                  flush=True)
+        self._print(sc, ok)
         if self.on_eval is not None:
             self.on_eval(sc)
         return sc
+
+    def _print(self, sc: dict, ok: bool) -> None:
+        """One line per validation, as it happens (above a progress bar, if any)."""
+        from tqdm.auto import tqdm
+
+        dev = sc.get("linear_dynamics_deviation_db")
+        best = (f"best {self.best['d_tot']:.2f} dB at step {self.best['step']}"
+                if self.best is not None else "no rankable policy yet")
+        tqdm.write(f"[eval] step {sc['step']}: D_tot {sc['d_tot']:.2f} dB ({best}), tracking "
+                   f"{sc['linear_tracking_error_pct']:.3g} %, lin.-dyn. deviation "
+                   f"{'n/a' if dev is None else format(dev, '.2f')} dB"
+                   f"{'' if ok else ' (not rankable: not kept)'} ({sc['seconds']:.1f} s)")
+        sys.stdout.flush()
 
     def rankable(self, sc: dict) -> bool:
         """Whether a validated policy keeps the leaderboard's ranking rules.

@@ -17,20 +17,44 @@ runs the algorithm's own script (``train_ppo.main`` …) with ``--config FILE --
 one-run command makes (same artefacts, same ``config.json``).  Each training uses one torch
 thread, so ``--max-parallel`` should not exceed the cores.
 
-A failed run is reported with its error and does not stop the others; the exit status is 1
-if any failed.  The summary lists every run's selected validation ``D_tot``, its wall time
-and its artefact folder.
+Where the files go: ``--out-root`` is resolved against the directory of this command (the
+driver) before anything runs, so a relative ``--out-root`` means the same folder on every
+node; each task also returns its run folder's files, and the driver writes them there (on a
+cluster without a shared file system the run folders come home).
+
+Resume: a run whose ``config.json`` says ``"status": "done"`` with the same configuration
+(its hash: every training field but the output and display ones) is skipped; an
+interrupted or failed run (``"training"``, ``"interrupted"``) is trained again from step 0
+(the runs keep no resumable checkpoint: the best policy so far, not the optimiser state or
+a replay buffer), and a finished run of another configuration in the same folder is
+refused unless ``--force``.  With nothing left to do, Ray is not started.
+
+On Ray, a training whose worker died or whose node was lost is run again up to
+``--retries`` times (default 2); an error raised by the training itself is not retried.
+
+Exit status: 0 if every run is done, 1 if a run failed, 2 for bad options or a cluster
+that cannot be used (before any training).  The summary lists every run's selected
+validation ``D_tot``, its wall time and its artefact folder.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
+import json
+import os
 import sys
+import tempfile
 from pathlib import Path
 
-from fblin_gym.benchmark.executor import run_tasks
+from fblin_gym.benchmark.executor import ClusterError, run_tasks
+from fblin_gym.benchmark.outputs import config_hash
 
-__all__ = ["main", "train_one"]
+__all__ = ["main", "run_config_hash", "run_state", "train_one"]
+
+# fields that change where a run's files go or what it prints, not what it trains
+_OUTPUT_FIELDS = ("out_dir", "log_dir", "progress", "verbose")
 
 
 def _script(algo: str):
@@ -51,10 +75,119 @@ def run_dir(algo: str, argv: list[str], out_root: str) -> Path:
     return Path(out_root) / run_name(algo, args)
 
 
+def run_config_hash(algo: str, args: dict) -> str:
+    """Hash of what a run trains: the algorithm and every field but the output ones."""
+    return config_hash({"algo": algo, "args": {k: v for k, v in args.items()
+                                                if k not in _OUTPUT_FIELDS}}, n=64)
+
+
+def run_state(folder: Path, algo: str, want: str) -> tuple[str, str]:
+    """``(state, what)`` of a run folder against the configuration hash ``want``.
+
+    ``state``: ``"new"`` (no run), ``"done"`` (finished, same configuration), ``"other"``
+    (finished, another configuration), ``"unfinished"`` (interrupted, failed or still
+    being written); ``what`` says it in words.
+    """
+    cfg_path = Path(folder) / "config.json"
+    if not cfg_path.is_file():
+        return "new", "new"
+    try:
+        cfg = json.loads(cfg_path.read_text())
+    except (OSError, ValueError):
+        return "unfinished", "unreadable config.json"
+    status = cfg.get("status")
+    if status != "done":
+        sel = cfg.get("selected") or {}
+        return "unfinished", f"status {status!r} (best validation at step {sel.get('step')})"
+    if run_config_hash(cfg.get("algo", algo), cfg.get("args") or {}) == want:
+        return "done", "done with the same configuration"
+    return "other", "done with another configuration"
+
+
+def _run_files(folder: Path) -> dict:
+    """Every file of a run folder (relative name -> bytes), to send home to the driver."""
+    return {p.relative_to(folder).as_posix(): p.read_bytes()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _bring_home(folder: Path, files: dict) -> int:
+    """Write the files a task returned where they are missing or differ; how many."""
+    n = 0
+    for rel, data in files.items():
+        dest = folder / rel
+        try:
+            if dest.is_file() and dest.read_bytes() == data:
+                continue
+        except OSError:
+            pass
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".home-", dir=dest.parent)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, dest)
+        n += 1
+    return n
+
+
 def train_one(task: tuple) -> dict:
-    """Executor task: ``(algo, argv)`` → the saved ``config.json`` (a dict)."""
+    """Executor task: ``(algo, argv)`` → ``{"config": config.json, "files": run folder}``."""
     algo, argv = task
-    return _script(algo).main(list(argv))
+    cfg = _script(algo).main(list(argv))
+    out = Path(argv[argv.index("--out-dir") + 1])
+    return {"config": cfg, "files": _run_files(out) if out.is_dir() else {}}
+
+
+def _check_out_root(root: str) -> Path:
+    """``--out-root`` as an absolute folder in which files can be created (else exit 2)."""
+    if not str(root).strip():
+        raise ValueError("--out-root must name a folder, got ''")
+    p = Path(root).expanduser().absolute()
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"--out-root {p} exists and is not a folder")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".probe-", dir=p)
+    except OSError as exc:
+        raise ValueError(f"--out-root: cannot create files in {p} "
+                         f"({exc.strerror or exc})") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
+    return p
+
+
+def _plan(a, rest, ap):
+    """The runs to train: ``(tasks, dirs, notes)`` (finished ones left out)."""
+    from baselines.rl.config import parse_args
+
+    mod = _script(a.algo)
+    tasks, dirs, notes, seen = [], [], [], set()
+    for cfg in a.config:
+        for seed in a.seeds:
+            run_argv = ["--config", cfg, "--seed", str(seed), "--progress", "false", *rest]
+            try:
+                out = run_dir(a.algo, run_argv, str(a.out_root))
+                args = parse_args(mod.Args, run_argv)
+            except (TypeError, ValueError, OSError) as exc:
+                ap.error(f"{cfg}, seed {seed}: {exc}")
+            if out in seen:
+                ap.error("two runs would write the same folder (same configuration and seed)")
+            seen.add(out)
+            state, what = run_state(out, a.algo, run_config_hash(a.algo, dataclasses.asdict(args)))
+            if state == "done" and not a.force:
+                notes.append(f"skip   {out}: {what}")
+                continue
+            if state == "other" and not a.force:
+                ap.error(f"{out} holds a run {what}; pass --force to train it again, or "
+                         "choose another --out-root")
+            if state == "unfinished":
+                notes.append(f"again  {out}: {what}: restarting from step 0 (runs keep no "
+                             "resumable optimiser state)")
+            elif state != "new":
+                notes.append(f"again  {out}: {what}: --force, training it again")
+            tasks.append((a.algo, [*run_argv, "--out-dir", str(out), "--log-dir", str(out)]))
+            dirs.append(out)
+    return tasks, dirs, notes
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,51 +199,75 @@ def main(argv: list[str] | None = None) -> int:
                     help="training configuration (JSON); repeat for several")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--out-root", default="runs/rl",
-                    help="folder of the run folders (baselines/trained to commit them)")
+                    help="folder of the run folders (baselines/trained to commit them); "
+                         "relative: to this command's directory, on every node")
+    ap.add_argument("--force", action="store_true",
+                    help="train finished runs again (default: skip runs done with the same "
+                         "configuration)")
     ap.add_argument("--ray", action="store_true", help="run the trainings as Ray tasks")
     ap.add_argument("--address", help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
     ap.add_argument("--max-parallel", type=int, help="with --ray: at most N trainings at once")
+    ap.add_argument("--retries", type=int, default=2,
+                    help="with --ray: times a training whose worker or node died is run again")
+    ap.add_argument("--runtime-env", help="with --ray: JSON/YAML runtime_env of the workers")
+    ap.add_argument("--allow-mixed", action="store_true",
+                    help="with --ray: run even if nodes import other fblin_gym code")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar over runs")
     a, rest = ap.parse_known_args(argv)
     if rest and rest[0] == "--":
         rest = rest[1:]
-    if (a.address or a.max_parallel) and not a.ray:
-        ap.error("--address and --max-parallel need --ray")
+    if (a.address or a.max_parallel or a.runtime_env or a.allow_mixed) and not a.ray:
+        ap.error("--address, --max-parallel, --runtime-env and --allow-mixed need --ray")
+    if a.retries < 0:
+        ap.error(f"--retries must be >= 0, got {a.retries}")
     for cfg in a.config:
         if not Path(cfg).is_file():
             ap.error(f"--config: no such file: {cfg}")
-    tasks, dirs = [], []
-    for cfg in a.config:
-        for seed in a.seeds:
-            run_argv = ["--config", cfg, "--seed", str(seed), "--progress", "false",
-                        *rest]
-            try:
-                out = run_dir(a.algo, run_argv, a.out_root)
-            except (TypeError, ValueError) as exc:
-                ap.error(f"{cfg}, seed {seed}: {exc}")
-            tasks.append((a.algo, [*run_argv, "--out-dir", str(out), "--log-dir", str(out)]))
-            dirs.append(out)
-    if len(set(dirs)) != len(dirs):
-        ap.error("two runs would write the same folder (same configuration and seed)")
+    try:
+        a.out_root = _check_out_root(a.out_root)
+        runtime_env = None
+        if a.runtime_env:
+            from fblin_gym.benchmark.executor import load_runtime_env
+
+            runtime_env = load_runtime_env(a.runtime_env)
+    except ValueError as exc:
+        ap.error(str(exc))
+    tasks, dirs, notes = _plan(a, rest, ap)
+    for line in notes:
+        print(line, flush=True)
+    if not tasks:
+        print(f"nothing to train: all {len(notes)} run(s) done", flush=True)
+        return 0
     print(f"{len(tasks)} training run(s) of {a.algo.upper()} "
           f"({'Ray' if a.ray else 'sequential'}):", flush=True)
     for d in dirs:
         print(f"  {d}")
     failed = 0
-    for oc in run_tasks(train_one, tasks, parallel=a.ray, address=a.address,
-                        max_parallel=a.max_parallel, progress=not a.no_progress,
-                        desc="runs"):
-        d = dirs[oc.index]
-        if oc.ok:
-            sel = oc.value.get("selected") or {}
-            print(f"done   {d}: selected step {sel.get('step')}, validation D_tot "
-                  f"{sel.get('d_tot', float('nan')):.2f} dBc, "
-                  f"{oc.value.get('wall_seconds', float('nan')) / 60:.1f} min", flush=True)
-        else:
-            failed += 1
-            print(f"FAILED {d}: {oc.error_type}: {oc.error_message}", flush=True)
+    try:
+        for oc in run_tasks(train_one, tasks, parallel=a.ray, address=a.address,
+                            max_parallel=a.max_parallel, progress=not a.no_progress,
+                            desc="runs", retries=a.retries, runtime_env=runtime_env,
+                            allow_mixed=a.allow_mixed):
+            d = dirs[oc.index]
+            tries = f" (attempt {oc.attempts})" if (oc.attempts or 1) > 1 else ""
+            if oc.ok:
+                _bring_home(d, oc.value["files"])
+                cfg = oc.value["config"]
+                sel = cfg.get("selected") or {}
+                print(f"done   {d}: selected step {sel.get('step')}, validation D_tot "
+                      f"{sel.get('d_tot', float('nan')):.2f} dBc, "
+                      f"{cfg.get('wall_seconds', float('nan')) / 60:.1f} min{tries}",
+                      flush=True)
+            else:
+                failed += 1
+                print(f"FAILED {d}: {oc.error_type}: {oc.error_message}{tries}", flush=True)
+    except ClusterError as exc:
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
+        return 2
     print(f"{len(tasks) - failed} of {len(tasks)} run(s) done"
-          + (f", {failed} failed" if failed else ""))
+          + (f", {failed} failed" if failed else "")
+          + (f", {sum(n.startswith('skip') for n in notes)} skipped (done)"
+             if notes else ""))
     return 1 if failed else 0
 
 

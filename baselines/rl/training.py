@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -29,7 +30,46 @@ from .observers import ObsNormaliser
 from .policy import load_sb3_agent, save_artifacts
 from .train_env import make_train_env
 
-__all__ = ["planned_timesteps", "train", "zero_init_policy"]
+__all__ = ["TrainingInterrupted", "planned_timesteps", "train", "zero_init_policy"]
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`train`: the run is saved as ``"status": "interrupted"``.
+
+    Uncaught, it prints its one-line message (no traceback); the process ends as on any
+    Ctrl-C (status 130 in a shell).
+    """
+
+
+def _interrupted_hook(exc_type, exc, tb):
+    if issubclass(exc_type, TrainingInterrupted):
+        import os
+        import signal
+
+        print(f"interrupted: {exc}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        signal.signal(signal.SIGINT, signal.SIG_DFL)  # end as an interrupted process does
+        os.kill(os.getpid(), signal.SIGINT)
+        return
+    sys.__excepthook__(exc_type, exc, tb)
+
+
+def _mark_interrupted(model, venv, evalcb, args, algo, out_dir: Path) -> str:
+    """Save what an interrupted run has; the line to print."""
+    step = int(model.num_timesteps)
+    extra = {"status": "interrupted", "timesteps": step, "evaluations": evalcb.history}
+    cfg_path = out_dir / CONFIG_FILE
+    if args.keep_best and evalcb.best is not None and cfg_path.is_file():
+        cfg = read_run_json(cfg_path, "run configuration")  # the best policy so far is saved
+        cfg.update(extra, selected=evalcb.best)
+        write_run_config(out_dir, cfg)
+        kept = f"best policy so far (step {evalcb.best['step']})"
+    else:
+        save_artifacts(out_dir, model, ObsNormaliser.from_vecnormalize(venv), args, algo,
+                       extra={**extra, "selected": {"step": step}})
+        kept = f"policy at step {step}"
+    return (f"training stopped at step {step}; {kept} saved in {out_dir} with status "
+            "'interrupted'; run the same command again to train it (from step 0)")
 
 def planned_timesteps(algo: str, args: CommonArgs) -> int:
     """Environment steps ``learn(total_timesteps)`` will really take.
@@ -156,7 +196,16 @@ def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=N
     callbacks = [evalcb] + ([ProgressCallback(name, planned)] if args.progress else [])
     # closed however this ends (a pruned trial, Ctrl-C): progress.csv is never left open
     with contextlib.closing(venv), contextlib.closing(logger):
-        model.learn(total_timesteps=int(args.total_timesteps), callback=callbacks)
+        try:
+            model.learn(total_timesteps=int(args.total_timesteps), callback=callbacks)
+        except KeyboardInterrupt:
+            for cb in callbacks:  # close the progress bar before the message
+                if getattr(cb, "pbar", None) is not None:
+                    cb.pbar.close()
+            msg = _mark_interrupted(model, venv, evalcb, args, algo, out_dir)
+            if sys.excepthook is sys.__excepthook__:
+                sys.excepthook = _interrupted_hook
+            raise TrainingInterrupted(msg) from None
         train_seconds = time.perf_counter() - t0
         last = None
         if args.eval_freq > 0:
