@@ -38,7 +38,21 @@ intermediate validations, value, state, wall time) — to ``--record`` (default:
 ``--out``, ``rl_X.json`` → ``tune_X.json``, a name the ``rl_*.json`` configs do not
 match).  Trials train in ``runs/rl/tune/{study}/``; the study is kept in
 ``runs/rl/tune/{study}.db`` (SQLite), so an interrupted search resumes with the same
-command.
+command; with nothing left of the budget, no worker (and no Ray) is started.
+
+Where the files go: every relative path (``--out``, ``--record``, ``runs/rl/tune``, a
+relative SQLite ``--storage``) is resolved against the directory of this command (the
+driver) before any work, and the workers are given the absolute paths.  Each worker also
+returns the trials it finished; the driver adds those its own storage does not hold (each
+trial carries a ``uid``), so the chosen configuration and the record are complete even when
+the workers' nodes do not share the driver's file system (the workers then search
+independently, each on its own copy of the study).
+
+``--storage`` is checked before any work: an SQLite file must be an SQLite database (or
+not exist yet, in a folder where files can be created), another URL must name an
+installed SQLAlchemy dialect and driver and be reachable.  Any problem is one line naming
+the argument, with exit status 2.  ``--study`` is a plain name (letters, digits, ``._-``),
+so its folder stays inside ``runs/rl/tune``.
 """
 
 from __future__ import annotations
@@ -47,15 +61,19 @@ import argparse
 import dataclasses
 import json
 import math
+import os
+import re
 import sys
+import tempfile
 import time
+import uuid
 from pathlib import Path
 
 from baselines.rl import train_ppo, train_sac, train_td3
 from baselines.rl.config import RUNS_DIR, parse_args
 from baselines.rl.training import train
 from fblin_gym._atomic import atomic_output
-from fblin_gym.benchmark.executor import run_tasks
+from fblin_gym.benchmark.executor import ClusterError, run_tasks
 
 SCRIPTS = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}
 NETS = {"small": [64, 64], "medium": [128, 128], "large": [256, 256]}
@@ -151,14 +169,149 @@ def _fields(params: dict) -> dict:
     return out
 
 
-def _run_workers(a, argv: list[str] | None) -> None:
-    """The driver of ``--workers``/``--ray``: ``a.workers`` workers optimise the study."""
-    base_argv = list(argv if argv is not None else sys.argv[1:])
+def _with_options(argv: list[str], extra: list[str]) -> list[str]:
+    """``argv`` with ``extra`` options before its ``--`` (later options win in argparse)."""
+    if "--" in argv:
+        i = argv.index("--")
+        return [*argv[:i], *extra, *argv[i:]]
+    return [*argv, *extra]
+
+
+def _run_workers(a, argv: list[str] | None, resolved: list[str]) -> list:
+    """The driver of ``--workers``/``--ray``: ``a.workers`` workers optimise the study.
+
+    ``resolved``: the options with absolute paths every worker gets.  Returns the trials
+    the workers report (to be merged into the driver's storage).
+    """
+    base_argv = _with_options(list(argv if argv is not None else sys.argv[1:]), resolved)
     tasks = [["--worker-index", str(i), *base_argv] for i in range(a.workers)]
+    trials = []
     for oc in run_tasks(_worker, tasks, parallel=a.ray, address=a.address,
-                        max_parallel=a.workers if a.ray else None, desc="workers"):
+                        max_parallel=a.workers if a.ray else None, desc="workers",
+                        retries=a.retries):
         if not oc.ok:
             print(f"worker {oc.index} failed: {oc.error_type}: {oc.error_message}", flush=True)
+        else:
+            trials += oc.value.get("trials") or []
+    return trials
+
+
+def _merge_trials(study, trials: list) -> int:
+    """Add the finished trials the study does not hold (by their ``uid``); how many."""
+    have = {t.user_attrs.get("uid") for t in study.get_trials(deepcopy=False)}
+    new = [t for t in trials if t.user_attrs.get("uid") not in have]
+    if new:
+        study.add_trials(new)
+    return len(new)
+
+
+class _Refused(Exception):
+    """A bad argument, found before any work (one line, exit status 2)."""
+
+
+_STUDY_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+def _check_study(name: str, root: Path) -> Path:
+    """The study's folder ``root/name``; ``name`` must be a plain name inside ``root``."""
+    if not _STUDY_NAME.fullmatch(name) or ".." in name:
+        raise _Refused(f"--study must be a plain name (letters, digits, '.', '_', '-'; no "
+                       f"'..' or '/'), got {name!r}")
+    work = root / name
+    if not work.resolve().is_relative_to(root.resolve()):
+        raise _Refused(f"--study {name!r}: {work} leads outside {root}")
+    return work
+
+
+def _writable_file(path: Path, what: str) -> Path:
+    """``path`` (absolute) as a file that can be written: refuse folders, devices, /proc."""
+    p = path.expanduser().absolute()
+    if p.is_dir():
+        raise _Refused(f"{what} {p} is a directory; give a file name")
+    if p.exists() and not p.is_file():
+        raise _Refused(f"{what} {p} is a device or special file")
+    parent = p.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".probe-", dir=parent)
+    except OSError as exc:
+        raise _Refused(f"{what}: cannot create files in {parent} "
+                       f"({exc.strerror or type(exc).__name__})") from None
+    os.close(fd)
+    os.unlink(tmp)
+    return p
+
+
+def _shown(url: str) -> str:
+    """A storage URL as printed (password hidden)."""
+    try:
+        from sqlalchemy.engine import make_url
+
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:
+        return re.sub(r"//([^:/@]*):[^@/]*@", r"//\1:***@", url)
+
+
+def _check_storage(url: str) -> str:
+    """``--storage`` checked before any work; an SQLite URL made absolute (the driver's).
+
+    Raises
+    ------
+    _Refused
+        Not a URL, an SQLite file that is not a database (or a folder, a device, a path
+        where no file can be created), an unknown dialect, a driver that is not installed.
+    """
+    if not isinstance(url, str) or "://" not in url:
+        raise _Refused(f"--storage must be a database URL such as sqlite:///runs/study.db or "
+                       f"postgresql://user@host/db, got {url!r}")
+    if url.startswith("sqlite:"):
+        m = re.fullmatch(r"sqlite:///(.+)", url)
+        if not m or m[1] == ":memory:":
+            raise _Refused(f"--storage {url}: an SQLite storage needs a file "
+                           "(sqlite:///PATH.db); an in-memory database is not shared")
+        db = _writable_file(Path(m[1]), "--storage")
+        if db.is_file() and db.stat().st_size:
+            try:
+                with open(db, "rb") as fh:
+                    head = fh.read(len(_SQLITE_MAGIC))
+            except OSError as exc:
+                raise _Refused(f"--storage {db}: cannot be read ({exc.strerror})") from None
+            if head != _SQLITE_MAGIC:
+                raise _Refused(f"--storage {db}: not an SQLite database (a file of another "
+                               "kind); give a new file name or an existing study's .db")
+        return f"sqlite:///{db}"
+    try:
+        import sqlalchemy
+
+        sqlalchemy.create_engine(url).dispose()  # parses the URL, imports the driver
+    except Exception as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise _Refused(f"--storage {_shown(url)}: cannot be used ({type(exc).__name__}"
+                       f"{': ' + msg if msg else ''}); install its driver or fix the URL") \
+            from None
+    return url
+
+
+def _check_config_file(path: str) -> None:
+    """``--config``: a JSON object of training fields (never echoes the file)."""
+    p = Path(path)
+    if not p.is_file():
+        raise _Refused(f"--config {path}: no such file" if not p.exists() else
+                       f"--config {path}: not a regular file")
+    if p.stat().st_size > 1 << 20:
+        raise _Refused(f"--config {path}: larger than 1 MiB; not a training configuration")
+    try:
+        data = json.loads(p.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        where = (f" (line {exc.lineno}, column {exc.colno})"
+                 if isinstance(exc, json.JSONDecodeError) else "")
+        raise _Refused(f"--config {path}: not a JSON training configuration{where}") from None
+    except OSError as exc:
+        raise _Refused(f"--config {path}: cannot be read ({exc.strerror})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("args", data), dict):
+        raise _Refused(f"--config {path}: must be a JSON object of training fields (or "
+                       "{\"args\": {...}})")
 
 
 def _searched_space(a, base) -> dict:
@@ -184,9 +337,8 @@ def _trial_record(t) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     """Run (or resume) a study and write the chosen configuration and the search record."""
-    import optuna
-
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+    ap = argparse.ArgumentParser(prog="python -m baselines.rl.tune",
+                                 description=__doc__.splitlines()[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--algo", choices=sorted(SCRIPTS), required=True)
     ap.add_argument("--config", help="JSON of fixed training fields (a baselines/configs file)")
@@ -224,29 +376,81 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--heartbeat", type=int, default=60,
                     help="seconds between a running trial's heartbeats in an RDB storage; a "
                     "trial silent for 3 heartbeats is failed and retried once (0: off)")
+    ap.add_argument("--retries", type=int, default=2,
+                    help="with --ray: times a worker whose process or node died is run again")
     ap.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--work-dir", default=None, help=argparse.SUPPRESS)
     a, rest = ap.parse_known_args(argv)
     # from the start of the call: with --workers/--ray the trials run in the workers
     # before this (driver) process writes the record
     t_start = time.time()
-    trial_start = None if a.trial_eval_at_start is None else a.trial_eval_at_start == "true"
+    try:
+        return _main(a, rest, argv, t_start)
+    except _Refused as exc:
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+
+
+def _inputs(a, rest) -> tuple:
+    """Every argument checked and every path made absolute (the driver's), before any work.
+
+    Returns ``(mod, base, out, record_path, study_name, work, url)``.
+    """
     if a.workers < 1:
-        ap.error(f"--workers must be >= 1, got {a.workers}")
+        raise _Refused(f"--workers must be >= 1, got {a.workers}")
     if a.address and not a.ray:
-        ap.error("--address needs --ray")
-    if a.worker_index is None and (a.workers > 1 or a.ray):
-        _run_workers(a, argv)  # the driver: then this process writes the config and record
-    if rest and rest[0] == "--":
-        rest = rest[1:]
+        raise _Refused("--address needs --ray")
+    if a.retries < 0:
+        raise _Refused(f"--retries must be >= 0, got {a.retries}")
     mod = SCRIPTS[a.algo]
+    if a.config:
+        _check_config_file(a.config)
     fixed = ["--config", a.config] if a.config else []
     fixed += ["--env-id", a.env_id] if a.env_id else []
-    base = parse_args(mod.Args, fixed + list(rest))
-    out = Path(a.out)
-    record_path = Path(a.record) if a.record else out.with_name(
+    try:
+        base = parse_args(mod.Args, fixed + list(rest))
+    except (TypeError, ValueError) as exc:
+        raise _Refused(f"training configuration: {exc}") from None
+    out = Path(a.out).expanduser().absolute()
+    record_path = Path(a.record).expanduser().absolute() if a.record else out.with_name(
         "tune_" + out.name.removeprefix("rl_"))
     study_name = a.study or out.stem
-    work = RUNS_DIR / "tune" / study_name
+    tune_root = (RUNS_DIR / "tune").absolute()
+    work = Path(a.work_dir) if a.work_dir else _check_study(study_name, tune_root)
+    if a.worker_index is None:
+        _writable_file(out, "--out")
+        _writable_file(record_path, "--record")
+        url = _check_storage(a.storage or f"sqlite:///{tune_root / (study_name + '.db')}")
+    else:
+        url = a.storage
+    return mod, base, out, record_path, study_name, work, url
+
+
+def _dispatch(a, argv, study, study_name: str, resolved: list[str]) -> None:
+    """The driver of several workers: start them if budget is left, merge their trials."""
+    left = a.n_trials - _spent(study.get_trials(deepcopy=False))
+    if left <= 0:
+        print(f"study {study_name}: the budget of {a.n_trials} trial(s) is spent; no worker "
+              "started", flush=True)
+        return
+    try:
+        trials = _run_workers(a, argv, resolved)
+    except ClusterError as exc:
+        raise _Refused(str(exc)) from None
+    n_new = _merge_trials(study, trials)
+    if n_new:
+        print(f"{n_new} trial(s) reported by workers that do not share this storage were "
+              "added to it", flush=True)
+
+
+def _main(a, rest, argv, t_start) -> dict:
+    import optuna
+
+    trial_start = None if a.trial_eval_at_start is None else a.trial_eval_at_start == "true"
+    driver = a.worker_index is None
+    if rest and rest[0] == "--":
+        rest = rest[1:]
+    mod, base, out, record_path, study_name, work, url = _inputs(a, rest)
     work.mkdir(parents=True, exist_ok=True)
     space = _searched_space(a, base)
     sampler = optuna.samplers.TPESampler(seed=a.seed + (a.worker_index or 0),
@@ -257,14 +461,22 @@ def main(argv: list[str] | None = None) -> dict:
     warmup = 2 * a.eval_freq
     pruner = optuna.pruners.MedianPruner(n_startup_trials=a.startup_trials,
                                          n_warmup_steps=warmup, interval_steps=1)
-    study = optuna.create_study(study_name=study_name, direction="minimize", sampler=sampler,
-                                pruner=pruner, load_if_exists=True,
-                                storage=_storage(a.storage or
-                                                 f"sqlite:///{work.parent / (study_name + '.db')}",
-                                                 a.heartbeat))
+    try:
+        study = optuna.create_study(study_name=study_name, direction="minimize",
+                                    sampler=sampler, pruner=pruner, load_if_exists=True,
+                                    storage=_storage(url, a.heartbeat))
+    except Exception as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise _Refused(f"--storage {_shown(url)}: cannot be used ({type(exc).__name__}"
+                       f"{': ' + msg[:300] if msg else ''})") from None
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    if driver and (a.workers > 1 or a.ray):
+        _dispatch(a, argv, study, study_name, ["--storage", url, "--work-dir", str(work),
+                                               "--out", str(out), "--record",
+                                               str(record_path)])
 
     def objective(trial):
+        trial.set_user_attr("uid", uuid.uuid4().hex)  # to merge trials of other storages
         params = _suggest(trial, space)
         args = dataclasses.replace(
             base, **_fields(params), total_timesteps=int(a.trial_timesteps),
@@ -295,11 +507,13 @@ def main(argv: list[str] | None = None) -> dict:
             study.stop()
 
     remaining = a.n_trials - _spent(study.get_trials(deepcopy=False))
-    if remaining > 0 and (a.worker_index is not None or not (a.workers > 1 or a.ray)):
+    if remaining > 0 and (not driver or not (a.workers > 1 or a.ray)):
         study.optimize(objective, n_trials=remaining, catch=(ValueError,),
                        callbacks=[stop_at_budget])
-    if a.worker_index is not None:
-        return {"worker": a.worker_index}
+    if not driver:  # its finished trials travel home with the result
+        finished = [t for t in study.get_trials(deepcopy=True)
+                    if t.state.is_finished() and "uid" in t.user_attrs]
+        return {"worker": a.worker_index, "trials": finished}
     trials = [_trial_record(t) for t in study.trials]
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not done:
