@@ -34,11 +34,17 @@ Results land in the output folder as they arrive:
     Failed cells are retried by the next run (unless ``retry_failed=False``); a success
     removes the failure file.
 ``summary.csv``, ``summary_<figure>.png``, ``sweep.json``
-    One row per cell (settings, status, the main figures), a plot of the main figure over
-    the grid, and the validated sweep.
+    One row per cell (settings, status, the main figures; rewritten after every cell), a
+    plot of the main figure over the grid, and the validated sweep.
+``logs/<name>.log``
+    What the cell printed, with its settings, status, attempts and where it ran.
+``claims/<name>.lock``
+    A cell being evaluated (:class:`Claims`): several drivers can share one folder, and
+    ``shard=(I, N)`` runs every N-th cell without Ray, for batch arrays.
 
 The records are written by the process that runs the sweep, not by the workers, so a Ray
 cluster needs no shared file system (model files must exist at the same path on every node).
+A cell whose worker died is run again by Ray (``retries``); an error of the cell is not.
 """
 
 from __future__ import annotations
