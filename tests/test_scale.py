@@ -6,17 +6,15 @@ import csv
 import hashlib
 import json
 import os
-import subprocess
-import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
 
 from fblin_gym import cli
-from fblin_gym.benchmark.sweep import Claims, load_sweep, parse_shard, parse_sweep
+from fblin_gym.benchmark.sweep import Claims, load_sweep, parse_shard, parse_sweep, run_sweep
 
-ROOT = Path(__file__).resolve().parents[1]
 ENV = "fblin_gym/Duffing-v0"
 BASE = {"protocol": "quick", "envs": [ENV], "agents": ["open-loop"]}
 
@@ -139,29 +137,34 @@ def test_a_held_claim_is_refreshed_and_not_taken_over(tmp_path):
 # -- shards, logs, summaries, exit codes (no Ray) ----------------------------------------------
 
 
-def _sweep_cmd(path, out, *extra):
-    return [sys.executable, "-m", "fblin_gym.cli", "sweep", str(path), "--out", str(out),
-            "--no-progress", "--no-plots", *extra]
-
-
-def test_two_shard_drivers_on_one_folder_do_every_cell_exactly_once(tmp_path):
-    """Two drivers running the same shard compete for its cells through the claims: each
-    cell is evaluated by exactly one of them; the other shard's cells stay pending until
-    --collect, which then reports them."""
+def test_two_shard_drivers_on_one_folder_do_every_cell_exactly_once(tmp_path, capsys):
+    """Two drivers (threads: the claims are files, as between processes) run the same shard
+    of one folder at once and share its cells: each cell is evaluated by exactly one of them.
+    The other shard's cells stay pending; --collect reports them, and exits with 0 once the
+    other shard has run."""
     data = {**BASE, "env_grid": {"kc": [0.9e8, 1.1e8, 1.2e8, 1.3e8, 1.4e8]}}
     path = tmp_path / "s.json"
     path.write_text(json.dumps(data))
     out = tmp_path / "out"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    drivers = [subprocess.Popen(_sweep_cmd(path, out, "--shard", "0/2"), env=env,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-               for _ in range(2)]
-    outs = [d.communicate(timeout=900) for d in drivers]
-    assert [d.returncode for d in drivers] == [0, 0], outs
-    evaluated = [int(o.split(" cell(s) evaluated")[0].rsplit("\n", 1)[-1]) for o, _ in outs]
-    assert sum(evaluated) == 3  # cells 0, 2, 4: each once, by one driver or the other
-    cells = load_sweep(path).cells
-    for c in cells:
+    sw = load_sweep(path)
+    results, errors = [], []
+
+    def drive():
+        try:
+            results.append(run_sweep(sw, out, parallel=False, progress=False, plot=False,
+                                     shard=(0, 2)))
+        except Exception as e:  # pragma: no cover - reported below
+            errors.append(e)
+
+    drivers = [threading.Thread(target=drive) for _ in range(2)]
+    for d in drivers:
+        d.start()
+    for d in drivers:
+        d.join(600)
+    assert not errors and len(results) == 2
+    assert sum(r.evaluated for r in results) == 3  # cells 0, 2, 4, each once
+    assert sum(r.evaluated + r.claimed_elsewhere + r.skipped for r in results) == 6
+    for c in sw.cells:
         done = (out / c.record_name).is_file()
         assert done == (c.index % 2 == 0)
         if done:
@@ -170,19 +173,19 @@ def test_two_shard_drivers_on_one_folder_do_every_cell_exactly_once(tmp_path):
             log = (out / "logs" / f"{c.name}.log").read_text()
             assert "status: ok" in log and c.reproduce_command() in log
     assert not list((out / "claims").iterdir())
-    # the summary is written as cells finish; --collect writes it from what is there
-    r = subprocess.run(_sweep_cmd(path, out, "--collect"), env=env, capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 1 and "3 cell(s) done, 0 failed, 2 not run yet" in r.stdout
+    # --collect writes the summary from what is there
+    capsys.readouterr()
+    collect = ["sweep", str(path), "--out", str(out), "--collect", "--no-plots"]
+    assert cli.main(collect) == 1
+    assert "3 cell(s) done, 0 failed, 2 not run yet" in capsys.readouterr().out
     with open(out / "summary.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [r["status"] for r in rows] == ["ok", "pending", "ok", "pending", "ok"]
-    r = subprocess.run(_sweep_cmd(path, out, "--shard", "1/2"), env=env, capture_output=True,
-                       text=True, timeout=600)
-    assert r.returncode == 0 and "2 cell(s) evaluated" in r.stdout
-    r = subprocess.run(_sweep_cmd(path, out, "--collect"), env=env, capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0 and "5 cell(s) done" in r.stdout
+    assert cli.main(["sweep", str(path), "--out", str(out), "--shard", "1/2", "--no-progress",
+                     "--no-plots"]) == 0
+    assert "2 cell(s) evaluated" in capsys.readouterr().out
+    assert cli.main(collect) == 0
+    assert "5 cell(s) done" in capsys.readouterr().out
 
 
 def test_failed_cells_are_exit_status_1_with_a_log_and_attempts(tmp_path, capsys):

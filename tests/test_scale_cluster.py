@@ -275,7 +275,7 @@ def test_a_node_with_another_fblin_gym_is_refused(tmp_path):
         r = subprocess.run([sys.executable, "-m", "fblin_gym.cli", "sweep", str(sweep),
                             "--out", str(tmp_path / "out"), "--address", c.address,
                             "--no-progress"], env=_driver_env(), capture_output=True,
-                           text=True, timeout=600)
+                           text=True, timeout=600, cwd=tmp_path)  # (Ray gives workers the cwd)
         assert r.returncode == 2, r.stdout + r.stderr
         err = r.stderr.strip().splitlines()
         assert len(err) == 1 and "do not all run the driver's fblin_gym" in err[0]

@@ -223,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     for cfg in a.config:
         if not Path(cfg).is_file():
             ap.error(f"--config: no such file: {cfg}")
+    a.config = [str(Path(cfg).absolute()) for cfg in a.config]  # the same file on every node
     try:
         a.out_root = _check_out_root(a.out_root)
         runtime_env = None

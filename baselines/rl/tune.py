@@ -471,9 +471,11 @@ def _main(a, rest, argv, t_start) -> dict:
                        f"{': ' + msg[:300] if msg else ''})") from None
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     if driver and (a.workers > 1 or a.ray):
-        _dispatch(a, argv, study, study_name, ["--storage", url, "--work-dir", str(work),
-                                               "--out", str(out), "--record",
-                                               str(record_path)])
+        resolved = ["--storage", url, "--work-dir", str(work), "--out", str(out),
+                    "--record", str(record_path)]
+        if a.config:
+            resolved += ["--config", str(Path(a.config).absolute())]
+        _dispatch(a, argv, study, study_name, resolved)
 
     def objective(trial):
         trial.set_user_attr("uid", uuid.uuid4().hex)  # to merge trials of other storages

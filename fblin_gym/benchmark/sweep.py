@@ -997,33 +997,32 @@ def run_sweep(sweep: Sweep, out, parallel: bool = True, address: str | None = No
     skipped = len(mine) - len(todo)
     write_json_atomic(sweep.to_dict(), out / "sweep.json")
     claims = Claims(out, claim_timeout)
-    elsewhere = 0
-    if parallel:  # claimed here, before Ray starts (the workers need no shared folder)
-        free = [c for c in todo if _claim(claims, c, wanted)]
-        elsewhere, todo = len(todo) - len(free), free
-        if elsewhere:
-            log(f"{elsewhere} cell(s) claimed by another driver on {out}: left to it")
-    tasks = [{**c.describe(), "model_path": c.model_path, "command": command,
-              "executor": "ray" if parallel else "local", "reproduce": c.reproduce_command(),
-              "sweep_file": str(sweep.path) if sweep.path else None} for c in todo]
-    fn = _cell_task
-    if not parallel:  # claimed one at a time, just before each cell runs
-        def fn(task):
-            c = sweep.cells[task["index"]]
-            return _cell_task(task) if _claim(claims, c, wanted) else {"elsewhere": True}
+    elsewhere = n_failed = n_done = 0
     bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        from .executor import BAR_FORMAT
-
-        bar = tqdm(total=len(mine), initial=skipped, desc="sweep", unit="cell",
-                   dynamic_ncols=True, bar_format=BAR_FORMAT)
-    n_failed = n_done = 0
     executor = {"kind": "local"}
-    rows = summary_rows(sweep, out)
-    summary = write_summary(rows, out / "summary.csv")
     try:
+        if parallel:  # claimed here, before Ray starts (the workers need no shared folder)
+            free = [c for c in todo if _claim(claims, c, wanted)]
+            elsewhere, todo = len(todo) - len(free), free
+            if elsewhere:
+                log(f"{elsewhere} cell(s) claimed by another driver on {out}: left to it")
+        tasks = [{**c.describe(), "model_path": c.model_path, "command": command,
+                  "executor": "ray" if parallel else "local", "reproduce": c.reproduce_command(),
+                  "sweep_file": str(sweep.path) if sweep.path else None} for c in todo]
+        fn = _cell_task
+        if not parallel:  # claimed one at a time, just before each cell runs
+            def fn(task):
+                c = sweep.cells[task["index"]]
+                return _cell_task(task) if _claim(claims, c, wanted) else {"elsewhere": True}
+        if progress:
+            from tqdm.auto import tqdm
+
+            from .executor import BAR_FORMAT
+
+            bar = tqdm(total=len(mine), initial=skipped + elsewhere, desc="sweep", unit="cell",
+                       dynamic_ncols=True, bar_format=BAR_FORMAT)
+        rows = summary_rows(sweep, out)
+        summary = write_summary(rows, out / "summary.csv")
         for o in run_tasks(fn, tasks, parallel=parallel, address=address,
                            max_parallel=max_parallel, progress=bar,
                            retries=DEFAULT_RETRIES if retries is None else retries,
