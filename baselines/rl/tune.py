@@ -186,9 +186,18 @@ def _run_workers(a, argv: list[str] | None, resolved: list[str]) -> list:
     base_argv = _with_options(list(argv if argv is not None else sys.argv[1:]), resolved)
     tasks = [["--worker-index", str(i), *base_argv] for i in range(a.workers)]
     trials = []
+    runtime_env = None
+    if a.runtime_env:
+        from fblin_gym.benchmark.executor import load_runtime_env
+
+        try:
+            runtime_env = load_runtime_env(a.runtime_env)
+        except ValueError as exc:
+            raise _Refused(str(exc)) from None
     for oc in run_tasks(_worker, tasks, parallel=a.ray, address=a.address,
                         max_parallel=a.workers if a.ray else None, desc="workers",
-                        retries=a.retries):
+                        retries=a.retries, runtime_env=runtime_env,
+                        allow_mixed=a.allow_mixed):
         if not oc.ok:
             print(f"worker {oc.index} failed: {oc.error_type}: {oc.error_message}", flush=True)
         else:
@@ -378,6 +387,9 @@ def main(argv: list[str] | None = None) -> dict:
                     "trial silent for 3 heartbeats is failed and retried once (0: off)")
     ap.add_argument("--retries", type=int, default=2,
                     help="with --ray: times a worker whose process or node died is run again")
+    ap.add_argument("--runtime-env", help="with --ray: JSON/YAML runtime_env of the workers")
+    ap.add_argument("--allow-mixed", action="store_true",
+                    help="with --ray: run even if nodes import other fblin_gym code")
     ap.add_argument("--worker-index", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--work-dir", default=None, help=argparse.SUPPRESS)
     a, rest = ap.parse_known_args(argv)
@@ -398,8 +410,8 @@ def _inputs(a, rest) -> tuple:
     """
     if a.workers < 1:
         raise _Refused(f"--workers must be >= 1, got {a.workers}")
-    if a.address and not a.ray:
-        raise _Refused("--address needs --ray")
+    if (a.address or a.runtime_env or a.allow_mixed) and not a.ray:
+        raise _Refused("--address, --runtime-env and --allow-mixed need --ray")
     if a.retries < 0:
         raise _Refused(f"--retries must be >= 0, got {a.retries}")
     mod = SCRIPTS[a.algo]
