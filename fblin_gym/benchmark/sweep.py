@@ -146,7 +146,7 @@ def canonical_overrides(spec_o) -> dict:
 
     try:
         base = env_spec(spec_o.env_id)
-    except (ValueError, TypeError, ModuleNotFoundError):
+    except Exception:  # a spec of no registered id: its overrides as they are
         return ov
     out = {}
     for k, v in ov.items():
