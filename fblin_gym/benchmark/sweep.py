@@ -847,11 +847,16 @@ class Claims:
 # -- running a sweep ---------------------------------------------------------------------------
 
 
+_CAPTURE = threading.Lock()
+"""Held while a cell's output is captured: ``sys.stdout`` is one per process, so cells run
+in threads of one process (several drivers) take turns."""
+
+
 def _cell_task(task: dict) -> dict:
     """Executor task: :func:`run_cell` with its printed output captured (the cell's log)."""
     buf = io.StringIO()
     try:
-        with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+        with _CAPTURE, contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
             rec = run_cell(task)
     except Exception as e:
         e.cell_log = buf.getvalue()  # travels with the exception (pickled with its __dict__)
