@@ -30,10 +30,13 @@ import numpy as np
 from ..signals.multisine import MultisineLines
 
 __all__ = [
+    "DETECTION_FLOOR",
     "POWER_FLOOR",
     "DistortionAnalysis",
     "DistortionSummary",
     "band_mask",
+    "detection_lines",
+    "detection_test",
     "distortion_analysis",
     "linear_dynamics_deviation",
     "power_db",
@@ -565,3 +568,97 @@ def linear_dynamics_deviation(analysis: DistortionAnalysis, G_target, band) -> f
         raise ValueError(f"band {tuple(band)} contains no excited line")
     ratio = np.abs(analysis.frf[m]) / np.abs(G[m])
     return float(np.max(np.abs(20.0 * np.log10(np.maximum(ratio, math.sqrt(POWER_FLOOR))))))
+
+
+DETECTION_FLOOR = 1e-9
+"""Noiseless data: detection-line power below this fraction of the mean excited-line power
+counts as absent (simulation rounding and a residual transient stay far below it)."""
+
+
+def detection_lines(excited, n_points: int) -> dict[str, np.ndarray]:
+    """Odd and even detection lines inside the excited band of a periodic experiment.
+
+    Parameters
+    ----------
+    excited : array_like of int
+        Excited bins (``1 … N/2 − 1``).
+    n_points : int
+        Samples per period N.
+
+    Returns
+    -------
+    dict
+        ``odd`` and ``even``: the unexcited odd and even bins from 1 up to the highest
+        excited bin (above the band, distortion products of every parity overlap).
+    """
+    q = np.unique(np.asarray(excited, dtype=np.int64))
+    if q.size == 0 or q.min() < 1 or q.max() > n_points // 2:
+        raise ValueError(f"excited must be non-empty bins in 1 … {n_points // 2}")
+    band = np.setdiff1d(np.arange(1, int(q.max()) + 1), q)
+    return {"odd": band[band % 2 == 1], "even": band[band % 2 == 0]}
+
+
+def detection_test(y, excited, n_transient: int = 0, significance: float = 1e-4) -> dict:
+    """Test for odd and even nonlinear distortion above the noise at the detection lines.
+
+    With ``Ȳ_r(q)`` the period-mean output spectrum of realisation ``r`` and ``v_r(q)`` the
+    variance of that mean over the ``P`` kept periods, the statistic over the ``L`` odd (or
+    even) detection lines is ``T = Σ_{r,q} |Ȳ_r(q)|² / Σ_{r,q} v_r(q)``.  Without distortion
+    (noise only, Gaussian) ``T`` follows ``F(2RL, 2RL(P−1))``; distortion is declared when
+    ``T`` exceeds its ``1 − significance`` quantile (the false-alarm rate) and, for
+    noiseless data, when the mean detection-line power exceeds :data:`DETECTION_FLOOR` times
+    the mean excited-line power.
+
+    Parameters
+    ----------
+    y : ndarray, shape (R, P, N)
+        Output records.
+    excited : array_like of int
+        Excited bins.
+    n_transient : int
+        Leading periods dropped (at least 2 must remain).
+    significance : float
+        False-alarm probability per line set, in (0, 0.5).
+
+    Returns
+    -------
+    dict
+        ``odd`` and ``even``: ``n_lines``, ``level_db`` and ``noise_db`` (mean power per
+        detection line of the period mean and of its noise), ``excited_db`` (mean power per
+        excited line), ``statistic`` (``T``), ``threshold``, ``present`` (True / False; None
+        when there are no such detection lines); and ``false_alarm_rate``.
+    """
+    from scipy.stats import f as f_dist
+
+    y = _check_record("y", y)
+    if isinstance(n_transient, bool) or int(n_transient) != n_transient or n_transient < 0:
+        raise ValueError(f"n_transient must be an integer >= 0, got {n_transient!r}")
+    if not 0 < significance < 0.5:
+        raise ValueError(f"significance must be in (0, 0.5), got {significance!r}")
+    y = y[:, int(n_transient):]
+    R, P, N = y.shape
+    if P < 2:
+        raise ValueError(f"need at least 2 periods after dropping n_transient, got {P}")
+    sets = detection_lines(excited, N)
+    Ym, var = _period_stats(y)
+    power = Ym.real ** 2 + Ym.imag ** 2
+    q = np.unique(np.asarray(excited, dtype=np.int64))
+    exc = float(np.mean(power[:, q]))
+    out: dict = {"false_alarm_rate": float(significance)}
+    for name, d in sets.items():
+        L = int(d.size)
+        if L == 0:
+            out[name] = {"n_lines": 0, "level_db": None, "noise_db": None,
+                         "excited_db": power_db(exc), "statistic": None, "threshold": None,
+                         "present": None}
+            continue
+        S = float(np.sum(power[:, d]))
+        V = float(np.sum(var[:, d]))
+        thr = float(f_dist.isf(significance, 2 * R * L, 2 * R * L * (P - 1)))
+        T = S / V if V > 0 else math.inf
+        present = bool(T > thr and S / (R * L) > DETECTION_FLOOR * exc)
+        out[name] = {"n_lines": L, "level_db": power_db(S / (R * L)),
+                     "noise_db": power_db(V / (R * L)), "excited_db": power_db(exc),
+                     "statistic": T if math.isfinite(T) else None, "threshold": thr,
+                     "present": present}
+    return out

@@ -335,10 +335,23 @@ def steady_state(y, significance: float = 1e-4) -> dict:
     0) use ``σ² = 1e-10·mean(y²)`` instead: a transient below 1e-5 of the RMS of ``y`` is
     then steady.
 
-    Limitations.  The last two periods are the reference and are assumed steady; this is only
-    verified through the earlier periods, so at least one earlier period must pass: ``P >= 3``
-    and ``n_transient <= P − 3`` (the steady part has at least three periods), otherwise an
-    error is raised rather than a steady state claimed that cannot be verified.  A transient
+    False alarms.  Each tested period is called transient with probability ``significance``
+    when it is in fact steady (the stated false-alarm rate; over the ``P − 2`` tested
+    periods at most ``(P − 2)·significance``).
+
+    Decay.  When period ``P − 3`` fails, the transient's energy decay per period is bounded
+    from the last two tested periods (``_transient_decay``: an upper confidence bound at the
+    same ``k``).  If the bound proves period ``P − 2`` steady, ``n_transient = P − 2`` is
+    returned (``verified_by = "extrapolation"``, two steady periods left).  This makes the
+    verdict depend on the transient's decay, which is a property of the plant and the
+    period length, rather than on where one random-phase realisation's transient happens to
+    fall against the threshold.  Otherwise the error says how many more periods would
+    settle the question.
+
+    Limitations.  The last two periods are the reference and are assumed steady; this is
+    verified through the earlier periods (the test, or the decay bound), so ``P >= 3``, and
+    without a decay bound ``n_transient <= P − 3``; otherwise an error is raised rather than
+    a steady state claimed that cannot be verified.  A transient
     whose change over the last periods is below the noise (very slow decay, large noise) is
     not detectable from the data.
 
@@ -355,7 +368,10 @@ def steady_state(y, significance: float = 1e-4) -> dict:
         ``n_transient`` (int), ``ratios_db`` (list of ``P − 1`` floats, periods
         ``0 … P−2``; the entry of period ``P−2`` is 0 dB by construction unless noiseless,
         values are clipped at −300 dB), ``noise_var`` (the estimated ``σ²``, float),
-        ``threshold_db`` (float), ``noiseless`` (bool), ``correlation_factor`` (``c``).
+        ``threshold_db`` (float), ``noiseless`` (bool), ``correlation_factor`` (``c``),
+        ``false_alarm_rate`` (``significance``), ``decay_per_period`` (upper bound of the
+        transient's energy ratio between consecutive periods, None when period ``P − 3``
+        passes), ``verified_by`` ("test" or "extrapolation"), ``extra_periods`` (0).
 
     Raises
     ------
@@ -398,18 +414,53 @@ def steady_state(y, significance: float = 1e-4) -> dict:
     ratios_db = 10 * np.log10(np.maximum(ratios, 1e-30))
     thr_db = 10 * math.log10(thr)
     passed = ratios[:L - 1] <= thr  # testable periods 0 … P−3
+    se = math.sqrt(3 * c / M)
+    decay, extra = _transient_decay(ratios[:L - 1], thr, k, se)
+    out = {"ratios_db": [float(v) for v in ratios_db], "noise_var": sigma2,
+           "threshold_db": thr_db, "noiseless": bool(noiseless), "correlation_factor": float(c),
+           "false_alarm_rate": float(significance), "decay_per_period": decay,
+           "verified_by": "test", "extra_periods": 0}
     if not passed[-1]:
         p = L - 2
+        if extra == 0:  # the decay proves period P−2 steady: only two steady periods left
+            return {"n_transient": L - 1, **out, "verified_by": "extrapolation"}
+        more = (f"about {extra} more period(s) would settle it (transient decaying by "
+                f"{10 * math.log10(decay):.1f} dB per period, upper bound)" if extra > 0 else
+                "the decay per period cannot be estimated from these periods")
         raise ValueError(f"y never reaches steady state: period-to-period change "
                          f"{ratios_db[p]:.1f} dB above the noise in period {p} (compared with "
                          f"the last period {L}; threshold {thr_db:.2f} dB; at least 3 steady "
-                         f"periods are needed to verify steady state, P = {P}); measure more "
-                         "periods or wait for the transient to decay")
+                         f"periods are needed to verify steady state, P = {P}); {more}; "
+                         "measure more periods or wait for the transient to decay")
     failed = np.flatnonzero(~passed)
     n_transient = int(failed[-1] + 1) if failed.size else 0
-    return {"n_transient": n_transient, "ratios_db": [float(v) for v in ratios_db],
-            "noise_var": sigma2, "threshold_db": thr_db, "noiseless": bool(noiseless),
-            "correlation_factor": float(c)}
+    return {"n_transient": n_transient, **out}
+
+
+def _transient_decay(ratios, thr, k, se):
+    """Upper bound of the transient's energy decay per period, and the periods still needed.
+
+    ``x_p = ρ_p − 1`` is the transient energy of period ``p`` in units of ``2σ²`` (standard
+    error about ``se·sqrt(1 + 2 x_p)``).  From the last two testable periods the decay per
+    period is bounded above at the test's confidence ``k``,
+    ``g = (x_b + k SE_b) / (x_a − k SE_a)``; the transient of period ``P − 2`` is then at
+    most ``x_b g``.  Returns ``(g, extra)``: ``extra`` is 0 when ``x_b g`` is below the
+    threshold (period ``P − 2`` proven steady), the number of further periods after which
+    the bound falls below it, or −1 when no decay can be shown (``g >= 1``).
+    """
+    thr_x = thr - 1.0
+    x = np.asarray(ratios, dtype=np.float64) - 1.0
+    if x.size < 2 or x[-1] <= thr_x:
+        return None, 0
+    xa, xb = float(x[-2]), float(x[-1])
+    den = xa - k * se * math.sqrt(1 + 2 * max(xa, 0.0))
+    if den <= 0:
+        return None, -1
+    g = (xb + k * se * math.sqrt(1 + 2 * xb)) / den
+    if not g < 1:
+        return float(g), -1
+    m = max(0, math.ceil(math.log(thr_x / xb) / math.log(g)) - 1)
+    return float(g), int(m)
 
 
 # --------------------------------------------------------------------------------------------

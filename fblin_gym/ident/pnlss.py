@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 from numba import njit, prange
@@ -697,7 +698,8 @@ def validate_model(model: PNLSSModel, u_val, y_val) -> tuple[float, np.ndarray]:
 
 def identify(u, y, fs: float, basis, order, *, u_val=None, y_val=None, excited=None,
              n_transient: int | None = None, n_lead: int | None = None, r_range=None,
-             progress=None, max_nfev: int = 200, meta: dict | None = None):
+             progress=None, max_nfev: int = 200, meta: dict | None = None,
+             weighting: str = "auto", check_basis: bool = True):
     """Identify a PNLSS model (1.3) from periodic multisine data: the chain of thesis 2.2.3.
 
     BLA (:func:`~fblin_gym.ident.bla.bla`) → subspace scan + LM refinement
@@ -738,6 +740,16 @@ def identify(u, y, fs: float, basis, order, *, u_val=None, y_val=None, excited=N
         Residual evaluations allowed to the nonlinear LM.
     meta : dict, optional
         Extra provenance stored in ``model.meta["data"]`` (e.g. seeds, environment id).
+    weighting : {"auto", "bla", "unit"}
+        Weights of the nonlinear fit: ``"bla"`` the BLA's per-line standard deviation,
+        ``"unit"`` unit FRF weights, ``"auto"`` the BLA's with at least
+        :data:`~fblin_gym.ident.checks.MIN_WEIGHT_REALISATIONS` estimation realisations,
+        unit weights with fewer (the variance estimate is then too rough to weight by).
+    check_basis : bool
+        Test every basis column for identifiability from the data
+        (:func:`~fblin_gym.ident.checks.basis_identifiability`); columns the excitation
+        cannot identify are dropped with a warning (recorded in ``meta["fit"]
+        ["warnings"]``), and the identification is refused if none is left.
 
     Returns
     -------
@@ -758,12 +770,15 @@ def identify(u, y, fs: float, basis, order, *, u_val=None, y_val=None, excited=N
     ------
     ValueError
         Bad data (:func:`prepare_data`), a model that cannot settle within
-        :data:`MAX_LEAD_PERIODS` periods.
+        :data:`MAX_LEAD_PERIODS` periods, a bad ``weighting``, or no basis column
+        identifiable from the data.
     RuntimeError
         If no stable parametric BLA exists in the scan.
     """
     t_start = time.perf_counter()
     bas = as_basis(basis)
+    if weighting not in ("auto", "bla", "unit"):
+        raise ValueError(f"weighting must be 'auto', 'bla' or 'unit', got {weighting!r}")
     u, y, fs, excited, n_transient, choices = prepare_data(u, y, fs, excited, n_transient)
     if u_val is None or y_val is None:
         if u_val is not None or y_val is not None:
@@ -774,6 +789,9 @@ def identify(u, y, fs: float, basis, order, *, u_val=None, y_val=None, excited=N
         u, y, u_val, y_val = u[:-1], y[:-1], u[-1], y[-1]
         choices["validation"] = "last realisation held out"
     uv, yv = _validation_arrays(u_val, y_val)
+    warn: list[str] = []
+    if check_basis and len(bas):
+        bas = _checked_basis(bas, y, excited, n_transient, choices, warn)
     own_bar, progress = _own_bar(progress)
     stage_hook = progress if (callable(progress) and not hasattr(progress, "update")) else None
 
@@ -798,11 +816,13 @@ def identify(u, y, fs: float, basis, order, *, u_val=None, y_val=None, excited=N
     else:
         choices["lead"] = {"from": "given", "lead_periods": n_lead / b.n_points}
     choices.update(n_transient=n_transient, n_lead=int(n_lead), n_excited=int(excited.size))
+    sigma_G = _fit_weights(b, weighting, choices)
     t0 = time.perf_counter()
     try:
-        m_nl, fit = fit_pnlss(m_lin, b.u_period, b.y_mean, b.bins,
-                              np.sqrt(b.n_realisations * b.var_total), n_lead=n_lead,
+        m_nl, fit = fit_pnlss(m_lin, b.u_period, b.y_mean, b.bins, sigma_G, n_lead=n_lead,
                               max_nfev=max_nfev, progress=progress)
+        if any(t.kind == "tanh" for t in bas):
+            m_nl, fit = _tanh_restart(m_nl, fit, m_lin, b, sigma_G, n_lead, max_nfev)
     finally:
         if own_bar is not None:
             own_bar.close()
@@ -814,8 +834,18 @@ def identify(u, y, fs: float, basis, order, *, u_val=None, y_val=None, excited=N
     timing["validation"] = time.perf_counter() - t0
     stage("validation", time=timing["validation"], err_bla_pct=err_lin, err_nl_pct=err_nl)
     timing["total"] = time.perf_counter() - t_start
+    from .checks import bla_margin
+
+    verdict = bla_margin(err_lin, err_nl)
+    if not verdict["met"]:
+        warn.append(verdict["reason"])
+    for w in warn:
+        warnings.warn(w, UserWarning, stacklevel=2)
     model = _finish_model(m_nl, A, B, C, D, b, lin, fit, err_lin, err_nl, choices, timing,
                           n_transient, u.shape[1], meta)
+    model.meta["fit"]["bla_margin"] = verdict
+    if warn:
+        model.meta["fit"]["warnings"] = warn
     Pv, Nv = uv.shape
     report = {"timing": timing, "freqs": b.freqs, "G_bla": b.G, "sigma_total": b.sigma_total,
               "sigma_noise": b.sigma_noise, "sigma_nl": np.sqrt(b.var_nl),
@@ -824,8 +854,84 @@ def identify(u, y, fs: float, basis, order, *, u_val=None, y_val=None, excited=N
               "validation": {"t": (Pv - 1) * Nv * dt + np.arange(Nv) * dt, "y": yv[-1],
                              "y_lin": y_lin, "y_nl": y_nl},
               "linear": lin, "pnlss": fit, "resonance": _resonance(b, A, B, C, D, fs, dt),
-              "choices": choices, "linear_model": m_lin}
+              "choices": choices, "linear_model": m_lin, "bla_margin": verdict,
+              "warnings": warn}
     return model, report
+
+
+def _fit_weights(b, weighting, choices):
+    """``σ_G`` of the nonlinear fit (None: unit weights); a non-default choice is recorded."""
+    from .checks import MIN_WEIGHT_REALISATIONS
+
+    if weighting == "auto":
+        weighting = "bla" if b.n_realisations >= MIN_WEIGHT_REALISATIONS else "unit"
+    if weighting != "bla":
+        choices["weighting"] = weighting
+    return np.sqrt(b.n_realisations * b.var_total) if weighting == "bla" else None
+
+
+def _checked_basis(bas, y, excited, n_transient, choices, warn):
+    """``bas`` without the columns the data cannot identify (warned and recorded)."""
+    from ..systems.basis import Basis
+    from .checks import basis_identifiability
+
+    check = basis_identifiability(bas, y, excited, n_transient)
+    bad = [c for c in check if not c["identifiable"]]
+    if not bad:
+        return bas
+    keep = [t for t, c in zip(bas, check, strict=True) if c["identifiable"]]
+    why = "; ".join(f"{c['term']}: {c['excited_fraction']:.2g} of its power at the excited "
+                    f"lines, {c['snr']:.3g} × its noise (threshold {c['threshold']:.3g})"
+                    for c in bad)
+    if not keep:
+        raise ValueError(f"no column of the basis {list(bas.labels)} can be identified from "
+                         f"these data ({why}): the excitation does not reach them (e.g. even "
+                         "terms under an odd multisine); choose another basis")
+    msg = (f"basis term(s) {[c['term'] for c in bad]} cannot be identified from these data "
+           f"and were dropped ({why})")
+    warn.append(msg)
+    choices["dropped_terms"] = [c["term"] for c in bad]
+    return Basis(keep)
+
+
+def _tanh_restart(m_nl, fit, m_lin, b, sigma_G, n_lead, max_nfev):
+    """A second start for bases with tanh terms; keeps the fit of lower cost.
+
+    The start is continued from the cubic: a PNLSS fit with the basis ``y³`` (which
+    converges from ``E = 0``) gives ``E₃``; each ``tanh(y/a)`` column starts at
+    ``−3a³E₃/T`` (``T`` tanh columns), matching ``tanh(y/a) ≈ y/a − y³/(3a³)``, and the
+    linear part is compensated for the ``y/a`` part.  Measured on a tanh spring: the fit
+    from ``E = 0`` stopped at 6.5–7.1 % validation error, from this start at 1 %.
+    """
+    from ..systems.basis import Basis
+
+    n = m_lin.order
+    try:
+        m3, _ = fit_pnlss(m_lin.replace(E=np.zeros((n, 1)), basis=Basis.powers(3)),
+                          b.u_period, b.y_mean, b.bins, sigma_G, n_lead=n_lead,
+                          max_nfev=max_nfev)
+    except ValueError:
+        return m_nl, fit
+    tanh_cols = [j for j, t in enumerate(m_lin.basis) if t.kind == "tanh"]
+    E = np.zeros_like(m_lin.E)
+    A, B = m_lin.A.copy(), m_lin.B.copy()
+    for j in tanh_cols:
+        a = m_lin.basis[j].scale
+        E[:, j] = -3.0 * a**3 * m3.E[:, 0] / len(tanh_cols)
+        A -= np.outer(E[:, j] / a, m_lin.C)
+        B -= E[:, j] / a * m_lin.D
+    start = m3.replace(A=A, B=B, E=E, basis=m_lin.basis)
+    try:
+        m2, fit2 = fit_pnlss(start, b.u_period, b.y_mean, b.bins, sigma_G, n_lead=n_lead,
+                             max_nfev=max_nfev)
+    except (ValueError, FloatingPointError):
+        return m_nl, fit
+    if np.isfinite(fit2["cost"]) and fit2["cost"] < fit["cost"] and fit2["accepted"] and \
+            np.max(np.abs(np.linalg.eigvals(m2.A))) < 1.0:
+        fit2 = {**fit2, "start": "continued from the cubic fit", "accepted": True,
+                "cost0": fit["cost0"]}
+        return m2, fit2
+    return m_nl, fit
 
 
 def _own_bar(progress):

@@ -39,7 +39,7 @@ from scipy.optimize import least_squares
 
 from ..systems.frf import transfer_function
 
-__all__ = ["frf", "parametric_bla", "refine_lm", "subspace", "weighted_cost"]
+__all__ = ["frf", "parametric_bla", "refine_lm", "singular_values", "subspace", "weighted_cost"]
 
 
 def _z(freqs, fs):
@@ -180,25 +180,12 @@ def subspace(G, freqs, fs: float, n: int, r: int, var=None):
     n, r = int(n), int(r)
     if r > F:
         raise ValueError(f"r must be <= the number of lines F = {F}, got {r}")
-    g = float(np.sqrt(np.mean(np.abs(G) ** 2)))
-    if g == 0:
-        raise ValueError("G is identically zero")
-    Gs = G / g
-    Wr = z[None, :] ** np.arange(r)[:, None]  # (r, F)
-    Yc = Wr * Gs[None, :]
-    M = np.vstack([np.hstack([Wr.real, Wr.imag]), np.hstack([Yc.real, Yc.imag])])  # (2r, 2F)
-    Rf = qr(M.T, mode="r", check_finite=False)[0]  # (2F, 2r) upper part is (2r, 2r)
-    L22 = Rf[r:2 * r, r:2 * r].T  # lower-right block of L = Rᵀ
-    if var is None:
-        Us = svd(L22, full_matrices=False)[0]
+    g, Gs, Msvd, back = _weighted_range(G, z, r, var, var_w)
+    Us = svd(Msvd, full_matrices=False)[0]
+    if back is None:
         Or = Us[:, :n]
     else:
-        CN = np.real((Wr * (var_w / g**2)[None, :]) @ Wr.conj().T)
-        CN = 0.5 * (CN + CN.T)
-        lam, V = np.linalg.eigh(CN)
-        lam = np.maximum(lam, lam.max() * 1e-14)
-        sq = np.sqrt(lam)
-        Us = svd((V.T @ L22) / sq[:, None], full_matrices=False)[0]
+        V, sq = back
         Or = V @ (sq[:, None] * Us[:, :n])  # K U_s with K = V Λ^{1/2}
     C = Or[0, :].copy()
     A = np.linalg.lstsq(Or[:-1], Or[1:], rcond=None)[0]
@@ -211,6 +198,59 @@ def subspace(G, freqs, fs: float, n: int, r: int, var=None):
     B = sol[:n] * g
     D = float(sol[n] * g)
     return A, B, C, D
+
+
+def _weighted_range(G, z, r, var, var_w):
+    """Steps 1–3 of :func:`subspace`: the matrix whose left singular vectors span ``O_r``.
+
+    Returns ``g`` (the RMS of ``G``), ``G/g``, that matrix and, when weighted, ``(V, √λ)``
+    of ``C_N = V Λ Vᵀ`` to map the singular vectors back.
+    """
+    g = float(np.sqrt(np.mean(np.abs(G) ** 2)))
+    if g == 0:
+        raise ValueError("G is identically zero")
+    Gs = G / g
+    Wr = z[None, :] ** np.arange(r)[:, None]  # (r, F)
+    Yc = Wr * Gs[None, :]
+    M = np.vstack([np.hstack([Wr.real, Wr.imag]), np.hstack([Yc.real, Yc.imag])])  # (2r, 2F)
+    Rf = qr(M.T, mode="r", check_finite=False)[0]  # (2F, 2r) upper part is (2r, 2r)
+    L22 = Rf[r:2 * r, r:2 * r].T  # lower-right block of L = Rᵀ
+    if var is None:
+        return g, Gs, L22, None
+    CN = np.real((Wr * (var_w / g**2)[None, :]) @ Wr.conj().T)
+    CN = 0.5 * (CN + CN.T)
+    lam, V = np.linalg.eigh(CN)
+    lam = np.maximum(lam, lam.max() * 1e-14)
+    sq = np.sqrt(lam)
+    return g, Gs, (V.T @ L22) / sq[:, None], (V, sq)
+
+
+def singular_values(G, freqs, fs: float, r: int, var=None) -> np.ndarray:
+    """Singular values of the (weighted) subspace step, largest first, shape (r,).
+
+    The model order shows as a drop after the ``n``-th value: for noise-free data of an
+    order-``n`` system the values beyond ``n`` are rounding; with noise and nonlinear
+    distortions they level off at the weighted noise level (about 1 per degree of freedom
+    when weighted by ``σ²_BLA``).
+
+    Parameters
+    ----------
+    G : ndarray of complex, shape (F,)
+    freqs : ndarray, shape (F,)
+        Frequencies [Hz].
+    fs : float
+        Sample rate [Hz].
+    r : int
+        Dimension parameter, ``2 <= r <= F``.
+    var : ndarray, shape (F,), optional
+        Variance weighting, as in :func:`subspace`.
+    """
+    z = _z(freqs, fs)
+    G, var_w = _check_G_var(G, var, z.size)
+    if int(r) != r or not 2 <= r <= z.size:
+        raise ValueError(f"r must be an integer in [2, F = {z.size}], got {r}")
+    _, _, Msvd, _ = _weighted_range(G, z, int(r), var, var_w)
+    return svd(Msvd, compute_uv=False)
 
 
 def _pack(A, B, C, D):
