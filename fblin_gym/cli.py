@@ -406,11 +406,8 @@ def _identify_from_data(args, basis):
 
         as_int("--order", args.order, ge=1, le=64)
     order = args.order if args.order is not None else (spec.plant.order if spec else None)
-    if basis is None and spec is not None:
+    if basis is None and spec is not None and not spec.plant.continuous_lure().basis.has_user:
         basis = spec.model_basis()
-    if order is None or basis is None:
-        raise UserError("identify --data needs --order N and --basis (e.g. --basis "
-                        "'y^2,y^3'), or an environment id whose plant gives them")
     u, y = np.asarray(data.u), np.asarray(data.y)
     R = u.shape[0]
     if data.u_val is not None:
@@ -436,9 +433,16 @@ def _identify_from_data(args, basis):
             "validation": vdesc, "provenance": provenance(["fblin-gym", *sys.argv[1:]])}
     t0 = time.perf_counter()
     try:
-        model, rep = identify(u, y, data.fs, basis, args.order or order, u_val=u_val,
-                              y_val=y_val, progress=None if args.no_progress else True,
-                              meta=meta)
+        if order is None or basis is None:  # structure chosen from the data
+            from .ident.select import select_and_identify
+
+            model, rep = select_and_identify(
+                u, y, data.fs, order=order, basis=basis, u_val=u_val, y_val=y_val, meta=meta,
+                progress=None if args.no_progress else _candidate_progress)
+        else:
+            model, rep = identify(u, y, data.fs, basis, order, u_val=u_val,
+                                  y_val=y_val, progress=None if args.no_progress else True,
+                                  meta=meta)
     except ValueError as e:
         raise UserError(f"--data {args.data}: {e}") from None
     rep["timing"]["total"] = time.perf_counter() - t0
@@ -446,8 +450,16 @@ def _identify_from_data(args, basis):
                                       "reference_model": None},
              "resonance_hz": rep["resonance"], "timing_s": dict(rep["timing"]),
              "choices": rep["choices"]}
+    if "selection" in rep:
+        stats["selection"] = rep["selection"]["reason"]
     return model.replace(meta={**model.meta, "report": stats}), rep, stats, vdesc, data.fs, \
         f"{Path(args.data).name}"
+
+
+def _candidate_progress(stage, row):
+    err = "failed" if row["err_nl_pct"] is None else f"{row['err_nl_pct']:.3f} %"
+    print(f"  candidate {', '.join(row['basis'])} (n = {row['order']}): {err} "
+          f"in {row['time_s']:.1f} s", flush=True)
 
 
 def _data_settings(args, basis, env_kw: dict) -> tuple[dict, str]:
@@ -483,8 +495,10 @@ def cmd_identify(args) -> int:
             changes["order"] = args.order
         if basis is not None:
             changes["basis"] = basis
+        from .benchmark.identification import task_protocol
+
         try:
-            proto = spec_o.ident_protocol(quick=args.quick, seed=args.seed, **changes)
+            proto = task_protocol(spec_o, quick=args.quick, seed=args.seed, **changes)
         except (TypeError, ValueError) as e:
             raise UserError(str(e)) from None
         settings = {"env_id": spec.env_id, "env_overrides": spec_o.overrides_json(),
@@ -531,6 +545,10 @@ def cmd_identify(args) -> int:
     except BaseException:
         run.abort()
         raise
+    if "selection" in rep:
+        from .ident.select import format_selection
+
+        print("\nstructure chosen from the data:\n" + format_selection(rep["selection"]))
     _print_identification(stats, rep, vdesc)
     print(f"model: {out_path}")
     if not args.no_plots and args.plots:
@@ -723,6 +741,7 @@ def build_parser() -> argparse.ArgumentParser:
                               fblin-gym identify fblin_gym/Duffing-v0
                               fblin-gym identify fblin_gym/Duffing-v0 --quick --basis "y^3,y^5"
                               fblin-gym identify --data run.npz --order 2 --basis "y|y|"
+                              fblin-gym identify --data run.npz     # structure from the data
                             """))
     si.add_argument("env_id", nargs="?",
                     help="environment id to collect data through (optional with --data: "
@@ -731,9 +750,11 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--fs", type=float, help="sample rate [Hz] of a .csv without a t column")
     si.add_argument("--period", type=int, help="samples per period of a .csv (default: "
                                                "detected from u)")
-    si.add_argument("--order", type=int, help="model order (default: the plant's)")
+    si.add_argument("--order", type=int, help="model order (default: the plant's; with "
+                                              "--data alone: chosen from the data)")
     si.add_argument("--basis", help="model basis, e.g. 'y^2,y^3', 'y|y|', '3,5,7', "
-                                    "'tanh(y/0.001)' (default: the plant's)")
+                                    "'tanh(y/0.001)' (default: the plant's; with --data "
+                                    "alone or a user plant: chosen from the data)")
     si.add_argument("--exponents", help="monomial exponents, e.g. 2,3 (shorthand for --basis)")
     si.add_argument("--validation", type=int, metavar="R",
                     help="realisation of --data held out for validation (default: the last)")

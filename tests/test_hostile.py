@@ -2351,8 +2351,6 @@ CLI_CASES = [
      "the data file carries its own validation data"),
     ("data-two-realisations", _id_out("--data", _f("two.npz"), "--order", "2", "--basis",
                                       "y^3"), 2, "holding one out for validation needs R >= 3"),
-    ("data-no-structure", _id_out("--data", _f("valid.npz")), 2,
-     "identify --data needs --order N and --basis"),
     ("data-with-env", _id("--data", _f("valid.npz"), "--env", "kc=1"), 2,
      "--env applies to identification through an environment, not to --data"),
     ("data-order-100", _id_out("--data", _f("valid.npz"), "--order", "100", "--basis",

@@ -22,7 +22,25 @@ from .open_loop import ReplayAgent
 from .results import provenance
 from .rollout import make_vec, rollout
 
-__all__ = ["collect", "identify_task"]
+__all__ = ["collect", "identify_task", "task_protocol"]
+
+
+def task_protocol(spec, quick: bool = False, **changes) -> IdentProtocol:
+    """The task's identification protocol, structure filled in from the plant where it can be.
+
+    As :meth:`~fblin_gym.envs.spec.TaskSpec.ident_protocol`, except for a plant whose
+    nonlinearity has a user term (a model file cannot carry code): then, unless a basis is
+    given, the basis stays None and :func:`identify_task` chooses it from the data
+    (:func:`fblin_gym.ident.select.select_and_identify`).
+    """
+    if changes.get("basis") is None and spec.plant.continuous_lure().basis.has_user:
+        key = "quick" if quick else "thesis"
+        if key not in spec.ident:
+            raise ValueError(f"{spec.env_id or 'this task'} has no {key!r} identification "
+                             "protocol")
+        p = spec.ident[key].replace(**changes) if changes else spec.ident[key]
+        return p
+    return spec.ident_protocol(quick=quick, **changes)
 
 
 def collect(env, proto: IdentProtocol, progress: bool = False, env_kwargs: dict | None = None):
@@ -112,17 +130,23 @@ def identify_task(env, quick: bool = False, seed: int = 0, env_kwargs: dict | No
     from ..ident.pnlss import validate_model
 
     spec = spec_with_env_kwargs(env, env_kwargs, "identify_task")
-    proto = spec.ident_protocol(quick=quick, seed=seed, **proto_changes)
+    proto = task_protocol(spec, quick=quick, seed=seed, **proto_changes)
     t0 = time.perf_counter()
     u, y, lines, fs, spec = collect(spec, proto, progress=progress)
     t_collect = time.perf_counter() - t0
     R = proto.n_realisations
     meta = {"env_id": spec.env_id, "protocol": proto.to_dict(), "seed": proto.seed,
             "validation_realisation": R - 1, "provenance": provenance(command)}
-    model, rep = identify(u[: R - 1], y[: R - 1], fs, proto.basis, proto.order,
-                          u_val=u[R - 1], y_val=y[R - 1], excited=lines.excited,
-                          n_transient=proto.n_transient, max_nfev=proto.max_nfev,
-                          progress=True if progress else None, meta=meta)
+    kw = dict(u_val=u[R - 1], y_val=y[R - 1], excited=lines.excited,
+              n_transient=proto.n_transient, max_nfev=proto.max_nfev, meta=meta)
+    if proto.basis is None or proto.order is None:  # a user plant: structure from the data
+        from ..ident.select import select_and_identify
+
+        model, rep = select_and_identify(u[: R - 1], y[: R - 1], fs, order=proto.order,
+                                         **kw)
+    else:
+        model, rep = identify(u[: R - 1], y[: R - 1], fs, proto.basis, proto.order,
+                              progress=True if progress else None, **kw)
     rep["timing"]["collect"] = t_collect
     rep["timing"]["total"] += t_collect
     ref = dict(spec.reference)
@@ -139,6 +163,8 @@ def identify_task(env, quick: bool = False, seed: int = 0, env_kwargs: dict | No
                                              "pnlss": ref.get("ident_pnlss_pct")},
              "resonance_hz": rep["resonance"], "timing_s": dict(rep["timing"]),
              "choices": rep["choices"]}
+    if "selection" in rep:
+        stats["selection"] = rep["selection"]["reason"]
     meta_out = {**model.meta, "report": stats}
     if spec.overrides:
         meta_out["env_overrides"] = spec.overrides_json()

@@ -46,8 +46,11 @@ __all__ = ["ORDERS", "ORDER_TOL", "SIMPLER_ABS", "SIMPLER_TOL", "TANH_SCALES", "
 
 ORDERS = (1, 2, 3, 4, 5, 6)
 """Orders scanned for the linear model when the order is not given."""
-ORDER_TOL = 0.02
-"""Keep the smallest order within 2 % (relative) of the best linear validation error."""
+ORDER_TOL = 0.10
+"""Keep the smallest order within 10 % (relative) of the best linear validation error
+(the BLA's validation error of a nonlinear plant holds its distortions, which differ
+between orders by a few per cent: measured 21.9 % at n = 2 and 20.9 % at n = 4 for a
+second-order cubic plant)."""
 SIMPLER_TOL = 0.05
 """A basis with more columns must validate more than 5 % (relative) better to be chosen…"""
 SIMPLER_ABS = 0.02
