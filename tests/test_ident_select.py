@@ -8,7 +8,7 @@ structures each and are slow; the default run checks the parts on small data.
 
 import math
 import warnings
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -28,7 +28,7 @@ PLANTS = {"odd": (Plant(kc=1.5e8), ODD), "yy": (Plant(ka=2.5e5), FULL),
           "slow": (Plant(c=4.0, kc=1e8), FULL)}
 
 
-@lru_cache(maxsize=None)
+@cache
 def data(names: tuple, P: int = 6):
     """Estimation (4 realisations) and fresh (2, other phases) data per plant, one pass."""
     designs = []
@@ -136,7 +136,7 @@ def odd_data():
 def test_y2_degeneracy_warns_drops_or_refuses_never_an_accepted_bla(odd_data):
     est, fresh = odd_data
     with pytest.warns(UserWarning, match=r"\['y\^2'\] cannot be identified"):
-        model, rep = identify(est.u, est.y, FS, "y^2, y^3", 2)
+        model, _rep = identify(est.u, est.y, FS, "y^2, y^3", 2)
     assert model.basis.labels == ("y^3",)
     assert model.meta["data"]["choices"]["dropped_terms"] == ["y^2"]
     assert "cannot be identified" in model.meta["fit"]["warnings"][0]
@@ -158,7 +158,7 @@ def test_a_fit_that_does_not_beat_the_bla_is_reported(odd_data):
 
 def test_selection_of_the_order_with_a_given_basis(odd_data):
     est, fresh = odd_data
-    model, rep = select_and_identify(est.u, est.y, FS, basis="y^3", orders=(1, 2, 3))
+    model, _rep = select_and_identify(est.u, est.y, FS, basis="y^3", orders=(1, 2, 3))
     sel = model.meta["selection"]
     assert model.order == 2 and sel["order"]["order"] == 2
     assert [s["order"] for s in sel["order"]["scan"]] == [1, 2, 3]
@@ -179,7 +179,7 @@ def test_selection_of_the_order_with_a_given_basis(odd_data):
                                              ("slow", 2.0)])
 def test_no_flags_selection_on_fresh_data(name, limit):
     est, fresh = data(tuple(PLANTS))[name]
-    model, rep = select_and_identify(est.u, est.y, FS)
+    model, _rep = select_and_identify(est.u, est.y, FS)
     sel = model.meta["selection"]
     assert model.meta["fit"]["accepted"], format_selection(sel)
     errs = fresh_errors(model, fresh)
