@@ -95,9 +95,7 @@ def test_identify_from_data_file(tmp_path, capsys):
     assert rep["choices"]["n_excited"] == lines.excited.size
     assert rep["validation_error_pct"]["pnlss"] < 0.25 * rep["validation_error_pct"]["bla"]
     capsys.readouterr()
-    # without an environment the structure must be given
-    assert main(["identify", "--data", str(data), "--out", str(tmp_path / "x.json")]) == 2
-    _one_line_error(capsys, "--order")
+    # without --order/--basis the structure is chosen from the data (tests/test_ident_select)
     assert main(["identify", "--data", str(tmp_path / "missing.npz"), "--order", "2",
                  "--basis", "y^3"]) == 2
     _one_line_error(capsys, "does not exist")

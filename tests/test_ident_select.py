@@ -215,3 +215,59 @@ def test_quick_identification_of_a_stiffer_duffing():
     simulate([fresh], 10000, 1000.0)
     err = val_error(model, fresh.u[0], fresh.y[0])
     assert err <= 3.0 and math.isfinite(err)
+
+
+@pytest.mark.slow
+def test_slowly_settling_duffing_kc_2e8():
+    """The Duffing plant with kc = 2e8 (time constant 2 s, 10 s periods at 1 kHz): the
+    transient periods, the simulation lead and the structure all from the data."""
+    plant = Plant(m=1.0, c=1.0, k=500.0, kq=5e4, kc=2e8)
+    full = np.arange(1, 501)
+    est = Design(plant, full, 0.12, 4, 5, seed=3)
+    fresh = Design(plant, full, 0.12, 1, 2, seed=13)
+    simulate([est, fresh], 10000, 1000.0)
+    model, rep = select_and_identify(est.u, est.y, 1000.0)
+    assert rep["choices"]["lead"]["lead_periods"] >= 2
+    err = val_error(model, fresh.u[0], fresh.y[0])
+    assert err <= 2.0, (err, format_selection(model.meta["selection"]))
+
+
+def _data_file(tmp_path, est):
+    from fblin_gym.ident import PeriodicData, save_npz
+
+    return save_npz(PeriodicData(est.u, est.y, FS), tmp_path / "measured.npz")
+
+
+def test_cli_identify_data_chooses_the_order(tmp_path, capsys, odd_data):
+    """``identify --data FILE --basis y^3``: the order is chosen, the table printed and
+    recorded."""
+    from fblin_gym.cli import main
+    from fblin_gym.ident import load_model
+
+    est, fresh = odd_data
+    out = tmp_path / "m.json"
+    assert main(["identify", "--data", str(_data_file(tmp_path, est)), "--basis", "y^3",
+                 "--out", str(out), "--no-progress", "--no-plots"]) == 0
+    text = capsys.readouterr().out
+    assert "structure chosen from the data" in text and "* y^3" in text
+    m = load_model(out)
+    assert m.order == 2 and m.meta["selection"]["order"]["order"] == 2
+    assert m.meta["report"]["selection"].startswith("lowest validation error")
+    assert m.meta["fit"]["accepted"] and max(fresh_errors(m, fresh)) <= 1.0
+
+
+@pytest.mark.slow
+def test_cli_identify_data_without_structure_flags(tmp_path, capsys, odd_data):
+    from fblin_gym.cli import main
+    from fblin_gym.ident import load_model
+
+    est, fresh = odd_data
+    out = tmp_path / "m.json"
+    assert main(["identify", "--data", str(_data_file(tmp_path, est)), "--out", str(out),
+                 "--no-plots"]) == 0
+    text = capsys.readouterr().out
+    assert "candidate y^3" in text and "choice:" in text
+    m = load_model(out)
+    rows = m.meta["selection"]["candidates"]
+    assert len(rows) >= 5 and all(r["basis"] != ["y^2"] for r in rows)  # odd data: no y²
+    assert max(fresh_errors(m, fresh)) <= 1.0

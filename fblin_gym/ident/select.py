@@ -41,8 +41,8 @@ from .model import PNLSSModel
 from .pnlss import identify, prepare_data, validate_model
 from .subspace import parametric_bla, singular_values
 
-__all__ = ["ORDERS", "ORDER_TOL", "SIMPLER_ABS", "SIMPLER_TOL", "TANH_SCALES", "choose_order",
-           "format_selection", "select_and_identify"]
+__all__ = ["ORDERS", "ORDER_NFEV", "ORDER_TOL", "SIMPLER_ABS", "SIMPLER_TOL", "TANH_SCALES",
+           "choose_order", "format_selection", "select_and_identify"]
 
 ORDERS = (1, 2, 3, 4, 5, 6)
 """Orders scanned for the linear model when the order is not given."""
@@ -51,6 +51,10 @@ ORDER_TOL = 0.10
 (the BLA's validation error of a nonlinear plant holds its distortions, which differ
 between orders by a few per cent: measured 21.9 % at n = 2 and 20.9 % at n = 4 for a
 second-order cubic plant)."""
+ORDER_NFEV = 200
+"""Residual evaluations per linear refinement in the order scan (``r = n+1 … n+5``): the
+scan only ranks the orders; the chosen order is then fitted in full.  Unlimited, the
+redundant parameters of orders 5 and 6 took 10 000 evaluations (70 s on small data)."""
 SIMPLER_TOL = 0.05
 """A basis with more columns must validate more than 5 % (relative) better to be chosen…"""
 SIMPLER_ABS = 0.02
@@ -96,7 +100,8 @@ def choose_order(b, fs: float, u_val, y_val, orders=ORDERS) -> dict:
             break
         try:
             (A, B, C, D), lin = parametric_bla(b.G, b.freqs, fs, b.var_total, n,
-                                               range(n + 1, min(n + 11, F + 1)))
+                                               range(n + 1, min(n + 6, F + 1)),
+                                               max_nfev=ORDER_NFEV)
         except (RuntimeError, ValueError, np.linalg.LinAlgError):
             scan.append({"order": n, "cost": None, "err_bla_pct": None})
             continue

@@ -333,7 +333,7 @@ def refine_lm(A, B, C, D, G, freqs, fs: float, var=None, max_nfev: int | None = 
 
 
 def parametric_bla(G, freqs, fs: float, var, orders, r_range: Iterable[int] | None = None,
-                   refine: bool = True):
+                   refine: bool = True, max_nfev: int | None = None):
     """Scan orders ``n`` and dimension parameters ``r``; keep the stable model of lowest cost.
 
     For every ``(n, r)``: :func:`subspace`, then (if ``refine``) :func:`refine_lm`.  Models
@@ -355,6 +355,9 @@ def parametric_bla(G, freqs, fs: float, var, orders, r_range: Iterable[int] | No
         Dimension parameters; values ``<= n`` are skipped.  Default ``n+1 … n+10``.
     refine : bool
         Run the LM refinement.
+    max_nfev : int, optional
+        Residual evaluations allowed to each refinement (:func:`refine_lm`'s default if
+        omitted).
 
     Returns
     -------
@@ -396,7 +399,7 @@ def parametric_bla(G, freqs, fs: float, var, orders, r_range: Iterable[int] | No
             cost = rec["cost_subspace"]
             if refine:
                 t0 = time.perf_counter()
-                A, B, C, D, cost = refine_lm(A, B, C, D, G, freqs, fs, var)
+                A, B, C, D, cost = refine_lm(A, B, C, D, G, freqs, fs, var, max_nfev=max_nfev)
                 t_lm += time.perf_counter() - t0
             rec["cost"] = cost
             rec["stable"] = bool(np.max(np.abs(np.linalg.eigvals(A))) < 1.0)
