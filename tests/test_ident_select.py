@@ -271,3 +271,41 @@ def test_cli_identify_data_without_structure_flags(tmp_path, capsys, odd_data):
     rows = m.meta["selection"]["candidates"]
     assert len(rows) >= 5 and all(r["basis"] != ["y^2"] for r in rows)  # odd data: no y²
     assert max(fresh_errors(m, fresh)) <= 1.0
+
+
+def _user_plant_spec():
+    from numba import njit
+
+    from fblin_gym import env_spec, register_env
+    from fblin_gym.systems import LureSystem
+    from fblin_gym.systems.basis import Basis
+
+    @njit
+    def spring(y):
+        return y * abs(y)
+
+    p = LureSystem([[0, 1], [-500, -10]], [0, 1], [1, 0], 0.0, [[0], [-4e4]],
+                   Basis([Basis.user(spring, name="ysq")]))
+    register_env("test/IdentUserZeta-v0", p, overwrite=True)
+    return env_spec("test/IdentUserZeta-v0")
+
+
+def test_user_plant_protocol_leaves_the_basis_to_the_data():
+    from fblin_gym.benchmark.identification import task_protocol
+
+    spec = _user_plant_spec()
+    assert task_protocol(spec, quick=True).basis is None
+    assert task_protocol(spec, quick=True, basis="y^3").basis.labels == ("y^3",)
+    with pytest.raises(ValueError, match="user basis term"):
+        spec.ident_protocol(quick=True)
+
+
+@pytest.mark.slow
+def test_identify_env_with_a_user_plant_chooses_the_basis():
+    from fblin_gym.benchmark.identification import identify_task
+
+    model, rep, _ = identify_task(_user_plant_spec(), quick=True, seed=0)
+    sel = model.meta["selection"]
+    assert len(sel["candidates"]) >= 5 and model.meta["report"]["selection"]
+    assert model.meta["fit"]["accepted"] and "y|y|" in model.basis.labels
+    assert rep["err_nl_pct"] < 0.5 * rep["err_bla_pct"]
