@@ -284,7 +284,7 @@ def _user_plant_spec():
     def spring(y):
         return y * abs(y)
 
-    p = LureSystem([[0, 1], [-500, -10]], [0, 1], [1, 0], 0.0, [[0], [-4e4]],
+    p = LureSystem([[0, 1], [-500, -10]], [0, 1], [1, 0], 0.0, [[0], [-5e5]],
                    Basis([Basis.user(spring, name="ysq")]))
     register_env("test/IdentUserZeta-v0", p, overwrite=True)
     return env_spec("test/IdentUserZeta-v0")
