@@ -450,8 +450,10 @@ def _transient_decay(ratios, thr, k, se):
     """
     thr_x = thr - 1.0
     x = np.asarray(ratios, dtype=np.float64) - 1.0
-    if x.size < 2 or x[-1] <= thr_x:
+    if x[-1] <= thr_x:
         return None, 0
+    if x.size < 2:  # one tested period: no decay can be shown
+        return None, -1
     xa, xb = float(x[-2]), float(x[-1])
     den = xa - k * se * math.sqrt(1 + 2 * max(xa, 0.0))
     if den <= 0:
