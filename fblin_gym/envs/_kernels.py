@@ -31,7 +31,7 @@ import functools
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..systems.simulate import (
     N2_MAX_EXPONENT,
@@ -62,6 +62,8 @@ from .layout import (
 # Rows of the info array INFO (N_INFO, B) (see envs/core.py INFO_KEYS).
 I_YTRUE, I_YMEAS, I_YREF, I_V, I_U, I_CLIP = 0, 1, 2, 3, 4, 5
 N_INFO = 6
+# Row blocks of a parallel step kernel (numba deals them out to its threads).
+PARALLEL_BLOCKS = 32
 # Bits of a step kernel's return code (-1: non-finite input, nothing changed).
 CODE_REFILL, CODE_DONE = 1, 2
 
@@ -230,7 +232,7 @@ def reset_rows(rows, state, consts, Cp):
 
 
 @functools.cache
-def step_lure_kernel(exps2=None, user_rk4=None):
+def step_lure_kernel(exps2=None, user_rk4=None, parallel=False):
     """The step kernel for continuous Lur'e plants, optionally fused for order 2.
 
     Parameters
@@ -245,6 +247,11 @@ def step_lure_kernel(exps2=None, user_rk4=None):
         The structure-of-arrays RK4 of a plant with user basis terms
         (:func:`fblin_gym.systems.simulate.user_kernels`); such a kernel closes over a
         compiled function and is compiled once per process (not cached on disk).
+    parallel : bool
+        Whether the rows are split into :data:`PARALLEL_BLOCKS` blocks over numba's
+        threads (``prange`` over the blocks).  Every row's operations are the same as in
+        the serial kernel, so the results are bitwise equal; the split pays above
+        :data:`PARALLEL_MIN_ROWS` rows.
 
     Notes
     -----
@@ -259,8 +266,13 @@ def step_lure_kernel(exps2=None, user_rk4=None):
     # (a placeholder in the generic kernel, whose fused branch is never taken)
     EXPS = tuple(int(p) for p in exps2) if FUSED else (2,)
     rk4_user = user_rk4
+    PARALLEL = bool(parallel)
+    # a fixed number of row blocks, which numba's scheduler deals out to its threads: the
+    # kernel does not depend on the thread count (a call of get_num_threads() in it would
+    # keep numba from caching it on disk)
+    NBLK = PARALLEL_BLOCKS if PARALLEL else 1
 
-    @njit(cache=not USER)
+    @njit(cache=not USER, parallel=PARALLEL)
     def step_lure(plant, consts, state, io):
         """One agent sample of a batch of continuous Lur'e plants (RK4, ZOH input).
 
@@ -284,71 +296,77 @@ def step_lure_kernel(exps2=None, user_rk4=None):
             if not np.isfinite(U[b]):
                 return -1
         n = XS.shape[0]
-        tmp = np.empty(n)
         inv_scale = 1.0 / y_scale
-        for b in range(B):
-            u = U[b]
-            clipped = 0.0
-            if u > u_max:
-                u = u_max
-                clipped = 1.0
-            elif u < -u_max:
-                u = -u_max
-                clipped = 1.0
-            UE[b] = u
-            INFO[I_CLIP, b] = clipped
-        # inactive rows keep their state; a row whose new state is not finite keeps its
-        # last finite state and terminates (FIN[b] is False)
-        if FUSED:
-            rk4_hold_soa_n2(plant, EXPS, XS, UE, 0, B, active, FIN)
-        elif USER:
-            rk4_user(plant, XS, UE, 0, B, active, FIN)
-        else:
-            rk4_hold_soa(plant, XS, UE, 0, B, active, FIN)
-        # The per-row bookkeeping below is repeated in envs/beam.py::step_beam on purpose:
-        # moving it into a shared njit function (inline="always" or a plain call) made this
-        # kernel 3x slower at 1000 envs (75 -> 235 us per step, measured).  Keep the copies
-        # in step.
-        for b in range(B):
-            if not active[b]:
-                continue
-            u = UE[b]
-            if INFO[I_CLIP, b] > 0.0:
-                IT[b, IT_NCLIP] += 1
-            finite = FIN[b]
-            y = Dp * u
-            for a in range(n):
-                y += Cp[a] * XS[a, b]
-            t = IT[b, IT_T]
-            i = IT[b, IT_I]
-            k = IT[b, IT_K_OUTER]
-            v = V[k, b] if k < IT[b, IT_K] else 0.0
-            y_ref = YR[b, i]
-            e = (y - y_ref) * inv_scale
-            t += 1
-            IT[b, IT_T] = t
-            i = tick(IT, b, i, k, np_max)
-            if i == 0:
-                k_new = k + 1
-                v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
-                preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
-            ym = y + noise_std * NB[IT[b, IT_NOISE], b]
-            IT[b, IT_NOISE] += 1
-            ST[b, ST_U_PREV] = u
-            ST[b, ST_Y_MEAS] = ym
-            ST[b, ST_Y_FB] = ym
-            unsafe = (not finite) or abs(y) > y_max
-            TERM[b] = unsafe
-            TRUNC[b] = t >= IT[b, IT_K] * np_max
-            # An unsafe sample is charged as an error of 2·y_max: finite and worse than
-            # any in-range sample.
-            REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
-            INFO[I_YTRUE, b] = y
-            INFO[I_YMEAS, b] = ym
-            INFO[I_YREF, b] = y_ref
-            INFO[I_V, b] = v
-            INFO[I_U, b] = u
-            obs_row(b, state, np_max, ideal, OBS)
+        # Row blocks, split over the threads in the parallel kernel (rows are independent,
+        # so the split changes no result); a single block in the serial one.
+        nblk = min(NBLK, B)
+        for blk in prange(nblk):
+            lo = blk * B // nblk
+            hi = (blk + 1) * B // nblk
+            tmp = np.empty(n)
+            for b in range(lo, hi):
+                u = U[b]
+                clipped = 0.0
+                if u > u_max:
+                    u = u_max
+                    clipped = 1.0
+                elif u < -u_max:
+                    u = -u_max
+                    clipped = 1.0
+                UE[b] = u
+                INFO[I_CLIP, b] = clipped
+            # inactive rows keep their state; a row whose new state is not finite keeps its
+            # last finite state and terminates (FIN[b] is False)
+            if FUSED:
+                rk4_hold_soa_n2(plant, EXPS, XS, UE, lo, hi, active, FIN)
+            elif USER:
+                rk4_user(plant, XS, UE, lo, hi, active, FIN)
+            else:
+                rk4_hold_soa(plant, XS, UE, lo, hi, active, FIN)
+            # The per-row bookkeeping below is repeated in envs/beam.py::step_beam on purpose:
+            # moving it into a shared njit function (inline="always" or a plain call) made this
+            # kernel 3x slower at 1000 envs (75 -> 235 us per step, measured).  Keep the copies
+            # in step.
+            for b in range(lo, hi):
+                if not active[b]:
+                    continue
+                u = UE[b]
+                if INFO[I_CLIP, b] > 0.0:
+                    IT[b, IT_NCLIP] += 1
+                finite = FIN[b]
+                y = Dp * u
+                for a in range(n):
+                    y += Cp[a] * XS[a, b]
+                t = IT[b, IT_T]
+                i = IT[b, IT_I]
+                k = IT[b, IT_K_OUTER]
+                v = V[k, b] if k < IT[b, IT_K] else 0.0
+                y_ref = YR[b, i]
+                e = (y - y_ref) * inv_scale
+                t += 1
+                IT[b, IT_T] = t
+                i = tick(IT, b, i, k, np_max)
+                if i == 0:
+                    k_new = k + 1
+                    v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+                    preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
+                ym = y + noise_std * NB[IT[b, IT_NOISE], b]
+                IT[b, IT_NOISE] += 1
+                ST[b, ST_U_PREV] = u
+                ST[b, ST_Y_MEAS] = ym
+                ST[b, ST_Y_FB] = ym
+                unsafe = (not finite) or abs(y) > y_max
+                TERM[b] = unsafe
+                TRUNC[b] = t >= IT[b, IT_K] * np_max
+                # An unsafe sample is charged as an error of 2·y_max: finite and worse than
+                # any in-range sample.
+                REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
+                INFO[I_YTRUE, b] = y
+                INFO[I_YMEAS, b] = ym
+                INFO[I_YREF, b] = y_ref
+                INFO[I_V, b] = v
+                INFO[I_U, b] = u
+                obs_row(b, state, np_max, ideal, OBS)
         return status_code(IT, NB, 1, TERM, TRUNC)
 
     return step_lure
@@ -376,6 +394,20 @@ def status_code(IT, NB, noise_per_step, TERM, TRUNC):
 step_lure = step_lure_kernel(None)
 
 
+def _lure_variant(plant):
+    """``(exps2, user_rk4)`` of :func:`step_lure_kernel` for a :class:`LureSystem`."""
+    # the fused kernel indexes the exponent tuple, so it needs at least one monomial
+    fused = (plant.order == 2 and plant.basis.is_monomial
+             and 1 <= len(plant.basis) <= N2_MAX_MONOMIALS
+             and all(p <= N2_MAX_EXPONENT for p in plant.basis.exponents))
+    exps = tuple(plant.basis.exponents) if fused else None
+    if plant.basis.has_user:
+        from ..systems.simulate import user_kernels
+
+        return None, user_kernels(plant.basis)[0]
+    return exps, None
+
+
 def lure_kernel(spec):
     """Kernel and plant arguments for a continuous :class:`~fblin_gym.systems.LureSystem`.
 
@@ -386,19 +418,40 @@ def lure_kernel(spec):
     :data:`CODE_DONE`.
     """
     plant = spec.plant
-    # the fused kernel indexes the exponent tuple, so it needs at least one monomial
-    fused = (plant.order == 2 and plant.basis.is_monomial
-             and 1 <= len(plant.basis) <= N2_MAX_MONOMIALS
-             and all(p <= N2_MAX_EXPONENT for p in plant.basis.exponents))
-    exps = plant.basis.exponents if fused else None
-    if plant.basis.has_user:
-        from ..systems.simulate import user_kernels
-
-        kernel = generic = step_lure_kernel(None, user_kernels(plant.basis)[0])
+    exps, user = _lure_variant(plant)
+    if user is None:
+        kernel, generic = step_lure_kernel(exps), step_lure
     else:
-        kernel = step_lure_kernel(tuple(exps) if fused else None)
-        generic = step_lure
+        kernel = generic = step_lure_kernel(None, user)
     return kernel, rk4_plant(plant, spec.dt, spec.substeps()), 1, generic
+
+
+def lure_parallel_kernel(spec):
+    """The row-parallel twin of :func:`lure_kernel`'s kernel (same arguments and results)."""
+    return step_lure_kernel(*_lure_variant(spec.plant), parallel=True)
+
+
+PARALLEL_MIN_ROWS = 2048
+"""Batches of at least this many rows step with a plant's parallel kernel (when it has one
+and numba runs more than one thread); below it the thread hand-off costs more than it
+saves (measured in ``benchmarks/env_throughput.py``)."""
+
+# Plant type → function(spec) returning the row-parallel kernel, with the arguments and
+# bitwise the results of the serial one (:func:`register_parallel_kernel`).
+PARALLEL_KERNELS: dict = {}
+
+
+def register_parallel_kernel(plant_type, factory) -> None:
+    """Declare the row-parallel step kernel of ``plant_type`` (optional for a plant kind)."""
+    PARALLEL_KERNELS[plant_type] = factory
+
+
+def parallel_kernel_for(spec):
+    """The row-parallel step kernel of ``spec.plant``, or None if its kind has none."""
+    for typ, factory in PARALLEL_KERNELS.items():
+        if isinstance(spec.plant, typ):
+            return factory(spec)
+    return None
 
 
 # Plant type → function(spec) returning (kernel, plant_args, noise_per_step, generic).  A new
@@ -431,6 +484,7 @@ def _register_lure():
     from ..systems import LureSystem
 
     register_plant_kernel(LureSystem, lure_kernel)
+    register_parallel_kernel(LureSystem, lure_parallel_kernel)
 
 
 _register_lure()

@@ -49,6 +49,7 @@ from gymnasium.vector.utils import batch_space
 from .._jit import bound_call
 from . import _kernels as K
 from .layout import IT_K, IT_NCLIP, IT_NOISE, IT_T, N_IT, N_ST, ST_Y_MEAS
+from .render import RENDER_FPS, RENDER_MODES, check_render_mode
 from .spec import MAX_SUBSTEPS, TaskSpec
 from .tasks import check_task_options, make_task
 
@@ -62,11 +63,17 @@ class BatchSim:
     """State arrays of ``n`` independent episodes and the compiled step.
 
     Not a Gymnasium object; :class:`LureEnv` and :class:`LureVectorEnv` wrap it.
+
+    ``parallel``: step the rows split over numba's threads (bitwise the same results):
+    ``None`` does so from :data:`~fblin_gym.envs._kernels.PARALLEL_MIN_ROWS` rows when the
+    plant kind has a parallel kernel and numba has more than one thread; True/False force it
+    on (where there is such a kernel) or off.
     """
 
-    def __init__(self, spec: TaskSpec, n: int):
+    def __init__(self, spec: TaskSpec, n: int, parallel: bool | None = None):
         self.spec = spec
         self.n = int(n)
+        self.parallel_request = parallel
         p = spec.plant
         self._set_kernel()
         self.XS = np.zeros((p.order, n))  # structure-of-arrays plant states
@@ -102,11 +109,13 @@ class BatchSim:
             self._ref = self.rows.ref_args
             self.generic_kernel = None
             self.row_kernel = self._kernel
+            self.parallel = False
             return
         self.rows = None
         self.row_kernel = None
         (self._kernel, self._plant_args, self._noise_per_step,
          self.generic_kernel) = K.kernel_for(spec)
+        self._use_parallel_kernel()
         self._cp = np.ascontiguousarray(spec.plant.C)
         Ad, Bd, Cr = spec.target()
         self._ref = (np.ascontiguousarray(Ad), np.ascontiguousarray(Bd),
@@ -129,11 +138,25 @@ class BatchSim:
             self._ref = self.rows.ref_args
             self.generic_kernel = None
             self.row_kernel = self._kernel
+            self.parallel = False
         else:
             (self._kernel, self._plant_args, self._noise_per_step,
              self.generic_kernel) = K.kernel_for(self.spec)
+            self._use_parallel_kernel()
             self.row_kernel = None
         self._build_args()
+
+    def _use_parallel_kernel(self) -> None:
+        """Step with the plant's row-parallel kernel if ``parallel`` asks for it (see class)."""
+        import numba
+
+        want = getattr(self, "parallel_request", None)
+        if want is None:
+            want = self.n >= K.PARALLEL_MIN_ROWS and numba.config.NUMBA_NUM_THREADS > 1
+        kernel = K.parallel_kernel_for(self.spec) if want else None
+        self.parallel = kernel is not None
+        if kernel is not None:
+            self._kernel = kernel
 
     def _build_args(self) -> None:
         """The kernel's argument bundles, built once (rebuilt when ``V`` is reallocated).
@@ -252,8 +275,8 @@ class BatchSim:
                                  f"{s.u_max}]; larger values are clipped), got {U!r}")
             self._refill_noise()
             self._refill = False
-        # One serial compiled call for the whole batch.  A prange split over the two
-        # cores was measured slower here (thread hand-off > work at 1000 plants).
+        # One compiled call for the whole batch (split over threads for large batches:
+        # ``self.parallel``; at 1000 rows the thread hand-off cost more than the work).
         np.copyto(self._U, U)
         code = self._step(*self._args)
         if code < 0:
@@ -351,8 +374,11 @@ class LureEnv(gym.Env):
     ----------
     spec : TaskSpec
         The task (registered ids pass it through Gymnasium's ``kwargs``).
-    render_mode : None
-        fblin_gym environments do not render (see :mod:`fblin_gym.viz`).
+    render_mode : {None, "rgb_array", "human"}
+        ``"rgb_array"``: :meth:`render` returns the current frame (the mechanism, its
+        target as a ghost, strips of ``y`` against ``y_ref`` and of the input against its
+        bound; :mod:`fblin_gym.envs.render`); ``"human"``: the frames are shown in a window
+        (pygame) while the environment steps.  None (default): nothing is recorded or drawn.
     **overrides
         ``gym.make`` keywords (:meth:`TaskSpec.with_overrides`): plant parameters, rates,
         noise, bounds, task defaults.
@@ -363,14 +389,15 @@ class LureEnv(gym.Env):
         The spec with the overrides applied: the facts an agent must be built from.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": RENDER_FPS}
 
     def __init__(self, spec: TaskSpec, render_mode: str | None = None, **overrides):
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (use fblin_gym.viz), got {render_mode!r}")
+        self.render_mode = check_render_mode(render_mode)
         self.task_spec = _check_spec(spec).with_overrides(**overrides)
         s = self.task_spec
         self._sim = BatchSim(s, 1)
+        self._renderer = _make_renderer(s, 1, self.render_mode)
+        self._window = None
         self.observation_space = spaces.Box(-np.inf, np.inf, (s.obs_dim,), np.float64)
         self.action_space = spaces.Box(-s.u_max, s.u_max, (1,), np.float64)
         self.observation_layout = s.observation_layout
@@ -402,6 +429,10 @@ class LureEnv(gym.Env):
         self._sim.rngs[0] = self.np_random
         self._sim.reset_rows(np.zeros(1, dtype=np.int64), options)
         self._needs_reset = False
+        if self._renderer is not None:
+            self._renderer.reset_rows([0], _outputs(self._sim, 1))
+            if self.render_mode == "human":
+                self.render()
         info = {"task": self._sim.task_info[0], "y_meas": self._sim.ST[0, ST_Y_MEAS]}
         if self._sim.rows is not None:
             info["plant_params"] = dict(self._sim.plant_params[0])
@@ -417,11 +448,61 @@ class LureEnv(gym.Env):
             u = _validate_action(action, (1,), self.task_spec.u_max)
         sim = self._sim
         sim.step(u)
+        if self._renderer is not None:
+            self._render_step()
         term = bool(sim.TERM[0])
         trunc = bool(sim.TRUNC[0])
         if term or trunc:
             self._needs_reset = True
         return sim.OBS[0].copy(), float(sim.REW[0]), term, trunc, sim.info_row(0)
+
+    def _render_step(self) -> None:
+        r = self._renderer
+        INFO = self._sim.INFO
+        r.record(INFO[K.I_YTRUE], INFO[K.I_YREF], INFO[K.I_U])
+        if self.render_mode == "human" and r.steps % r.frame_every == 0:
+            self.render()
+
+    def render(self):
+        """The current frame (``rgb_array``: an (H, W, 3) uint8 array; ``human``: shown, None).
+
+        Without a render mode, Gymnasium's warning and None.
+        """
+        if self.render_mode is None:
+            gym.logger.warn(f"render() was called without a render mode; make the "
+                            f"environment with render_mode in {list(RENDER_MODES)}")
+            return None
+        frame = self._renderer.frame(0)
+        if self.render_mode == "rgb_array":
+            return frame
+        if self._window is None:
+            from .render import HumanWindow
+
+            self._window = HumanWindow(self.task_spec.env_id or "fblin_gym")
+        self._window.show(frame)
+        return None
+
+    def close(self):
+        """Close the render window, if any."""
+        if getattr(self, "_window", None) is not None:
+            self._window.close()
+            self._window = None
+        super().close()
+
+
+def _make_renderer(spec, m: int, render_mode):
+    """A :class:`~fblin_gym.envs.render.Renderer` of ``m`` rows, or None without a mode."""
+    if render_mode is None:
+        return None
+    from .render import Renderer
+
+    return Renderer(spec, m)
+
+
+def _outputs(sim, m: int) -> np.ndarray:
+    """The true outputs ``C x`` of the first ``m`` rows (at a reset: no input applied yet)."""
+    C = np.asarray(sim.spec.plant.C, dtype=np.float64)
+    return C @ sim.XS[:, :m]
 
 
 class LureVectorEnv(gym.vector.VectorEnv):
@@ -435,26 +516,40 @@ class LureVectorEnv(gym.vector.VectorEnv):
     ----------
     spec : TaskSpec
     num_envs : int
-    render_mode : None
+    render_mode : {None, "rgb_array", "human"}
+        As for :class:`LureEnv`; :meth:`render` returns a tuple of frames, one per rendered
+        sub-environment (``rgb_array``), or shows them tiled in one window (``human``).
+    render_envs : int, optional
+        How many sub-environments are recorded and rendered: the first ``render_envs``
+        (default: all of them, up to 16).
+    parallel : bool or None
+        Step the rows split over numba's threads (bitwise the same results as serial).
+        ``None`` (default): from :data:`~fblin_gym.envs._kernels.PARALLEL_MIN_ROWS`
+        sub-environments on, when numba runs more than one thread (``NUMBA_NUM_THREADS``);
+        ``False``: always serial; ``True``: always split.
     **overrides
         As for :class:`LureEnv`.
     """
 
-    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": RENDER_FPS,
+                "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, spec: TaskSpec, num_envs: int = 1, render_mode: str | None = None,
-                 **overrides):
+                 render_envs: int | None = None, parallel: bool | None = None, **overrides):
         from .._validate import as_int
 
         num_envs = as_int("num_envs", num_envs, ge=1, le=10_000_000)
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None, got {render_mode!r}")
+        render_mode = check_render_mode(render_mode)
+        render_envs = (min(num_envs, 16) if render_envs is None
+                       else as_int("render_envs", render_envs, ge=1, le=num_envs))
         overrides.pop("max_episode_steps", None)
         self.task_spec = _check_spec(spec).with_overrides(**overrides)
         s = self.task_spec
         self.num_envs = num_envs
-        self.render_mode = None
-        self._sim = BatchSim(s, self.num_envs)
+        self.render_mode = render_mode
+        if parallel is not None and not isinstance(parallel, bool):
+            raise TypeError(f"parallel must be None, True or False, got {parallel!r}")
+        self._sim = BatchSim(s, self.num_envs, parallel=parallel)
         self.single_observation_space = spaces.Box(-np.inf, np.inf, (s.obs_dim,), np.float64)
         self.single_action_space = spaces.Box(-s.u_max, s.u_max, (1,), np.float64)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -468,6 +563,8 @@ class LureVectorEnv(gym.vector.VectorEnv):
         ones = np.ones(self.num_envs, dtype=np.bool_)
         ones.setflags(write=False)
         self._masks = {"_" + k: ones for k in (*INFO_KEYS, "n_clipped", "unsafe")}
+        self._renderer = _make_renderer(s, render_envs, render_mode)
+        self._window = None
 
     @property
     def task_lines(self):
@@ -509,6 +606,11 @@ class LureVectorEnv(gym.vector.VectorEnv):
         self._autoreset[:] = False
         self._any_autoreset = False
         self._needs_reset = False
+        if self._renderer is not None:
+            m = self._renderer.m
+            self._renderer.reset_rows(np.arange(m), _outputs(self._sim, m))
+            if self.render_mode == "human":
+                self.render()
         info = {"y_meas": self._sim.ST[:, ST_Y_MEAS].copy()}
         pinfo = _plant_info(self._sim, range(self.num_envs))
         if pinfo:
@@ -538,6 +640,8 @@ class LureVectorEnv(gym.vector.VectorEnv):
             finally:
                 sim.active[:] = True
             sim.reset_rows(rows, self._options)
+            if self._renderer is not None:
+                self._render_step(rows)
             sim.REW[rows] = 0.0
             sim.TERM[rows] = False
             sim.TRUNC[rows] = False
@@ -545,6 +649,8 @@ class LureVectorEnv(gym.vector.VectorEnv):
             sim.any_done = bool(sim.TERM.any() or sim.TRUNC.any())
         else:
             sim.step(U)
+            if self._renderer is not None:
+                self._render_step(None)
         self._any_autoreset = sim.any_done
         if sim.any_done:
             np.logical_or(sim.TERM, sim.TRUNC, out=self._autoreset)
@@ -556,3 +662,39 @@ class LureVectorEnv(gym.vector.VectorEnv):
                  "v": info[K.I_V], "u": info[K.I_U], "clipped": info[K.I_CLIP] > 0,
                  "n_clipped": sim.IT[:, IT_NCLIP].copy(), "unsafe": sim.TERM.copy(), **self._masks}
         return (sim.OBS.copy(), sim.REW.copy(), sim.TERM.copy(), sim.TRUNC.copy(), infos)
+
+    def _render_step(self, reset_rows) -> None:
+        r = self._renderer
+        INFO = self._sim.INFO
+        r.record(INFO[K.I_YTRUE], INFO[K.I_YREF], INFO[K.I_U])
+        if reset_rows is not None:  # autoreset rows start their strips afresh
+            rows = reset_rows[reset_rows < r.m]
+            r.reset_rows(rows, _outputs(self._sim, self.num_envs)[rows])
+        if self.render_mode == "human" and r.steps % r.frame_every == 0:
+            self.render()
+
+    def render(self):
+        """Frames of the rendered sub-environments.
+
+        ``rgb_array``: a tuple of (H, W, 3) uint8 arrays; ``human``: shown tiled in one
+        window, None; without a render mode, Gymnasium's warning and None.
+        """
+        if self.render_mode is None:
+            gym.logger.warn(f"render() was called without a render mode; make the "
+                            f"environment with render_mode in {list(RENDER_MODES)}")
+            return None
+        frames = tuple(self._renderer.frame(j) for j in range(self._renderer.m))
+        if self.render_mode == "rgb_array":
+            return frames
+        from .render import HumanWindow, tile
+
+        if self._window is None:
+            self._window = HumanWindow(self.task_spec.env_id or "fblin_gym")
+        self._window.show(tile(frames))
+        return None
+
+    def close_extras(self, **kwargs):
+        """Close the render window, if any."""
+        if getattr(self, "_window", None) is not None:
+            self._window.close()
+            self._window = None
