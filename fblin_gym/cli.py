@@ -190,6 +190,21 @@ def _check_rerun_path(path: str | None):
     return p
 
 
+def _check_video_path(args):
+    """``evaluate --video FILE``: an .mp4 path (checked before any work), or None."""
+    path = getattr(args, "video", None)
+    if path is None:
+        return None
+    if getattr(args, "robustness", False):
+        raise UserError("--video records the sine test, which --robustness does not run")
+    from .viz.video import check_video_path
+
+    try:
+        return check_video_path(path)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+
+
 def _add_ray_options(sp, gate: str, what: str) -> None:
     """``--ray``, ``--address`` and ``--max-parallel`` for work that runs ``what`` as tasks."""
     sp.add_argument("--ray", action="store_true",
@@ -242,6 +257,7 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
                                       _settings(spec_o, args.agent, config, model_path, proto))
     out_path, is_file = prepare_output(out, force=args.force)
     rerun = _check_rerun_path(getattr(args, "rerun", None))
+    video = _check_video_path(args)
     if rerun is not None and args.rerun_stride < 1:
         raise UserError(f"--rerun-stride must be an integer >= 1, got {args.rerun_stride}")
     if getattr(args, "robustness", False) and spec_o.robustness is None:
@@ -288,6 +304,11 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
 
         log_evaluation(ev, rerun, spawn=args.spawn, stride=args.rerun_stride)
         print(f"rerun recording: {rerun}")
+    if video is not None and ev.sine_rollout is not None:
+        from .viz.video import write_rollout_video
+
+        n = write_rollout_video(ev.sine_rollout, ev.spec, video)
+        print(f"video:  {video} (sine test, {n} frames)")
     print(f"record: {record_path}")
     for a in rec["artefacts"].values():
         print(f"plot:   {record_path.parent / a['file']}")
@@ -708,6 +729,9 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--rerun-stride", type=int, default=10, metavar="K",
                     help="log every K-th sample of the time series (default 10: the thesis "
                          "protocol is ~32 MB instead of ~340 MB; 1 logs all)")
+    se.add_argument("--video", metavar="FILE.mp4",
+                    help="also write a video of the agent's sine test (the environment's "
+                         "rgb_array frames, real time; needs the viz extra)")
     se.set_defaults(func=cmd_evaluate)
 
     si = sub.add_parser("identify", formatter_class=_fmt_class,

@@ -101,6 +101,15 @@ def _job(job: str) -> tuple[str, float]:
     if kind == "agent":
         env_id, agent = arg.split("|")
         warm_up(lambda s, n: make_agent(agent, s, n), env_spec(env_id), notice=False)
+    elif kind == "vector":  # the row-parallel step kernel of large native vector envs
+        import numpy as np
+
+        from .rollout import make_vec
+
+        venv = make_vec(env_spec(arg), 4, parallel=True)
+        venv.reset(seed=0)
+        venv.step(np.zeros((4, 1)))
+        venv.close()
     elif kind == "ident":
         from .identification import identify_task
 
@@ -113,9 +122,12 @@ def _job(job: str) -> tuple[str, float]:
 DEFAULT_JOBS = ("agent:fblin_gym/Duffing-v0|mpc-ukf", "agent:fblin_gym/Beam-v0|mpc-ukf",
                 "agent:fblin_gym/DuffingIdeal-v0|mpc-oracle",
                 "agent:fblin_gym/Duffing-v0|fl-physics-ukf",
-                "ident:fblin_gym/Duffing-v0", "ident:fblin_gym/Beam-v0")
+                "ident:fblin_gym/Duffing-v0", "ident:fblin_gym/Beam-v0",
+                "vector:fblin_gym/Duffing-v0")
 """What ``fblin-gym compile`` compiles: the reference agents on the benchmark tasks (with
-their environment kernels and the fused closed loops) and the identification kernels."""
+their environment kernels and the fused closed loops), the identification kernels and the
+row-parallel step kernel of large vector environments (numba caches it whatever the thread
+count of the process that compiles it)."""
 
 
 def compile_all(jobs=DEFAULT_JOBS, workers: int | None = None, progress: bool = True) -> dict:
