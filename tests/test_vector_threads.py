@@ -13,8 +13,9 @@ from fblin_gym.envs.registration import env_spec
 
 
 def _run(env_id, n, parallel, steps, seed=3, **kw):
+    # a small safe range: the large inputs drive some rows out of it (terminations)
     env = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point",
-                       parallel=parallel, **kw)
+                       parallel=parallel, y_max=2e-3, **kw)
     assert env.unwrapped.sim.parallel is parallel
     obs, _ = env.reset(seed=seed, options={"n_points": 30})  # 0.3 s episodes: autoresets
     rng = np.random.default_rng(1)
@@ -44,7 +45,7 @@ def test_parallel_kernel_with_fewer_rows_than_blocks():
 
 def test_parallel_generic_kernel_is_bitwise_serial():
     """The generic Lur'e kernel (any order, run-time exponents) and its parallel twin."""
-    spec = env_spec("fblin_gym/Duffing-v0")
+    spec = env_spec("fblin_gym/Duffing-v0").with_overrides(y_max=2e-3)
     n = 70
     sims = [BatchSim(spec, n, parallel=False) for _ in range(2)]
     kernels = (K.step_lure, K.step_lure_kernel(None, parallel=True))
