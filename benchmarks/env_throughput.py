@@ -6,14 +6,20 @@ Prints:
 2. env-steps/s of the native vector env at 1000 envs vs Gymnasium's native CartPole
    vector env at 1000 envs, and their ratio (target >= 1.0);
 3. wall time of the full thesis-size open-loop distortion protocol
-   (10 realisations × 5 periods × 40 000 samples) through the vector env (target <= 3 s).
+   (10 realisations × 5 periods × 40 000 samples) through the vector env (target <= 3 s);
+4. env-steps/s of the native vector env at 10³, 10⁴ and 10⁵ envs, serial (``parallel=False``)
+   against rows split over numba's threads (``parallel=True``), interleaved in one run, and
+   their ratio (target >= 1.6 at 10⁴ envs on 2 cores).
 
-Run: ``python benchmarks/env_throughput.py [--repeat 3]`` (best of the repeats).
+Run: ``python benchmarks/env_throughput.py [--repeat 3] [--threads-only]`` (best of the
+repeats).  The thread comparison needs an otherwise idle machine: a thread that waits for a
+core stalls every step of the parallel env.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import gymnasium as gym
@@ -51,6 +57,27 @@ def vector_steps_per_s(env_id: str, n_envs: int, n: int, actions) -> float:
     return n * n_envs / (time.perf_counter() - t)
 
 
+def threads_vs_serial(env_id: str, n_envs: int, repeat: int) -> tuple[float, float]:
+    """Best env-steps/s of the serial and the row-parallel vector env, measured alternately."""
+    envs = {}
+    for parallel in (False, True):
+        env = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point",
+                           parallel=parallel)
+        env.reset(seed=0)
+        envs[parallel] = env
+    actions = np.random.default_rng(0).normal(0, 0.1, (n_envs, 1))
+    steps = max(20, int(2e6 / n_envs))
+    best = {False: 0.0, True: 0.0}
+    for _ in range(repeat):
+        for parallel, env in envs.items():
+            env.step(actions)
+            t = time.perf_counter()
+            for _ in range(steps):
+                env.step(actions)
+            best[parallel] = max(best[parallel], steps * n_envs / (time.perf_counter() - t))
+    return best[False], best[True]
+
+
 def open_loop_protocol_seconds() -> float:
     """One open-loop rollout of the thesis-size protocol (10 x 5 x 40000 samples)."""
     env_id = "fblin_gym/Duffing-v0"
@@ -67,7 +94,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--steps", type=int, default=30000)
+    ap.add_argument("--threads-only", action="store_true",
+                    help="only the serial vs row-parallel vector env comparison")
     args = ap.parse_args()
+    if not args.threads_only:
+        singles_and_protocol(args)
+    import numba
+
+    print(f"vector env, serial vs rows split over {numba.config.NUMBA_NUM_THREADS} numba "
+          f"threads (fblin_gym/Duffing-v0, 1-min load average "
+          f"{os.getloadavg()[0]:.2f} before):")
+    for n in (1_000, 10_000, 100_000):
+        ser, par = threads_vs_serial("fblin_gym/Duffing-v0", n, max(args.repeat, 3))
+        print(f"  {n:>7,} envs  serial {ser:12,.0f}  parallel {par:12,.0f} env-steps/s   "
+              f"ratio {par / ser:.2f}" + ("  (target >= 1.6)" if n == 10_000 else ""))
+    print(f"1-min load average after: {os.getloadavg()[0]:.2f}")
+
+
+def singles_and_protocol(args) -> None:
+    """Parts 1-3 of the benchmark (see the module docstring)."""
     rng = np.random.default_rng(0)
     best = {}
     for _ in range(args.repeat):

@@ -253,11 +253,11 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
         raise UserError(f"agent {args.agent!r}: {e}") from None
     proto = spec_o.protocol("quick" if args.quick else "thesis",
                             **({"seed": args.seed} if args.seed is not None else {}))
+    video = _check_video_path(args)  # before anything is written
     out = args.out or default_run_dir("evaluate", spec.env_id, args.agent,
                                       _settings(spec_o, args.agent, config, model_path, proto))
     out_path, is_file = prepare_output(out, force=args.force)
     rerun = _check_rerun_path(getattr(args, "rerun", None))
-    video = _check_video_path(args)
     if rerun is not None and args.rerun_stride < 1:
         raise UserError(f"--rerun-stride must be an integer >= 1, got {args.rerun_stride}")
     if getattr(args, "robustness", False) and spec_o.robustness is None:

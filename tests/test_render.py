@@ -284,3 +284,32 @@ def test_rollout_video_plays_in_real_time(tmp_path):
         check_video_path(tmp_path / "x.avi")
     with pytest.raises(ValueError, match="does not exist"):
         check_video_path(tmp_path / "nope" / "x.mp4")
+
+
+def test_evaluate_video_records_the_sine_test(tmp_path, capsys):
+    """``fblin-gym evaluate … --video FILE``: the quick protocol's 4 s sine test at 50 fps."""
+    pytest.importorskip("imageio_ffmpeg")
+    import json
+
+    from fblin_gym.cli import main
+
+    out, video = tmp_path / "r.json", tmp_path / "sine.mp4"
+    assert main(["evaluate", "fblin_gym/DuffingIdeal-v0", "--agent", "fl-physics", "--quick",
+                 "--no-plots", "--no-progress", "--out", str(out), "--video", str(video)]) == 0
+    rec = json.loads(out.read_text())
+    assert rec["sine"]["seconds"] == 4.0
+    frames = _read_video(video)
+    assert frames.shape == (1 + 4000 // 20, *FRAME_SHAPE)
+    assert "video:" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("bad, words", [("clip.avi", ".mp4"), ("nope/clip.mp4", "does not exist")])
+def test_evaluate_bad_video_path_exits_2(bad, words, tmp_path, monkeypatch, capsys):
+    from fblin_gym.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["evaluate", "fblin_gym/DuffingIdeal-v0", "--agent", "fl-physics", "--quick",
+                 "--video", bad]) == 2
+    err = capsys.readouterr().err
+    assert "--video" in err and words in err
+    assert not (tmp_path / "runs").exists()
