@@ -28,7 +28,8 @@ def _run(env_id, n, parallel, steps, seed=3, **kw):
 
 
 @pytest.mark.parametrize("env_id", ["fblin_gym/Duffing-v0", "fblin_gym/DuffingIdeal-v0",
-                                    "fblin_gym/DuffingFeedthrough-v0"])
+                                    "fblin_gym/DuffingFeedthrough-v0", "fblin_gym/Beam-v0",
+                                    "fblin_gym/BeamIdeal-v0"])
 def test_parallel_kernel_is_bitwise_serial(env_id):
     n = 2 * K.PARALLEL_BLOCKS + 5  # uneven blocks
     a = _run(env_id, n, False, 700)

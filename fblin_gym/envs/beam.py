@@ -56,7 +56,7 @@ Version history: v0 — initial release.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .._thesis import BEAM_TUNING
 from ..systems.beam import (
@@ -75,10 +75,12 @@ from ._kernels import (
     I_YMEAS,
     I_YREF,
     I_YTRUE,
+    PARALLEL_BLOCKS,
     bookkeep_rows,
     clip_inputs,
     obs_row,
     preview,
+    register_parallel_kernel,
     register_plant_kernel,
     register_row_kernel,
     status_code,
@@ -96,113 +98,134 @@ from .spec import (
 from .tasks import TaskDefaults
 
 __all__ = ["BEAM", "BEAM_IDEAL", "BEAM_PERTURBED", "BEAM_TASK", "BEAM_WIDE", "beam_kernel",
-           "step_beam", "step_beam_rows"]
+           "step_beam", "step_beam_kernel", "step_beam_rows"]
 
 
-# A compiled kernel: its loop nest stays whole (numba; complexity rule is for Python).
-@njit(cache=True)
-def step_beam(plant, consts, state, io):  # noqa: C901
-    """One agent sample of a batch of beams: ``n_fast`` exact sensor-rate steps per row.
+def step_beam_kernel(parallel: bool = False):  # noqa: C901 (the compiled loop nest)
+    """The beam step kernel :func:`step_beam`, or its row-parallel twin (``parallel``).
 
-    Same calling convention and bundles as :func:`fblin_gym.envs._kernels.step_lure` with a
-    :class:`~fblin_gym.systems.beam.BeamFastPlant` plant.  ``ST[b, ST_Y_FB]`` is
-    ``y_meas(t·n_fast − 1)``, the sensor sample the delayed feedback uses next.  With
-    ``noise_std > 0`` each active row consumes ``n_fast`` noise draws (row
-    ``IT[b, IT_NOISE] + s`` of ``NB`` is the noise of sensor sample ``t·n_fast + s + 1``); a
-    noiseless environment consumes none.
-
-    Returns
-    -------
-    int
-        0 on success; -1 if an input was not finite (nothing changed); 1 if some row has
-        fewer than ``n_fast`` noise draws left (refill before the next step).
+    The parallel kernel splits the rows into
+    :data:`~fblin_gym.envs._kernels.PARALLEL_BLOCKS` blocks over numba's threads; every
+    row's operations are those of the serial kernel, so the results are bitwise equal.
     """
-    Cp, n_fast = plant.C, plant.n_fast
-    Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal = consts
-    XS, XR, ST, IT, V, YR, NB = state
-    U, active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, _ = io
-    nb = XS.shape[1]
-    n = XS.shape[0]
-    for b in range(nb):
-        if not np.isfinite(U[b]):
-            return -1
-    W = np.zeros((n_fast, nb))
-    YFB = np.empty(nb)
-    YM = np.empty(nb)
-    for b in range(nb):
-        u = U[b]
-        clipped = 0.0
-        if u > u_max:
-            u = u_max
-            clipped = 1.0
-        elif u < -u_max:
-            u = -u_max
-            clipped = 1.0
-        UE[b] = u
-        INFO[I_CLIP, b] = clipped
-        YFB[b] = ST[b, ST_Y_FB]
-        YM[b] = ST[b, ST_Y_MEAS]
-        for a in range(n):
-            XSAVE[a, b] = XS[a, b]
-    noisy = noise_std != 0.0  # a noiseless environment consumes no draws
-    if noisy:
-        for s in range(n_fast):
-            for b in range(nb):
-                if active[b]:
-                    W[s, b] = NB[IT[b, IT_NOISE] + s, b]
-    beam_fast_soa(plant, noise_std, XS, (YFB, YM), UE, W, 0, nb)
-    # Same per-row bookkeeping as envs/_kernels.py::step_lure_kernel, deliberately
-    # repeated (a shared njit function was measured 3x slower); change both together.
-    for b in range(nb):
-        if not active[b]:
-            for a in range(n):
-                XS[a, b] = XSAVE[a, b]
-            continue
-        u = UE[b]
-        if INFO[I_CLIP, b] > 0.0:
-            IT[b, IT_NCLIP] += 1
-        finite = np.isfinite(YM[b]) and np.isfinite(YFB[b])
-        for a in range(n):
-            if not np.isfinite(XS[a, b]):
-                finite = False
-        if not finite:  # keep the last finite state; the episode terminates
-            for a in range(n):
-                XS[a, b] = XSAVE[a, b]
-        y = 0.0
-        for a in range(n):
-            y += Cp[a] * XS[a, b]
-        ym = YM[b] if finite else y
-        yfb = YFB[b] if finite else y
-        t = IT[b, IT_T]
-        i = IT[b, IT_I]
-        k = IT[b, IT_K_OUTER]
-        v = V[k, b] if k < IT[b, IT_K] else 0.0
-        y_ref = YR[b, i]
-        e = (y - y_ref) / y_scale
-        t += 1
-        IT[b, IT_T] = t
-        i = tick(IT, b, i, k, np_max)
-        if i == 0:
-            k_new = k + 1
-            v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
-            preview(Ad, Bd, Cr, XR[b], YR[b], v_new)
-        if noisy:
-            IT[b, IT_NOISE] += n_fast
-        ST[b, ST_U_PREV] = u
-        ST[b, ST_Y_MEAS] = ym
-        ST[b, ST_Y_FB] = yfb
-        unsafe = (not finite) or abs(y) > y_max
-        TERM[b] = unsafe
-        TRUNC[b] = t >= IT[b, IT_K] * np_max
-        # An unsafe sample is charged as an error of 2·y_max, as for the Duffing plants.
-        REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
-        INFO[I_YTRUE, b] = y
-        INFO[I_YMEAS, b] = ym
-        INFO[I_YREF, b] = y_ref
-        INFO[I_V, b] = v
-        INFO[I_U, b] = u
-        obs_row(b, state, np_max, ideal, OBS)
-    return status_code(IT, NB, n_fast if noisy else 0, TERM, TRUNC)
+    PARALLEL = bool(parallel)
+    NBLK = PARALLEL_BLOCKS if PARALLEL else 1
+
+    # A compiled kernel: its loop nest stays whole (numba; complexity rule is for Python).
+    @njit(cache=True, parallel=PARALLEL)
+    def step_beam(plant, consts, state, io):  # noqa: C901
+        """One agent sample of a batch of beams: ``n_fast`` exact sensor-rate steps per row.
+
+        Same calling convention and bundles as :func:`fblin_gym.envs._kernels.step_lure`
+        with a :class:`~fblin_gym.systems.beam.BeamFastPlant` plant.  ``ST[b, ST_Y_FB]`` is
+        ``y_meas(t·n_fast − 1)``, the sensor sample the delayed feedback uses next.  With
+        ``noise_std > 0`` each active row consumes ``n_fast`` noise draws (row
+        ``IT[b, IT_NOISE] + s`` of ``NB`` is the noise of sensor sample
+        ``t·n_fast + s + 1``); a noiseless environment consumes none.
+
+        Returns
+        -------
+        int
+            0 on success; -1 if an input was not finite (nothing changed); 1 if some row has
+            fewer than ``n_fast`` noise draws left (refill before the next step).
+        """
+        Cp, n_fast = plant.C, plant.n_fast
+        Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal = consts
+        XS, XR, ST, IT, V, YR, NB = state
+        U, active, OBS, REW, TERM, TRUNC, INFO, UE, XSAVE, _ = io
+        nb = XS.shape[1]
+        n = XS.shape[0]
+        for b in range(nb):
+            if not np.isfinite(U[b]):
+                return -1
+        W = np.zeros((n_fast, nb))
+        YFB = np.empty(nb)
+        YM = np.empty(nb)
+        noisy = noise_std != 0.0  # a noiseless environment consumes no draws
+        nblk = min(NBLK, nb)
+        for blk in prange(nblk):
+            lo = blk * nb // nblk
+            hi = (blk + 1) * nb // nblk
+            for b in range(lo, hi):
+                u = U[b]
+                clipped = 0.0
+                if u > u_max:
+                    u = u_max
+                    clipped = 1.0
+                elif u < -u_max:
+                    u = -u_max
+                    clipped = 1.0
+                UE[b] = u
+                INFO[I_CLIP, b] = clipped
+                YFB[b] = ST[b, ST_Y_FB]
+                YM[b] = ST[b, ST_Y_MEAS]
+                for a in range(n):
+                    XSAVE[a, b] = XS[a, b]
+            if noisy:
+                for s in range(n_fast):
+                    for b in range(lo, hi):
+                        if active[b]:
+                            W[s, b] = NB[IT[b, IT_NOISE] + s, b]
+            beam_fast_soa(plant, noise_std, XS, (YFB, YM), UE, W, lo, hi)
+            # Same per-row bookkeeping as envs/_kernels.py::step_lure_kernel, deliberately
+            # repeated (a shared njit function was measured 3x slower); change both
+            # together.
+            for b in range(lo, hi):
+                if not active[b]:
+                    for a in range(n):
+                        XS[a, b] = XSAVE[a, b]
+                    continue
+                u = UE[b]
+                if INFO[I_CLIP, b] > 0.0:
+                    IT[b, IT_NCLIP] += 1
+                finite = np.isfinite(YM[b]) and np.isfinite(YFB[b])
+                for a in range(n):
+                    if not np.isfinite(XS[a, b]):
+                        finite = False
+                if not finite:  # keep the last finite state; the episode terminates
+                    for a in range(n):
+                        XS[a, b] = XSAVE[a, b]
+                y = 0.0
+                for a in range(n):
+                    y += Cp[a] * XS[a, b]
+                ym = YM[b] if finite else y
+                yfb = YFB[b] if finite else y
+                t = IT[b, IT_T]
+                i = IT[b, IT_I]
+                k = IT[b, IT_K_OUTER]
+                v = V[k, b] if k < IT[b, IT_K] else 0.0
+                y_ref = YR[b, i]
+                e = (y - y_ref) / y_scale
+                t += 1
+                IT[b, IT_T] = t
+                i = tick(IT, b, i, k, np_max)
+                if i == 0:
+                    k_new = k + 1
+                    v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+                    preview(Ad, Bd, Cr, XR[b], YR[b], v_new)
+                if noisy:
+                    IT[b, IT_NOISE] += n_fast
+                ST[b, ST_U_PREV] = u
+                ST[b, ST_Y_MEAS] = ym
+                ST[b, ST_Y_FB] = yfb
+                unsafe = (not finite) or abs(y) > y_max
+                TERM[b] = unsafe
+                TRUNC[b] = t >= IT[b, IT_K] * np_max
+                # An unsafe sample is charged as an error of 2·y_max, as for the Duffing
+                # plants.
+                REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
+                INFO[I_YTRUE, b] = y
+                INFO[I_YMEAS, b] = ym
+                INFO[I_YREF, b] = y_ref
+                INFO[I_V, b] = v
+                INFO[I_U, b] = u
+                obs_row(b, state, np_max, ideal, OBS)
+        return status_code(IT, NB, n_fast if noisy else 0, TERM, TRUNC)
+
+    return step_beam
+
+
+step_beam = step_beam_kernel()
 
 
 def beam_kernel(spec: TaskSpec):
@@ -225,6 +248,7 @@ def beam_kernel(spec: TaskSpec):
 
 
 register_plant_kernel(BeamPlant, beam_kernel)
+register_parallel_kernel(BeamPlant, lambda spec: step_beam_kernel(parallel=True))
 
 
 @njit(cache=True)
