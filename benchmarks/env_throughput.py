@@ -101,11 +101,15 @@ def main() -> None:
         singles_and_protocol(args)
     import numba
 
-    print(f"vector env, serial vs rows split over {numba.config.NUMBA_NUM_THREADS} numba "
-          f"threads (fblin_gym/Duffing-v0, 1-min load average "
-          f"{os.getloadavg()[0]:.2f} before):")
+    load = os.getloadavg()[0]
+    lines = []
     for n in (1_000, 10_000, 100_000):
         ser, par = threads_vs_serial("fblin_gym/Duffing-v0", n, max(args.repeat, 3))
+        lines.append((n, ser, par))
+    print(f"vector env, serial vs rows split over {numba.config.NUMBA_NUM_THREADS} numba "
+          f"threads, threading layer {numba.threading_layer()} (fblin_gym/Duffing-v0, 1-min "
+          f"load average {load:.2f} before):")
+    for n, ser, par in lines:
         print(f"  {n:>7,} envs  serial {ser:12,.0f}  parallel {par:12,.0f} env-steps/s   "
               f"ratio {par / ser:.2f}" + ("  (target >= 1.6)" if n == 10_000 else ""))
     print(f"1-min load average after: {os.getloadavg()[0]:.2f}")
