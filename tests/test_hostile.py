@@ -223,7 +223,8 @@ MAKE_CASES = [
     ("plant-not-a-plant", _mk(plant="x"), TypeError, "plant must be a LureSystem or a BeamPlant"),
     ("plant-and-parameters", _mk(plant=duffing(), kc=1.0), TypeError,
      "pass either plant=... or plant parameters"),
-    pytest.param("render_mode", _mk(render_mode="human"), ValueError, "render_mode must be None",
+    pytest.param("render_mode", _mk(render_mode="ansi"), ValueError,
+                 "render_mode must be None or one of ['rgb_array', 'human']",
                  id="render_mode", marks=pytest.mark.filterwarnings("ignore:.*render_mode")),
     # beam family (beam() parameters through fblin_gym._validate)
     ("beam-f1-str", _mk(BEAM, f1="abc"), TypeError, "f1 must be a real number"),
