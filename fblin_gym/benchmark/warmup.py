@@ -144,6 +144,15 @@ def _job(job: str) -> tuple[str, float | None]:
         except ValueError:
             return job, None
         warm_up(lambda s, n: make_agent(agent, s, n), spec, notice=False)
+    elif kind == "vector":  # the row-parallel step kernel of large native vector envs
+        import numpy as np
+
+        from .rollout import make_vec
+
+        venv = make_vec(env_spec(arg), 4, parallel=True)
+        venv.reset(seed=0)
+        venv.step(np.zeros((4, 1)))
+        venv.close()
     elif kind == "ident":
         from .identification import identify_task
 
@@ -156,9 +165,12 @@ def _job(job: str) -> tuple[str, float | None]:
 FIRST_JOBS = ("agent:fblin_gym/Duffing-v0|mpc-ukf", "agent:fblin_gym/Beam-v0|mpc-ukf",
               "agent:fblin_gym/DuffingIdeal-v0|mpc-oracle",
               "agent:fblin_gym/Duffing-v0|fl-physics-ukf",
-              "ident:fblin_gym/Duffing-v0", "ident:fblin_gym/Beam-v0")
+              "ident:fblin_gym/Duffing-v0", "ident:fblin_gym/Beam-v0",
+              "vector:fblin_gym/Duffing-v0")
 """The jobs that compile most kernels, mostly different ones (so two workers share little
-work): the thesis baseline on both plants, the oracle, the UKF law, identification."""
+work): the thesis baseline on both plants, the oracle, the UKF law, identification, and the
+row-parallel step kernel of large native vector envs (numba caches it whatever the thread
+count of the process that compiles it)."""
 
 REFERENCE_AGENTS = {"ideal": ("mpc-oracle", "fl-physics"),
                     "realistic": ("mpc-ukf", "mpc-ukf-robust", "fl-physics-ukf", "fl-physics")}
