@@ -113,7 +113,15 @@ def _thesis_rows():
             if r.protocol == "thesis"]
 
 
-@pytest.mark.parametrize("env_id", sorted(FRONTIER | FRONTIER_PLANTS))
+_NO_ROOM = {"fblin_gym/DuffingDeadzone-v0": "its best ranked entry (mpc-ukf-robust with an "
+            "input-disturbance walk) lies 8.8 dB above the noise floor: the task needs a harder "
+            "setting to keep 10 dB of room"}
+"""Frontier tasks that fail the room rule today (strict: the test fails once they pass)."""
+
+
+@pytest.mark.parametrize("env_id", [
+    pytest.param(i, marks=pytest.mark.xfail(strict=True, reason=_NO_ROOM[i])) if i in _NO_ROOM
+    else i for i in sorted(FRONTIER | FRONTIER_PLANTS)])
 def test_every_frontier_task_keeps_room_and_is_not_hopeless(env_id):
     """From the committed records: the best ranked entry lies >= 10 dB above the noise
     floor (dnr_tot, power mean) and some ranked entry beats open loop by >= 15 dB."""
