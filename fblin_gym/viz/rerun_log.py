@@ -358,12 +358,15 @@ def log_evaluation(ev, path, spawn: bool = False, realisations=None, stride: int
     blueprint = build_blueprint([f"/signals/realisation_{r}" for r in reals],
                                 [f"/sine/{w}" for w in has_sine],
                                 [f"/spectra/{w}" for w in has_spec])
-    rec.save(path, default_blueprint=blueprint)
+    rec.save(path)
     try:
         log_metadata(rec, ev.record)
         log_signals(rec, ev, dt, reals, int(stride))
         log_sine(rec, ev, dt, int(stride))
         log_spectra(rec, ev, f_max)
+        # the blueprint goes last: sent before the data, the viewer looks for its time
+        # panel's timeline before any signal has brought it ("Timeline "time" not found")
+        rec.send_blueprint(blueprint, make_active=True, make_default=True)
         rec.flush()
     finally:
         rec.disconnect()

@@ -52,11 +52,11 @@ def _keyword_unit(env_id: str, key: str) -> str | None:
     return {"in": spec.plant.input_unit, "out": spec.plant.output_unit}.get(unit, unit)
 
 
-def _x_label(xkey: str | None, env_ids: list[str]) -> str:
+def _x_label(xkey: str | None, tasks: list[str]) -> str:
     """``keyword [unit]`` when the tasks of the sweep agree on the keyword's unit."""
     if xkey is None:
         return "agent"
-    units = {_keyword_unit(e, xkey) for e in env_ids}
+    units = {_keyword_unit(e, xkey) for e in tasks}
     return f"{xkey} [{units.pop()}]" if len(units) == 1 and None not in units else xkey
 
 
