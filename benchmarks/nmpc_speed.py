@@ -85,7 +85,8 @@ def law_only(n_steps):
 
 
 ALL_TASKS = ("Duffing-v0", "Beam-v0", "DuffingPerturbed-v0", "BeamPerturbed-v0",
-             "DuffingStrong-v0", "DuffingWide-v0", "DuffingLowNoise-v0", "BeamWide-v0")
+             "DuffingStrong-v0", "DuffingWide-v0", "DuffingLowNoise-v0", "BeamWide-v0",
+             "DuffingHysteretic-v0", "DuffingDeadzone-v0", "BeamDelay-v0")
 """Tasks with an ``nmpc`` leaderboard entry besides the ideal Duffing."""
 
 
