@@ -31,6 +31,10 @@ __all__ = ["REWARDS", "ActionPenalty", "RelativeToBase"]
 class RelativeToBase(VecEnvWrapper):
     """The reward minus the base law's reward on a shadow copy of the same episodes.
 
+    A sub-environment whose episode ends in one copy and not in the other (an unsafe
+    termination) is out of step from then on; it falls back to the plain reward, and
+    :attr:`desynced` counts such rows.
+
     Parameters
     ----------
     venv : VecEnv
@@ -39,10 +43,6 @@ class RelativeToBase(VecEnvWrapper):
         The same environments, built with the same arguments, stepped with ``a = 0`` (the
         base law): seeded and reset together with ``venv``, so their episodes draw the same
         phases and noise.
-
-    A sub-environment whose episode ends in one copy and not in the other (an unsafe
-    termination) is out of step from then on; it falls back to the plain reward, and
-    :attr:`desynced` counts such rows.
     """
 
     def __init__(self, venv: VecEnv, shadow: VecEnv):
