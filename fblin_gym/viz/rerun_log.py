@@ -282,7 +282,9 @@ def build_blueprint(signal_paths: list[str], sine_paths: list[str],
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Tabs(*tabs, active_tab=0, name="signals"),
                        rrb.Vertical(*right, name="analysis"), column_shares=[3, 2]),
-        rrb.TimePanel(timeline=TIME_TIMELINE),
+        # no TimePanel(timeline=…): the viewer can read the blueprint before the data, and
+        # a panel naming a timeline it has not seen yet warns `Timeline "time" not found`;
+        # the recording has only that timeline, so the viewer selects it by itself
         collapse_panels=False)
 
 
@@ -364,8 +366,6 @@ def log_evaluation(ev, path, spawn: bool = False, realisations=None, stride: int
         log_signals(rec, ev, dt, reals, int(stride))
         log_sine(rec, ev, dt, int(stride))
         log_spectra(rec, ev, f_max)
-        # the blueprint goes last: sent before the data, the viewer looks for its time
-        # panel's timeline before any signal has brought it ("Timeline "time" not found")
         rec.send_blueprint(blueprint, make_active=True, make_default=True)
         rec.flush()
     finally:
