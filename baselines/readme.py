@@ -344,10 +344,14 @@ def _rank_cells(rows) -> dict:
     return out
 
 
+def _thesis_rows(root: Path) -> list:
+    """Leaderboard rows of the committed records, thesis protocol (ranking order)."""
+    return [r for r in group_rows(load_records(Path(root) / _RESULTS)) if r.protocol == "thesis"]
+
+
 def render_nmpc(root: Path = ROOT) -> str:
     """Nonlinear MPC against linearising MPC on every task where both have an entry."""
-    rows = [r for r in group_rows(load_records(Path(root) / _RESULTS))
-            if r.protocol == "thesis"]
+    rows = _thesis_rows(root)
     cells = _rank_cells(rows)
     by = {(r.env_id, r.label): r for r in rows}
     out = ["| task | linearising → nonlinear MPC | D_tot [dBc] | dist./noise [dB] | "
@@ -379,8 +383,7 @@ def _frontier_ids() -> list[str]:
 
 def render_frontier(root: Path = ROOT) -> str:
     """Per frontier task: open loop, the best ranked entry, and its headroom."""
-    rows = [r for r in group_rows(load_records(Path(root) / _RESULTS))
-            if r.protocol == "thesis"]
+    rows = _thesis_rows(root)
     out = ["| task | open loop D_tot [dBc] | best ranked entry | D_tot [dBc] | "
            "suppression [dB] | dist./noise (headroom) [dB] | score |",
            "|---|---:|---|---:|---:|---:|---:|"]
