@@ -16,16 +16,26 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from baselines.cli import require, run
 from baselines.rl.config import arg_field, parse_args
 from baselines.rl.train_ppo import Args as PPOArgs
 from baselines.rl.training import train
+
+PROG = "python -m baselines.rl.train_rppo"
 
 
 @dataclass
 class Args(PPOArgs):
     """RecurrentPPO on fblin_gym (PPO's fields, baselines.rl.train_ppo.Args, plus the LSTM)."""
 
-    lstm_hidden_size: int = arg_field("hidden units of the policy's (and value's) LSTM", 64)
+    lstm_hidden_size: int = arg_field("hidden units of the policy's (and value's) LSTM", 64,
+                                      ge=1, le=4096)
+
+    def validate(self) -> None:
+        """Raise ValueError for out-of-range fields (gSDE is not supported)."""
+        super().validate()
+        if self.use_sde:
+            raise ValueError("use_sde is not supported with rppo")
 
 
 def build(args: Args):
@@ -52,9 +62,11 @@ def build(args: Args):
 
 def main(argv: list[str] | None = None) -> dict:
     """Train RecurrentPPO as configured on the command line; returns the saved config."""
-    args = parse_args(Args, argv)
+    args = parse_args(Args, argv, prog=PROG)
+    for module in ("stable_baselines3", "torch", "sb3_contrib"):
+        require(module, PROG)
     return train("rppo", args, build(args))
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main, prog=PROG))

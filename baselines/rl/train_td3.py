@@ -14,8 +14,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .config import CommonArgs, arg_field, parse_args
+from ..cli import require, run
+from .config import MAX_TIMESTEPS, CommonArgs, arg_field, parse_args
 from .training import train
+
+PROG = "python -m baselines.rl.train_td3"
 
 
 @dataclass
@@ -24,17 +27,20 @@ class Args(CommonArgs):
 
     total_timesteps: int = arg_field("environment steps (agent samples) to train", 200_000)
     learning_rate: float = arg_field("Adam learning rate", 1e-3)
-    buffer_size: int = arg_field("replay buffer size (transitions)", 200_000)
-    learning_starts: int = arg_field("random-action steps before the first update", 5_000)
-    batch_size: int = arg_field("minibatch size", 256)
-    tau: float = arg_field("target network soft-update rate", 0.005)
-    train_freq: int = arg_field("environment steps between updates", 4)
-    gradient_steps: int = arg_field("gradient steps per update", 1)
-    policy_delay: int = arg_field("critic updates per actor update", 2)
+    buffer_size: int = arg_field("replay buffer size (transitions)", 200_000, ge=1, le=10**7)
+    learning_starts: int = arg_field("random-action steps before the first update", 5_000,
+                                     ge=0, le=MAX_TIMESTEPS)
+    batch_size: int = arg_field("minibatch size", 256, ge=1, le=10**7)
+    tau: float = arg_field("target network soft-update rate", 0.005, gt=0, le=1)
+    train_freq: int = arg_field("environment steps between updates", 4, ge=1, le=10**7)
+    gradient_steps: int = arg_field("gradient steps per update", 1, ge=-1, le=10_000)
+    policy_delay: int = arg_field("critic updates per actor update", 2, ge=1, le=10_000)
     action_noise: float = arg_field("std of the Gaussian exploration noise (normalised action)",
-                                    0.1)
-    target_policy_noise: float = arg_field("std of the target policy smoothing noise", 0.2)
-    target_noise_clip: float = arg_field("clip of the target policy smoothing noise", 0.5)
+                                    0.1, ge=0, le=10)
+    target_policy_noise: float = arg_field("std of the target policy smoothing noise", 0.2,
+                                           ge=0, le=10)
+    target_noise_clip: float = arg_field("clip of the target policy smoothing noise", 0.5,
+                                         ge=0, le=10)
 
 
 def build(args: Args):
@@ -62,9 +68,11 @@ def build(args: Args):
 
 def main(argv: list[str] | None = None) -> dict:
     """Train TD3 as configured on the command line; returns the saved config."""
-    args = parse_args(Args, argv)
+    args = parse_args(Args, argv, prog=PROG)
+    for module in ("stable_baselines3", "torch"):
+        require(module, PROG)
     return train("td3", args, build(args))
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main, prog=PROG))
