@@ -19,7 +19,7 @@ import argparse
 import os
 import sys
 
-__all__ = ["ArgumentParser", "UsageError", "one_line", "require", "run"]
+__all__ = ["ArgumentParser", "UsageError", "check_address", "one_line", "require", "run"]
 
 
 class UsageError(ValueError):
@@ -48,6 +48,16 @@ def require(module: str, what: str) -> None:
         _require(module, what)
     except ModuleNotFoundError as exc:
         raise UsageError(str(exc)) from None
+
+
+def check_address(address: str | None, option: str = "--address") -> None:
+    """A Ray address: ``auto``, a ``ray://`` URL or ``HOST:PORT`` (port in [1, 65535])."""
+    if address is None or address == "auto" or "://" in address:
+        return
+    _host, sep, port = address.rpartition(":")
+    if not (sep and port.isdigit() and 1 <= int(port) <= 65535):
+        raise UsageError(f"{option} must be 'auto', ray://HOST:PORT or HOST:PORT (port in "
+                         f"[1, 65535]), got {address!r}")
 
 
 def run(main, argv: list[str] | None = None, prog: str | None = None) -> int:

@@ -39,17 +39,22 @@ validation ``D_tot``, its wall time and its artefact folder.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
-import json
 import os
 import sys
 import tempfile
 from pathlib import Path
 
+from fblin_gym._validate import as_int
 from fblin_gym.benchmark.executor import ClusterError, run_tasks
 from fblin_gym.benchmark.outputs import config_hash
+from fblin_gym.benchmark.runs import read_run_json
+
+from ..cli import ArgumentParser, UsageError, check_address, require
+from .config import MAX_ENVS, MAX_SEED
+
+PROG = "python -m baselines.rl.train_many"
 
 __all__ = ["main", "run_config_hash", "run_state", "train_one"]
 
@@ -75,7 +80,7 @@ def run_dir(algo: str, argv: list[str], out_root: str) -> Path:
     from .config import parse_args, run_name
 
     mod = _script(algo)
-    args = parse_args(mod.Args, argv)
+    args = parse_args(mod.Args, argv, prog=PROG)
     return Path(out_root) / run_name(algo, args)
 
 
@@ -93,10 +98,10 @@ def run_state(folder: Path, algo: str, want: str) -> tuple[str, str]:
     being written); ``what`` says it in words.
     """
     cfg_path = Path(folder) / "config.json"
-    if not cfg_path.is_file():
+    if not cfg_path.exists() and not cfg_path.is_symlink():
         return "new", "new"
-    try:
-        cfg = json.loads(cfg_path.read_text())
+    try:  # (size cap, special files, nesting depth: never a traceback)
+        cfg = read_run_json(cfg_path, "run configuration")
     except (OSError, ValueError):
         return "unfinished", "unreadable config.json"
     status = cfg.get("status")
@@ -171,7 +176,7 @@ def _plan(a, rest, ap):
             run_argv = ["--config", cfg, "--seed", str(seed), "--progress", "false", *rest]
             try:
                 out = run_dir(a.algo, run_argv, str(a.out_root))
-                args = parse_args(mod.Args, run_argv)
+                args = parse_args(mod.Args, run_argv, prog=PROG)
             except (TypeError, ValueError, OSError) as exc:
                 ap.error(f"{cfg}, seed {seed}: {exc}")
             if out in seen:
@@ -194,10 +199,28 @@ def _plan(a, rest, ap):
     return tasks, dirs, notes
 
 
+def _check_options(a) -> None:
+    """Numbers in range, Ray's address, the modules the runs need (before any work)."""
+    try:
+        for seed in a.seeds:
+            as_int("--seeds", seed, ge=0, le=MAX_SEED)
+        as_int("--retries", a.retries, ge=0, le=100)
+        if a.max_parallel is not None:
+            as_int("--max-parallel", a.max_parallel, ge=1, le=MAX_ENVS)
+    except (TypeError, ValueError) as exc:
+        raise UsageError(str(exc)) from None
+    check_address(a.address)
+    if a.ray:
+        require("ray", "--ray")
+    else:  # (on Ray, the workers' nodes need them, not this one)
+        for module in ("stable_baselines3", "torch") + (("sb3_contrib",) if a.algo == "rppo"
+                                                          else ()):
+            require(module, PROG)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line (see the module docstring); returns the exit status."""
-    ap = argparse.ArgumentParser(prog="python -m baselines.rl.train_many",
-                                 description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     ap.add_argument("--algo", required=True, choices=["ppo", "sac", "td3", "rppo"])
     ap.add_argument("--config", action="append", required=True,
                     help="training configuration (JSON); repeat for several")
@@ -222,10 +245,12 @@ def main(argv: list[str] | None = None) -> int:
         rest = rest[1:]
     if (a.address or a.max_parallel or a.runtime_env or a.allow_mixed) and not a.ray:
         ap.error("--address, --max-parallel, --runtime-env and --allow-mixed need --ray")
-    if a.retries < 0:
-        ap.error(f"--retries must be >= 0, got {a.retries}")
+    try:
+        _check_options(a)
+    except UsageError as exc:
+        ap.error(str(exc))
     for cfg in a.config:
-        if not Path(cfg).is_file():
+        if not Path(cfg).exists():
             ap.error(f"--config: no such file: {cfg}")
     a.config = [str(Path(cfg).absolute()) for cfg in a.config]  # the same file on every node
     try:

@@ -70,10 +70,13 @@ import uuid
 from pathlib import Path
 
 from fblin_gym._atomic import atomic_output
+from fblin_gym._files import check_regular_file, parse_json, read_limited
+from fblin_gym._validate import as_float, as_int
 from fblin_gym.benchmark.executor import ClusterError, run_tasks
 
+from ..cli import ArgumentParser, UsageError, check_address, one_line, require
 from . import train_ppo, train_sac, train_td3
-from .config import RUNS_DIR, parse_args
+from .config import MAX_CONFIG_BYTES, MAX_ENVS, MAX_SEED, MAX_TIMESTEPS, RUNS_DIR, parse_args
 from .training import train
 
 SCRIPTS = {"ppo": train_ppo, "sac": train_sac, "td3": train_td3}
@@ -215,7 +218,7 @@ def _merge_trials(study, trials: list) -> int:
     return len(new)
 
 
-class _Refused(Exception):
+class _Refused(UsageError):
     """A bad argument, found before any work (one line, exit status 2)."""
 
 
@@ -305,23 +308,47 @@ def _check_storage(url: str) -> str:
 
 def _check_config_file(path: str) -> None:
     """``--config``: a JSON object of training fields (never echoes the file)."""
-    p = Path(path)
-    if not p.is_file():
-        raise _Refused(f"--config {path}: no such file" if not p.exists() else
-                       f"--config {path}: not a regular file")
-    if p.stat().st_size > 1 << 20:
-        raise _Refused(f"--config {path}: larger than 1 MiB; not a training configuration")
     try:
-        data = json.loads(p.read_bytes().decode("utf-8"))
+        check_regular_file(path, "--config", MAX_CONFIG_BYTES)
+    except FileNotFoundError:
+        raise _Refused(f"--config {path}: no such file") from None
+    except ValueError as exc:  # a directory, device, FIFO, /proc file, too big
+        raise _Refused(str(exc)) from None
+    try:
+        data = parse_json(read_limited(path, MAX_CONFIG_BYTES, "--config").decode("utf-8"),
+                          f"--config {path}")
     except (UnicodeDecodeError, ValueError) as exc:
-        where = (f" (line {exc.lineno}, column {exc.colno})"
-                 if isinstance(exc, json.JSONDecodeError) else "")
-        raise _Refused(f"--config {path}: not a JSON training configuration{where}") from None
+        why = "nested too deeply" if "nested" in str(exc) else (
+            "duplicate key" if "duplicate key" in str(exc) else "")
+        raise _Refused(f"--config {path}: not a JSON training configuration"
+                       f"{' (' + why + ')' if why else ''}") from None
     except OSError as exc:
         raise _Refused(f"--config {path}: cannot be read ({exc.strerror})") from None
     if not isinstance(data, dict) or not isinstance(data.get("args", data), dict):
         raise _Refused(f"--config {path}: must be a JSON object of training fields (or "
                        "{\"args\": {...}})")
+
+
+_LIMITS = {  # option → (as_int/as_float keywords) of the numbers tune takes
+    "n_trials": {"ge": 1, "le": 100_000}, "trial_timesteps": {"ge": 1, "le": MAX_TIMESTEPS},
+    "eval_freq": {"ge": 1, "le": MAX_TIMESTEPS},
+    "final_timesteps": {"ge": 1, "le": MAX_TIMESTEPS}, "seed": {"ge": 0, "le": MAX_SEED},
+    "startup_trials": {"ge": 0, "le": 100_000}, "workers": {"ge": 1, "le": MAX_ENVS},
+    "heartbeat": {"ge": 0, "le": 86_400}, "retries": {"ge": 0, "le": 100},
+}
+
+
+def _check_numbers(a) -> None:
+    """Every number option in its range (``--scale-centre``: finite and > 0)."""
+    try:
+        for name, rng in _LIMITS.items():
+            as_int(f"--{name.replace('_', '-')}", getattr(a, name), **rng)
+        if a.scale_centre is not None:
+            as_float("--scale-centre", a.scale_centre, gt=0, le=1e6)
+        if a.worker_index is not None:
+            as_int("--worker-index", a.worker_index, ge=0, le=MAX_ENVS)
+    except (TypeError, ValueError) as exc:
+        raise _Refused(str(exc)) from None
 
 
 def _searched_space(a, base) -> dict:
@@ -332,7 +359,7 @@ def _searched_space(a, base) -> dict:
     keep = [k.strip() for k in a.only.split(",") if k.strip()]
     unknown = sorted(set(keep) - set(space))
     if unknown:
-        raise SystemExit(f"--only: {unknown} not in the search space {sorted(space)}")
+        raise _Refused(f"--only: {unknown} not in the search space {sorted(space)}")
     return {k: v for k, v in space.items() if k in keep}
 
 
@@ -347,7 +374,7 @@ def _trial_record(t) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     """Run (or resume) a study and write the chosen configuration and the search record."""
-    ap = argparse.ArgumentParser(prog="python -m baselines.rl.tune",
+    ap = ArgumentParser(prog="python -m baselines.rl.tune",
                                  description=__doc__.splitlines()[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--algo", choices=sorted(SCRIPTS), required=True)
@@ -399,8 +426,8 @@ def main(argv: list[str] | None = None) -> dict:
     t_start = time.time()
     try:
         return _main(a, rest, argv, t_start)
-    except _Refused as exc:
-        print(f"{ap.prog}: error: {exc}", file=sys.stderr, flush=True)
+    except UsageError as exc:  # (_Refused, a missing module, a bad training field)
+        print(f"{ap.prog}: error: {one_line(exc)}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
 
 
@@ -409,19 +436,21 @@ def _inputs(a, rest) -> tuple:
 
     Returns ``(mod, base, out, record_path, study_name, work, url)``.
     """
-    if a.workers < 1:
-        raise _Refused(f"--workers must be >= 1, got {a.workers}")
+    _check_numbers(a)
+    for module in ("optuna", "stable_baselines3", "torch"):
+        require(module, "python -m baselines.rl.tune")
+    if a.ray:
+        require("ray", "--ray")
+    check_address(a.address)
     if (a.address or a.runtime_env or a.allow_mixed) and not a.ray:
         raise _Refused("--address, --runtime-env and --allow-mixed need --ray")
-    if a.retries < 0:
-        raise _Refused(f"--retries must be >= 0, got {a.retries}")
     mod = SCRIPTS[a.algo]
     if a.config:
         _check_config_file(a.config)
     fixed = ["--config", a.config] if a.config else []
     fixed += ["--env-id", a.env_id] if a.env_id else []
     try:
-        base = parse_args(mod.Args, fixed + list(rest))
+        base = parse_args(mod.Args, fixed + list(rest), prog="python -m baselines.rl.tune")
     except (TypeError, ValueError) as exc:
         raise _Refused(f"training configuration: {exc}") from None
     out = Path(a.out).expanduser().absolute()
@@ -457,15 +486,15 @@ def _dispatch(a, argv, study, study_name: str, resolved: list[str]) -> None:
 
 
 def _main(a, rest, argv, t_start) -> dict:
-    import optuna
-
     trial_start = None if a.trial_eval_at_start is None else a.trial_eval_at_start == "true"
     driver = a.worker_index is None
     if rest and rest[0] == "--":
         rest = rest[1:]
     mod, base, out, record_path, study_name, work, url = _inputs(a, rest)
-    work.mkdir(parents=True, exist_ok=True)
     space = _searched_space(a, base)
+    import optuna  # (checked by _inputs: installed)
+
+    work.mkdir(parents=True, exist_ok=True)
     sampler = optuna.samplers.TPESampler(seed=a.seed + (a.worker_index or 0),
                                          n_startup_trials=a.startup_trials)
     # no pruning at the first two validations (step 0 is the base law for every trial, and
