@@ -25,6 +25,8 @@ from fblin_gym.benchmark.leaderboard import get_field, group_rows, load_records,
 from fblin_gym.benchmark.metrics import get_metric
 from fblin_gym.benchmark.results import read_json
 
+from .cli import ArgumentParser
+
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 BLOCKS = ("results", "frontier", "versions")  # <!-- NAME:start --> … <!-- NAME:end -->
@@ -432,8 +434,8 @@ def updated(text: str, blocks: dict) -> str:
 
 def main(argv=None) -> int:
     """Command line: print, ``--update`` or ``--check`` the generated blocks."""
-    p = argparse.ArgumentParser(prog="python -m baselines.readme", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(prog="python -m baselines.readme", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     g = p.add_mutually_exclusive_group()
     g.add_argument("--update", action="store_true", help="rewrite the generated blocks")
     g.add_argument("--check", action="store_true", help="exit 1 if a generated block is stale")

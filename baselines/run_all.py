@@ -17,11 +17,12 @@ one after another by default, or as Ray tasks with ``--ray`` (``pip install -e "
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 from fblin_gym.benchmark.entries import load_entries, run_entries, skip_reason
+
+from .cli import ArgumentParser, check_address, one_line
 
 __all__ = ["ENTRIES_FILE", "REPO", "RERUN_DIR", "RESULTS_DIR", "main"]
 
@@ -33,7 +34,7 @@ ENTRIES_FILE = REPO / "leaderboards" / "entries.json"
 
 def main(argv: list[str] | None = None) -> int:
     """Command line of ``python -m baselines.run_all``."""
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="python -m baselines.run_all", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="quick protocol (…__quick.json)")
     p.add_argument("--only", metavar="SUBSTRING",
                    help="only entries whose env id, agent or label contains SUBSTRING")
@@ -58,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--update writes into the committed records' folder; it takes no --results")
     results = RESULTS_DIR if args.update else Path(args.results or RERUN_DIR)
     try:
+        check_address(args.address)
         entries = load_entries(args.entries)
         if args.list:
             for e in entries:
@@ -72,8 +74,8 @@ def main(argv: list[str] | None = None) -> int:
                     progress=args.progress, root=REPO,
                     command=["python", "-m", "baselines.run_all", *(argv or sys.argv[1:])],
                     parallel=args.ray, address=args.address, max_parallel=args.max_parallel)
-    except ValueError as e:
-        print(f"run_all: error: {e}", file=sys.stderr)
+    except (ValueError, TypeError, FileNotFoundError) as e:  # (bad input, before any work)
+        print(f"run_all: error: {one_line(e)}", file=sys.stderr)
         return 2
     return 0
 

@@ -18,7 +18,6 @@ Run ``python -m baselines.studies [--quick]``: records and the page go to
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from fblin_gym.analysis import summarise, suppression
 from fblin_gym.benchmark.protocol import evaluate
 from fblin_gym.benchmark.results import read_json, write_json_atomic
 
+from .cli import ArgumentParser
 from .mpc_ukf import make_mpc_ukf, make_oracle
 from .mpc_ukf_robust import make_mpc_ukf_robust
 
@@ -171,7 +171,7 @@ def render(folder: Path = COMMITTED) -> str:
 
 def main(argv=None) -> int:
     """Run the studies and render the page."""
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = ArgumentParser(prog="python -m baselines.studies", description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="quick protocol (for tests)")
     ap.add_argument("--only", choices=("table_3_3", "feedthrough"), help="one study")
     ap.add_argument("--render-only", action="store_true", help="re-render from records")

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import functools
 import json
+import re
 import sys
 import time
 from collections.abc import Mapping
@@ -60,6 +61,7 @@ __all__ = ["Entry", "entry_settings", "load_entries", "record_path", "run_entrie
            "run_entry", "training_info"]
 
 ENTRIES_FORMAT = "fblin_gym.entries"
+_LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")
 
 
 @dataclass(frozen=True)
@@ -80,6 +82,11 @@ class Entry:
         object.__setattr__(self, "env", MappingProxyType(dict(self.env)))
         if not self.label:
             raise ValueError(f"entry {self.agent} on {self.env_id} needs a label")
+        if not (isinstance(self.label, str) and _LABEL.fullmatch(self.label)
+                and ".." not in self.label):  # it names the record file
+            raise ValueError(f"entry {self.agent} on {self.env_id}: label must be letters, "
+                             f"digits, '.', '_', '+' and '-' (no '..'; it names the record "
+                             f"file), got {self.label!r}"[:300])
 
     def to_dict(self) -> dict:
         """JSON form (as in ``entries.json``)."""
