@@ -619,8 +619,11 @@ def cmd_identify(args) -> int:
 
 def cmd_compile(args) -> int:
     """``fblin-gym compile``: compile (and cache) the kernels of the benchmark, in parallel."""
+    from ._validate import as_int
     from .benchmark.warmup import compile_all
 
+    if args.workers is not None:  # (before any worker starts)
+        as_int("--workers", args.workers, ge=1, le=1024)
     t0 = time.perf_counter()
     times = compile_all(workers=args.workers, progress=not args.no_progress)
     short = {j: s for j, s in times.items() if s is not None and s < 1.0}
