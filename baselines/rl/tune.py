@@ -453,6 +453,7 @@ def _inputs(a, rest) -> tuple:
         base = parse_args(mod.Args, fixed + list(rest), prog="python -m baselines.rl.tune")
     except (TypeError, ValueError) as exc:
         raise _Refused(f"training configuration: {exc}") from None
+    _searched_space(a, base)  # --only (before any folder or storage is made)
     out = Path(a.out).expanduser().absolute()
     record_path = Path(a.record).expanduser().absolute() if a.record else out.with_name(
         "tune_" + out.name.removeprefix("rl_"))
