@@ -1,6 +1,7 @@
 """RL wrappers, the SB3 agent adapter and tiny training smoke runs (docs/rl.md)."""
 
 import base64
+import dataclasses
 import io
 import json
 import pickle
@@ -142,7 +143,8 @@ def test_run_name_carries_the_base_configuration():
                                       '{"kq_scale": 0.8, "kc_scale": 1.25}'])
     assert (run_name("ppo", mis)
             == "ppo_res-fl-physics-ukf-kc1.25-kq0.8_obs-ukf-err_duffing_s2")
-    odd = parse_args(train_ppo.Args, [*base, "--base-config", '{"a/b": "../x"}'])
+    # (parse_args refuses keys the agent does not accept; the name alone is checked here)
+    odd = dataclasses.replace(plain, base_config='{"a/b": "../x"}')
     assert "/" not in run_name("ppo", odd)  # never a path outside the run root
     tagged = parse_args(train_ppo.Args, [*base, "--tag", "tuned"])
     assert run_name("ppo", tagged) == \
@@ -397,10 +399,11 @@ def test_train_many_reports_a_failed_run_and_keeps_the_others(tmp_path, capsys):
 
     good = _tiny_config(tmp_path)
     bad = tmp_path / "rl_bad.json"
+    (tmp_path / "not-a-model.json").write_text("{}")  # a file, but no model: fails in training
     bad.write_text(json.dumps({"args": {**json.loads(good.read_text())["args"],
                                         "env_id": "fblin_gym/Duffing-v0",
                                         "base_agent": "mpc-ukf",
-                                        "base_model": str(tmp_path / "missing.json")}}))
+                                        "base_model": str(tmp_path / "not-a-model.json")}}))
     rc = train_many.main(["--algo", "ppo", "--config", str(good), "--config", str(bad),
                           "--seeds", "0", "--out-root", str(tmp_path / "many"),
                           "--no-progress"])
