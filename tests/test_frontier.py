@@ -114,9 +114,10 @@ def _thesis_rows():
 
 
 _NO_ROOM = {"fblin_gym/DuffingDeadzone-v0": "its best ranked entry (mpc-ukf-robust with an "
-            "input-disturbance walk) lies 8.8 dB above the noise floor: the task needs a harder "
-            "setting to keep 10 dB of room"}
-"""Frontier tasks that fail the room rule today (strict: the test fails once they pass)."""
+            "input-disturbance walk) lies 8.8 dB above its noise floor; a wider dead zone or a "
+            "tighter bound breaks the clipping or deviation rule before it opens 10 dB of room "
+            "(docs/protocol.md, 'The dead-zone task has no room')"}
+"""Frontier tasks that fail the room rule (strict: the test fails once they pass)."""
 
 
 @pytest.mark.parametrize("env_id", [
