@@ -1,7 +1,7 @@
 """A compiled closed-loop rollout (agent and environment in one numba loop) records exactly
 what the Python loop of ``predict`` and ``step`` calls records, on nominal and perturbed
-tasks (a plant drawn per row) of both plant families, and on the beam with delayed
-commands."""
+tasks (a plant drawn per row) of both plant families, on the beam with delayed
+commands, and on the Duffing plants on a Bouc–Wen spring and behind a dead zone."""
 
 import numpy as np
 import pytest
@@ -27,7 +27,8 @@ def _rollout(env_id, agent_name, use_fused, n=3, opts=None):
 @pytest.mark.parametrize(("env_id", "n_points"), [
     ("fblin_gym/Duffing-v0", 500), ("fblin_gym/DuffingPerturbed-v0", 500),
     ("fblin_gym/Beam-v0", 900), ("fblin_gym/BeamPerturbed-v0", 900),
-    ("fblin_gym/BeamDelay-v0", 900)])
+    ("fblin_gym/BeamDelay-v0", 900), ("fblin_gym/DuffingHysteretic-v0", 500),
+    ("fblin_gym/DuffingDeadzone-v0", 500)])
 def test_fused_rollout_records_what_the_python_loop_records(env_id, n_points):
     opts = {"task": "multisine", "n_periods": 1, "n_points": n_points}
     fused = _rollout(env_id, "mpc-ukf", True, opts=opts)
