@@ -31,7 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 BLOCKS = ("results", "frontier", "versions")  # <!-- NAME:start --> … <!-- NAME:end -->
 FILE_BLOCKS = {"README.md": BLOCKS, "docs/rl.md": ("rl-results", "rl-runs"),
-               "docs/benchmarks.md": ("nmpc",)}
+               "docs/benchmarks.md": ("nmpc",),
+               "docs/protocol.md": ("frontier-results",)}
 """Which generated blocks each file holds (paths relative to the repository root)."""
 _TRAINED = "baselines/trained"
 
@@ -405,9 +406,47 @@ def render_frontier(root: Path = ROOT) -> str:
     return "\n".join(out) + "\n"
 
 
+_PHYSICS_LAWS = ("fl-physics", "fl-physics-ukf", "fl-io")  # the FL laws on the plant's physics
+
+
+def render_frontier_results(root: Path = ROOT) -> str:
+    """Per frontier task, each agent family's best entry: D_tot, dist./noise, suppression.
+
+    A family's best entry is its first row in the page's order (ranked rows first); ⚠ marks
+    a row that breaks a ranking rule, and a label other than the family's name is given.
+    """
+    rows = _thesis_rows(root)
+    families = (("`mpc-ukf`", lambda r: r.label == "mpc-ukf"),
+                ("`mpc-ukf-robust`", lambda r: r.agent == "mpc-ukf-robust"),
+                ("`nmpc`", lambda r: r.label == "nmpc"),
+                ("best FL law", lambda r: r.agent in _PHYSICS_LAWS),
+                ("best learned entry", lambda r: r.records[0].get("training") is not None))
+    out = ["| task | open loop D_tot [dBc] | " + " | ".join(n for n, _ in families) + " |",
+           "|---|---:|" + "---|" * len(families)]
+
+    def cell(r, family: str) -> str:
+        if r is None:
+            return "—"
+        v = " / ".join(_f(r.stats[_p(k)][0], ".1f") for k in ("d_tot", "dnr_tot",
+                                                                 "suppression_tot"))
+        name = "" if f"`{r.label}`" == family else f" (`{r.label}`)"
+        return v + (" ⚠" if r.flagged else "") + name
+
+    for env in _frontier_ids():
+        on = [r for r in rows if r.env_id == env]
+        ol = next((r for r in on if r.label == "open-loop"), None)
+        if ol is None:
+            continue
+        cells = [cell(next((r for r in on if pick(r)), None), name) for name, pick in families]
+        out.append(f"| [`{env.split('/')[-1]}`](../leaderboards/{env.split('/')[-1]}.md) | "
+                   f"{_f(ol.stats[_p('d_tot')][0], '.1f')} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
 RENDER = {"results": render_results, "versions": render_versions,
           "rl-runs": render_rl_runs, "rl-results": render_rl_results,
-          "nmpc": render_nmpc, "frontier": render_frontier}
+          "nmpc": render_nmpc, "frontier": render_frontier,
+          "frontier-results": render_frontier_results}
 
 
 def render(root: Path = ROOT, names=BLOCKS) -> dict:
