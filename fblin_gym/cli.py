@@ -217,7 +217,10 @@ def _check_video_path(args):
 
 
 def _add_ray_options(sp, gate: str, what: str) -> None:
-    """``--ray``, ``--address`` and ``--max-parallel`` for work that runs ``what`` as tasks."""
+    """``--ray``, ``--address``, ``--max-parallel`` and the cluster options, for ``what``.
+
+    The cluster options are :func:`_add_cluster_options`' (the same for every command).
+    """
     sp.add_argument("--ray", action="store_true",
                     help=f"with {gate}: run the {what} as Ray tasks (a local Ray with all "
                          "cores, or the cluster at --address; needs the scale extra)")
@@ -225,14 +228,63 @@ def _add_ray_options(sp, gate: str, what: str) -> None:
                     help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
     sp.add_argument("--max-parallel", type=int, metavar="N",
                     help=f"with --ray: at most N {what} at once")
+    _add_cluster_options(sp, "with --ray", what)
 
 
-def _check_ray_options(args, gated: bool, gate: str) -> None:
-    """The checks of :func:`_add_ray_options`' flags, before any work starts."""
-    if (args.ray or args.address or args.max_parallel is not None) and not gated:
-        raise UserError(f"--ray, --address and --max-parallel only apply with {gate}")
-    if (args.address or args.max_parallel is not None) and not args.ray:
-        raise UserError("--address and --max-parallel need --ray")
+def _add_cluster_options(sp, when: str, what: str) -> None:
+    """``--retries``, ``--runtime-env`` and ``--allow-mixed``: how Ray runs the tasks.
+
+    Every command that runs on Ray takes them; :func:`_cluster_options` reads them.
+    """
+    from .benchmark.executor import DEFAULT_RETRIES
+
+    sp.add_argument("--retries", type=int, metavar="N",
+                    help=f"{when}: run one of the {what} whose worker or node died up to N "
+                         f"more times (default {DEFAULT_RETRIES}; errors of the task itself "
+                         "are not retried)")
+    sp.add_argument("--runtime-env", metavar="FILE",
+                    help=f"{when}: JSON/YAML runtime_env for the workers (working_dir, pip, "
+                         "py_modules, env_vars)")
+    sp.add_argument("--allow-mixed", action="store_true",
+                    help=f"{when}: run even if nodes import another fblin_gym version or "
+                         "commit than this process (default: refuse)")
+
+
+def _given_cluster_options(args) -> list[str]:
+    """The cluster options (:func:`_add_cluster_options`) given on the command line."""
+    return [o for o, v in (("--retries", args.retries is not None),
+                           ("--runtime-env", args.runtime_env),
+                           ("--allow-mixed", args.allow_mixed)) if v]
+
+
+def _cluster_options(args) -> dict:
+    """The cluster options as ``run_tasks`` keywords (``retries``, ``runtime_env``, …).
+
+    Checked, and the runtime_env file read, here: before any work.
+    """
+    from .benchmark.executor import DEFAULT_RETRIES, load_runtime_env
+
+    if args.retries is not None and args.retries < 0:
+        raise UserError(f"--retries must be an integer >= 0, got {args.retries}")
+    return {"retries": DEFAULT_RETRIES if args.retries is None else args.retries,
+            "runtime_env": load_runtime_env(args.runtime_env) if args.runtime_env else None,
+            "allow_mixed": bool(args.allow_mixed)}
+
+
+def _check_ray_options(args, gated: bool, gate: str) -> dict:
+    """Check :func:`_add_ray_options`' flags before any work; the executor's keywords.
+
+    Returns ``parallel``, ``address``, ``max_parallel``, ``retries``, ``runtime_env`` and
+    ``allow_mixed`` of :func:`fblin_gym.benchmark.executor.run_tasks`.
+    """
+    cluster = _given_cluster_options(args)
+    if (args.ray or args.address or args.max_parallel is not None or cluster) and not gated:
+        raise UserError(f"--ray, --address, --max-parallel, --retries, --runtime-env and "
+                        f"--allow-mixed only apply with {gate}")
+    need = [o for o, v in (("--address", args.address),
+                           ("--max-parallel", args.max_parallel is not None)) if v] + cluster
+    if need and not args.ray:
+        raise UserError(f"options {', '.join(need)} need --ray")
     if args.max_parallel is not None and args.max_parallel < 1:
         raise UserError(f"--max-parallel must be >= 1, got {args.max_parallel}")
     if args.ray:
@@ -240,6 +292,8 @@ def _check_ray_options(args, gated: bool, gate: str) -> None:
 
         if not ray_available():
             raise UserError(f"--ray: Ray is not installed: {RAY_INSTALL_HINT}")
+    return {"parallel": bool(args.ray), "address": args.address,
+            "max_parallel": args.max_parallel, **_cluster_options(args)}
 
 
 def cmd_evaluate(args, analyse_only: bool = False) -> int:
@@ -278,7 +332,7 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
         raise UserError(f"--robustness: {spec.env_id} is not a perturbed task (try "
                         "fblin_gym/DuffingPerturbed-v0 or fblin_gym/BeamPerturbed-v0)")
     if not analyse_only:
-        _check_ray_options(args, args.robustness, "--robustness")
+        executor = _check_ray_options(args, args.robustness, "--robustness")
     info = {"name": args.agent, "model": str(model_path) if model_path else None,
             "config": config}
 
@@ -289,7 +343,7 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
 
     warm_up(factory, spec_o)  # compile first (with a note if slow): honest progress bars
     if getattr(args, "robustness", False):
-        return _robustness(args, spec, factory, info, out_path, is_file)
+        return _robustness(args, spec, factory, info, out_path, is_file, executor)
     print(f"{'analysing' if analyse_only else 'evaluating'} {args.agent} on {spec.env_id} "
           f"({proto.name} protocol: {proto.n_realisations} realisations × {proto.n_periods} "
           f"periods) …", flush=True)
@@ -350,8 +404,11 @@ def _log_only(ev, rec, rerun: Path, args, record_path: Path) -> int:
     return 0
 
 
-def _robustness(args, spec, factory, info, out_path, is_file) -> int:
-    """``evaluate --robustness``: the task's fixed set of perturbed plants."""
+def _robustness(args, spec, factory, info, out_path, is_file, executor: dict) -> int:
+    """``evaluate --robustness``: the task's fixed set of perturbed plants.
+
+    ``executor``: the Ray options, from :func:`_check_ray_options`.
+    """
     from .benchmark.outputs import RunOutput
     from .benchmark.results import to_jsonable
     from .benchmark.robustness import evaluate_robustness
@@ -365,8 +422,7 @@ def _robustness(args, spec, factory, info, out_path, is_file) -> int:
           f"{len(rp.corners)} corners, {base} protocol each …", flush=True)
     rec = evaluate_robustness(factory, spec, base=base, agent_info=info,
                               progress=not args.no_progress,
-                              command=["fblin-gym", *sys.argv[1:]], parallel=args.ray,
-                              address=args.address, max_parallel=args.max_parallel)
+                              command=["fblin-gym", *sys.argv[1:]], **executor)
     run = RunOutput(out_path, is_file, force=args.force)
     try:
         path = run.commit(json.dumps(to_jsonable(rec), indent=1, allow_nan=False) + "\n")
@@ -641,7 +697,7 @@ def cmd_leaderboard(args) -> int:
     """``fblin-gym leaderboard``: optionally re-evaluate every entry, then render the pages."""
     from .benchmark.leaderboard import load_records, render, write_pages
 
-    _check_ray_options(args, args.rerun, "--rerun")
+    executor = _check_ray_options(args, args.rerun, "--rerun")
     if args.update and not args.rerun:
         raise UserError("--update replaces the committed records with re-evaluated ones: it "
                         "needs --rerun")
@@ -652,8 +708,7 @@ def cmd_leaderboard(args) -> int:
         entries = load_entries(args.entries)
         written = run_entries(entries, results=results, quick=args.quick, only=args.only,
                               command=["fblin-gym", *sys.argv[1:]],
-                              progress=not args.no_progress, parallel=args.ray,
-                              address=args.address, max_parallel=args.max_parallel)
+                              progress=not args.no_progress, **executor)
     records = load_records(results)
     if args.html:
         status = _write_site(records, args, results)
@@ -740,7 +795,7 @@ def _write_site(records, args, results: Path) -> int:
 
 def cmd_sweep(args) -> int:
     """``fblin-gym sweep``: evaluate every cell of a sweep file (on Ray, or in this process)."""
-    from .benchmark.executor import RAY_INSTALL_HINT, load_runtime_env, ray_available
+    from .benchmark.executor import RAY_INSTALL_HINT, ray_available
     from .benchmark.sweep import (
         collect_sweep,
         load_sweep,
@@ -751,16 +806,15 @@ def cmd_sweep(args) -> int:
 
     if args.max_parallel is not None and args.max_parallel < 1:
         raise UserError(f"--max-parallel must be >= 1, got {args.max_parallel}")
-    if args.retries < 0:
-        raise UserError(f"--retries must be an integer >= 0, got {args.retries}")
     shard = parse_shard(args.shard) if args.shard is not None else None
     no_ray = args.no_ray or shard is not None or args.collect
-    ray_only = [o for o, v in (("--address", args.address), ("--runtime-env", args.runtime_env),
-                               ("--allow-mixed", args.allow_mixed),
-                               ("--max-parallel", args.max_parallel)) if v]
+    ray_only = [o for o, v in (("--address", args.address),
+                               ("--max-parallel", args.max_parallel)) if v] + \
+        _given_cluster_options(args)
     if no_ray and ray_only:
         mode = "--collect" if args.collect else "--shard" if shard else "--no-ray"
         raise UserError(f"{', '.join(ray_only)} only apply on Ray; {mode} runs no Ray")
+    cluster = _cluster_options(args)  # checked (and the runtime_env read) before any work
     if args.collect and (args.force or shard):
         raise UserError("--collect only writes the summary; it takes no --force or --shard")
     sweep = load_sweep(args.file)  # the whole file is validated before any work
@@ -775,7 +829,6 @@ def cmd_sweep(args) -> int:
     if not no_ray and not ray_available():
         raise UserError(f"Ray is not installed: {RAY_INSTALL_HINT}; or pass --no-ray to run "
                         f"the {n} cell(s) one after another in this process")
-    runtime_env = load_runtime_env(args.runtime_env) if args.runtime_env else None
     out = prepare_sweep_dir(args.out)
     where = (f"shard {shard[0]}/{shard[1]} in this process" if shard else
              "in this process, one after another" if no_ray else
@@ -794,8 +847,7 @@ def cmd_sweep(args) -> int:
                     max_parallel=args.max_parallel, progress=not args.no_progress,
                     force=args.force, retry_failed=not args.skip_failed,
                     command=["fblin-gym", *sys.argv[1:]], plot=not args.no_plots, log=log,
-                    retries=args.retries, runtime_env=runtime_env,
-                    allow_mixed=args.allow_mixed, shard=shard)
+                    shard=shard, **cluster)
     rows = [r for r in res.rows if shard is None or r["cell"] % shard[1] == shard[0]]
     failed = sum(r["status"] == "failed" for r in rows)
     print(f"{res.evaluated} cell(s) evaluated, {res.skipped} skipped (already done), "
@@ -1027,15 +1079,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="evaluate every cell again, replacing the records in --out")
     sw.add_argument("--skip-failed", action="store_true",
                     help="do not retry cells recorded as failed (default: retry them)")
-    sw.add_argument("--retries", type=int, default=2, metavar="N",
-                    help="on Ray: run a cell whose worker or node died up to N more times "
-                         "(errors of the cell itself are not retried)")
-    sw.add_argument("--runtime-env", metavar="FILE",
-                    help="on Ray: JSON/YAML runtime_env for the workers (working_dir, pip, "
-                         "py_modules, env_vars)")
-    sw.add_argument("--allow-mixed", action="store_true",
-                    help="on Ray: run even if nodes import another fblin_gym version or "
-                         "commit than this process (default: refuse)")
+    _add_cluster_options(sw, "on Ray", "cells")
     sw.add_argument("--shard", metavar="I/N",
                     help="without Ray: only the cells whose index is I modulo N (0 <= I < N; "
                          "a Slurm array task); cells are claimed with lock files, so any "

@@ -298,7 +298,9 @@ def test_leaderboard_rerun_on_ray_matches_the_sequential_record(ray_session, tmp
     assert not (tmp_path / "x").exists()
     capsys.readouterr()
     runs = {}
-    for name, extra in (("seq", []), ("ray", ["--ray", "--max-parallel", "1"])):
+    env_file = _write(tmp_path / "env.json", {"env_vars": {"FBLIN_TEST": "1"}})
+    for name, extra in (("seq", []), ("ray", ["--ray", "--max-parallel", "1", "--retries", "1",
+                                              "--runtime-env", str(env_file)])):
         assert cli.main(["leaderboard", "--rerun", "--quick", "--no-progress", "--entries",
                          str(entries), "--results", str(tmp_path / name), "--out",
                          str(tmp_path / name / "pages"), *extra]) == 0
@@ -361,3 +363,83 @@ def test_robustness_plants_on_ray_equal_the_sequential_ones(ray_session):
     assert par["summary"]["scoring"] == seq["summary"]["scoring"]
     assert par["provenance"]["executor"]["kind"] == "ray"
     assert seq["provenance"]["executor"] == {"kind": "local"}
+
+
+# -- the cluster options of evaluate --robustness and leaderboard --rerun ---------------------
+
+ROBUST = "fblin_gym/DuffingPerturbed-v0"
+
+
+class _Captured(Exception):
+    """Raised by the spy of run_tasks once it has seen the options (nothing runs)."""
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["evaluate", ENV, "--retries", "1"], "only apply with --robustness"),
+    (["evaluate", ROBUST, "--robustness", "--retries", "1"], "options --retries need --ray"),
+    (["evaluate", ROBUST, "--robustness", "--allow-mixed", "--runtime-env", "x.json"],
+     "options --runtime-env, --allow-mixed need --ray"),
+    (["evaluate", ROBUST, "--robustness", "--ray", "--retries", "-1"],
+     "--retries must be an integer >= 0, got -1"),
+    (["evaluate", ROBUST, "--robustness", "--ray", "--runtime-env", "{d}/missing.json"],
+     "missing.json: no such file"),
+    (["leaderboard", "--allow-mixed"], "only apply with --rerun"),
+    (["leaderboard", "--rerun", "--retries", "0"], "options --retries need --ray"),
+    (["leaderboard", "--rerun", "--ray", "--retries", "-2"], "must be an integer >= 0, got -2"),
+    (["sweep", "{d}/s.json", "--out", "{d}/o", "--no-ray", "--retries", "1"],
+     "--retries only apply on Ray; --no-ray runs no Ray"),
+])
+def test_cluster_options_are_checked_before_any_work(argv, msg, tmp_path, capsys):
+    if "--ray" in argv and not ray_available():
+        pytest.skip("Ray not installed (.[scale])")
+    d = tmp_path / "work"
+    d.mkdir()
+    argv = [a.format(d=d) for a in argv]
+    if argv[0] == "leaderboard":
+        argv = [*argv, "--results", str(d / "res"), "--out", str(d / "pages")]
+    if argv[0] == "evaluate":
+        argv = [*argv, "--agent", "open-loop", "--quick", "--out", str(d / "run")]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and msg in err[0], err
+    assert not any(d.iterdir())  # nothing was written
+
+
+@needs_ray
+@pytest.mark.parametrize("command", ["robustness", "leaderboard"])
+def test_robustness_and_leaderboard_give_run_tasks_the_cluster_options(command, tmp_path,
+                                                                       monkeypatch):
+    """The same options, read by the same code as sweep's, reach the one executor."""
+    seen = {}
+
+    def spy(fn, tasks, **kw):
+        seen.update(kw, n=len(list(tasks)))
+        raise _Captured
+
+    monkeypatch.setattr(executor, "run_tasks", spy)
+    env_file = _write(tmp_path / "env.json", {"env_vars": {"FBLIN_TEST": "1"}})
+    opts = ["--ray", "--address", "127.0.0.1:1", "--max-parallel", "3", "--retries", "5",
+            "--runtime-env", str(env_file), "--allow-mixed", "--no-progress"]
+    if command == "robustness":
+        argv = ["evaluate", ROBUST, "--robustness", "--agent", "open-loop", "--quick",
+                "--out", str(tmp_path / "run"), *opts]
+    else:
+        from fblin_gym.benchmark.entries import Entry, write_entries
+
+        entries = write_entries([Entry(ENV, "open-loop", label="open-loop")],
+                                tmp_path / "e.json")
+        argv = ["leaderboard", "--rerun", "--quick", "--entries", str(entries), "--results",
+                str(tmp_path / "res"), "--out", str(tmp_path / "pages"), *opts]
+    with pytest.raises(_Captured):
+        cli.main(argv)
+    assert {k: seen[k] for k in ("parallel", "address", "max_parallel", "retries",
+                                 "runtime_env", "allow_mixed")} == {
+        "parallel": True, "address": "127.0.0.1:1", "max_parallel": 3, "retries": 5,
+        "runtime_env": {"env_vars": {"FBLIN_TEST": "1"}}, "allow_mixed": True}
+    assert seen["n"] == (10 if command == "robustness" else 1)  # 8 drawn plants + 2 corners
+    # without the options: Ray's default retries, no runtime_env, mixed nodes refused
+    seen.clear()
+    with pytest.raises(_Captured):
+        cli.main([a for a in argv if a not in opts[5:10]])
+    assert (seen["retries"], seen["runtime_env"], seen["allow_mixed"]) == \
+        (executor.DEFAULT_RETRIES, None, False)

@@ -320,7 +320,8 @@ def _entry_task(entry: dict, root: Path, quick: bool, seed: int, progress: bool,
 def run_entries(entries, results, quick: bool = False, only: str | None = None,
                 seed: int = 0, progress: bool = False, command: list[str] | None = None,
                 root=None, parallel: bool = False, address: str | None = None,
-                max_parallel: int | None = None) -> list[Path]:
+                max_parallel: int | None = None, retries: int | None = None,
+                runtime_env: dict | None = None, allow_mixed: bool = False) -> list[Path]:
     """Evaluate every (matching) entry; skip unavailable ones with a note.
 
     The entries run through :func:`fblin_gym.benchmark.executor.run_tasks`: one after
@@ -352,13 +353,18 @@ def run_entries(entries, results, quick: bool = False, only: str | None = None,
         Ray cluster to join (``"auto"``, ``"HOST:PORT"``).
     max_parallel : int, optional
         At most this many entries at once.
+    retries, runtime_env, allow_mixed
+        On Ray: times an entry whose worker or node died is run again (default
+        :data:`fblin_gym.benchmark.executor.DEFAULT_RETRIES`), the workers'
+        ``runtime_env``, and whether nodes running other code than this process are
+        accepted (see :func:`fblin_gym.benchmark.executor.run_tasks`).
 
     Returns
     -------
     list of Path
         Records written.
     """
-    from .executor import run_tasks
+    from .executor import DEFAULT_RETRIES, run_tasks
 
     root = (Path.cwd() if root is None else Path(root)).resolve()
     chosen = [e for e in entries if not only
@@ -371,7 +377,9 @@ def run_entries(entries, results, quick: bool = False, only: str | None = None,
                            progress=progress and not parallel, command=cmd, on_ray=parallel)
     written, skipped, errors = [], 0, []
     for out in run_tasks(fn, [e.to_dict() for e in chosen], parallel=parallel,
-                         address=address, max_parallel=max_parallel):
+                         address=address, max_parallel=max_parallel,
+                         retries=DEFAULT_RETRIES if retries is None else retries,
+                         runtime_env=runtime_env, allow_mixed=allow_mixed):
         e = chosen[out.index]
         head = f"[{out.index + 1}/{len(chosen)}] {e.env_id} {e.label}"
         if not out.ok:

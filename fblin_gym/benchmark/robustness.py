@@ -94,7 +94,8 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
                         command: list[str] | None = None, sine: bool = False,
                         n_random: int | None = None, parallel: bool = False,
                         address: str | None = None,
-                        max_parallel: int | None = None) -> dict:
+                        max_parallel: int | None = None, retries: int | None = None,
+                        runtime_env: dict | None = None, allow_mixed: bool = False) -> dict:
     """Score an agent on every plant of a perturbed task's robustness protocol.
 
     Parameters
@@ -112,18 +113,20 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
         Also run the sine test on every plant.
     n_random : int, optional
         Override the number of random plants (e.g. fewer for a smoke test).
-    parallel, address, max_parallel
+    parallel, address, max_parallel, retries, runtime_env, allow_mixed
         Run the plants as tasks of :func:`fblin_gym.benchmark.executor.run_tasks`: one
         after another in this process (default), or on Ray (a local Ray with all cores, or
-        the cluster at ``address``; at most ``max_parallel`` plants at once).  Every plant
-        is seeded the same way on either path, so the per-plant figures are identical.
+        the cluster at ``address``; at most ``max_parallel`` plants at once; a plant whose
+        worker died is run again up to ``retries`` times; the workers' ``runtime_env``;
+        nodes running other code refused unless ``allow_mixed``).  Every plant is seeded
+        the same way on either path, so the per-plant figures are identical.
 
     Returns
     -------
     dict
         The robustness record.
     """
-    from .executor import run_tasks
+    from .executor import DEFAULT_RETRIES, run_tasks
 
     t0 = time.perf_counter()
     spec = env_spec(env)
@@ -144,7 +147,8 @@ def evaluate_robustness(agent_factory, env, base: str | None = None,
     where = {"kind": "local"}
     for out in run_tasks(fn, tasks, parallel=parallel, address=address,
                          max_parallel=max_parallel, progress=progress and parallel,
-                         desc="plants"):
+                         desc="plants", retries=DEFAULT_RETRIES if retries is None else retries,
+                         runtime_env=runtime_env, allow_mixed=allow_mixed):
         if not out.ok:
             raise out.error
         plants[out.index] = out.value
