@@ -31,6 +31,11 @@ ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
 
 
+NODE_IP = "127.0.0.2"
+"""The nodes' address: a loopback one that Ray keeps (it replaces 127.0.0.1 and localhost
+by the machine's network address)."""
+
+
 def _free_ports(n: int) -> list[int]:
     socks = [socket.socket() for _ in range(n)]
     for s in socks:
@@ -62,20 +67,21 @@ class LocalCluster:
             raise RuntimeError(f"ray start failed: {r.stdout[-2000:]}{r.stderr[-2000:]}")
 
     def start(self) -> "LocalCluster":
-        p = _free_ports(13)
-        common = ["--node-ip-address=127.0.0.1", "--num-cpus=1", "--num-gpus=0",
+        p = _free_ports(14)
+        common = [f"--node-ip-address={NODE_IP}", "--num-cpus=1", "--num-gpus=0",
                   "--disable-usage-stats"]
         # started from a folder of its own: outputs must not land in the head's directory
         self.head_cwd = Path(self.temp) / "head_cwd"
         self.head_cwd.mkdir()
         self._start(["--head", f"--port={p[0]}", "--include-dashboard=false",
+                     "--dashboard-host=127.0.0.1", f"--dashboard-port={p[13]}",
                      f"--temp-dir={self.temp}", f"--node-manager-port={p[1]}",
                      f"--object-manager-port={p[2]}", f"--dashboard-agent-listen-port={p[3]}",
                      f"--dashboard-agent-grpc-port={p[4]}", f"--metrics-export-port={p[5]}",
                      f"--runtime-env-agent-port={p[6]}", f"--min-worker-port={p[7]}",
                      f"--max-worker-port={p[7] + 40}", *common],
                     self.pythonpaths[0], str(self.head_cwd))
-        self.address = f"127.0.0.1:{p[0]}"
+        self.address = f"{NODE_IP}:{p[0]}"
         self._start([f"--address={self.address}", f"--node-manager-port={p[8]}",
                      f"--object-manager-port={p[9]}", f"--dashboard-agent-listen-port={p[10]}",
                      f"--dashboard-agent-grpc-port={p[11]}", f"--metrics-export-port={p[12]}",
