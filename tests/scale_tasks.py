@@ -21,3 +21,9 @@ def slow_once(folder: str) -> str:
 def fails(_task) -> None:
     """An error of the task itself (never retried)."""
     raise ValueError("a cell error")
+
+
+def sleep(seconds: float) -> float:
+    """Sleep (a task that keeps its worker busy); returns ``seconds``."""
+    time.sleep(seconds)
+    return seconds

@@ -82,6 +82,9 @@ class LocalCluster:
                      f"--max-worker-port={p[7] + 40}", *common],
                     self.pythonpaths[0], str(self.head_cwd))
         self.address = f"{NODE_IP}:{p[0]}"
+        # the gRPC ports Ray 2.61 binds on every interface (no option restricts them): the
+        # GCS, each raylet's node and object managers, the core workers (their port range)
+        self.wide_ports = {p[0], p[1], p[2], p[8], p[9], *range(p[7], p[7] + 81)}
         self._start([f"--address={self.address}", f"--node-manager-port={p[8]}",
                      f"--object-manager-port={p[9]}", f"--dashboard-agent-listen-port={p[10]}",
                      f"--dashboard-agent-grpc-port={p[11]}", f"--metrics-export-port={p[12]}",
@@ -89,9 +92,8 @@ class LocalCluster:
                      *common], self.pythonpaths[1], str(self.head_cwd))
         return self
 
-    def stop(self) -> None:
-        """Stop this cluster's processes only (those naming its temporary folder, and their
-        children), by process id."""
+    def pids(self) -> set[int]:
+        """This cluster's processes: those naming its temporary folder, and their children."""
         procs = _processes()
         own = {pid for pid, (_, cmd) in procs.items() if self.temp in cmd}
         grew = True
@@ -99,6 +101,12 @@ class LocalCluster:
             kids = {pid for pid, (ppid, _) in procs.items() if ppid in own} - own
             grew = bool(kids)
             own |= kids
+        return own
+
+    def stop(self) -> None:
+        """Stop this cluster's processes only (those naming its temporary folder, and their
+        children), by process id."""
+        own = self.pids()
         for sig in (signal.SIGTERM, signal.SIGKILL):
             for pid in own:
                 try:
@@ -183,6 +191,46 @@ def test_a_worker_killed_mid_task_is_retried_and_completes(cluster, tmp_path):
     (o,) = run_tasks(scale_tasks.slow_once, [str(d)], parallel=True, address=cluster.address,
                      retries=0)
     assert not o.ok and o.attempts == 1 and "died" in str(o.error).lower()
+
+
+def _listening(pids: set[int]) -> list[tuple[str, int]]:
+    """``(host, port)`` of every TCP socket the processes ``pids`` listen on (``ss``)."""
+    out = subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True, timeout=30).stdout
+    found = []
+    for line in out.splitlines():
+        if any(f"pid={pid}," in line for pid in pids):
+            host, _, port = line.split()[3].rpartition(":")
+            found.append((host.strip("[]"), int(port)))
+    return found
+
+
+@pytest.mark.skipif(not shutil.which("ss"), reason="needs ss (iproute2)")
+def test_the_nodes_use_loopback_addresses_and_only_ray_core_ports_listen_wider(cluster):
+    """Every address the cluster advertises is a loopback one; what listens beyond loopback
+    is only the GCS, the raylets' node and object managers and the core workers, on the
+    ports the fixture chose (Ray binds those on every interface)."""
+    import ray
+    import scale_tasks
+
+    from fblin_gym.benchmark.executor import run_tasks
+
+    (o,) = run_tasks(abs, [-3], parallel=True, address=cluster.address, retries=0)
+    assert o.value == 3 and o.executor["node_ip"] == NODE_IP
+    ray.init(address=cluster.address, log_to_driver=False)
+    try:
+        nodes = [n for n in ray.nodes() if n["Alive"]]
+        assert len(nodes) == 2 and {n["NodeManagerAddress"] for n in nodes} == {NODE_IP}
+        # with a task running, its worker listens too
+        ref = ray.remote(num_cpus=1)(scale_tasks.sleep).remote(6)
+        time.sleep(4)
+        found = _listening(cluster.pids())
+        ray.get(ref)
+    finally:
+        ray.shutdown()
+    assert cluster.address.rpartition(":")[2] in {str(p) for _, p in found}  # the GCS
+    wide = [(h, p) for h, p in found if not (h.startswith("127.") or h == "::1")]
+    assert wide and all(h in ("*", "0.0.0.0", "::") for h, _ in wide), found
+    assert {p for _, p in wide} <= cluster.wide_ports, (wide, sorted(cluster.wide_ports))
 
 
 def _wait_kill(pid_file: Path) -> None:
