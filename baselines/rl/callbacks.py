@@ -4,6 +4,7 @@
   the benchmark's own protocol (worst case over validation plants on a perturbed task),
   keeping the best rankable policy.
 * :class:`ProgressCallback` — a tqdm progress bar counting environment steps.
+* :class:`CheckpointCallback` — the run's checkpoints (:mod:`baselines.rl.checkpoint`).
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ from .observers import ObsNormaliser, build_observer
 from .policy import SB3Agent, save_artifacts
 from .train_env import make_base_factory
 
-__all__ = ["VALIDATION_SEED", "DistortionEvalCallback", "ProgressCallback", "agent_factory",
-           "record_scores", "validation_plants"]
+__all__ = ["VALIDATION_SEED", "CheckpointCallback", "DistortionEvalCallback", "ProgressCallback",
+           "agent_factory", "record_scores", "validation_plants"]
 
 # Periodic validation draws its phases (and a perturbed task's plants) from its own seeds.
 VALIDATION_SEED = 5_000
@@ -158,8 +159,22 @@ class DistortionEvalCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         self._t0 = time.perf_counter()
-        if self.args.eval_at_start and self.args.eval_freq > 0:
-            self.evaluate_now()
+        if self.args.eval_at_start and self.args.eval_freq > 0 and not self.history:
+            self.evaluate_now()  # (a resumed run has its step-0 validation already)
+
+    def state_dict(self) -> dict:
+        """The validations so far, the best one and the next step due (JSON-ready)."""
+        best = next((i for i, sc in enumerate(self.history) if sc is self.best), None)
+        return {"history": self.history, "best_index": best, "dev_ref": self.dev_ref,
+                "next": int(self._next)}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue from :meth:`state_dict` (a resumed run)."""
+        self.history = list(state["history"])
+        i = state["best_index"]
+        self.best = self.history[i] if i is not None else None
+        self.dev_ref = state["dev_ref"]
+        self._next = int(state["next"])
 
     def evaluate_now(self) -> dict:
         """Validate the current policy; returns the scores (and saves if best)."""
@@ -261,3 +276,61 @@ class DistortionEvalCallback(BaseCallback):
             self._next = every * (int(self.model.num_timesteps) // every + 1)
             self.evaluate_now()
         return True
+
+
+class CheckpointCallback(BaseCallback):
+    """Write a checkpoint at the start of a rollout once ``every`` steps have passed.
+
+    Parameters
+    ----------
+    run_dir : Path
+    venv : VecNormalize
+        The training environment (its statistics are saved).
+    evalcb : DistortionEvalCallback
+        Its validation history and best-so-far are saved.
+    every : int
+        Steps between checkpoints (0: none; :meth:`save_now` still writes one).
+    want_hash : str
+        The run's configuration hash
+        (:func:`baselines.rl.checkpoint.run_config_hash`).
+    algo : str
+    seconds : callable
+        ``seconds()``: training time so far.
+    """
+
+    def __init__(self, run_dir: Path, venv, evalcb, every: int, want_hash: str, algo: str,
+                 seconds):
+        super().__init__()
+        self.run_dir, self.venv, self.evalcb = Path(run_dir), venv, evalcb
+        self.every, self.want_hash, self.algo, self.seconds = int(every), want_hash, algo, \
+            seconds
+        self.last_saved: int | None = None
+        self.rollout_start = 0
+
+    def _on_training_start(self) -> None:
+        self.rollout_start = self.last_saved = int(self.model.num_timesteps)
+
+    def _on_rollout_start(self) -> None:
+        self.rollout_start = step = int(self.model.num_timesteps)
+        if self.every > 0 and step - self.last_saved >= self.every:
+            self.save_now(step)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def save_now(self, step: int | None = None) -> tuple[int, Path]:
+        """Write a checkpoint now; ``(step, folder)``.
+
+        Default step: on-policy algorithms (PPO, RecurrentPPO) the start of the rollout in
+        progress (its steps are collected again on resume), off-policy ones the steps
+        taken (they are all in the replay buffer).
+        """
+        if step is None:
+            step = (self.rollout_start if getattr(self.model, "replay_buffer", None) is None
+                    else int(self.model.num_timesteps))
+        from .checkpoint import save_checkpoint
+
+        path = save_checkpoint(self.run_dir, self.model, self.venv, self.evalcb.state_dict(),
+                               step, self.want_hash, self.algo, self.seconds())
+        self.last_saved = step
+        return step, path

@@ -49,12 +49,13 @@ import tempfile
 from pathlib import Path
 
 from fblin_gym.benchmark.executor import ClusterError, run_tasks
-from fblin_gym.benchmark.outputs import config_hash
 
-__all__ = ["main", "run_config_hash", "run_state", "train_one"]
+from .checkpoint import checkpointing, describe_checkpoint, run_config_hash
 
-# fields that change where a run's files go or what it prints, not what it trains
-_OUTPUT_FIELDS = ("out_dir", "log_dir", "progress", "verbose")
+__all__ = ["DEFAULT_CHECKPOINT_FREQ", "main", "run_config_hash", "run_state", "train_one"]
+
+DEFAULT_CHECKPOINT_FREQ = 50_000
+"""Environment steps between the checkpoints of a run (``--checkpoint-freq``)."""
 
 
 def _script(algo: str):
@@ -77,12 +78,6 @@ def run_dir(algo: str, argv: list[str], out_root: str) -> Path:
     mod = _script(algo)
     args = parse_args(mod.Args, argv)
     return Path(out_root) / run_name(algo, args)
-
-
-def run_config_hash(algo: str, args: dict) -> str:
-    """Hash of what a run trains: the algorithm and every field but the output ones."""
-    return config_hash({"algo": algo, "args": {k: v for k, v in args.items()
-                                                if k not in _OUTPUT_FIELDS}}, n=64)
 
 
 def run_state(folder: Path, algo: str, want: str) -> tuple[str, str]:
@@ -134,9 +129,15 @@ def _bring_home(folder: Path, files: dict) -> int:
 
 
 def train_one(task: tuple) -> dict:
-    """Executor task: ``(algo, argv)`` → ``{"config": config.json, "files": run folder}``."""
-    algo, argv = task
-    cfg = _script(algo).main(list(argv))
+    """Executor task: ``(algo, argv, every, resume)`` → ``{"config", "files"}``.
+
+    Trains the run with checkpoints every ``every`` steps, resuming from one of the same
+    configuration if ``resume`` (:mod:`baselines.rl.checkpoint`); returns its
+    ``config.json`` and every file of its folder.
+    """
+    algo, argv, every, resume = task
+    with checkpointing(every, resume=resume):
+        cfg = _script(algo).main(list(argv))
     out = Path(argv[argv.index("--out-dir") + 1])
     return {"config": cfg, "files": _run_files(out) if out.is_dir() else {}}
 
@@ -177,19 +178,24 @@ def _plan(a, rest, ap):
             if out in seen:
                 ap.error("two runs would write the same folder (same configuration and seed)")
             seen.add(out)
-            state, what = run_state(out, a.algo, run_config_hash(a.algo, dataclasses.asdict(args)))
+            want = run_config_hash(a.algo, dataclasses.asdict(args))
+            state, what = run_state(out, a.algo, want)
             if state == "done" and not a.force:
                 notes.append(f"skip   {out}: {what}")
                 continue
             if state == "other" and not a.force:
                 ap.error(f"{out} holds a run {what}; pass --force to train it again, or "
                          "choose another --out-root")
-            if state == "unfinished":
-                notes.append(f"again  {out}: {what}: restarting from step 0 (runs keep no "
-                             "resumable optimiser state)")
+            resume = not a.force
+            if state == "unfinished" and resume:
+                step, why = describe_checkpoint(out, want)
+                notes.append(f"resume {out}: {what}: resuming from its checkpoint at step "
+                             f"{step}" if step is not None else
+                             f"again  {out}: {what}: restarting from step 0 ({why})")
             elif state != "new":
-                notes.append(f"again  {out}: {what}: --force, training it again")
-            tasks.append((a.algo, [*run_argv, "--out-dir", str(out), "--log-dir", str(out)]))
+                notes.append(f"again  {out}: {what}: --force, training it again from step 0")
+            tasks.append((a.algo, [*run_argv, "--out-dir", str(out), "--log-dir", str(out)],
+                          a.checkpoint_freq, resume))
             dirs.append(out)
     return tasks, dirs, notes
 
@@ -208,6 +214,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--force", action="store_true",
                     help="train finished runs again (default: skip runs done with the same "
                          "configuration)")
+    ap.add_argument("--checkpoint-freq", type=int, default=DEFAULT_CHECKPOINT_FREQ,
+                    metavar="STEPS",
+                    help="environment steps between a run's checkpoints (default "
+                         f"{DEFAULT_CHECKPOINT_FREQ}; 0: only on Ctrl-C); an interrupted run "
+                         "resumes from its last one")
     ap.add_argument("--ray", action="store_true", help="run the trainings as Ray tasks")
     ap.add_argument("--address", help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
     ap.add_argument("--max-parallel", type=int, help="with --ray: at most N trainings at once")
@@ -224,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--address, --max-parallel, --runtime-env and --allow-mixed need --ray")
     if a.retries < 0:
         ap.error(f"--retries must be >= 0, got {a.retries}")
+    if a.checkpoint_freq < 0:
+        ap.error(f"--checkpoint-freq must be >= 0 (steps), got {a.checkpoint_freq}")
     for cfg in a.config:
         if not Path(cfg).is_file():
             ap.error(f"--config: no such file: {cfg}")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -24,7 +25,13 @@ from fblin_gym.benchmark.runs import (
     write_run_config,
 )
 
-from .callbacks import DistortionEvalCallback, ProgressCallback, record_scores
+from .callbacks import CheckpointCallback, DistortionEvalCallback, ProgressCallback, record_scores
+from .checkpoint import (
+    current_checkpointing,
+    load_checkpoint,
+    remove_checkpoint,
+    run_config_hash,
+)
 from .config import ALGOS, RUNS_DIR, CommonArgs, run_name, train_seed
 from .observers import ObsNormaliser
 from .policy import load_sb3_agent, save_artifacts
@@ -54,8 +61,12 @@ def _interrupted_hook(exc_type, exc, tb):
     sys.__excepthook__(exc_type, exc, tb)
 
 
-def _mark_interrupted(model, venv, evalcb, args, algo, out_dir: Path) -> str:
-    """Save what an interrupted run has; the line to print."""
+def _mark_interrupted(model, venv, evalcb, args, algo, out_dir: Path,
+                      resume_step: int | None = None) -> str:
+    """Save what an interrupted run has; the line to print.
+
+    ``resume_step``: the step of the checkpoint just written (None: no checkpoint).
+    """
     step = int(model.num_timesteps)
     extra = {"status": "interrupted", "timesteps": step, "evaluations": evalcb.history}
     cfg_path = out_dir / CONFIG_FILE
@@ -68,8 +79,37 @@ def _mark_interrupted(model, venv, evalcb, args, algo, out_dir: Path) -> str:
         save_artifacts(out_dir, model, ObsNormaliser.from_vecnormalize(venv), args, algo,
                        extra={**extra, "selected": {"step": step}})
         kept = f"policy at step {step}"
+    then = ("run the same command again to train it (from step 0)" if resume_step is None
+            else f"run the same command again to resume it from its checkpoint at step "
+                 f"{resume_step}")
     return (f"training stopped at step {step}; {kept} saved in {out_dir} with status "
-            "'interrupted'; run the same command again to train it (from step 0)")
+            f"'interrupted'; {then}")
+
+
+def _resume(ck, out_dir: Path, log_dir: Path, model, venv, want: str):
+    """``(model, checkpoint state or None)``: the run's checkpoint loaded, if it resumes."""
+    if ck is None:
+        return model, None
+    if not ck.resume:
+        remove_checkpoint(out_dir)
+        return model, None
+    loaded, state = load_checkpoint(out_dir, type(model), venv, want)
+    if loaded is None:
+        if state != "no checkpoint":
+            print(f"  not resuming: {state}; training from step 0", flush=True)
+        return model, None
+    print(f"  resuming from the checkpoint at step {state['step']} "
+          f"({len(state['callback']['history'])} validation(s) so far)", flush=True)
+    _keep_log(log_dir, state["step"])
+    return loaded, state
+
+
+def _keep_log(log_dir: Path, step: int) -> None:
+    """Before a resumed run writes its log: keep the interrupted one beside it."""
+    log = Path(log_dir) / PROGRESS_FILE
+    if log.is_file():
+        os.replace(log, log.with_name(f"{log.stem}.before-{step}{log.suffix}"))
+
 
 def planned_timesteps(algo: str, args: CommonArgs) -> int:
     """Environment steps ``learn(total_timesteps)`` will really take.
@@ -172,6 +212,11 @@ def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=N
     -------
     dict
         The ``config.json`` contents written.
+
+    Notes
+    -----
+    Inside :func:`baselines.rl.checkpoint.checkpointing` the run keeps checkpoints in its
+    folder and resumes from one of the same configuration (see that module).
     """
     import torch
     from stable_baselines3.common.logger import configure
@@ -184,30 +229,44 @@ def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=N
     planned = planned_timesteps(algo, args)
     _print_config(args, algo, name, out_dir, log_dir, planned)
     t0 = time.perf_counter()
+    ck = current_checkpointing()
+    want = run_config_hash(algo, dataclasses.asdict(args))
     venv = make_train_env(args)
     model = build_model(venv)
     if args.zero_init:
         zero_init_policy(model, algo, log_std_init)
+    model, resumed = _resume(ck, out_dir, log_dir, model, venv, want)
+    before = resumed["seconds"] if resumed else 0.0
     # SB3 reseeds the environments with the model seed; put the training episodes back
     # on their own seeds (disjoint from the evaluation seeds).
     venv.seed(train_seed(args))
     logger = configure(str(log_dir), ["csv"] + (["stdout"] if args.verbose else []))
     model.set_logger(logger)
     evalcb = DistortionEvalCallback(args, venv, out_dir, algo, on_eval=on_eval)
+    if resumed:
+        evalcb.load_state_dict(resumed["callback"])
     callbacks = [evalcb] + ([ProgressCallback(name, planned)] if args.progress else [])
+    ckcb = None
+    if ck is not None:
+        ckcb = CheckpointCallback(out_dir, venv, evalcb, ck.every, want, algo,
+                                  lambda: before + time.perf_counter() - t0)
+        callbacks.append(ckcb)
     # closed however this ends (a pruned trial, Ctrl-C): progress.csv is never left open
     with contextlib.closing(venv), contextlib.closing(logger):
         try:
-            model.learn(total_timesteps=int(args.total_timesteps), callback=callbacks)
+            # resumed: SB3 adds the steps already taken, so this reaches the same total
+            model.learn(total_timesteps=int(args.total_timesteps) - int(model.num_timesteps),
+                        callback=callbacks, reset_num_timesteps=resumed is None)
         except KeyboardInterrupt:
             for cb in callbacks:  # close the progress bar before the message
                 if getattr(cb, "pbar", None) is not None:
                     cb.pbar.close()
-            msg = _mark_interrupted(model, venv, evalcb, args, algo, out_dir)
+            step = ckcb.save_now()[0] if ckcb is not None else None
+            msg = _mark_interrupted(model, venv, evalcb, args, algo, out_dir, step)
             if sys.excepthook is sys.__excepthook__:
                 sys.excepthook = _interrupted_hook
             raise TrainingInterrupted(msg) from None
-        train_seconds = time.perf_counter() - t0
+        train_seconds = before + time.perf_counter() - t0
         last = None
         if args.eval_freq > 0:
             hist = evalcb.history
@@ -229,11 +288,13 @@ def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=N
         extra = {"status": "done", "run": name, "timesteps": int(model.num_timesteps),
                  "selected": selected, "evaluations": evalcb.history,
                  "final_eval_quick": final, "train_seconds": train_seconds,
-                 "wall_seconds": time.perf_counter() - t0,
+                 "wall_seconds": before + time.perf_counter() - t0,
                  "steps_per_second": int(model.num_timesteps) / train_seconds}
         # rewrite the config of the selected policy (its files are already in place)
         cfg = read_run_json(out_dir / CONFIG_FILE, "run configuration")
         cfg.update(extra)
         write_run_config(out_dir, cfg)
+        if ck is not None:
+            remove_checkpoint(out_dir)  # the run is done: nothing to resume
     _print_summary(cfg, out_dir, log_dir)
     return cfg
