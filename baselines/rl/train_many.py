@@ -23,11 +23,17 @@ node; each task also returns its run folder's files, and the driver writes them 
 cluster without a shared file system the run folders come home).
 
 Resume: a run whose ``config.json`` says ``"status": "done"`` with the same configuration
-(its hash: every training field but the output and display ones) is skipped; an
-interrupted or failed run (``"training"``, ``"interrupted"``) is trained again from step 0
-(the runs keep no resumable checkpoint: the best policy so far, not the optimiser state or
-a replay buffer), and a finished run of another configuration in the same folder is
-refused unless ``--force``.  With nothing left to do, Ray is not started.
+(its hash: every training field but the output and display ones) is skipped.  Every run
+keeps a checkpoint in its folder (:mod:`baselines.rl.checkpoint`: every
+``--checkpoint-freq`` steps and on Ctrl-C; removed when the run is done), so an
+interrupted or failed run (``"training"``, ``"interrupted"``) resumes from its last
+checkpoint, continuing to the same total of steps; without a checkpoint of the same
+configuration it is trained again from step 0, and the output says which.  A resumed run
+has the same steps and validation steps as an uninterrupted one, but not the same numbers
+after the checkpoint (new training episodes start there); resuming the same checkpoint
+twice gives the same numbers.  A finished run of another configuration in the same folder
+is refused unless ``--force`` (which trains every run from step 0).  With nothing left to
+do, Ray is not started.  Resuming unpickles the checkpoint: a run folder must be trusted.
 
 On Ray, a training whose worker died or whose node was lost is run again up to
 ``--retries`` times (default 2); an error raised by the training itself is not retried.
