@@ -3,7 +3,8 @@
 by killing only their own processes.
 
 A worker killed mid-task is retried; train_many and tune with relative paths write under
-the driver's directory and a rerun does nothing; the robustness record names Ray; a node
+the driver's directory and a rerun does nothing; `evaluate --robustness --ray` with the
+cluster options records Ray; the nodes use loopback addresses; a node
 that imports another fblin_gym is refused.  Slow (cluster start-up, workers importing
 torch); the fast checks of the same code paths are in test_scale.py.
 """
@@ -143,7 +144,9 @@ def _alive(pid: int) -> bool:
 
 
 def _pythonpath() -> str:
-    return os.pathsep.join([str(ROOT), str(TESTS)])
+    """This checkout and the tests first, then the caller's own ``PYTHONPATH``."""
+    extra = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    return os.pathsep.join([str(ROOT), str(TESTS), *extra])
 
 
 @pytest.fixture(scope="module")
@@ -241,17 +244,21 @@ def _wait_kill(pid_file: Path) -> None:
     os.kill(int(pid_file.read_text()), signal.SIGKILL)
 
 
-def test_robustness_on_the_cluster_records_ray(cluster):
-    from fblin_gym.agents import make_agent
-    from fblin_gym.benchmark.robustness import evaluate_robustness
-
-    def factory(spec, n):
-        return make_agent("fl-physics", spec, n)
-
-    rec = evaluate_robustness(factory, "fblin_gym/DuffingPerturbed-v0", base="quick",
-                              n_random=1, parallel=True, address=cluster.address)
+def test_robustness_on_the_cluster_records_ray(cluster, tmp_path):
+    """``evaluate --robustness --ray`` with the cluster options of sweep: the record names
+    the cluster it ran on (asked while Ray was up)."""
+    env_file = tmp_path / "env.json"
+    env_file.write_text(json.dumps({"env_vars": {"FBLIN_GYM_TEST_RUNTIME_ENV": "1"}}))
+    out = tmp_path / "robustness.json"
+    r = _run(["-m", "fblin_gym.cli", "evaluate", "fblin_gym/DuffingPerturbed-v0",
+              "--robustness", "--agent", "fl-physics", "--quick", "--no-progress", "--ray",
+              "--address", cluster.address, "--retries", "1", "--runtime-env",
+              str(env_file), "--out", str(out)], tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    rec = json.loads(out.read_text())
+    assert len(rec["plants"]) == 10
     ex = rec["provenance"]["executor"]
-    assert ex["kind"] == "ray" and ex["address"]  # asked while Ray was up
+    assert ex["kind"] == "ray" and ex["address"] == cluster.address
 
 
 def _tiny_config(folder: Path) -> Path:
