@@ -4,7 +4,8 @@ by killing only their own processes.
 
 A worker killed mid-task is retried; train_many and tune with relative paths write under
 the driver's directory and a rerun does nothing; `evaluate --robustness --ray` with the
-cluster options records Ray; the nodes use loopback addresses; a node
+cluster options records Ray; a training whose worker is killed resumes from its checkpoint;
+the nodes use loopback addresses; a node
 that imports another fblin_gym is refused.  Slow (cluster start-up, workers importing
 torch); the fast checks of the same code paths are in test_scale.py.
 """
@@ -312,6 +313,52 @@ def test_train_many_and_tune_with_relative_paths_write_under_the_driver_dir(clus
     assert not (cluster.head_cwd / "runs").exists()
     r = _run(tune, drv)  # nothing left: no worker, no Ray
     assert r.returncode == 0 and "no worker started" in r.stdout, r.stdout + r.stderr
+
+
+def test_a_training_whose_worker_is_killed_resumes_from_its_checkpoint(cluster, tmp_path):
+    """train_many --ray: the worker training a run is SIGKILLed once the run has a
+    checkpoint; Ray runs the task again, and that attempt resumes from the checkpoint to
+    the same total of steps (the nodes share this machine's file system)."""
+    pytest.importorskip("stable_baselines3")
+    cfg = tmp_path / "rl_resume.json"
+    cfg.write_text(json.dumps({"args": {
+        "env_id": "fblin_gym/DuffingIdeal-v0", "n_points": 20, "eval_freq": 256,
+        "eval_points": 20, "eval_realisations": 1, "final_eval": False, "net_arch": [8, 8],
+        "total_timesteps": 1536, "n_envs": 2, "n_steps": 32, "batch_size": 32,
+        "n_epochs": 1}}))
+    run = tmp_path / "runs" / "ppo_duffingideal_s0"
+    driver = subprocess.Popen(
+        [sys.executable, "-m", "baselines.rl.train_many", "--algo", "ppo", "--config",
+         str(cfg), "--seeds", "0", "--out-root", "runs", "--ray", "--address",
+         cluster.address, "--retries", "1", "--checkpoint-freq", "256", "--no-progress"],
+        cwd=tmp_path, env=_driver_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True)
+    try:
+        t_end = time.time() + 600
+        while not (run / "checkpoint" / "state.json").is_file() and time.time() < t_end \
+                and driver.poll() is None:
+            time.sleep(0.2)
+        workers: list[int] = []  # (found by their process title, ray::_ray_call)
+        while not workers and driver.poll() is None and time.time() < t_end:
+            procs = _processes()
+            workers = [pid for pid in cluster.pids()
+                       if "_ray_call" in procs.get(pid, (0, ""))[1]]
+            time.sleep(0.2)
+        assert workers, (driver.communicate()[0] if driver.poll() is not None
+                         else "no worker was training")
+        for pid in workers:
+            os.kill(pid, signal.SIGKILL)
+        out, _ = driver.communicate(timeout=900)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    assert driver.returncode == 0, out
+    assert "(attempt 2)" in out
+    done = json.loads((run / "config.json").read_text())
+    assert done["status"] == "done" and done["timesteps"] == 1536
+    assert [e["step"] for e in done["evaluations"]] == [0, 256, 512, 768, 1024, 1280, 1536]
+    assert list(run.glob("progress.before-*.csv")), "the second attempt did not resume"
+    assert not (run / "checkpoint").exists()
 
 
 def test_a_node_with_another_fblin_gym_is_refused(tmp_path):
