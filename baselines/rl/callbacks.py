@@ -318,13 +318,15 @@ class CheckpointCallback(BaseCallback):
     def _on_step(self) -> bool:
         return True
 
-    def save_now(self, step: int | None = None) -> tuple[int, Path]:
-        """Write a checkpoint now; ``(step, folder)``.
+    def save_now(self, step: int | None = None) -> tuple[int, Path] | None:
+        """Write a checkpoint now; ``(step, folder)`` (None before training started).
 
         Default step: on-policy algorithms (PPO, RecurrentPPO) the start of the rollout in
         progress (its steps are collected again on resume), off-policy ones the steps
         taken (they are all in the replay buffer).
         """
+        if self.last_saved is None:  # not started: the last checkpoint stays as it was
+            return None
         if step is None:
             step = (self.rollout_start if getattr(self.model, "replay_buffer", None) is None
                     else int(self.model.num_timesteps))

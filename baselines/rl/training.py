@@ -261,8 +261,9 @@ def train(algo: str, args: CommonArgs, build_model, on_eval=None, log_std_init=N
             for cb in callbacks:  # close the progress bar before the message
                 if getattr(cb, "pbar", None) is not None:
                     cb.pbar.close()
-            step = ckcb.save_now()[0] if ckcb is not None else None
-            msg = _mark_interrupted(model, venv, evalcb, args, algo, out_dir, step)
+            saved = ckcb.save_now() if ckcb is not None else None
+            msg = _mark_interrupted(model, venv, evalcb, args, algo, out_dir,
+                                    saved[0] if saved else resumed and resumed["step"])
             if sys.excepthook is sys.__excepthook__:
                 sys.excepthook = _interrupted_hook
             raise TrainingInterrupted(msg) from None
