@@ -3,7 +3,9 @@
 by killing only their own processes.
 
 A worker killed mid-task is retried; train_many and tune with relative paths write under
-the driver's directory and a rerun does nothing; the robustness record names Ray; a node
+the driver's directory and a rerun does nothing; `evaluate --robustness --ray` with the
+cluster options records Ray; a training whose worker is killed resumes from its checkpoint;
+the nodes use loopback addresses; a node
 that imports another fblin_gym is refused.  Slow (cluster start-up, workers importing
 torch); the fast checks of the same code paths are in test_scale.py.
 """
@@ -29,6 +31,11 @@ pytestmark = [pytest.mark.slow,
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
+
+
+NODE_IP = "127.0.0.2"
+"""The nodes' address: a loopback one that Ray keeps (it replaces 127.0.0.1 and localhost
+by the machine's network address)."""
 
 
 def _free_ports(n: int) -> list[int]:
@@ -62,20 +69,24 @@ class LocalCluster:
             raise RuntimeError(f"ray start failed: {r.stdout[-2000:]}{r.stderr[-2000:]}")
 
     def start(self) -> "LocalCluster":
-        p = _free_ports(13)
-        common = ["--node-ip-address=127.0.0.1", "--num-cpus=1", "--num-gpus=0",
+        p = _free_ports(14)
+        common = [f"--node-ip-address={NODE_IP}", "--num-cpus=1", "--num-gpus=0",
                   "--disable-usage-stats"]
         # started from a folder of its own: outputs must not land in the head's directory
         self.head_cwd = Path(self.temp) / "head_cwd"
         self.head_cwd.mkdir()
         self._start(["--head", f"--port={p[0]}", "--include-dashboard=false",
+                     "--dashboard-host=127.0.0.1", f"--dashboard-port={p[13]}",
                      f"--temp-dir={self.temp}", f"--node-manager-port={p[1]}",
                      f"--object-manager-port={p[2]}", f"--dashboard-agent-listen-port={p[3]}",
                      f"--dashboard-agent-grpc-port={p[4]}", f"--metrics-export-port={p[5]}",
                      f"--runtime-env-agent-port={p[6]}", f"--min-worker-port={p[7]}",
                      f"--max-worker-port={p[7] + 40}", *common],
                     self.pythonpaths[0], str(self.head_cwd))
-        self.address = f"127.0.0.1:{p[0]}"
+        self.address = f"{NODE_IP}:{p[0]}"
+        # the gRPC ports Ray 2.61 binds on every interface (no option restricts them): the
+        # GCS, each raylet's node and object managers, the core workers (their port range)
+        self.wide_ports = {p[0], p[1], p[2], p[8], p[9], *range(p[7], p[7] + 81)}
         self._start([f"--address={self.address}", f"--node-manager-port={p[8]}",
                      f"--object-manager-port={p[9]}", f"--dashboard-agent-listen-port={p[10]}",
                      f"--dashboard-agent-grpc-port={p[11]}", f"--metrics-export-port={p[12]}",
@@ -83,9 +94,8 @@ class LocalCluster:
                      *common], self.pythonpaths[1], str(self.head_cwd))
         return self
 
-    def stop(self) -> None:
-        """Stop this cluster's processes only (those naming its temporary folder, and their
-        children), by process id."""
+    def pids(self) -> set[int]:
+        """This cluster's processes: those naming its temporary folder, and their children."""
         procs = _processes()
         own = {pid for pid, (_, cmd) in procs.items() if self.temp in cmd}
         grew = True
@@ -93,6 +103,12 @@ class LocalCluster:
             kids = {pid for pid, (ppid, _) in procs.items() if ppid in own} - own
             grew = bool(kids)
             own |= kids
+        return own
+
+    def stop(self) -> None:
+        """Stop this cluster's processes only (those naming its temporary folder, and their
+        children), by process id."""
+        own = self.pids()
         for sig in (signal.SIGTERM, signal.SIGKILL):
             for pid in own:
                 try:
@@ -129,7 +145,9 @@ def _alive(pid: int) -> bool:
 
 
 def _pythonpath() -> str:
-    return os.pathsep.join([str(ROOT), str(TESTS)])
+    """This checkout and the tests first, then the caller's own ``PYTHONPATH``."""
+    extra = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    return os.pathsep.join([str(ROOT), str(TESTS), *extra])
 
 
 @pytest.fixture(scope="module")
@@ -179,6 +197,46 @@ def test_a_worker_killed_mid_task_is_retried_and_completes(cluster, tmp_path):
     assert not o.ok and o.attempts == 1 and "died" in str(o.error).lower()
 
 
+def _listening(pids: set[int]) -> list[tuple[str, int]]:
+    """``(host, port)`` of every TCP socket the processes ``pids`` listen on (``ss``)."""
+    out = subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True, timeout=30).stdout
+    found = []
+    for line in out.splitlines():
+        if any(f"pid={pid}," in line for pid in pids):
+            host, _, port = line.split()[3].rpartition(":")
+            found.append((host.strip("[]"), int(port)))
+    return found
+
+
+@pytest.mark.skipif(not shutil.which("ss"), reason="needs ss (iproute2)")
+def test_the_nodes_use_loopback_addresses_and_only_ray_core_ports_listen_wider(cluster):
+    """Every address the cluster advertises is a loopback one; what listens beyond loopback
+    is only the GCS, the raylets' node and object managers and the core workers, on the
+    ports the fixture chose (Ray binds those on every interface)."""
+    import ray
+    import scale_tasks
+
+    from fblin_gym.benchmark.executor import run_tasks
+
+    (o,) = run_tasks(abs, [-3], parallel=True, address=cluster.address, retries=0)
+    assert o.value == 3 and o.executor["node_ip"] == NODE_IP
+    ray.init(address=cluster.address, log_to_driver=False)
+    try:
+        nodes = [n for n in ray.nodes() if n["Alive"]]
+        assert len(nodes) == 2 and {n["NodeManagerAddress"] for n in nodes} == {NODE_IP}
+        # with a task running, its worker listens too
+        ref = ray.remote(num_cpus=1)(scale_tasks.sleep).remote(6)
+        time.sleep(4)
+        found = _listening(cluster.pids())
+        ray.get(ref)
+    finally:
+        ray.shutdown()
+    assert cluster.address.rpartition(":")[2] in {str(p) for _, p in found}  # the GCS
+    wide = [(h, p) for h, p in found if not (h.startswith("127.") or h == "::1")]
+    assert wide and all(h in ("*", "0.0.0.0", "::") for h, _ in wide), found
+    assert {p for _, p in wide} <= cluster.wide_ports, (wide, sorted(cluster.wide_ports))
+
+
 def _wait_kill(pid_file: Path) -> None:
     t_end = time.time() + 120
     while not pid_file.exists() and time.time() < t_end:
@@ -187,17 +245,21 @@ def _wait_kill(pid_file: Path) -> None:
     os.kill(int(pid_file.read_text()), signal.SIGKILL)
 
 
-def test_robustness_on_the_cluster_records_ray(cluster):
-    from fblin_gym.agents import make_agent
-    from fblin_gym.benchmark.robustness import evaluate_robustness
-
-    def factory(spec, n):
-        return make_agent("fl-physics", spec, n)
-
-    rec = evaluate_robustness(factory, "fblin_gym/DuffingPerturbed-v0", base="quick",
-                              n_random=1, parallel=True, address=cluster.address)
+def test_robustness_on_the_cluster_records_ray(cluster, tmp_path):
+    """``evaluate --robustness --ray`` with the cluster options of sweep: the record names
+    the cluster it ran on (asked while Ray was up)."""
+    env_file = tmp_path / "env.json"
+    env_file.write_text(json.dumps({"env_vars": {"FBLIN_GYM_TEST_RUNTIME_ENV": "1"}}))
+    out = tmp_path / "robustness.json"
+    r = _run(["-m", "fblin_gym.cli", "evaluate", "fblin_gym/DuffingPerturbed-v0",
+              "--robustness", "--agent", "fl-physics", "--quick", "--no-progress", "--ray",
+              "--address", cluster.address, "--retries", "1", "--runtime-env",
+              str(env_file), "--out", str(out)], tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    rec = json.loads(out.read_text())
+    assert len(rec["plants"]) == 10
     ex = rec["provenance"]["executor"]
-    assert ex["kind"] == "ray" and ex["address"]  # asked while Ray was up
+    assert ex["kind"] == "ray" and ex["address"] == cluster.address
 
 
 def _tiny_config(folder: Path) -> Path:
@@ -251,6 +313,52 @@ def test_train_many_and_tune_with_relative_paths_write_under_the_driver_dir(clus
     assert not (cluster.head_cwd / "runs").exists()
     r = _run(tune, drv)  # nothing left: no worker, no Ray
     assert r.returncode == 0 and "no worker started" in r.stdout, r.stdout + r.stderr
+
+
+def test_a_training_whose_worker_is_killed_resumes_from_its_checkpoint(cluster, tmp_path):
+    """train_many --ray: the worker training a run is SIGKILLed once the run has a
+    checkpoint; Ray runs the task again, and that attempt resumes from the checkpoint to
+    the same total of steps (the nodes share this machine's file system)."""
+    pytest.importorskip("stable_baselines3")
+    cfg = tmp_path / "rl_resume.json"
+    cfg.write_text(json.dumps({"args": {
+        "env_id": "fblin_gym/DuffingIdeal-v0", "n_points": 20, "eval_freq": 256,
+        "eval_points": 20, "eval_realisations": 1, "final_eval": False, "net_arch": [8, 8],
+        "total_timesteps": 1536, "n_envs": 2, "n_steps": 32, "batch_size": 32,
+        "n_epochs": 1}}))
+    run = tmp_path / "runs" / "ppo_duffingideal_s0"
+    driver = subprocess.Popen(
+        [sys.executable, "-m", "baselines.rl.train_many", "--algo", "ppo", "--config",
+         str(cfg), "--seeds", "0", "--out-root", "runs", "--ray", "--address",
+         cluster.address, "--retries", "1", "--checkpoint-freq", "256", "--no-progress"],
+        cwd=tmp_path, env=_driver_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True)
+    try:
+        t_end = time.time() + 600
+        while not (run / "checkpoint" / "state.json").is_file() and time.time() < t_end \
+                and driver.poll() is None:
+            time.sleep(0.2)
+        workers: list[int] = []  # (found by their process title, ray::_ray_call)
+        while not workers and driver.poll() is None and time.time() < t_end:
+            procs = _processes()
+            workers = [pid for pid in cluster.pids()
+                       if "_ray_call" in procs.get(pid, (0, ""))[1]]
+            time.sleep(0.2)
+        assert workers, (driver.communicate()[0] if driver.poll() is not None
+                         else "no worker was training")
+        for pid in workers:
+            os.kill(pid, signal.SIGKILL)
+        out, _ = driver.communicate(timeout=900)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    assert driver.returncode == 0, out
+    assert "(attempt 2)" in out
+    done = json.loads((run / "config.json").read_text())
+    assert done["status"] == "done" and done["timesteps"] == 1536
+    assert [e["step"] for e in done["evaluations"]] == [0, 256, 512, 768, 1024, 1280, 1536]
+    assert list(run.glob("progress.before-*.csv")), "the second attempt did not resume"
+    assert not (run / "checkpoint").exists()
 
 
 def test_a_node_with_another_fblin_gym_is_refused(tmp_path):

@@ -23,11 +23,17 @@ node; each task also returns its run folder's files, and the driver writes them 
 cluster without a shared file system the run folders come home).
 
 Resume: a run whose ``config.json`` says ``"status": "done"`` with the same configuration
-(its hash: every training field but the output and display ones) is skipped; an
-interrupted or failed run (``"training"``, ``"interrupted"``) is trained again from step 0
-(the runs keep no resumable checkpoint: the best policy so far, not the optimiser state or
-a replay buffer), and a finished run of another configuration in the same folder is
-refused unless ``--force``.  With nothing left to do, Ray is not started.
+(its hash: every training field but the output and display ones) is skipped.  Every run
+keeps a checkpoint in its folder (:mod:`baselines.rl.checkpoint`: every
+``--checkpoint-freq`` steps and on Ctrl-C; removed when the run is done), so an
+interrupted or failed run (``"training"``, ``"interrupted"``) resumes from its last
+checkpoint, continuing to the same total of steps; without a checkpoint of the same
+configuration it is trained again from step 0, and the output says which.  A resumed run
+has the same steps and validation steps as an uninterrupted one, but not the same numbers
+after the checkpoint (new training episodes start there); resuming the same checkpoint
+twice gives the same numbers.  A finished run of another configuration in the same folder
+is refused unless ``--force`` (which trains every run from step 0).  With nothing left to
+do, Ray is not started.  Resuming unpickles the checkpoint: a run folder must be trusted.
 
 On Ray, a training whose worker died or whose node was lost is run again up to
 ``--retries`` times (default 2); an error raised by the training itself is not retried.
@@ -48,18 +54,18 @@ from pathlib import Path
 
 from fblin_gym._validate import as_int
 from fblin_gym.benchmark.executor import ClusterError, run_tasks
-from fblin_gym.benchmark.outputs import config_hash
 from fblin_gym.benchmark.runs import read_run_json
 
 from ..cli import ArgumentParser, UsageError, check_address, require
+from .checkpoint import checkpointing, describe_checkpoint, run_config_hash
 from .config import MAX_ENVS, MAX_SEED
 
 PROG = "python -m baselines.rl.train_many"
 
-__all__ = ["main", "run_config_hash", "run_state", "train_one"]
+__all__ = ["DEFAULT_CHECKPOINT_FREQ", "main", "run_config_hash", "run_state", "train_one"]
 
-# fields that change where a run's files go or what it prints, not what it trains
-_OUTPUT_FIELDS = ("out_dir", "log_dir", "progress", "verbose")
+DEFAULT_CHECKPOINT_FREQ = 50_000
+"""Environment steps between the checkpoints of a run (``--checkpoint-freq``)."""
 
 
 def _script(algo: str):
@@ -82,12 +88,6 @@ def run_dir(algo: str, argv: list[str], out_root: str) -> Path:
     mod = _script(algo)
     args = parse_args(mod.Args, argv, prog=PROG)
     return Path(out_root) / run_name(algo, args)
-
-
-def run_config_hash(algo: str, args: dict) -> str:
-    """Hash of what a run trains: the algorithm and every field but the output ones."""
-    return config_hash({"algo": algo, "args": {k: v for k, v in args.items()
-                                                if k not in _OUTPUT_FIELDS}}, n=64)
 
 
 def run_state(folder: Path, algo: str, want: str) -> tuple[str, str]:
@@ -139,9 +139,15 @@ def _bring_home(folder: Path, files: dict) -> int:
 
 
 def train_one(task: tuple) -> dict:
-    """Executor task: ``(algo, argv)`` → ``{"config": config.json, "files": run folder}``."""
-    algo, argv = task
-    cfg = _script(algo).main(list(argv))
+    """Executor task: ``(algo, argv, every, resume)`` → ``{"config", "files"}``.
+
+    Trains the run with checkpoints every ``every`` steps, resuming from one of the same
+    configuration if ``resume`` (:mod:`baselines.rl.checkpoint`); returns its
+    ``config.json`` and every file of its folder.
+    """
+    algo, argv, every, resume = task
+    with checkpointing(every, resume=resume):
+        cfg = _script(algo).main(list(argv))
     out = Path(argv[argv.index("--out-dir") + 1])
     return {"config": cfg, "files": _run_files(out) if out.is_dir() else {}}
 
@@ -182,19 +188,24 @@ def _plan(a, rest, ap):
             if out in seen:
                 ap.error("two runs would write the same folder (same configuration and seed)")
             seen.add(out)
-            state, what = run_state(out, a.algo, run_config_hash(a.algo, dataclasses.asdict(args)))
+            want = run_config_hash(a.algo, dataclasses.asdict(args))
+            state, what = run_state(out, a.algo, want)
             if state == "done" and not a.force:
                 notes.append(f"skip   {out}: {what}")
                 continue
             if state == "other" and not a.force:
                 ap.error(f"{out} holds a run {what}; pass --force to train it again, or "
                          "choose another --out-root")
-            if state == "unfinished":
-                notes.append(f"again  {out}: {what}: restarting from step 0 (runs keep no "
-                             "resumable optimiser state)")
+            resume = not a.force
+            if state == "unfinished" and resume:
+                step, why = describe_checkpoint(out, want)
+                notes.append(f"resume {out}: {what}: resuming from its checkpoint at step "
+                             f"{step}" if step is not None else
+                             f"again  {out}: {what}: restarting from step 0 ({why})")
             elif state != "new":
-                notes.append(f"again  {out}: {what}: --force, training it again")
-            tasks.append((a.algo, [*run_argv, "--out-dir", str(out), "--log-dir", str(out)]))
+                notes.append(f"again  {out}: {what}: --force, training it again from step 0")
+            tasks.append((a.algo, [*run_argv, "--out-dir", str(out), "--log-dir", str(out)],
+                          a.checkpoint_freq, resume))
             dirs.append(out)
     return tasks, dirs, notes
 
@@ -205,6 +216,7 @@ def _check_options(a) -> None:
         for seed in a.seeds:
             as_int("--seeds", seed, ge=0, le=MAX_SEED)
         as_int("--retries", a.retries, ge=0, le=100)
+        as_int("--checkpoint-freq", a.checkpoint_freq, ge=0, le=10**10)  # 0: no checkpoints
         if a.max_parallel is not None:
             as_int("--max-parallel", a.max_parallel, ge=1, le=MAX_ENVS)
     except (TypeError, ValueError) as exc:
@@ -231,6 +243,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--force", action="store_true",
                     help="train finished runs again (default: skip runs done with the same "
                          "configuration)")
+    ap.add_argument("--checkpoint-freq", type=int, default=DEFAULT_CHECKPOINT_FREQ,
+                    metavar="STEPS",
+                    help="environment steps between a run's checkpoints (default "
+                         f"{DEFAULT_CHECKPOINT_FREQ}; 0: only on Ctrl-C); an interrupted run "
+                         "resumes from its last one")
     ap.add_argument("--ray", action="store_true", help="run the trainings as Ray tasks")
     ap.add_argument("--address", help="with --ray: join this Ray cluster ('auto' or HOST:PORT)")
     ap.add_argument("--max-parallel", type=int, help="with --ray: at most N trainings at once")
