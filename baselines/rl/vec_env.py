@@ -39,6 +39,21 @@ observations and episode statistics; tested in ``tests/test_rl_wrappers.py``).
 
 The per-row ``info`` of the single environments (``y_true``, ``y_ref`` …) is not built
 (SB3 does not read it; building dicts per row and step would cost more than the step).
+
+Rendering and video
+-------------------
+``render_mode="rgb_array"`` gives the adapter SB3's render API, drawn by the environments'
+own renderer (:class:`fblin_gym.envs.render.Renderer`, the frames of
+``gym.make(..., render_mode="rgb_array")``): :meth:`get_images` returns the frames of the
+first ``render_envs`` sub-environments (default ``min(n_envs, 16)``), and SB3's
+``render()`` tiles them into one image, so SB3's
+:class:`~stable_baselines3.common.vec_env.VecVideoRecorder` records the adapter as it is.
+``metadata["render_fps"]`` is the environments' 50; a video holds one frame per step, so
+it plays in slow motion (20× at 1 kHz), as Gymnasium's ``RecordVideo`` does.  A row that
+ends an episode starts its strips afresh at the step that resets it.
+``render_mode="human"`` shows the tiled frames in the environments' pygame window on each
+``render()`` call.  Without a render mode (the default) nothing is recorded or drawn, and
+the step is what it was.
 """
 
 from __future__ import annotations
@@ -54,8 +69,11 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from fblin_gym.benchmark.rollout import make_vec
 from fblin_gym.envs import env_spec
-from fblin_gym.envs.core import LureVectorEnv
+from fblin_gym.envs.core import INFO_KEYS, LureVectorEnv
+from fblin_gym.envs.render import RENDER_FPS, check_render_mode
 from fblin_gym.envs.tasks import check_task_options
+
+_I_Y, _I_REF, _I_U = (INFO_KEYS.index(k) for k in ("y_true", "y_ref", "u"))
 
 __all__ = ["LureSB3VecEnv"]
 
@@ -81,10 +99,17 @@ class LureSB3VecEnv(VecEnv):
         Batched observer (``dim``, ``observe(obs_raw, episode_start)``;
         :mod:`fblin_gym.envs.wrappers`) whose features are appended to the observations,
         or a factory ``observer(spec, n_envs)``.
+    render_mode : {None, "rgb_array", "human"}
+        See *Rendering and video* in the module docstring.
+    render_envs : int, optional
+        How many sub-environments (the first ones) are recorded and drawn (default
+        ``min(n_envs, 16)``; ``1 <= render_envs <= n_envs``).
     """
 
     def __init__(self, env, n_envs: int = 1, env_kwargs: dict | None = None, law=None,
-                 observer=None):
+                 observer=None, render_mode: str | None = None,
+                 render_envs: int | None = None):
+        render_mode = check_render_mode(render_mode)
         if isinstance(env, LureVectorEnv):
             venv = env
         else:  # the overrides are applied to the spec, once
@@ -108,8 +133,22 @@ class LureSB3VecEnv(VecEnv):
         extra = int(observer.dim) if observer is not None else 0
         obs_space = spaces.Box(-np.inf, np.inf, (spec.obs_dim + extra,), np.float64)
         act_space = law.action_space if law is not None else base.single_action_space
-        self.render_mode = None
+        self._render_mode = render_mode  # SB3's VecEnv reads it back through get_attr
+        self._renderer = None
+        if render_mode is not None:
+            from fblin_gym.envs.render import Renderer
+
+            if render_envs is None:
+                render_envs = min(n, 16)
+            elif isinstance(render_envs, bool) or not isinstance(render_envs, int | np.integer) \
+                    or not 1 <= render_envs <= n:
+                raise ValueError(f"render_envs must be an integer in [1, n_envs = {n}], got "
+                                 f"{render_envs!r}")
+            self._renderer = Renderer(spec, int(render_envs))
+            self._C = np.asarray(spec.plant.C, dtype=np.float64).reshape(-1)
+        self._window = None
         super().__init__(n, obs_space, act_space)
+        self.metadata["render_fps"] = RENDER_FPS
         self._default_options = check_task_options(spec.task, None, spec.u_max)
         self._actions: np.ndarray | None = None
         self._obs_raw = np.zeros((n, spec.obs_dim))
@@ -151,6 +190,9 @@ class LureSB3VecEnv(VecEnv):
         self._ep_ret[:] = 0.0
         self._ep_len[:] = 0
         self._needs_reset = False
+        if self._renderer is not None:
+            m = self._renderer.m
+            self._renderer.reset_rows(np.arange(m), self._C @ self.sim.XS[:, :m])
         return self._features(self._obs_raw.copy(), self._start)
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -171,6 +213,8 @@ class LureSB3VecEnv(VecEnv):
         sim = self.sim
         sim.step(np.ascontiguousarray(np.asarray(u, dtype=np.float64).reshape(n)))
         rew = sim.REW.copy()
+        if self._renderer is not None:
+            self._renderer.record(sim.INFO[_I_Y], sim.INFO[_I_REF], sim.INFO[_I_U])
         self._ep_ret += rew
         self._ep_len += 1
         infos: list[dict[str, Any]] = [{} for _ in range(n)]
@@ -189,6 +233,9 @@ class LureSB3VecEnv(VecEnv):
                 infos[r]["episode"] = {"r": round(float(self._ep_ret[r]), 6),
                                        "l": int(self._ep_len[r]), "t": elapsed}
             sim.reset_rows(rows, self._default_options)
+            if self._renderer is not None:  # the new episodes' strips start afresh
+                shown = rows[rows < self._renderer.m]
+                self._renderer.reset_rows(shown, self._C @ sim.XS[:, shown])
             self._ep_ret[rows] = 0.0
             self._ep_len[rows] = 0
             self._start[rows] = True
@@ -202,7 +249,10 @@ class LureSB3VecEnv(VecEnv):
         return obs, rew.astype(np.float32), dones, infos
 
     def close(self) -> None:
-        """Close the native vector environment."""
+        """Close the native vector environment (and a ``human`` window)."""
+        if self._window is not None:
+            self._window.close()
+            self._window = None
         self.venv.close()
 
     # -- attributes and methods -------------------------------------------------------------
@@ -216,7 +266,7 @@ class LureSB3VecEnv(VecEnv):
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         """``attr_name`` of the native vector environment, once per requested index."""
         if attr_name == "render_mode":
-            return [None] * self._count(indices)
+            return [self._render_mode] * self._count(indices)
         value = getattr(self.venv, attr_name)
         return [value] * self._count(indices)
 
@@ -237,5 +287,26 @@ class LureSB3VecEnv(VecEnv):
         return [False] * self._count(indices)
 
     def get_images(self) -> Sequence[np.ndarray | None]:
-        """fblin_gym environments do not render."""
-        return [None] * self.num_envs
+        """Frames of the rendered sub-environments (the first ``render_envs``).
+
+        Each is an (H, W, 3) uint8 array, the frame of the single environment at the same
+        state; without a render mode, None per sub-environment.
+        """
+        if self._renderer is None:
+            return [None] * self.num_envs
+        return [self._renderer.frame(j) for j in range(self._renderer.m)]
+
+    def render(self, mode: str | None = None) -> np.ndarray | None:
+        """SB3's ``render``: the tiled frames (``rgb_array``), or shown in a window (``human``).
+
+        ``human`` uses the environments' pygame window (``pip install "fblin_gym[viz]"``)
+        instead of SB3's OpenCV one.
+        """
+        if self.render_mode == "human" and mode in (None, "human"):
+            from fblin_gym.envs.render import HumanWindow, tile
+
+            if self._window is None:
+                self._window = HumanWindow(self.spec.env_id or "fblin_gym")
+            self._window.show(tile(self.get_images()))
+            return None
+        return super().render(mode)
