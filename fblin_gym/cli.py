@@ -303,11 +303,8 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
         return _log_only(ev, rec, rerun, args, out_path if is_file else out_path / "record.json")
     run = RunOutput(out_path, is_file, force=args.force)
     try:
-        if not args.no_plots:
-            from .viz.report import save_evaluation_plots
-
-            save_evaluation_plots(ev, run, title=f"{spec.env_id} — {args.agent}",
-                                  analyse_only=analyse_only)
+        _save_artefacts(ev, run, f"{spec.env_id} — {args.agent}", not args.no_plots,
+                        analyse_only)
         rec["artefacts"] = run.manifest()
         text = json.dumps(to_jsonable(rec), indent=1, allow_nan=False) + "\n"
         record_path = run.commit(text)
@@ -326,9 +323,23 @@ def cmd_evaluate(args, analyse_only: bool = False) -> int:
         n = write_rollout_video(ev.sine_rollout, ev.spec, video)
         print(f"video:  {video} (sine test, {n} frames)")
     print(f"record: {record_path}")
-    for a in rec["artefacts"].values():
-        print(f"plot:   {record_path.parent / a['file']}")
+    for kind, a in rec["artefacts"].items():
+        print(f"{'trace:' if kind == 'sine_trace' else 'plot: '} {record_path.parent / a['file']}")
     return 0
+
+
+def _save_artefacts(ev, run, title: str, plots: bool, analyse_only: bool) -> None:
+    """An evaluation's figures (with ``plots``) and its sine test's trace, staged in ``run``."""
+    if plots:
+        from .viz.report import save_evaluation_plots
+
+        save_evaluation_plots(ev, run, title=title, analyse_only=analyse_only)
+    if ev.sine_rollout is not None:  # the sine test's last period, for the site
+        from .benchmark.traces import sine_trace, write_trace
+
+        trace = sine_trace(ev.record["sine"], ev.sine_rollout, ev.sine_open_loop, ev.spec)
+        run.add_artefact("sine_trace", write_trace(
+            trace, run.artefact_path("sine_trace", ".json")))
 
 
 def _holds_record(out) -> bool:
@@ -655,8 +666,9 @@ def cmd_leaderboard(args) -> int:
                               progress=not args.no_progress, parallel=args.ray,
                               address=args.address, max_parallel=args.max_parallel)
     records = load_records(results)
+    trace_status = _sine_traces(records, args, results, out) if args.sine_traces else 0
     if args.html:
-        status = _write_site(records, args, results)
+        status = max(trace_status, _write_site(records, args, results))
         if written and not args.update:
             status = max(status, _compare_with_committed(written, args.quick))
         return status
@@ -669,8 +681,8 @@ def cmd_leaderboard(args) -> int:
         print(f"wrote {png}")
     print(f"{len(records)} record(s) from {results}")
     if written and not args.update:
-        return _compare_with_committed(written, args.quick)
-    return 0
+        return max(trace_status, _compare_with_committed(written, args.quick))
+    return trace_status
 
 
 COMMITTED_RESULTS = Path("leaderboards/results")
@@ -715,23 +727,71 @@ def _compare_with_committed(written, quick: bool) -> int:
     return 1 if differ else 0
 
 
+def _sine_traces(records, args, results: Path, out: Path) -> int:
+    """``leaderboard --sine-traces``: re-run the records' sine tests for their time traces."""
+    from .benchmark.traces import (
+        TRACES_DIR,
+        check_trace,
+        rerun_trace,
+        trace_is_current,
+        trace_name,
+        write_trace,
+    )
+
+    folder = out / TRACES_DIR
+    chosen = {f: r for f, r in sorted(records.items())
+              if not args.only or args.only in Path(f).stem}
+    if args.only and not chosen:
+        raise UserError(f"--only {args.only!r}: no record of {results} matches")
+    made = kept = skipped = failed = 0
+    t_all = time.perf_counter()
+    for fname, rec in chosen.items():
+        dest = folder / trace_name(fname)
+        if not isinstance(rec.get("sine"), dict) or not (rec.get("reproduce") or {}).get(
+                "command"):
+            skipped += 1  # robustness records, records made outside the leaderboard
+            continue
+        if dest.is_file() and trace_is_current(check_trace(dest), results / fname):
+            kept += 1
+            continue
+        t0 = time.perf_counter()
+        try:
+            trace = rerun_trace(rec, results / fname, Path.cwd())
+        except (ValueError, TypeError, ImportError) as e:
+            print(f"  {fname}: no trace ({e})", flush=True)
+            failed += 1
+            continue
+        write_trace(trace, dest)
+        made += 1
+        print(f"  {dest} ({time.perf_counter() - t0:.1f} s)", flush=True)
+    print(f"sine traces in {folder}: {made} made, {kept} already current, {skipped} record(s) "
+          f"without a sine test or reproduce command, {failed} failed "
+          f"({time.perf_counter() - t_all:.0f} s)")
+    return 1 if failed else 0
+
+
 def _write_site(records, args, results: Path) -> int:
     """``leaderboard --html DIR``: the static site (figures drawn from the records)."""
     from .benchmark.site import INDEX, write_site
+    from .benchmark.traces import TRACES_DIR, find_traces
     from .viz.profile import save_suite_profile
     from .viz.site import save_record_figures
 
     out = Path(args.html)
-    figures = save_record_figures(records, out / "figures")
+    # the learning curves and the sine traces are committed beside the pages (leaderboards/)
+    pages = Path(args.out) if args.out else Path("leaderboards")
+    traces = find_traces(records, results, pages / TRACES_DIR)
+    figures = save_record_figures(records, out / "figures",
+                                  traces={f: t for f, (t, _) in traces.items()})
     rel = {f: {k: p.relative_to(out).as_posix() for k, p in kinds.items()}
            for f, kinds in figures.items()}
     save_suite_profile(records, out)
-    # the learning curves are committed beside the pages (leaderboards/curves)
-    curves = (Path(args.out) if args.out else Path("leaderboards")) / "curves"
-    paths = write_site(records, out, results, rel, curves_dir=curves)
+    paths = write_site(records, out, results, rel, curves_dir=pages / "curves",
+                       traces={f: p for f, (_, p) in traces.items()})
     n_fig = sum(len(k) for k in figures.values())
     print(f"wrote {len(paths)} file(s) and {n_fig} figure(s) into {out} from {len(records)} "
-          f"record(s) of {results}; open {out / INDEX} in a browser")
+          f"record(s) of {results} ({len(traces)} with a sine-test trace); open "
+          f"{out / INDEX} in a browser")
     return 0
 
 
@@ -974,12 +1034,19 @@ def build_parser() -> argparse.ArgumentParser:
                          "pages into leaderboards/, replacing the committed ones")
     sl.add_argument("--only", metavar="SUBSTRING",
                     help="with --rerun: only entries whose id, agent, label or record name "
-                    "(e.g. Duffing-v0__mpc-ukf) contains it")
+                    "(e.g. Duffing-v0__mpc-ukf) contains it; with --sine-traces: only "
+                    "records whose name contains it")
     sl.add_argument("--quick", action="store_true", help="with --rerun: quick protocol")
     sl.add_argument("--html", metavar="DIR",
                     help="write the static leaderboard site into DIR instead of the Markdown "
                     "pages: sortable tables, each entry's figures and record, learning curves "
                     "(curves from OUT/curves); open DIR/index.html, no server needed")
+    sl.add_argument("--sine-traces", action="store_true",
+                    help="make the time trace of each record's sine test (y, y_ref and u over "
+                    "its last period, for the --html site) in OUT/traces: only the sine test "
+                    "is re-run, from the record's reproduce command, and a trace is written "
+                    "only if the re-run reproduces the record's figures; current traces are "
+                    "kept (seconds per record)")
     sl.add_argument("--no-progress", action="store_true", help="no progress bars")
     _add_ray_options(sl, "--rerun", "entries")
     sl.set_defaults(func=cmd_leaderboard)

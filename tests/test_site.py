@@ -34,6 +34,9 @@ ROWS = {"Duffing-v0": ["open-loop", "fl-physics", "fl-inverse", "mpc-ukf", "ppo"
 PAGES = ["index.html", "Duffing-v0.html", "BeamPerturbed-v0.html", "suite.html"]
 
 
+TRACED = "Duffing-v0__mpc-ukf"  # the record whose sine test the fixture re-runs for a trace
+
+
 @pytest.fixture(scope="module")
 def site(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("site")
@@ -42,8 +45,12 @@ def site(tmp_path_factory):
     for env, labels in RECORDS.items():
         for label in labels:
             shutil.copy(RESULTS / f"{env}__{label}.json", res)
+    pages = tmp / "pages"  # the learning curves as committed; the traces made here
+    shutil.copytree(ROOT / "leaderboards" / "curves", pages / "curves")
+    assert main(["leaderboard", "--results", str(res), "--out", str(pages), "--sine-traces",
+                 "--only", TRACED]) == 0
     out = tmp / "html"
-    assert main(["leaderboard", "--results", str(res), "--out", str(ROOT / "leaderboards"),
+    assert main(["leaderboard", "--results", str(res), "--out", str(pages),
                  "--html", str(out)]) == 0
     return out
 
@@ -101,11 +108,17 @@ def test_tables_hold_the_records_figures(site):
     row = text[text.index('href="#mpc-ukf-thesis"'):]
     row = row[:row.index("</tr>")]
     assert "<td" in row and d_tot in row
-    # every record with spectra has its spectra and sine-test figures on its task's page
+    # every record with spectra has its spectra and sine-test figures on its task's page: a
+    # time plot for the record with a trace, the labelled bar chart for the others
     for label in RECORDS["Duffing-v0"]:
-        for kind in ("spectra", "sine"):
+        traced = f"Duffing-v0__{label}" == TRACED
+        for kind in ("spectra", "sine" if traced else "sine_bars"):
             src = f"figures/Duffing-v0__{label}.{kind}.png"
             assert src in text and (site / src).stat().st_size > 5000
+        assert (f"figures/Duffing-v0__{label}.sine.png" in text) is traced
+        assert (f"traces/Duffing-v0__{label}.sine.json" in text) is traced
+    assert text.count('<figure class="sine_bars">') == len(RECORDS["Duffing-v0"]) - 1
+    assert text.count('<figure class="sine">') == 1
     beam = (site / "BeamPerturbed-v0.html").read_text(encoding="utf-8")
     assert "figures/BeamPerturbed-v0__mpc-ukf.plants.png" in beam
 
@@ -174,6 +187,22 @@ def test_pages_load_sort_and_draw_in_chromium(site, chromium):
     assert [_number(c) for c in _column(drv, table, d)] == sorted(vals, reverse=True)
     assert _console_errors(drv) == []
 
+    # the traced record's sine test is a time plot (loaded), the others' the labelled bars
+    drv.get((site / "Duffing-v0.html").as_uri())
+    shown = drv.execute_script(
+        "return Array.from(document.querySelectorAll('section.record'), s => [s.dataset.record,"
+        " Array.from(s.querySelectorAll('figure'), f => [f.className, f.querySelector('img')"
+        ".naturalWidth > 0, f.querySelector('figcaption').textContent])]);")
+    assert len(shown) == len(RECORDS["Duffing-v0"])
+    for record, figs in shown:
+        kinds = {k: (ok, cap) for k, ok, cap in figs}
+        if record == f"{TRACED}.json":
+            assert kinds["sine"][0] and "time plot" in kinds["sine"][1]
+            assert "sine_bars" not in kinds
+        else:
+            assert kinds["sine_bars"][0] and "no time trace" in kinds["sine_bars"][1]
+            assert "sine" not in kinds
+
     # a screenshot of an entry's figures is not blank
     drv.get((site / "Duffing-v0.html").as_uri() + "#mpc-ukf-thesis")
     from matplotlib.image import imread
@@ -204,3 +233,53 @@ def test_record_spectra_plot_shows_the_stored_levels():
     assert plot_record_sine(rec) is not None
     robust = json.loads((RESULTS / "BeamPerturbed-v0__mpc-ukf.json").read_text())
     assert plot_record_spectra(robust) is None and plot_record_sine(robust) is None
+
+
+def test_sine_trace_is_the_records_sine_test(site):
+    """The trace re-run for the site reproduces the record's sine test, its series give the
+    record's tracking error, and the time plot draws exactly its series."""
+    from fblin_gym.benchmark.traces import RTOL, check_trace, figures_match
+    from fblin_gym.viz.site import plot_sine_trace
+
+    rec = json.loads((RESULTS / f"{TRACED}.json").read_text())
+    trace = check_trace(site / "traces" / f"{TRACED}.sine.json")
+    assert figures_match(trace, rec) == []
+    assert trace["figures"]["tracking_error_pct"] == pytest.approx(
+        rec["sine"]["tracking_error_pct"], rel=RTOL)
+    # one period at 2 Hz, 1 kHz: 500 samples, every 3rd kept
+    assert (trace["period_samples"], trace["stride"]) == (500, 3)
+    assert len(trace["agent"]["y"]) == 167 and trace["t0"] == pytest.approx(9.5)
+    # independent truth: the record's error is std(y - y_ref) / std(y) over the last 5 s; the
+    # last period of the (periodic, settled) response gives it within a few per cent
+    y, y_ref = np.array(trace["agent"]["y"]), np.array(trace["agent"]["y_ref"])
+    assert 100 * np.std(y - y_ref) / np.std(y) == pytest.approx(
+        rec["sine"]["tracking_error_pct"], rel=0.1)
+    y_ol = np.array(trace["open_loop"]["y"])
+    assert 100 * np.std(y_ol - y_ref) / np.std(y_ol) == pytest.approx(
+        rec["sine"]["open_loop"]["tracking_error_pct"], rel=0.1)
+    assert max(np.abs(trace["agent"]["u"])) <= rec["sine"]["u_max_abs"]
+    fig = plot_sine_trace(trace)
+    ax_y, ax_u = fig.axes[:2]
+    lines = {ln.get_label(): ln for ln in ax_y.get_lines()}
+    np.testing.assert_array_equal(lines["y, agent"].get_ydata(), y)
+    np.testing.assert_array_equal(lines["y_ref (linear target)"].get_ydata(), y_ref)
+    t = lines["y, agent"].get_xdata()
+    assert t[0] == pytest.approx(9.5 + 1e-3) and t[1] - t[0] == pytest.approx(3e-3)
+    ulines = {ln.get_label(): ln for ln in ax_u.get_lines()}
+    np.testing.assert_array_equal(ulines["u, agent"].get_ydata(), trace["agent"]["u"])
+
+
+def test_committed_sine_traces_belong_to_their_records():
+    """Every committed trace is valid, made for its record file as it is, and carries the
+    record's sine-test figures (no re-run: fblin-gym leaderboard --sine-traces made them)."""
+    from fblin_gym.benchmark.traces import check_trace, figures_match, trace_is_current
+
+    traces = sorted((ROOT / "leaderboards" / "traces").glob("*.sine.json"))
+    if not traces:
+        pytest.skip("no committed sine traces")
+    for path in traces:
+        trace = check_trace(path)
+        record = RESULTS / trace["source"]["record"]
+        assert path.name == record.stem + ".sine.json"
+        assert trace_is_current(trace, record), f"{path.name}: its record changed"
+        assert figures_match(trace, json.loads(record.read_text())) == [], path.name

@@ -44,7 +44,8 @@ from .results import RESULT_FORMAT, provenance
 from .rollout import Rollout, make_vec, rollout
 from .score import SCORE_KEYS, band_score
 
-__all__ = ["PROTOCOL_NAMES", "Evaluation", "Protocol", "evaluate", "get_protocol"]
+__all__ = ["PROTOCOL_NAMES", "Evaluation", "Protocol", "evaluate", "get_protocol",
+           "sine_test"]
 
 PROTOCOL_NAMES = ("thesis", "quick")
 
@@ -191,6 +192,44 @@ def _bands(proto: Protocol) -> dict:
     return bands
 
 
+def sine_test(agent_factory, spec: TaskSpec, proto: Protocol, open_loop: bool = True,
+              reset_options: dict | None = None,
+              progress: bool = False) -> tuple[dict, Rollout, Rollout | None]:
+    """The sine test of :func:`evaluate` alone: its record block and its rollouts.
+
+    One sub-environment runs the task's sine for ``proto.sine_seconds`` with a fresh agent
+    from ``agent_factory(spec, 1)`` (and, with ``open_loop``, open loop), on the seed
+    ``proto.seed``; the figures skip the first ``proto.sine_transient_seconds``.  The
+    block is the record's ``sine`` (the same figures as a full evaluation's, bitwise).
+
+    Returns
+    -------
+    (dict, Rollout, Rollout or None)
+        The ``sine`` block, the agent's rollout and the open loop's (None without it).
+    """
+    extra = dict(reset_options or {})
+    n_out = round(proto.sine_seconds * spec.task.fs_outer)
+    s_opts = {"task": "sine", "n_samples": n_out, **extra}
+    tr = round(proto.sine_transient_seconds / spec.dt)
+
+    def run(agent):
+        env = make_vec(spec, 1)
+        try:
+            return rollout(agent, env, seed=proto.seed, options=s_opts, progress=progress)
+        finally:
+            env.close()
+
+    ro_s = run(agent_factory(spec, 1))
+    block = {"amplitude": spec.task.sine_amplitude, "amplitude_unit": spec.input_unit,
+             "frequency": spec.task.sine_frequency, "seconds": proto.sine_seconds,
+             **_sine_metrics(ro_s, tr)}
+    ro_s_ol = None
+    if open_loop:
+        ro_s_ol = run(OpenLoopAgent(spec.observation_layout))
+        block["open_loop"] = _sine_metrics(ro_s_ol, tr)
+    return block, ro_s, ro_s_ol
+
+
 def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
              agent_info: dict | None = None, open_loop: bool = True, sine: bool = True,
              progress: bool = False, command: list[str] | None = None,
@@ -295,20 +334,12 @@ def evaluate(agent_factory, env, protocol: Protocol | str = "thesis",
     }
     if open_loop:
         record["open_loop_metrics"] = _signal_metrics(ro_ol, proto.n_transient * N)
+    venv.close()
     ro_s = ro_s_ol = None
     if sine:
-        n_out = round(proto.sine_seconds * spec.task.fs_outer)
-        s_opts = {"task": "sine", "n_samples": n_out, **extra}
-        tr = round(proto.sine_transient_seconds / spec.dt)
-        ro_s = run(agent_factory(spec, 1), s_opts, n_envs=1)
-        record["sine"] = {"amplitude": spec.task.sine_amplitude,
-                          "amplitude_unit": spec.input_unit,
-                          "frequency": spec.task.sine_frequency,
-                          "seconds": proto.sine_seconds, **_sine_metrics(ro_s, tr)}
-        if open_loop:
-            ro_s_ol = run(OpenLoopAgent(spec.observation_layout), s_opts, n_envs=1)
-            record["sine"]["open_loop"] = _sine_metrics(ro_s_ol, tr)
-    venv.close()
+        record["sine"], ro_s, ro_s_ol = sine_test(agent_factory, spec, proto,
+                                                  open_loop=open_loop, reset_options=extra,
+                                                  progress=progress)
     record["wall_seconds"] = time.perf_counter() - t0
     record["provenance"] = provenance(command)
     return Evaluation(record, ro, ro_ol, an, an_ol, ro_s, ro_s_ol, spec)

@@ -6,10 +6,13 @@ only link to shown in place:
 
 * every table is sortable (click a header; a second click reverses the order) and holds
   the same rows and figures as the Markdown table it is made from;
-* under each entry's provenance: the figures of each of its records (drawn from the record
-  by :mod:`fblin_gym.viz.site`: distortion spectra before and after, the sine test, a
-  robustness record's plants), a link to the record JSON (copied into ``results/``) and the
-  record itself, spectra left out, in a collapsible block;
+* under each entry's provenance: the figures of each of its records (drawn by
+  :mod:`fblin_gym.viz.site`: distortion spectra before and after; the sine test as a time
+  plot of its last period where the record has a sine-test trace
+  (:mod:`fblin_gym.benchmark.traces`, copied into ``traces/`` and linked), else its
+  figures as bars, labelled so; a robustness record's plants), a link to the record JSON
+  (copied into ``results/``) and the record itself, spectra left out, in a collapsible
+  block;
 * the learning curves of a task (``curves/<task>.png`` beside the pages) and the suite's
   performance profiles as pictures.
 
@@ -40,6 +43,7 @@ from .leaderboard import (
     page_name,
     render,
 )
+from .traces import trace_name
 
 __all__ = ["ASSETS", "INDEX", "html_name", "markdown_to_html", "site_pages", "write_site"]
 
@@ -50,7 +54,12 @@ ASSETS = ("site.css", "sort.js")
 """The style sheet and sort script every page loads (files of ``fblin_gym/data/site``)."""
 
 _FIGURE_TITLES = {"spectra": "distortion spectra, before (open loop) and after (the agent)",
-                  "sine": "sine test", "plants": "D_tot per perturbed plant"}
+                  "sine": "sine test, last period: y against y_ref, and the input u (time plot)",
+                  "sine_bars": "sine test: the record's figures (no time trace of this record; "
+                               "fblin-gym leaderboard --sine-traces makes one)",
+                  "plants": "D_tot per perturbed plant"}
+TRACES = "traces/"
+"""The site folder of the records' sine-test traces (JSON, ``fblin_gym.sine_trace``)."""
 
 
 def html_name(page: str) -> str:
@@ -123,7 +132,8 @@ def _slim_record(record: Mapping) -> str:
                       default=str, ensure_ascii=False)
 
 
-def _entry_block(row, figures: Mapping[str, Mapping[str, str]]) -> str:
+def _entry_block(row, figures: Mapping[str, Mapping[str, str]],
+                 traces: Mapping[str, str]) -> str:
     """Figures and record of every record of a row (shown under its provenance)."""
     out = ['<div class="entry-records">']
     for fname, rec in zip(row.files, row.records, strict=True):
@@ -142,6 +152,11 @@ def _entry_block(row, figures: Mapping[str, Mapping[str, str]]) -> str:
                        "</figure>")
         if not figs:
             out.append("<p>This record holds no spectra and no sine test to draw.</p>")
+        trace = traces.get(fname)
+        if trace is not None:
+            thref = html.escape(TRACES + urllib.parse.quote(trace), quote=True)
+            out.append(f'<p>Sine-test trace: <a href="{thref}">{html.escape(trace)}</a> '
+                       "(JSON, <code>fblin_gym.sine_trace</code>)</p>")
         if rec.get("kind") == "robustness":
             out.append("<p>A robustness record stores the figures of each perturbed plant, "
                        "not its spectra: every figure of the table is the worst plant's.</p>")
@@ -155,7 +170,7 @@ def _entry_block(row, figures: Mapping[str, Mapping[str, str]]) -> str:
     return "\n".join(out)
 
 
-def _add_entries(body: str, rows, figures) -> str:
+def _add_entries(body: str, rows, figures, traces) -> str:
     """Each row's records block at the end of its provenance section."""
     marks = [(body.find(f'<a id="{r.anchor}"></a>'), r) for r in rows]
     marks = sorted((i, r) for i, r in marks if i >= 0) if marks else []
@@ -164,7 +179,7 @@ def _add_entries(body: str, rows, figures) -> str:
     pieces, prev = [body[:marks[0][0]]], marks[0][0]
     for k, (i, r) in enumerate(marks):
         end = marks[k + 1][0] if k + 1 < len(marks) else len(body)
-        pieces.append(body[i:end] + _entry_block(r, figures) + "\n")
+        pieces.append(body[i:end] + _entry_block(r, figures, traces) + "\n")
         prev = end
     return "".join(pieces) + body[prev:]
 
@@ -204,8 +219,8 @@ def _page(title: str, body: str, nav: list[tuple[str, str]], current: str) -> st
         "</footer>", "</body>", "</html>", ""])
 
 
-def site_pages(records: Mapping[str, Mapping], site_dir,
-               figures: Mapping | None = None) -> dict[str, str]:
+def site_pages(records: Mapping[str, Mapping], site_dir, figures: Mapping | None = None,
+               traces: Mapping[str, str] | None = None) -> dict[str, str]:
     """The site's HTML pages.
 
     Parameters
@@ -218,13 +233,15 @@ def site_pages(records: Mapping[str, Mapping], site_dir,
         ``suite_profile.png`` are shown if they lie there.
     figures : dict, optional
         Record file name → figure kind → the picture's path relative to the site folder.
+    traces : dict, optional
+        Record file name → the file name of its sine-test trace in the site's ``traces/``.
 
     Returns
     -------
     dict
         Site file name (``index.html``, ``<task>.html``, ``suite.html``) → HTML text.
     """
-    figures = figures or {}
+    figures, traces = figures or {}, traces or {}
     site_dir = Path(site_dir)
     pages = render(records)
     rows = group_rows(records)
@@ -249,7 +266,7 @@ def site_pages(records: Mapping[str, Mapping], site_dir,
         body = markdown_to_html(text)
         body = _heading_ids(_relink(body, names, local))
         body = body.replace("<table>", '<table class="sortable">')
-        body = _add_entries(body, by_page.get(name, []), figures)
+        body = _add_entries(body, by_page.get(name, []), figures, traces)
         body = _add_pictures(body)
         first = text.splitlines()[0].lstrip("# ").strip() if text else name
         out[html_name(name)] = _page(html.escape(html.unescape(first.replace("\\", ""))),
@@ -264,7 +281,8 @@ def _copy(src: Path, dst: Path) -> Path:
 
 
 def write_site(records: Mapping[str, Mapping], out_dir, results_dir,
-               figures: Mapping | None = None, curves_dir=None) -> list[Path]:
+               figures: Mapping | None = None, curves_dir=None,
+               traces: Mapping | None = None) -> list[Path]:
     """Write the static site into ``out_dir`` (every file atomically); returns the paths.
 
     Parameters
@@ -281,9 +299,15 @@ def write_site(records: Mapping[str, Mapping], out_dir, results_dir,
     curves_dir : str or Path, optional
         Folder of the learning curves (``<task>.png`` and ``.csv``, e.g.
         ``leaderboards/curves``); the tasks' curves are copied to ``out_dir/curves/``.
+    traces : dict, optional
+        Record file name → its sine-test trace file (copied to
+        ``out_dir/traces/<record stem>.sine.json`` and linked under the record).
     """
     out_dir, results_dir = Path(out_dir), Path(results_dir)
     written = [_copy(results_dir / f, out_dir / "results" / f) for f in sorted(records)]
+    names = {f: trace_name(f) for f in sorted(traces or {})}
+    for f, name in names.items():
+        written.append(_copy(Path(traces[f]), out_dir / TRACES / name))
     if curves_dir is not None and Path(curves_dir).is_dir():
         stems = {Path(page_name(r["env_id"])).stem for r in records.values()}
         for stem in sorted(stems):
@@ -291,7 +315,7 @@ def write_site(records: Mapping[str, Mapping], out_dir, results_dir,
                 src = Path(curves_dir) / f"{stem}{suffix}"
                 if src.is_file():
                     written.append(_copy(src, out_dir / CURVES_DIR / src.name))
-    for name, text in site_pages(records, out_dir, figures).items():
+    for name, text in site_pages(records, out_dir, figures, names).items():
         with atomic_output(out_dir / name, "w") as fh:
             fh.write(text)
         written.append(out_dir / name)

@@ -1,13 +1,17 @@
 """The figures of the static leaderboard site (``fblin-gym leaderboard --html DIR``).
 
-Every figure is drawn from a result record alone, so the site is built from the committed
-records without re-running anything:
+Every figure is drawn from a result record (and the sine-test trace made for it), so the
+site is built from the committed files without re-running anything:
 
 * ``<record stem>.spectra.png``: the distortion spectra before (open loop) and after (the
   agent) on the same seeds, from the record's per-line levels
   (:func:`~fblin_gym.viz.distortion.plot_record_spectra`);
-* ``<record stem>.sine.png``: the sine test's figures, open loop beside the agent
-  (:func:`plot_record_sine`; a record keeps the sine test's figures, not its time series);
+* ``<record stem>.sine.png``: the sine test as a time plot, y against y_ref and the input
+  u over its last period, the agent beside open loop (:func:`plot_sine_trace`), from the
+  record's sine-test trace (:mod:`fblin_gym.benchmark.traces`; a record keeps the sine
+  test's figures, not its time series);
+* ``<record stem>.sine_bars.png``: for a record without a trace, the sine test's figures
+  as bars, open loop beside the agent (:func:`plot_record_sine`);
 * ``<record stem>.plants.png``: a robustness record's D_tot per perturbed plant, open loop
   beside the agent (:func:`plot_record_plants`).
 
@@ -25,13 +29,14 @@ from .distortion import plot_record_spectra, save_figure
 from .style import COLORS, new_figure, style_context
 
 __all__ = ["FIGURE_KINDS", "SITE_DPI", "plot_record_plants", "plot_record_sine",
-           "save_record_figures"]
+           "plot_sine_trace", "save_record_figures"]
 
 SITE_DPI = 100
 """Resolution of the site's figures (smaller files than the 150 dpi of the reports)."""
 
-FIGURE_KINDS = ("spectra", "sine", "plants")
-"""The figures drawn per record, in page order (a record has those its data allow)."""
+FIGURE_KINDS = ("spectra", "sine", "sine_bars", "plants")
+"""The figures drawn per record, in page order (a record has those its data allow; ``sine``
+and ``sine_bars`` exclude each other)."""
 
 _OPEN, _AGENT = "0.55", COLORS["output"]
 
@@ -62,8 +67,57 @@ def _bars(ax, labels, values, colours, xlabel: str, log: bool) -> None:
                     fontsize="small")
 
 
+def plot_sine_trace(trace: Mapping, title: str | None = None):
+    """The sine test's last period as a time plot: y and y_ref above, u below.
+
+    Parameters
+    ----------
+    trace : dict
+        A sine-test trace (:func:`fblin_gym.benchmark.traces.sine_trace`).
+    title : str, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Top: the agent's output y and the linear target y_ref (and open loop's output);
+        bottom: the plant input u of the agent (and of open loop).  Times from the start of
+        the sine test; y is the output at the end of each input sample.
+    """
+    agent, ol = trace["agent"], trace.get("open_loop")
+    step = trace["dt"] * trace["stride"]
+    t = trace["t0"] + step * np.arange(len(agent["u"]))
+    t_y = t + trace["dt"]  # y(t+1) is the result of u(t)
+    figs = trace.get("figures") or {}
+    with style_context():
+        fig, (ax_y, ax_u) = new_figure(nrows=2, size=(10.0, 4.2))
+        ax_u.sharex(ax_y)
+        if ol is not None:
+            ax_y.plot(t_y, ol["y"], color=_OPEN, lw=1.0, ls="--", label="y, open loop")
+        ax_y.plot(t_y, agent["y_ref"], color="tab:green", lw=1.6, label="y_ref (linear target)")
+        ax_y.plot(t_y, agent["y"], color=_AGENT, lw=0.9, label="y, agent")
+        ax_y.set_ylabel(f"output [{trace['output_unit']}]")
+        ax_y.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
+        if ol is not None:
+            ax_u.step(t, ol["u"], where="post", color=_OPEN, lw=1.0, ls="--",
+                      label="u, open loop")
+        ax_u.step(t, agent["u"], where="post", color=_AGENT, lw=0.9, label="u, agent")
+        ax_u.set_ylabel(f"input [{trace['input_unit']}]")
+        ax_u.set_xlabel("time since the sine test began [s]")
+        ax_u.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="small")
+        err = figs.get("tracking_error_pct")
+        ol_err = (figs.get("open_loop") or {}).get("tracking_error_pct")
+        head = (f"sine test, last period: {trace['amplitude']:g} {trace['input_unit']} at "
+                f"{trace['frequency']:g} Hz" + (f"; tracking error {err:.3g} %" if isinstance(
+                    err, int | float) else "") + (f" (open loop {ol_err:.3g} %)" if isinstance(
+                        ol_err, int | float) else ""))
+        fig.suptitle(head if title is None else f"{title} — {head}")
+    return fig
+
+
 def plot_record_sine(record: Mapping, title: str | None = None):
     """The sine test of a record: tracking error and peak input, open loop beside the agent.
+
+    The fallback of the site for a record without a sine-test trace (its title says so).
 
     Parameters
     ----------
@@ -102,6 +156,7 @@ def plot_record_sine(record: Mapping, title: str | None = None):
                 f"{sine.get('frequency', '?'):g} Hz, {sine.get('seconds', '?'):g} s"
                 if all(isinstance(sine.get(k), int | float)
                        for k in ("amplitude", "frequency", "seconds")) else "sine test")
+        head += " — the record's figures (no time trace of this record)"
         fig.suptitle(head if title is None else f"{title} — {head}")
     return fig
 
@@ -132,8 +187,9 @@ def plot_record_plants(record: Mapping, title: str | None = None):
     return fig
 
 
-def save_record_figures(records: Mapping[str, Mapping], folder,
-                        dpi: float = SITE_DPI) -> dict[str, dict[str, Path]]:
+def save_record_figures(records: Mapping[str, Mapping], folder, dpi: float = SITE_DPI,
+                        traces: Mapping[str, Mapping] | None = None,
+                        ) -> dict[str, dict[str, Path]]:
     """Draw every figure of every record into ``folder`` (each PNG written atomically).
 
     Parameters
@@ -142,6 +198,9 @@ def save_record_figures(records: Mapping[str, Mapping], folder,
         Record file name → result record.
     folder : str or Path
     dpi : float
+    traces : dict, optional
+        Record file name → its sine-test trace: drawn as the ``sine`` time plot; a record
+        with a sine test and no trace gets the ``sine_bars`` figure instead.
 
     Returns
     -------
@@ -149,12 +208,15 @@ def save_record_figures(records: Mapping[str, Mapping], folder,
         Record file name → figure kind (:data:`FIGURE_KINDS`) → the PNG written.
     """
     folder = Path(folder)
+    traces = traces or {}
     out: dict[str, dict[str, Path]] = {}
     for fname, rec in records.items():
         stem = Path(fname).stem
         label = f"{rec.get('env_id')} — {(rec.get('agent') or {}).get('label') or stem}"
+        trace = traces.get(fname)
         figs = {"spectra": plot_record_spectra(rec, unit=_output_unit(rec), title=label),
-                "sine": plot_record_sine(rec),
+                "sine": plot_sine_trace(trace) if trace is not None else None,
+                "sine_bars": plot_record_sine(rec) if trace is None else None,
                 "plants": plot_record_plants(rec, title=label)}
         out[fname] = {}
         for kind in FIGURE_KINDS:
