@@ -9,11 +9,15 @@ Prints:
    (10 realisations × 5 periods × 40 000 samples) through the vector env (target <= 3 s);
 4. env-steps/s of the native vector env at 10³, 10⁴ and 10⁵ envs, serial (``parallel=False``)
    against rows split over numba's threads (``parallel=True``), interleaved in one run, and
-   their ratio (target >= 1.6 at 10⁴ envs on 2 cores).
+   their ratio (target >= 1.6 at 10⁴ envs on 2 cores); and the default, automatic choice
+   (``parallel=None``: timed probes pick the faster kernel), which should be near the
+   better of the two.
 
 Run: ``python benchmarks/env_throughput.py [--repeat 3] [--threads-only]`` (best of the
 repeats).  The thread comparison needs an otherwise idle machine: a thread that waits for a
-core stalls every step of the parallel env.
+core stalls every step of the parallel env.  The threading layer is numba's choice
+(``NUMBA_THREADING_LAYER`` selects one: ``omp``, ``tbb`` or ``workqueue``); the line printed
+names it.
 """
 
 from __future__ import annotations
@@ -57,17 +61,22 @@ def vector_steps_per_s(env_id: str, n_envs: int, n: int, actions) -> float:
     return n * n_envs / (time.perf_counter() - t)
 
 
-def threads_vs_serial(env_id: str, n_envs: int, repeat: int) -> tuple[float, float]:
-    """Best env-steps/s of the serial and the row-parallel vector env, measured alternately."""
+def threads_vs_serial(env_id: str, n_envs: int, repeat: int,
+                      automatic: bool = True) -> tuple[float, float, float | None]:
+    """Best env-steps/s of the serial, row-parallel and automatic vector env, alternately.
+
+    The automatic env is left out with ``automatic=False`` (None): at 10⁵ envs each env holds
+    3.3 GB of noise buffers.
+    """
     envs = {}
-    for parallel in (False, True):
+    for parallel in (False, True, None) if automatic else (False, True):
         env = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point",
                            parallel=parallel)
         env.reset(seed=0)
         envs[parallel] = env
     actions = np.random.default_rng(0).normal(0, 0.1, (n_envs, 1))
     steps = max(20, int(2e6 / n_envs))
-    best = {False: 0.0, True: 0.0}
+    best = dict.fromkeys(envs, 0.0)
     for _ in range(repeat):
         for parallel, env in envs.items():
             env.step(actions)
@@ -75,7 +84,9 @@ def threads_vs_serial(env_id: str, n_envs: int, repeat: int) -> tuple[float, flo
             for _ in range(steps):
                 env.step(actions)
             best[parallel] = max(best[parallel], steps * n_envs / (time.perf_counter() - t))
-    return best[False], best[True]
+    for env in envs.values():
+        env.close()
+    return best[False], best[True], best.get(None)
 
 
 def open_loop_protocol_seconds() -> float:
@@ -104,14 +115,17 @@ def main() -> None:
     load = os.getloadavg()[0]
     lines = []
     for n in (1_000, 10_000, 100_000):
-        ser, par = threads_vs_serial("fblin_gym/Duffing-v0", n, max(args.repeat, 3))
-        lines.append((n, ser, par))
+        lines.append((n, *threads_vs_serial("fblin_gym/Duffing-v0", n, max(args.repeat, 3),
+                                            automatic=n <= 10_000)))
     print(f"vector env, serial vs rows split over {numba.config.NUMBA_NUM_THREADS} numba "
           f"threads, threading layer {numba.threading_layer()} (fblin_gym/Duffing-v0, 1-min "
           f"load average {load:.2f} before):")
-    for n, ser, par in lines:
+    for n, ser, par, auto in lines:
         print(f"  {n:>7,} envs  serial {ser:12,.0f}  parallel {par:12,.0f} env-steps/s   "
-              f"ratio {par / ser:.2f}" + ("  (target >= 1.6)" if n == 10_000 else ""))
+              f"ratio {par / ser:.2f}" + ("  (target >= 1.6)" if n == 10_000 else "  "
+                                          "             ")
+              + (f"   automatic {auto:12,.0f} ({auto / max(ser, par):.2f} of the better)"
+                 if auto is not None else ""))
     print(f"1-min load average after: {os.getloadavg()[0]:.2f}")
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -16,7 +18,8 @@ def _run(env_id, n, parallel, steps, seed=3, **kw):
     # a small safe range: the large inputs drive some rows out of it (terminations)
     env = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point",
                        parallel=parallel, y_max=2e-3, **kw)
-    assert env.unwrapped.sim.parallel is parallel
+    if parallel is not None:
+        assert env.unwrapped.sim.parallel is parallel
     obs, _ = env.reset(seed=seed, options={"n_points": 30})  # 0.3 s episodes: autoresets
     rng = np.random.default_rng(1)
     out = [obs]
@@ -68,14 +71,17 @@ def test_parallel_generic_kernel_is_bitwise_serial():
 
 
 def test_parallel_choice():
-    """Automatic above PARALLEL_MIN_ROWS (with more than one numba thread), forced either way;
-    plant kinds without a parallel kernel step serially."""
+    """Chosen by measurement from PARALLEL_MIN_ROWS on (with more than one numba thread),
+    forced either way; plant kinds without a parallel kernel step serially."""
     import numba
 
     spec = env_spec("fblin_gym/Duffing-v0")
     threads = numba.config.NUMBA_NUM_THREADS > 1
-    assert BatchSim(spec, K.PARALLEL_MIN_ROWS).parallel is threads
+    auto = BatchSim(spec, K.PARALLEL_MIN_ROWS)
+    assert auto.auto_threads is threads and auto.parallel is False  # serial until a probe
+    assert BatchSim(spec, K.PARALLEL_MIN_ROWS - 1).auto_threads is False
     assert BatchSim(spec, K.PARALLEL_MIN_ROWS - 1).parallel is False
+    assert BatchSim(spec, K.PARALLEL_MIN_ROWS, parallel=True).auto_threads is False
     assert BatchSim(spec, K.PARALLEL_MIN_ROWS, parallel=False).parallel is False
     assert BatchSim(spec, 2, parallel=True).parallel is True
     assert BatchSim(env_spec("fblin_gym/DuffingPerturbed-v0"), 2, parallel=True).parallel is False
@@ -92,3 +98,47 @@ def test_parallel_sim_pickles():
     env.reset(seed=0)
     sim = pickle.loads(pickle.dumps(env.unwrapped.sim))
     assert sim.parallel is True
+
+
+def test_automatic_choice_switches_kernels_and_stays_bitwise(monkeypatch):
+    """The automatic choice times both kernels in probes and steps with the faster one; every
+    switch leaves the results bitwise those of the serial env (short probes here, so the
+    kernels alternate many times within the run, across terminations and autoresets)."""
+    import numba
+
+    import fblin_gym.envs.core as core
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba runs one thread (NUMBA_NUM_THREADS=1): no automatic split")
+    monkeypatch.setattr(K, "PARALLEL_MIN_ROWS", 1)
+    monkeypatch.setattr(core, "AUTO_PROBE_STEPS", 2)
+    monkeypatch.setattr(core, "AUTO_REPROBE_STEPS", 3)
+    # the probes' verdicts alternate (the timing itself is real): both kernels are used
+    verdicts = itertools.cycle([True, False])
+    monkeypatch.setattr(core, "prefer_parallel", lambda ts, tp: next(verdicts))
+    n = 2 * K.PARALLEL_BLOCKS + 5
+    a = _run("fblin_gym/Duffing-v0", n, False, 300)
+    env = gym.make_vec("fblin_gym/Duffing-v0", num_envs=n, vectorization_mode="vector_entry_point",
+                       y_max=2e-3)
+    sim = env.unwrapped.sim
+    assert sim.auto_threads
+    obs, _ = env.reset(seed=3, options={"n_points": 30})
+    rng = np.random.default_rng(1)
+    b, used = [obs], set()
+    for _ in range(300):
+        o, r, term, trunc, info = env.step(rng.normal(0, 15.0, (n, 1)))
+        b += [o, r, term, trunc, info["y_true"], info["u"], info["n_clipped"]]
+        used.add(sim.parallel)
+    assert used == {False, True}  # the split was chosen, then dropped, ...
+    chosen = [c for _, _, c in sim.auto_log]
+    assert True in chosen and False in chosen
+    assert any(x.dtype == bool and x.any() for x in a[3::7])
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_prefer_parallel_needs_a_clear_win():
+    from fblin_gym.envs.core import AUTO_MARGIN, prefer_parallel
+
+    assert prefer_parallel(1.0, 0.5)
+    assert not prefer_parallel(1.0, 1.0 / AUTO_MARGIN)  # within the margin: serial
+    assert not prefer_parallel(1.0, 3.0)  # a busy machine: the split is slower

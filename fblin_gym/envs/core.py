@@ -37,6 +37,7 @@ slot   name                   meaning
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import gymnasium as gym
@@ -58,16 +59,39 @@ __all__ = ["INFO_KEYS", "BatchSim", "LureEnv", "LureVectorEnv"]
 INFO_KEYS = ("y_true", "y_meas", "y_ref", "v", "u", "clipped")
 _NOISE_CHUNK = 4096
 
+AUTO_PROBE_STEPS = 5
+"""Timed steps per kernel in one probe of the automatic thread choice (``parallel=None``)."""
+AUTO_REPROBE_STEPS = 2000
+"""Steps between two probes of the automatic thread choice."""
+AUTO_MARGIN = 1.1
+"""The split is kept only if its median step is this many times faster than the serial one."""
+
+
+def prefer_parallel(serial_seconds: float, parallel_seconds: float) -> bool:
+    """The automatic thread choice: whether the probe's row-parallel step time wins.
+
+    True if ``parallel_seconds * AUTO_MARGIN < serial_seconds`` (median step times of one
+    probe): the split must pay clearly, so that the choice does not flip on noise.
+    """
+    return parallel_seconds * AUTO_MARGIN < serial_seconds
+
 
 class BatchSim:
     """State arrays of ``n`` independent episodes and the compiled step.
 
     Not a Gymnasium object; :class:`LureEnv` and :class:`LureVectorEnv` wrap it.
 
-    ``parallel``: step the rows split over numba's threads (bitwise the same results):
-    ``None`` does so from :data:`~fblin_gym.envs._kernels.PARALLEL_MIN_ROWS` rows when the
-    plant kind has a parallel kernel and numba has more than one thread; True/False force it
-    on (where there is such a kernel) or off.
+    ``parallel``: step the rows split over numba's threads (bitwise the same results).
+    True/False force it on (where the plant kind has a parallel kernel) or off.  ``None``
+    chooses by measurement: from :data:`~fblin_gym.envs._kernels.PARALLEL_MIN_ROWS` rows,
+    when the plant kind has a parallel kernel and numba has more than one thread
+    (``auto_threads``), the steps are timed in probes of :data:`AUTO_PROBE_STEPS` steps with
+    each kernel (alternately) every :data:`AUTO_REPROBE_STEPS` steps, and the split is used
+    until the next probe only if its median step time wins (:func:`prefer_parallel`).  The
+    two kernels give bitwise the same results, so switching between them at any step changes
+    no result; it only follows the cores that are free (a busy machine makes the split slower
+    than serial).  ``parallel`` tells which kernel steps now; ``auto_log`` holds the last
+    probes ``(serial s, parallel s, split chosen)``.
     """
 
     def __init__(self, spec: TaskSpec, n: int, parallel: bool | None = None):
@@ -113,7 +137,7 @@ class BatchSim:
             self._ref = self.rows.ref_args
             self.generic_kernel = None
             self.row_kernel = self._kernel
-            self.parallel = False
+            self.parallel = self.auto_threads = False
             return
         self.rows = None
         self.row_kernel = None
@@ -130,7 +154,7 @@ class BatchSim:
     def __getstate__(self):
         d = self.__dict__.copy()
         for k in ("_kernel", "_plant_args", "_args", "_step", "consts", "state", "io",
-                  "generic_kernel", "row_kernel"):
+                  "generic_kernel", "row_kernel", "_kernels", "_steps"):
             d.pop(k, None)
         return d
 
@@ -142,7 +166,7 @@ class BatchSim:
             self._ref = self.rows.ref_args
             self.generic_kernel = None
             self.row_kernel = self._kernel
-            self.parallel = False
+            self.parallel = self.auto_threads = False
         else:
             (self._kernel, self._plant_args, self._noise_per_step,
              self.generic_kernel) = K.kernel_for(self.spec)
@@ -155,11 +179,19 @@ class BatchSim:
         import numba
 
         want = getattr(self, "parallel_request", None)
-        if want is None:
+        auto = want is None
+        if auto:
             want = self.n >= K.PARALLEL_MIN_ROWS and numba.config.NUMBA_NUM_THREADS > 1
         kernel = K.parallel_kernel_for(self.spec) if want else None
-        self.parallel = kernel is not None
-        if kernel is not None:
+        self.auto_threads = auto and kernel is not None
+        self._kernels = (self._kernel, kernel)  # serial, row-parallel (or None)
+        if self.auto_threads:  # serial until the first probe (at the first step) says
+            self.parallel = getattr(self, "parallel", False) is True
+            self.auto_log = getattr(self, "auto_log", [])
+            self._probe_k, self._probe_t, self._until_probe = 0, ([], []), 0
+        else:
+            self.parallel = kernel is not None
+        if self.parallel:
             self._kernel = kernel
 
     def _build_args(self) -> None:
@@ -177,6 +209,8 @@ class BatchSim:
                            self.INFO, *self._work)
         self._args = K.EnvArgs(self._plant_args, self.consts, self.state, self.io)
         self._step = bound_call(self._kernel, *self._args)
+        if self.auto_threads:  # both kernels bound, the current one in _step
+            self._steps = tuple(bound_call(k, *self._args) for k in self._kernels)
 
     # -- episodes -----------------------------------------------------------------
     def reset_rows(self, rows, options: dict | None):
@@ -299,13 +333,34 @@ class BatchSim:
         # One compiled call for the whole batch (split over threads for large batches:
         # ``self.parallel``; at 1000 rows the thread hand-off cost more than the work).
         np.copyto(self._U, U)
-        code = self._step(*self._args)
+        code = self._auto_step() if self.auto_threads else self._step(*self._args)
         if code < 0:
             s = self.spec
             raise ValueError(f"action must be finite (plant input in [-{s.u_max}, {s.u_max}]; "
                              f"larger values are clipped), got {U!r}")
         self._refill = bool(code & K.CODE_REFILL)
         self.any_done = bool(code & K.CODE_DONE)
+
+    def _auto_step(self) -> int:
+        """One step under the automatic thread choice (see the class): timed in a probe."""
+        if self._until_probe > 0:
+            self._until_probe -= 1
+            return self._step(*self._args)
+        k = self._probe_k
+        par = k % 2  # alternately serial, parallel: both see the same machine load
+        t0 = time.perf_counter()
+        code = self._steps[par](*self._args)
+        self._probe_t[par].append(time.perf_counter() - t0)
+        self._probe_k = k + 1
+        if self._probe_k == 2 * AUTO_PROBE_STEPS:
+            ts, tp = (float(np.median(t)) for t in self._probe_t)
+            self.parallel = prefer_parallel(ts, tp)
+            self._kernel = self._kernels[int(self.parallel)]
+            self._step = self._steps[int(self.parallel)]
+            self.auto_log = [*self.auto_log[-15:], (ts, tp, self.parallel)]
+            self._probe_k, self._probe_t = 0, ([], [])
+            self._until_probe = AUTO_REPROBE_STEPS
+        return code
 
     def info_row(self, r: int) -> dict[str, Any]:
         """Per-step info of row ``r`` as a dict of Python scalars."""
@@ -560,8 +615,10 @@ class LureVectorEnv(gym.vector.VectorEnv):
     parallel : bool or None
         Step the rows split over numba's threads (bitwise the same results as serial).
         ``None`` (default): from :data:`~fblin_gym.envs._kernels.PARALLEL_MIN_ROWS`
-        sub-environments on, when numba runs more than one thread (``NUMBA_NUM_THREADS``);
-        ``False``: always serial; ``True``: always split.
+        sub-environments on, when numba runs more than one thread (``NUMBA_NUM_THREADS``),
+        the split is used while it measures faster than serial (timed probes every
+        :data:`AUTO_REPROBE_STEPS` steps; :class:`BatchSim`); ``False``: always serial;
+        ``True``: always split.
     **overrides
         As for :class:`LureEnv`.
     """
