@@ -270,16 +270,27 @@ def test_sine_trace_is_the_records_sine_test(site):
 
 
 def test_committed_sine_traces_belong_to_their_records():
-    """Every committed trace is valid, made for its record file as it is, and carries the
-    record's sine-test figures (no re-run: fblin-gym leaderboard --sine-traces made them)."""
+    """Every committed trace is valid and named after its record; one made for the record
+    file as it is carries the record's sine-test figures (no re-run: fblin-gym leaderboard
+    --sine-traces made them).  A trace whose record was replaced since is not current: the
+    site ignores it until --sine-traces makes it again."""
+    import warnings
+
     from fblin_gym.benchmark.traces import check_trace, figures_match, trace_is_current
 
     traces = sorted((ROOT / "leaderboards" / "traces").glob("*.sine.json"))
     if not traces:
         pytest.skip("no committed sine traces")
+    stale = []
     for path in traces:
         trace = check_trace(path)
         record = RESULTS / trace["source"]["record"]
         assert path.name == record.stem + ".sine.json"
-        assert trace_is_current(trace, record), f"{path.name}: its record changed"
+        if not trace_is_current(trace, record):
+            stale.append(path.name)
+            continue
         assert figures_match(trace, json.loads(record.read_text())) == [], path.name
+    if stale:
+        warnings.warn(f"{len(stale)} sine trace(s) older than their records (fblin-gym "
+                      "leaderboard --sine-traces makes them again): " + ", ".join(stale),
+                      stacklevel=1)
