@@ -97,7 +97,8 @@ def test_committed_records_cover_the_required_entries(env_id):
     assert {"open-loop", "mpc-ukf", "mpc-ukf-robust", "fl-physics", "fl-physics-ukf",
             "fl-inverse"} <= agents
     default = str(Path("fblin_gym") / fblin_gym.env_spec(env_id).default_model)
-    assert all(e["model"] == default for e in entries if "model" in e)
+    # a model file of a baseline is the task's own identified model (sb3: a trained policy)
+    assert all(e["model"] == default for e in entries if "model" in e and e["agent"] != "sb3")
     for e in entries:
         rec = json.loads((REPO / "leaderboards/results" / f"{name}__{e['label']}.json")
                          .read_text())
