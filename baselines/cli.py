@@ -27,7 +27,7 @@ class UsageError(ValueError):
 
 
 def one_line(message) -> str:
-    """``message`` as one line (a multi-line exception text joined with ``; ``)."""
+    """``message`` as one line (the lines of a multi-line exception text joined by semicolons)."""
     parts = [p.strip() for p in str(message).splitlines() if p.strip()]
     return "; ".join(parts)[:2000]
 
