@@ -2623,7 +2623,7 @@ def test_interrupted_run_keeps_the_previous_run(tmp_path, fast_cli, capsys, dest
     fast_cli.tag = b"old-"
     assert main(_evaluate_argv(out)) == 0
     before = _snapshot(tmp_path / "out")
-    assert len(before) == 3  # the record and two plots
+    assert len(before) == 4  # the record, two plots and the sine-test trace
     fast_cli.tag, fast_cli.fail_at, fast_cli.error = b"new-", fail_at, error
     assert main(_evaluate_argv(out, "--force")) == status
     err = capsys.readouterr().err

@@ -77,7 +77,7 @@ def test_reward_options_are_validated_and_labelled_as_training_only():
     with pytest.raises(ValueError, match="needs action_mode='residual'"):
         parse_args(train_ppo.Args, ["--action-mode", "absolute", "--action-scale", "1",
                                     "--reward", "relative-to-base"]).validate()
-    with pytest.raises(ValueError, match="smooth_penalty must be >= 0"):
+    with pytest.raises(ValueError, match=r"smooth-penalty must be in \[0, "):
         _args("--smooth-penalty", "-0.1").validate()
     assert _args().privileged_training() == [Y_TRUE_REWARD]
     rel = _args("--reward", "relative-to-base").privileged_training()

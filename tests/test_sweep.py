@@ -33,8 +33,10 @@ def _write(path, obj):
 
 
 def _results_only(rec: dict) -> dict:
-    """A record without its timings and provenance (what must be reproduced exactly)."""
-    out = {k: v for k, v in rec.items() if k not in ("wall_seconds", "provenance")}
+    """A record without its timings, provenance and the files written beside it (a direct
+    ``evaluate`` also writes the sine-test trace, a sweep cell does not): what must be
+    reproduced exactly."""
+    out = {k: v for k, v in rec.items() if k not in ("wall_seconds", "provenance", "artefacts")}
     out["metrics"] = {k: v for k, v in rec["metrics"].items() if k not in TIMING}
     return out
 
