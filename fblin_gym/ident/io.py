@@ -146,21 +146,6 @@ def _check_paths(B, C, E, where) -> None:
 _TANH_SCALES = (1e-12, 1e12)  # a tanh term's scale [output unit]: neither a step nor linear
 
 
-def _check_paths(B, C, E, where) -> None:
-    """The model has an output, and the input reaches the state."""
-    if not np.any(C):
-        raise ValueError(f"{where}: field 'C' is all zero (the model has no output)")
-    if not np.any(B) and not np.any(E):
-        raise ValueError(f"{where}: fields 'B' and 'E' are all zero (the input never reaches "
-                         "the state)")
-    if not np.any(B):
-        raise ValueError(f"{where}: field 'B' is all zero (the input never reaches the state; "
-                         "only the output nonlinearity would drive it)")
-
-
-_TANH_SCALES = (1e-12, 1e12)  # a tanh term's scale [output unit]: neither a step nor linear
-
-
 def _reaches_output(A, B, C) -> bool:
     """Whether some Markov parameter ``C A^k B`` (k < n) is nonzero relative to its scale."""
     x, scale = B.copy(), np.linalg.norm(B)
