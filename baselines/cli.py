@@ -16,8 +16,10 @@ status 2, no traceback, before any work starts.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
+import tempfile
 
 __all__ = ["ArgumentParser", "UsageError", "check_address", "one_line", "require", "run"]
 
@@ -76,3 +78,19 @@ def run(main, argv: list[str] | None = None, prog: str | None = None) -> int:
         print(f"{prog}: error: {one_line(exc)}", file=sys.stderr, flush=True)
         return 2
     return out if isinstance(out, int) and not isinstance(out, bool) else 0
+
+
+def check_can_create_files(folder, what: str) -> None:
+    """Create ``folder`` if needed and check that a file can be created in it.
+
+    Raises :class:`UsageError` naming ``what`` (the option) and the folder otherwise.
+    """
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".probe-", dir=folder)
+    except OSError as exc:
+        raise UsageError(f"{what}: cannot create files in {folder} "
+                         f"({exc.strerror or type(exc).__name__})") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)

@@ -45,7 +45,6 @@ validation ``D_tot``, its wall time and its artefact folder.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import os
 import sys
@@ -56,7 +55,7 @@ from fblin_gym._validate import as_int
 from fblin_gym.benchmark.executor import ClusterError, run_tasks
 from fblin_gym.benchmark.runs import read_run_json
 
-from ..cli import ArgumentParser, UsageError, check_address, require
+from ..cli import ArgumentParser, UsageError, check_address, check_can_create_files, require
 from .checkpoint import checkpointing, describe_checkpoint, run_config_hash
 from .config import MAX_ENVS, MAX_SEED
 
@@ -159,15 +158,7 @@ def _check_out_root(root: str) -> Path:
     p = Path(root).expanduser().absolute()
     if p.exists() and not p.is_dir():
         raise ValueError(f"--out-root {p} exists and is not a folder")
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".probe-", dir=p)
-    except OSError as exc:
-        raise ValueError(f"--out-root: cannot create files in {p} "
-                         f"({exc.strerror or exc})") from None
-    os.close(fd)
-    with contextlib.suppress(OSError):
-        os.unlink(tmp)
+    check_can_create_files(p, "--out-root")
     return p
 
 

@@ -61,10 +61,8 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import re
 import sys
-import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -74,7 +72,14 @@ from fblin_gym._files import check_regular_file, parse_json, read_limited
 from fblin_gym._validate import as_float, as_int
 from fblin_gym.benchmark.executor import ClusterError, run_tasks
 
-from ..cli import ArgumentParser, UsageError, check_address, one_line, require
+from ..cli import (
+    ArgumentParser,
+    UsageError,
+    check_address,
+    check_can_create_files,
+    one_line,
+    require,
+)
 from . import train_ppo, train_sac, train_td3
 from .config import MAX_CONFIG_BYTES, MAX_ENVS, MAX_SEED, MAX_TIMESTEPS, RUNS_DIR, parse_args
 from .training import train
@@ -244,15 +249,7 @@ def _writable_file(path: Path, what: str) -> Path:
         raise _Refused(f"{what} {p} is a directory; give a file name")
     if p.exists() and not p.is_file():
         raise _Refused(f"{what} {p} is a device or special file")
-    parent = p.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".probe-", dir=parent)
-    except OSError as exc:
-        raise _Refused(f"{what}: cannot create files in {parent} "
-                       f"({exc.strerror or type(exc).__name__})") from None
-    os.close(fd)
-    os.unlink(tmp)
+    check_can_create_files(p.parent, what)
     return p
 
 
