@@ -313,6 +313,37 @@ def test_vector_autoreset_next_step():
     assert np.all(r == 0) and not trunc.any() and np.all(obs[:, 3] == 0)
 
 
+@pytest.mark.parametrize("parallel", [False, True])
+def test_vector_step_results_stay_the_callers(parallel):
+    """The vector env hands a step's own arrays to the caller (no copy): later steps,
+    autoresets, rejected actions and resets never write into them, and each step's values are
+    those the env returned at the time (compared with copies taken then)."""
+    import copy
+
+    n = 9
+    venv = gym.make_vec("fblin_gym/Duffing-v0", num_envs=n, parallel=parallel, y_max=2e-3,
+                        vectorization_mode="vector_entry_point")
+    venv.reset(seed=0, options={"n_points": 30})  # 0.3 s episodes: autoresets
+    rng = np.random.default_rng(4)
+    scale = np.where(np.arange(n) % 2, 15.0, 0.02)[:, None]  # odd rows clip and terminate
+    kept = []
+    for t in range(400):
+        out = venv.step(scale * rng.normal(0, 1.0, (n, 1)))
+        kept.append((out, copy.deepcopy(out)))
+        if t == 100:
+            with pytest.raises(ValueError, match="finite"):
+                venv.step(np.full((n, 1), np.nan))
+    venv.reset(seed=1)
+    assert any(o[2].any() for o, _ in kept) and any(o[3].any() for o, _ in kept)
+    ids = {id(o[0]) for o, _ in kept}
+    assert len(ids) == len(kept)  # a new observation array every step
+    for (obs, rew, term, trunc, info), (obs0, rew0, term0, trunc0, info0) in kept:
+        for a, b in ((obs, obs0), (rew, rew0), (term, term0), (trunc, trunc0)):
+            assert np.array_equal(a, b)
+        for k in ("y_true", "y_meas", "y_ref", "v", "u", "clipped", "n_clipped", "unsafe"):
+            assert np.array_equal(info[k], info0[k]), k
+
+
 def test_pickle_roundtrip_continues_identically():
     env = gym.make("fblin_gym/Duffing-v0", n_points=100)
     env.reset(seed=3)

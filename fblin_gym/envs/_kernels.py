@@ -300,6 +300,7 @@ def step_lure_kernel(exps2=None, user_rk4=None, parallel=False):
         # Row blocks, split over the threads in the parallel kernel (rows are independent,
         # so the split changes no result); a single block in the serial one.
         nblk = min(NBLK, B)
+        codes = np.zeros(max(nblk, 1), dtype=np.int64)  # each block's status_code bits
         for blk in prange(nblk):
             lo = blk * B // nblk
             hi = (blk + 1) * B // nblk
@@ -367,9 +368,34 @@ def step_lure_kernel(exps2=None, user_rk4=None, parallel=False):
                 INFO[I_V, b] = v
                 INFO[I_U, b] = u
                 obs_row(b, state, np_max, ideal, OBS)
-        return status_code(IT, NB, 1, TERM, TRUNC)
+            # the block's share of status_code, while its rows are in this core's cache (a
+            # serial pass over all rows after the split cost ≈ 5 % of a threaded step)
+            codes[blk] = block_status(IT, NB, 1, TERM, TRUNC, lo, hi)
+        return or_codes(codes)
 
     return step_lure
+
+
+@njit(cache=True, inline="always")
+def block_status(IT, NB, noise_per_step, TERM, TRUNC, lo, hi):
+    """:func:`status_code` of rows ``lo … hi-1`` (the bits; the OR over blocks is the code)."""
+    code = 0
+    last = NB.shape[0] - noise_per_step
+    for b in range(lo, hi):
+        if IT[b, IT_NOISE] > last:
+            code |= CODE_REFILL
+        if TERM[b] or TRUNC[b]:
+            code |= CODE_DONE
+    return code
+
+
+@njit(cache=True, inline="always")
+def or_codes(codes):
+    """The status code of a step from its blocks' :func:`block_status` bits."""
+    code = 0
+    for c in codes:
+        code |= c
+    return code
 
 
 @njit(cache=True)

@@ -122,6 +122,7 @@ class BatchSim:
         # kernel work arrays: clipped inputs, saved states, finiteness flags
         self._work = (np.zeros(n), np.zeros((p.order, n)), np.ones(n, dtype=np.bool_))
         self._U = np.zeros(n)  # the kernel's input buffer
+        self._handed_out = False  # whether OBS, REW, TERM, TRUNC, INFO went to a caller
         self._build_args()
         self.rngs: list[np.random.Generator | None] = [None] * n
         self.lines = [None] * n
@@ -212,12 +213,45 @@ class BatchSim:
         if self.auto_threads:  # both kernels bound, the current one in _step
             self._steps = tuple(bound_call(k, *self._args) for k in self._kernels)
 
+    def hand_out(self) -> tuple[np.ndarray, ...]:
+        """``(OBS, REW, TERM, TRUNC, INFO)`` of the last step, given to the caller to keep.
+
+        No copy is made: the next step (or reset) writes its results into new arrays, so the
+        arrays returned here are never written again.  The vector env returns a step's
+        results this way.  At 10⁴ envs a copy of the 1.7 MB they hold cost about 100 µs of
+        a 500 µs threaded step, on one core (measured in ``benchmarks/env_throughput.py``).
+        """
+        self._handed_out = True
+        return self.OBS, self.REW, self.TERM, self.TRUNC, self.INFO
+
+    def _own_outputs(self, fresh: bool) -> tuple | None:
+        """New output arrays in place of handed-out ones (see :meth:`hand_out`).
+
+        ``fresh``: uninitialised arrays, for a step kernel that writes every row (all rows
+        active: a step kernel writes all of ``OBS``, ``REW``, ``TERM``, ``TRUNC`` and
+        ``INFO`` of every active row); otherwise copies, so that rows nobody writes keep
+        their values.  Returns the handed-out arrays (None if there were none).
+        """
+        if not self._handed_out:
+            return None
+        old = (self.OBS, self.REW, self.TERM, self.TRUNC, self.INFO)
+        self._set_outputs(tuple(np.empty_like(a) if fresh else a.copy() for a in old))
+        self._handed_out = False
+        return old
+
+    def _set_outputs(self, arrays: tuple) -> None:
+        self.OBS, self.REW, self.TERM, self.TRUNC, self.INFO = arrays
+        self.io = self.io._replace(OBS=self.OBS, REW=self.REW, TERM=self.TERM,
+                                   TRUNC=self.TRUNC, INFO=self.INFO)
+        self._args = self._args._replace(io=self.io)
+
     # -- episodes -----------------------------------------------------------------
     def reset_rows(self, rows, options: dict | None):
         """Start new episodes in ``rows`` drawing from ``self.rngs[row]``."""
         rows = np.asarray(rows, dtype=np.int64)
         if rows.size == 0:
             return
+        self._own_outputs(fresh=False)
         tasks = []
         fixed = None if options is None else options.get("plant_params")
         for r in rows:
@@ -333,8 +367,12 @@ class BatchSim:
         # One compiled call for the whole batch (split over threads for large batches:
         # ``self.parallel``; at 1000 rows the thread hand-off cost more than the work).
         np.copyto(self._U, U)
+        handed = self._own_outputs(fresh=bool(self.active.all())) if self._handed_out else None
         code = self._auto_step() if self.auto_threads else self._step(*self._args)
         if code < 0:
+            if handed is not None:  # nothing changed: the handed-out arrays are current
+                self._set_outputs(handed)
+                self._handed_out = True
             s = self.spec
             raise ValueError(f"action must be finite (plant input in [-{s.u_max}, {s.u_max}]; "
                              f"larger values are clipped), got {U!r}")
@@ -753,12 +791,13 @@ class LureVectorEnv(gym.vector.VectorEnv):
             np.logical_or(sim.TERM, sim.TRUNC, out=self._autoreset)
         else:
             self._autoreset[:] = False
-        info = sim.INFO.copy()
+        # the step's own arrays, not copies: the next step writes into new ones (hand_out)
+        obs, rew, term, trunc, info = sim.hand_out()
         # one dict literal (rows of INFO in INFO_KEYS order): cheaper than zip + updates
         infos = {"y_true": info[K.I_YTRUE], "y_meas": info[K.I_YMEAS], "y_ref": info[K.I_YREF],
                  "v": info[K.I_V], "u": info[K.I_U], "clipped": info[K.I_CLIP] > 0,
-                 "n_clipped": sim.IT[:, IT_NCLIP].copy(), "unsafe": sim.TERM.copy(), **self._masks}
-        return (sim.OBS.copy(), sim.REW.copy(), sim.TERM.copy(), sim.TRUNC.copy(), infos)
+                 "n_clipped": sim.IT[:, IT_NCLIP].copy(), "unsafe": term.copy(), **self._masks}
+        return obs, rew, term, trunc, infos
 
     def _render_step(self, reset_rows) -> None:
         r = self._renderer
