@@ -235,15 +235,16 @@ class BatchSim:
         if not self._handed_out:
             return None
         old = (self.OBS, self.REW, self.TERM, self.TRUNC, self.INFO)
-        self._set_outputs(tuple(np.empty_like(a) if fresh else a.copy() for a in old))
+        new = np.empty_like if fresh else np.copy
+        self._set_outputs(*map(new, old))
         self._handed_out = False
         return old
 
-    def _set_outputs(self, arrays: tuple) -> None:
-        self.OBS, self.REW, self.TERM, self.TRUNC, self.INFO = arrays
-        self.io = self.io._replace(OBS=self.OBS, REW=self.REW, TERM=self.TERM,
-                                   TRUNC=self.TRUNC, INFO=self.INFO)
-        self._args = self._args._replace(io=self.io)
+    def _set_outputs(self, OBS, REW, TERM, TRUNC, INFO) -> None:
+        self.OBS, self.REW, self.TERM, self.TRUNC, self.INFO = OBS, REW, TERM, TRUNC, INFO
+        # positional construction: NamedTuple._replace costs ≈ 2 µs a call
+        self.io = K.StepIO(self._U, self.active, OBS, REW, TERM, TRUNC, INFO, *self._work)
+        self._args = K.EnvArgs(self._plant_args, self.consts, self.state, self.io)
 
     # -- episodes -----------------------------------------------------------------
     def reset_rows(self, rows, options: dict | None):
@@ -371,7 +372,7 @@ class BatchSim:
         code = self._auto_step() if self.auto_threads else self._step(*self._args)
         if code < 0:
             if handed is not None:  # nothing changed: the handed-out arrays are current
-                self._set_outputs(handed)
+                self._set_outputs(*handed)
                 self._handed_out = True
             s = self.spec
             raise ValueError(f"action must be finite (plant input in [-{s.u_max}, {s.u_max}]; "
