@@ -1,14 +1,10 @@
 """The committed default models are what their own identification command gives today.
 
 Each task's default model file (``fblin_gym/data/models``) stores its identification
-protocol and seed; identifying the task again with them must give the committed model.
-The thesis tasks' files were written by an earlier version of the subspace step (it kept
-r = 7 block rows where today's selection keeps 9 on the Duffing data), so they agree with a
-fresh fit to the identification's own accuracy, not to the bit: the matrices to 1e-6 of
-their scale (5e-8 measured; the feedthrough D, the least determined, to 1e-4: 6e-6 on the
-beam) and the validation errors to 1e-4 percentage points (1e-6 measured). Records name
-their model by its SHA-256, so replacing a file would orphan every record made with it.
-Thesis-size identifications take up to a minute each, so the test is slow.
+protocol and seed; identifying the task again with them must give the committed model, to
+the bit: its matrices, its validation errors and its selected subspace dimension. Records
+name their model by its SHA-256, so a model that changed would orphan every record made with
+it. Thesis-size identifications take up to a minute each, so the test is slow.
 """
 
 import json
@@ -51,10 +47,7 @@ def test_default_model_is_reidentified(env_id, path):
     for key in ("A", "B", "C", "D", "E"):
         a, b = np.asarray(fresh[key], dtype=float), np.asarray(committed[key], dtype=float)
         assert a.shape == b.shape, f"{path.name}: {key} shape"
-        scale = max(np.max(np.abs(b)), 1e-300)
-        # D, the feedthrough of a strictly proper plant, is the least determined parameter
-        rtol = 1e-4 if key == "D" else 1e-6
-        assert np.max(np.abs(a - b)) <= rtol * scale, f"{path.name}: {key} differs"
-    for key in ("err_bla_pct", "err_nl_pct"):
-        assert abs(fresh["fit"][key] - committed["fit"][key]) <= 1e-4, f"{path.name}: {key}"
+        assert np.array_equal(a, b), f"{path.name}: {key} differs"
+    for key in ("err_bla_pct", "err_nl_pct", "r", "cost_nl"):
+        assert fresh["fit"][key] == committed["fit"][key], f"{path.name}: {key}"
     assert fresh["fit"]["accepted"] and committed["fit"]["accepted"]
