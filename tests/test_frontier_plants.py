@@ -10,7 +10,8 @@ from scipy.integrate import solve_ivp
 
 import fblin_gym  # noqa: F401  (registers the tasks)
 from fblin_gym.envs import env_spec
-from fblin_gym.systems import zoh
+from fblin_gym.systems import BacklashPlant, duffing, play_operator, zoh
+from fblin_gym.systems.backlash import simulate_backlash
 from fblin_gym.systems.bouc_wen import BoucWenPlant, bouc_wen, simulate_bouc_wen
 from fblin_gym.systems.deadzone import simulate_dead_zone
 
@@ -230,3 +231,135 @@ def test_dead_zone_env_is_deterministic_and_observes_the_command():
     assert gym.make(DZ, width=0.1).unwrapped.task_spec.plant.width == 0.1
     with pytest.raises(ValueError, match="width"):
         gym.make(DZ, width=-1.0)
+
+
+BL = "fblin_gym/DuffingBacklash-v0"
+
+
+def _play_numpy(u, b, v=0.0):
+    """The play operator written out: the force moves only when the command pushes it."""
+    out = np.empty(len(u))
+    for k, uk in enumerate(u):
+        if uk - b > v:
+            v = uk - b
+        elif uk + b < v:
+            v = uk + b
+        out[k] = v
+    return out
+
+
+def test_play_operator_closed_form_properties():
+    b = 0.05
+    rng = np.random.default_rng(0)
+    u = np.cumsum(rng.normal(0.0, 0.02, 3000))
+    ua = play_operator(u, b)
+    assert np.array_equal(ua, _play_numpy(u, b))
+    assert np.all(ua >= u - b) and np.all(ua <= u + b)
+    # it moves only at the edge of the gap: where it changes, it is u − b or u + b
+    moved = np.flatnonzero(np.diff(ua) != 0) + 1
+    assert np.all((ua[moved] == u[moved] - b) | (ua[moved] == u[moved] + b))
+    # a rising ramp from rest: 0 until the command has crossed b, then u − b
+    ramp = np.linspace(0.0, 0.3, 301)
+    r = play_operator(ramp, b)
+    inside, past = ramp < b - 1e-9, ramp > b + 1e-9  # (the sample at the edge left out)
+    assert np.all(r[inside] == 0.0)
+    np.testing.assert_allclose(r[past], ramp[past] - b, rtol=0, atol=1e-15)
+    # a reversal by less than 2b transmits nothing; past 2b it follows u + b
+    down = 0.3 - np.linspace(0.0, 0.2, 201)
+    d = play_operator(down, b, u0=r[-1])
+    back = 0.3 - down
+    inside, past = back < 2 * b - 1e-9, back > 2 * b + 1e-9
+    assert np.all(d[inside] == r[-1])
+    np.testing.assert_allclose(d[past], down[past] + b, rtol=0, atol=1e-15)
+    # zero width transmits the command; rows are independent plants
+    assert np.array_equal(play_operator(u, 0.0), u)
+    two = play_operator(np.stack([u, -u]), b)
+    assert np.array_equal(two[1], _play_numpy(-u, b))
+    with pytest.raises(ValueError, match="width"):
+        play_operator(u, -0.1)
+
+
+def test_backlash_plant_matches_solve_ivp_on_the_played_input():
+    spec = env_spec(BL)
+    p = spec.plant
+    b = p.width
+    u = _task_input()
+    env = gym.make(BL, n_points=len(u) // spec.np_max).unwrapped
+    env.reset(seed=0)
+    steps = [env.step(np.array([x]))[4] for x in u]
+    y_env = np.array([i["y_true"] for i in steps])
+    assert [i["u"] for i in steps] == list(u)  # the agent sees its command
+    ua = _play_numpy(u, b)
+    # the force is the plant's last state; the kernel plays, then runs the Lur'e RK4:
+    # bitwise simulate() on the played input
+    assert env.state[-1] == ua[-1] and p.order == 3
+    assert np.array_equal(y_env[:-1], simulate_backlash(p, u, spec.dt,
+                                                        n_sub=spec.substeps())[1:])
+
+    def rhs(uk):
+        def f(_t, x):  # m ÿ + c ẏ + k y + kq y² + kc y³ = u_act (Table 3.1)
+            y, v = x
+            return [v, uk - 1.0 * v - 500.0 * y - 5e4 * y ** 2 - 1e8 * y ** 3]
+        return f
+
+    y_ref, _ = _ivp_zoh(rhs, ua, spec.dt, [0.0, 0.0])
+    scale = np.sqrt(np.mean(y_ref ** 2))
+    assert np.max(np.abs(y_env[:-1] - y_ref[1:])) <= 1e-7 * scale
+    # the backlash matters: the plant on the command itself is far off
+    y_free, _ = _ivp_zoh(rhs, u, spec.dt, [0.0, 0.0])
+    assert np.max(np.abs(y_free - y_ref)) > 0.1 * scale
+
+
+def test_backlash_width_against_the_task_input():
+    spec = env_spec(BL)
+    u = _task_input(4000)
+    b = spec.plant.width
+    assert b == 0.05 and spec.u_max == 1.0
+    assert np.std(u) == pytest.approx(0.12, rel=0.05)
+    # the force error u_act − u is ±b except while the gap is crossed (measured: 79 % of
+    # the samples at the edge), as large as the dead zone's of the same width (RMS 0.046 N
+    # against 0.045 N) ...
+    err = _play_numpy(u, b) - u
+    assert np.mean(np.abs(np.abs(err) - b) < 1e-12) > 0.7
+    dz = np.where(u > b, u - b, np.where(u < -b, u + b, 0.0)) - u
+    assert np.std(err) == pytest.approx(np.std(dz), rel=0.1)
+    # ... but not a function of the command: near u = 0 it is +b or −b by the direction
+    # the command came from (measured 33 % each)
+    near = np.abs(u) < 0.02
+    assert near.sum() > 200
+    assert np.mean(err[near] > 0.9 * b) > 0.25 and np.mean(err[near] < -0.9 * b) > 0.25
+
+
+def test_backlash_env_resets_its_force_and_rejects_bad_widths():
+    spec = env_spec(BL)
+    assert spec.track == "frontier" and spec.plant.exact_lure is False
+    assert spec.tags == {"frontier", "realistic", "duffing", "backlash"}
+    env = gym.make(BL, n_points=40).unwrapped
+    env.reset(seed=3)
+    u = np.repeat(env.task_signal, spec.np_max)
+    assert len(u) == 400
+    a = _meas(env, 3, u)
+    assert env.state[2] != 0.0
+    env.reset(seed=3)
+    assert np.array_equal(env.state, np.zeros(3))  # the force resets with the plant
+    assert np.array_equal(a, [env.step(np.array([x]))[4]["y_meas"] for x in u])
+    env.reset(seed=3)
+    info = env.step(np.array([0.04]))[4]
+    assert info["u"] == 0.04 and env.state[2] == 0.0  # inside the gap: no force
+    # a force given at the reset is the play's starting point
+    env.reset(seed=3, options={"x0": [0.0, 0.0, 0.02]})
+    env.step(np.array([0.04]))
+    assert env.state[2] == 0.02
+    # the target is the inner plant's linear part
+    Ad, Bd, C = spec.target()
+    Ad2, Bd2 = zoh(spec.plant.lure.A, spec.plant.lure.B, spec.dt)
+    np.testing.assert_allclose(Ad[:2, :2], Ad2, rtol=1e-12)
+    np.testing.assert_allclose(Bd[:2], Bd2, rtol=1e-12)
+    assert Bd[2] == 0.0 and C[2] == 0.0
+    assert gym.make(BL, width=0.1).unwrapped.task_spec.plant.width == 0.1
+    with pytest.raises(ValueError, match="width"):
+        gym.make(BL, width=-1.0)
+    with pytest.raises(ValueError, match="width"):
+        BacklashPlant(duffing(), -0.01)
+    with pytest.raises(TypeError, match="lure"):
+        BacklashPlant("duffing", 0.05)

@@ -15,6 +15,12 @@ hysteretic state is what the model class lacks).
 ``fblin_gym/DuffingDeadzone-v0``: the Duffing-v0 task behind a 0.05 N actuator dead zone
 (:mod:`fblin_gym.systems.deadzone`), with the same ±1 N actuator.
 
+``fblin_gym/DuffingBacklash-v0``: the Duffing-v0 task behind an actuator whose transmission
+has 0.05 N of backlash (a play of half-width b = 0.05 N, :mod:`fblin_gym.systems.backlash`),
+with the same ±1 N actuator.  The transmitted force is the plant's third state (its kernel
+``step_backlash`` applies the play once per held agent sample); identification: Duffing-v0's
+protocols with model order 2 and basis ``[y², y³]``.
+
 ``fblin_gym/BeamDelay-v0``: the Beam-v0 task on a beam with a third mode (46.4 Hz, ζ = 1.554 %,
 r = 0.3 m/(V s²): the first flexible mode of the lateral plane, seen through an 11°
 misalignment of the collocated pair) whose commands reach the actuator one agent sample
@@ -36,6 +42,7 @@ import inspect
 import numpy as np
 from numba import njit
 
+from ..systems.backlash import BacklashPlant, backlash_duffing, backlash_rk4, play
 from ..systems.beam import beam_fast_soa
 from ..systems.bouc_wen import BoucWenPlant, bouc_wen, bouc_wen_rk4, rk4_bouc_wen_soa
 from ..systems.deadzone import DeadZonePlant, dead_zone, dead_zone_duffing, dead_zone_rk4
@@ -60,11 +67,11 @@ from .beam import BEAM
 from .duffing import DUFFING
 from .layout import IT_I, IT_K, IT_K_OUTER, IT_NCLIP, IT_NOISE, IT_T, ST_U_PREV, ST_Y_FB, ST_Y_MEAS
 
-__all__ = ["ACTUATOR_BOUND", "BEAM_DELAY", "BEAM_DELAY_FAMILY", "BOUC_WEN_FAMILY",
-           "DEAD_ZONE_FAMILY", "DUFFING_DEADZONE", "DUFFING_HYSTERETIC",
-           "FRONTIER_PLANT_SPECS", "beam_delay_kernel", "bouc_wen_kernel",
-           "dead_zone_kernel", "step_beam_delay",
-           "step_bouc_wen", "step_dead_zone"]
+__all__ = ["ACTUATOR_BOUND", "BACKLASH_FAMILY", "BEAM_DELAY", "BEAM_DELAY_FAMILY",
+           "BOUC_WEN_FAMILY", "DEAD_ZONE_FAMILY", "DUFFING_BACKLASH", "DUFFING_DEADZONE",
+           "DUFFING_HYSTERETIC", "FRONTIER_PLANT_SPECS", "backlash_kernel",
+           "beam_delay_kernel", "bouc_wen_kernel", "dead_zone_kernel", "step_backlash",
+           "step_beam_delay", "step_bouc_wen", "step_dead_zone"]
 
 
 @njit(cache=True)
@@ -206,6 +213,86 @@ def dead_zone_kernel(spec):
 register_plant_kernel(DeadZonePlant, dead_zone_kernel)
 
 
+@njit(cache=True)
+def step_backlash(plant, consts, state, io):
+    """One agent sample of a batch of Lur'e plants behind an actuator with backlash.
+
+    Same calling convention, bundles and return code as
+    :func:`fblin_gym.envs._kernels.step_lure` with a
+    :class:`~fblin_gym.systems.backlash.BacklashRK4` plant: the clipped command (observed
+    as ``u_prev``, reported as ``info["u"]``) passes the play
+    (:func:`~fblin_gym.systems.backlash.play`) from the transmitted force in row
+    ``n_inner`` of ``XS``, the inner plant (rows ``0 … n_inner − 1``) is integrated with
+    :func:`~fblin_gym.systems.rk4_hold_soa` on that force held over the sample, and the
+    force is stored back (a row whose step is not finite keeps its previous state).
+    """
+    inner, width, n = plant
+    Cp, Dp = inner.C, inner.D
+    Ad, Bd, Cr, np_max, u_max, y_max, y_scale, noise_std, ideal = consts
+    XS, XR, ST, IT, V, YR, NB = state
+    U, active, OBS, REW, TERM, TRUNC, INFO, UE, _, FIN = io
+    if not clip_inputs(U, u_max, UE, INFO):
+        return -1
+    nb = XS.shape[1]
+    UA = np.empty(nb)
+    for b in range(nb):
+        UA[b] = play(UE[b], width, XS[n, b])
+    rk4_hold_soa(inner, XS[:n], UA, 0, nb, active, FIN)
+    tmp = np.empty(XR.shape[1])
+    inv_scale = 1.0 / y_scale
+    # the bookkeeping of envs/_kernels.py::step_lure_kernel, kept in step with it: a
+    # shared njit function (inline or not) made step_lure 3x slower at 1000 envs (measured)
+    for b in range(nb):
+        if not active[b]:
+            continue
+        if FIN[b]:
+            XS[n, b] = UA[b]
+        u = UE[b]
+        if INFO[I_CLIP, b] > 0.0:
+            IT[b, IT_NCLIP] += 1
+        y = Dp * XS[n, b]
+        for a in range(n):
+            y += Cp[a] * XS[a, b]
+        t = IT[b, IT_T]
+        i = IT[b, IT_I]
+        k = IT[b, IT_K_OUTER]
+        v = V[k, b] if k < IT[b, IT_K] else 0.0
+        y_ref = YR[b, i]
+        e = (y - y_ref) * inv_scale
+        t += 1
+        IT[b, IT_T] = t
+        i = tick(IT, b, i, k, np_max)
+        if i == 0:
+            k_new = k + 1
+            v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+            preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
+        ym = y + noise_std * NB[IT[b, IT_NOISE], b]
+        IT[b, IT_NOISE] += 1
+        ST[b, ST_U_PREV] = u
+        ST[b, ST_Y_MEAS] = ym
+        ST[b, ST_Y_FB] = ym
+        unsafe = (not FIN[b]) or abs(y) > y_max
+        TERM[b] = unsafe
+        TRUNC[b] = t >= IT[b, IT_K] * np_max
+        REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
+        INFO[I_YTRUE, b] = y
+        INFO[I_YMEAS, b] = ym
+        INFO[I_YREF, b] = y_ref
+        INFO[I_V, b] = v
+        INFO[I_U, b] = u
+        obs_row(b, state, np_max, ideal, OBS)
+    return status_code(IT, NB, 1, TERM, TRUNC)
+
+
+def backlash_kernel(spec):
+    """``(step_backlash, BacklashRK4, 1, step_backlash)`` for a :class:`BacklashPlant`."""
+    return (step_backlash, backlash_rk4(spec.plant, spec.dt, spec.substeps()), 1,
+            step_backlash)
+
+
+register_plant_kernel(BacklashPlant, backlash_kernel)
+
+
 # A compiled kernel: its loop nest stays whole (numba; complexity rule is for Python).
 @njit(cache=True)
 def step_beam_delay(plant, consts, state, io):  # noqa: C901
@@ -317,11 +404,11 @@ def beam_delay_kernel(spec):
 register_plant_kernel(InputDelayPlant, beam_delay_kernel)
 
 ACTUATOR_BOUND = 1.0
-"""Action bound of both tasks [N]: an actuator sized for the task, 2.5 times the open
-loop's peak force (0.4 N) instead of Duffing-v0's ±20 N.  With ±20 N an offset-free MPC
-(``mpc-ukf-robust`` estimating an input disturbance) absorbed the hysteretic force and the
-dead zone up to the noise floor, at 8–18 times the open loop's input effort (docs/protocol.md,
-"Frontier tasks")."""
+"""Action bound of the Duffing tasks of this module [N]: an actuator sized for the task,
+2.5 times the open loop's peak force (0.4 N) instead of Duffing-v0's ±20 N.  With ±20 N an
+offset-free MPC (``mpc-ukf-robust`` estimating an input disturbance) absorbed the hysteretic
+force and the dead zone up to the noise floor, at 8–18 times the open loop's input effort
+(docs/protocol.md, "Frontier tasks")."""
 
 BOUC_WEN_FAMILY = PlantFamily("duffing-bouc-wen", bouc_wen, {
     "m": 1.0, "c": 1.0, "k": 500.0, "kq": 5e4, "kc": 1e8, "alpha": 0.5, "A_bw": 1.0,
@@ -347,6 +434,18 @@ DUFFING_DEADZONE = DUFFING.replace(
     description="Duffing oscillator behind a 0.05 N actuator dead zone, noisy displacement only, "
                 "1 N actuator")
 
+BACKLASH_FAMILY = PlantFamily("duffing-backlash", backlash_duffing, {
+    "m": 1.0, "c": 1.0, "k": 500.0, "kq": 5e4, "kc": 1e8, "width": 0.05})
+
+DUFFING_BACKLASH = DUFFING.replace(
+    plant=None, family=BACKLASH_FAMILY, plant_params={},
+    env_id="fblin_gym/DuffingBacklash-v0",
+    ident={k: p.replace(order=2, basis=DUFFING.model_basis()) for k, p in DUFFING.ident.items()},
+    default_model="data/models/duffing_backlash_pnlss.json", reference={}, track="frontier",
+    u_max=ACTUATOR_BOUND, tags={"frontier", "realistic", "duffing", "backlash"},
+    description="Duffing oscillator behind an actuator with 0.05 N of backlash (play), noisy "
+                "displacement only, 1 N actuator")
+
 BEAM_DELAY_FAMILY = PlantFamily(
     "beam-delay", beam_delay,
     {k: p.default for k, p in inspect.signature(beam_delay).parameters.items()
@@ -364,5 +463,5 @@ BEAM_DELAY = BEAM.replace(
     description="Beam-v0 with a third (lateral) bending mode at 46.4 Hz and its commands "
                 "one agent sample late, noisy displacement only")
 
-FRONTIER_PLANT_SPECS = (DUFFING_HYSTERETIC, DUFFING_DEADZONE, BEAM_DELAY)
+FRONTIER_PLANT_SPECS = (DUFFING_HYSTERETIC, DUFFING_DEADZONE, DUFFING_BACKLASH, BEAM_DELAY)
 """The tasks of this module, in registration order."""

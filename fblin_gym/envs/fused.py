@@ -16,8 +16,9 @@ needs a refill (every 4096 samples), or an episode ended.
 
 The loops differ only in the environment kernel they call: the nominal Lur'e and beam
 kernels, their per-row variants of a perturbed task (a plant drawn per row), the beam
-with delayed commands (``BeamDelay-v0``), and the Duffing plants on a Bouc–Wen spring and
-behind a dead zone (``DuffingHysteretic-v0``, ``DuffingDeadzone-v0``).  Numba
+with delayed commands (``BeamDelay-v0``), and the Duffing plants on a Bouc–Wen spring,
+behind a dead zone and behind a backlash (``DuffingHysteretic-v0``, ``DuffingDeadzone-v0``,
+``DuffingBacklash-v0``).  Numba
 compiles a call to a global function statically; passing the kernel as an argument, or
 closing over it, would recompile the loop in every process (a closure over a dispatcher is
 not cached on disk).  What they share, the agent's step and the recording of a sample, is
@@ -34,12 +35,12 @@ from numba import njit
 from ..control.closed_loop import closed_loop_kernel
 from . import _kernels as K
 from .beam import step_beam, step_beam_rows
-from .frontier_plants import step_beam_delay, step_bouc_wen, step_dead_zone
+from .frontier_plants import step_backlash, step_beam_delay, step_bouc_wen, step_dead_zone
 from .layout import OBS_I, OBS_PREVIEW, OBS_U_PREV, OBS_Y_MEAS
 
 __all__ = ["STOP_AGENT", "STOP_DONE", "STOP_END", "STOP_INPUT", "STOP_REFILL", "Record",
-           "run_beam", "run_beam_delay", "run_beam_rows", "run_bouc_wen", "run_dead_zone",
-           "run_lure", "run_lure_rows", "supports"]
+           "run_backlash", "run_beam", "run_beam_delay", "run_beam_rows", "run_bouc_wen",
+           "run_dead_zone", "run_lure", "run_lure_rows", "supports"]
 
 STOP_END, STOP_REFILL, STOP_DONE, STOP_INPUT, STOP_AGENT = 0, 1, 2, -1, -2
 """Why a loop returned: end reached, noise refill needed, an episode ended, a non-finite
@@ -205,6 +206,20 @@ def run_dead_zone(t0, t_end, use_ukf, agent_state, env, rec):
 
 
 @njit(cache=True)
+def run_backlash(t0, t_end, use_ukf, agent_state, env, rec):
+    """:func:`run_lure` for a plant behind a backlash (the loop around ``step_backlash``)."""
+    work = _work(env)
+    for t in range(t0, t_end):
+        if not _agent_step(t, use_ukf, agent_state, work, env, rec.YFILT):
+            return t, STOP_AGENT
+        code = step_backlash(env.plant, env.consts, env.state, env.io)
+        nxt, why = _record(t, code, env.io, rec)
+        if why != _GO:
+            return nxt, why
+    return t_end, STOP_END
+
+
+@njit(cache=True)
 def run_lure_rows(t0, t_end, use_ukf, agent_state, env, rec):
     """:func:`run_lure` for a perturbed Lur'e task (the loop around ``step_lure_rows``)."""
     work = _work(env)
@@ -240,5 +255,6 @@ def supports(sim) -> object | None:
 
 _LOOPS = {K.step_lure: run_lure, step_beam: run_beam, K.step_lure_rows: run_lure_rows,
           step_beam_rows: run_beam_rows, step_beam_delay: run_beam_delay,
-          step_bouc_wen: run_bouc_wen, step_dead_zone: run_dead_zone}
+          step_bouc_wen: run_bouc_wen, step_dead_zone: run_dead_zone,
+          step_backlash: run_backlash}
 """The compiled loop of each environment kernel (a user plant's kernel runs in Python)."""

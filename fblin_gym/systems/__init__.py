@@ -1,5 +1,6 @@
 """Plant definitions, discretisation and simulation kernels (pure numerics)."""
 
+from .backlash import BacklashPlant, backlash_duffing, play_operator
 from .beam import BEAM_MODES, BeamPlant, beam, beam_fast_soa, modal_state_space, simulate_beam
 from .discretise import zoh, zoh_input_matrix
 from .lure import LureSystem, duffing, linear_natural_frequency
@@ -16,9 +17,11 @@ from .simulate import (
 
 __all__ = [
     "BEAM_MODES",
+    "BacklashPlant",
     "BeamPlant",
     "LureSystem",
     "Plant",
+    "backlash_duffing",
     "beam",
     "beam_fast_soa",
     "check_plant",
@@ -26,6 +29,7 @@ __all__ = [
     "linear_natural_frequency",
     "modal_state_space",
     "plant_arrays",
+    "play_operator",
     "rk4_hold",
     "rk4_hold_batch",
     "rk4_hold_soa",
