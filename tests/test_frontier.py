@@ -20,7 +20,8 @@ FRONTIER = {"fblin_gym/DuffingStrong-v0", "fblin_gym/DuffingWide-v0",
             "fblin_gym/DuffingLowNoise-v0", "fblin_gym/BeamWide-v0", "fblin_gym/BeamDelay-v0"}
 """Frontier tasks with leaderboard entries: variants of the thesis plants and the delayed
 three-mode beam (tests/test_beam_delay.py)."""
-FRONTIER_PLANTS = {"fblin_gym/DuffingHysteretic-v0", "fblin_gym/DuffingDeadzone-v0"}
+FRONTIER_PLANTS = {"fblin_gym/DuffingHysteretic-v0", "fblin_gym/DuffingDeadzone-v0",
+                   "fblin_gym/DuffingBacklash-v0"}
 """Frontier tasks on plants outside the model class (plants: tests/test_frontier_plants.py)."""
 
 

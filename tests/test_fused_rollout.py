@@ -1,7 +1,8 @@
 """A compiled closed-loop rollout (agent and environment in one numba loop) records exactly
 what the Python loop of ``predict`` and ``step`` calls records, on nominal and perturbed
 tasks (a plant drawn per row) of both plant families, on the beam with delayed
-commands, and on the Duffing plants on a Bouc–Wen spring and behind a dead zone."""
+commands, and on the Duffing plants on a Bouc–Wen spring, behind a dead zone and behind a
+backlash (whose transmitted force is a plant state the two loops must carry alike)."""
 
 import numpy as np
 import pytest
@@ -28,7 +29,7 @@ def _rollout(env_id, agent_name, use_fused, n=3, opts=None):
     ("fblin_gym/Duffing-v0", 500), ("fblin_gym/DuffingPerturbed-v0", 500),
     ("fblin_gym/Beam-v0", 900), ("fblin_gym/BeamPerturbed-v0", 900),
     ("fblin_gym/BeamDelay-v0", 900), ("fblin_gym/DuffingHysteretic-v0", 500),
-    ("fblin_gym/DuffingDeadzone-v0", 500)])
+    ("fblin_gym/DuffingDeadzone-v0", 500), ("fblin_gym/DuffingBacklash-v0", 500)])
 def test_fused_rollout_records_what_the_python_loop_records(env_id, n_points):
     opts = {"task": "multisine", "n_periods": 1, "n_points": n_points}
     fused = _rollout(env_id, "mpc-ukf", True, opts=opts)
