@@ -118,7 +118,12 @@ def _thesis_rows():
 _NO_ROOM = {"fblin_gym/DuffingDeadzone-v0": "its best ranked entry (mpc-ukf-robust with an "
             "input-disturbance walk) lies 8.8 dB above its noise floor; a wider dead zone or a "
             "tighter bound breaks the clipping or deviation rule before it opens 10 dB of room "
-            "(docs/protocol.md, 'The dead-zone task has no room')"}
+            "(docs/protocol.md, 'The dead-zone task has no room')",
+            "fblin_gym/DuffingBacklash-v0": "its best ranked entry (nmpc) lies 2.5 dB above its "
+            "noise floor: the model-based loops through the play move in a way not periodic with "
+            "the excitation, which lifts their noise by 24-43 dB; narrower plays "
+            "(0.02 and 0.01 N) leave the best entry within 0.5 dB of its noise floor "
+            "(docs/protocol.md, 'The backlash task has no room')"}
 """Frontier tasks that fail the room rule (strict: the test fails once they pass)."""
 
 
