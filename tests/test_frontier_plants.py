@@ -222,9 +222,12 @@ def test_dead_zone_env_is_deterministic_and_observes_the_command():
     spec = env_spec(DZ)
     assert spec.track == "frontier" and spec.plant.exact_lure is False
     env = gym.make(DZ, n_points=40).unwrapped
+    env.reset(seed=3)  # the task signal exists after a reset
     u = np.repeat(env.task_signal, spec.np_max) * 0.3  # mostly inside the dead zone
+    assert len(u) > 0 and np.any(np.abs(u) > spec.plant.width)  # some force gets through
     a = _meas(env, 3, u)
     assert np.array_equal(a, _meas(env, 3, u))
+    assert not np.array_equal(a, _meas(env, 4, u))  # another seed, other noise
     env.reset(seed=3)
     info = env.step(np.array([0.04]))[4]
     assert info["u"] == 0.04 and info["y_true"] == 0.0  # commanded, not actuated
