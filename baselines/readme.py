@@ -80,8 +80,10 @@ def _identification_rows(root: Path) -> list[str]:
         model = read_json(root / path)
         rep = model["meta"]["report"]
         err, th = rep["validation_error_pct"], rep["thesis_validation_error_pct"]
-        extra = ("" if err.get("table_b1") is None else
-                 f" (the thesis' Table B.1 model on the same data: {err['table_b1']:.1f} %)")
+        # the thesis' own model on the same data (report["reference_model"] names it)
+        ref = err.get("reference_model")
+        extra = ("" if ref is None or rep.get("reference_model") != "table_b1" else
+                 f" (the thesis' Table B.1 model on the same data: {ref:.1f} %)")
         rows.append(f"| {plant}: identification, validation error BLA → PNLSS (thesis "
                     f"{'3.2.1' if plant == 'Duffing' else '4.1'}) | {th['bla']} % → "
                     f"{th['pnlss']} % | {err['bla']:.1f} % → {err['pnlss']:.2f} %{extra} | "
