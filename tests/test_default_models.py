@@ -8,15 +8,16 @@ it. Thesis-size identifications take up to a minute each, so the test is slow.
 """
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fblin_gym import env_spec
-from fblin_gym.benchmark.identification import identify_task
 from fblin_gym.envs import benchmark_ids
-from fblin_gym.ident.io import load_model, model_to_dict
 
 
 def _tasks_with_committed_models():
@@ -34,16 +35,33 @@ def _tasks_with_committed_models():
     return out
 
 
+def _run_its_command(committed: dict, out: Path) -> dict:
+    """The model file's own ``fblin-gym identify`` command, run in a fresh process into ``out``.
+
+    A fresh process, as the command was run: in a process that has already identified another
+    task, the same call can differ in the last bits (Beam-v0 after Duffing-v0, 1e-8 of the
+    matrices' scale, measured).
+    """
+    cmd = list(committed["meta"]["data"]["provenance"]["command"])
+    assert Path(cmd[0]).name == "fblin-gym" and cmd[1] == "identify", cmd
+    args = cmd[2:]
+    args[args.index("--out") + 1] = str(out)
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    subprocess.run([sys.executable, "-m", "fblin_gym.cli", "identify", *args, "--force",
+                    "--no-plots", "--no-progress"], cwd=root, env=env, check=True,
+                   stdin=subprocess.DEVNULL, capture_output=True)
+    return json.loads(out.read_text())
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(("env_id", "path"), _tasks_with_committed_models())
-def test_default_model_is_reidentified(env_id, path):
+def test_default_model_is_reidentified(env_id, path, tmp_path):
     committed = json.loads(path.read_text())
-    data = committed["meta"]["data"]
-    model, _, _ = identify_task(env_spec(env_id), quick=data["protocol"]["name"] == "quick",
-                                seed=data["seed"], progress=False)
-    fresh = model_to_dict(model)
+    fresh = _run_its_command(committed, tmp_path / path.name)
+    assert fresh["meta"]["data"]["env_id"] == env_id
     assert fresh["order"] == committed["order"] and fresh["dt"] == committed["dt"]
-    assert model.basis.labels == load_model(path).basis.labels
+    assert fresh.get("exponents") == committed.get("exponents")
     for key in ("A", "B", "C", "D", "E"):
         a, b = np.asarray(fresh[key], dtype=float), np.asarray(committed[key], dtype=float)
         assert a.shape == b.shape, f"{path.name}: {key} shape"
