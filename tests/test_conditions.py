@@ -194,7 +194,9 @@ def test_the_summary_never_prints_a_clamped_zero(records):
     text = format_record(fused)
     assert "0.00 µs" not in text and "below resolution" in text
     timed = records["Duffing-v0__mpc-ukf.json"]
-    assert "0.19 µs per plant-step (compiled with the environment" in format_record(timed)
+    us = timed["metrics"]["agent_us_per_step"]
+    assert us > 0.0
+    assert f"{us:.2f} µs per plant-step (compiled with the environment" in format_record(timed)
     text = format_record(records["Duffing-v0__fl-physics.json"])
     assert "1.51 µs per plant-step (predict calls)" in text
     old = json.loads(json.dumps(records["Duffing-v0__fl-physics.json"]))

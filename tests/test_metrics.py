@@ -114,8 +114,12 @@ def test_committed_robustness_record_summary_is_the_registry_worst_case():
     rec = json.loads((REPO / "leaderboards/results/DuffingPerturbed-v0__mpc-ukf.json")
                      .read_text())
     ms = reg.view("robustness")
+    from fblin_gym.benchmark.score import SCORE_KEYS
+
+    # the noise-normalised score and its spread (the worst plant's: tests/test_score.py)
+    scores = {k for keys in SCORE_KEYS.values() for k in keys}
     assert [m.key for m in ms if m.path.startswith("summary.scoring.")] == \
-        [k for k in rec["summary"]["scoring"] if k != "band"]
+        [k for k in rec["summary"]["scoring"] if k != "band" and k not in scores]
     for m in ms:
         vals = [plant_value(p, m) for p in rec["plants"]]
         top = max(vals) if m.worse == "higher" else min(vals)

@@ -149,10 +149,17 @@ def test_robustness_scores_per_plant_and_worst_case():
     assert s["score"] == pytest.approx(min(by_hand))
     assert s["worst_plant"] == rec["plants"][int(np.argmin(by_hand))]["name"]
     assert sc.record_scores(ref, reference=ref)["score"] == pytest.approx(0.0, abs=1e-12)
+    # a record without its own per-plant open-loop blocks is scored against the reference,
+    # which must hold the same plants with the same open-loop D_tot
+    bare = copy.deepcopy(rec)
+    for p in bare["plants"]:
+        p.pop("open_loop", None)
+    assert [p["score"] for p in sc.record_scores(bare, reference=ref)["plants"]] == \
+        pytest.approx(by_hand, rel=1e-9)
     bad = copy.deepcopy(ref)
     bad["plants"][0]["scoring"]["d_tot"] += 1.0
     with pytest.raises(ValueError, match="open-loop D_tot"):
-        sc.record_scores(rec, reference=bad)
+        sc.record_scores(bare, reference=bad)
 
 
 # -- pages: shared ranks, worst seed, suite ----------------------------------------------
