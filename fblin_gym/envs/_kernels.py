@@ -405,15 +405,7 @@ def status_code(IT, NB, noise_per_step, TERM, TRUNC):
     Computed in the kernel so that the Python shell needs no ``.any()`` reductions
     (two of them cost ≈ 3 µs of a 10-env step, measured).
     """
-    code = 0
-    for b in range(IT.shape[0]):
-        if IT[b, IT_NOISE] > NB.shape[0] - noise_per_step:
-            code = CODE_REFILL
-            break
-    for b in range(TERM.shape[0]):
-        if TERM[b] or TRUNC[b]:
-            return code + CODE_DONE
-    return code
+    return block_status(IT, NB, noise_per_step, TERM, TRUNC, 0, TERM.shape[0])
 
 
 # The generic kernel (any plant order).
