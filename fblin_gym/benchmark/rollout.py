@@ -147,8 +147,8 @@ def rollout(agent, env, n_envs: int | None = None, seed: int = 0,
     obs, _ = venv.reset(seed=seed, options=options)
     sim = base.sim
     y0 = obs[:, spec.observation_layout["y_meas"].start].copy()
-    T = int(sim.IT[:, IT_K].max()) * spec.np_max
-    if np.any(sim.IT[:, IT_K] * spec.np_max != T):
+    T = int(sim.IT[IT_K].max()) * spec.np_max
+    if np.any(sim.IT[IT_K] * spec.np_max != T):
         raise ValueError("rollout needs tasks of equal length in every sub-environment")
     # time-major while recording (contiguous row writes), transposed at the end
     # the kernel's info block (INFO_KEYS × n_envs) is copied once per step
@@ -203,7 +203,7 @@ def rollout(agent, env, n_envs: int | None = None, seed: int = 0,
     finally:
         if bar is not None:
             bar.close()
-    n_clipped = sim.IT[:, IT_NCLIP].copy()
+    n_clipped = sim.IT[IT_NCLIP].copy()
     rec = {k: np.ascontiguousarray(block[:T, INFO_KEYS.index(k)].T) for k in RECORD_KEYS}
     reward = np.ascontiguousarray(reward[:T].T)
     extra = {k: np.ascontiguousarray(a[:T].T) for k, a in extra.items()}

@@ -96,7 +96,7 @@ class EnvState(NamedTuple):
     ST: np.ndarray
     """float64 (B, N_ST): sensor values, columns ``ST_*`` (:mod:`~fblin_gym.envs.layout`)."""
     IT: np.ndarray
-    """int64 (B, N_IT): counters, columns ``IT_*`` (:mod:`~fblin_gym.envs.layout`)."""
+    """int64 (N_IT, B): counters, rows ``IT_*`` (:mod:`~fblin_gym.envs.layout`)."""
     V: np.ndarray
     """float64 (K_max, B): outer-rate task samples (time-major)."""
     YR: np.ndarray
@@ -171,8 +171,8 @@ def tick(IT, b, i, k, np_max):
     i += 1
     if i == np_max:
         i = 0
-        IT[b, IT_K_OUTER] = k + 1
-    IT[b, IT_I] = i
+        IT[IT_K_OUTER, b] = k + 1
+    IT[IT_I, b] = i
     return i
 
 
@@ -180,9 +180,9 @@ def tick(IT, b, i, k, np_max):
 def obs_row(b, state, np_max, ideal, OBS):
     """Write the observation of row ``b`` (layout: :mod:`fblin_gym.envs.layout`)."""
     XS, ST, IT, V, YR = state.XS, state.ST, state.IT, state.V, state.YR
-    K = IT[b, IT_K]
-    i = IT[b, IT_I]
-    k = IT[b, IT_K_OUTER]
+    K = IT[IT_K, b]
+    i = IT[IT_I, b]
+    k = IT[IT_K_OUTER, b]
     OBS[b, OBS_Y_MEAS] = ST[b, ST_Y_MEAS]
     OBS[b, OBS_U_PREV] = ST[b, ST_U_PREV]
     OBS[b, OBS_V] = V[k, b] if k < K else 0.0
@@ -205,7 +205,7 @@ def write_obs(state, consts, OBS):
 
 @njit(cache=True)
 def reset_rows(rows, state, consts, Cp):
-    """Initialise ``rows`` after their XS columns, V, NB and ``IT[:, IT_K]`` were set.
+    """Initialise ``rows`` after their XS columns, V, NB and ``IT[IT_K]`` were set.
 
     ``Cp`` (n,) is the plant's output vector.
     """
@@ -213,21 +213,21 @@ def reset_rows(rows, state, consts, Cp):
     Ad, Bd, Cr, noise_std = consts.Ad, consts.Bd, consts.Cr, consts.noise_std
     for r in range(rows.shape[0]):
         b = rows[r]
-        IT[b, IT_T] = 0
-        IT[b, IT_NCLIP] = 0
-        IT[b, IT_I] = 0
-        IT[b, IT_K_OUTER] = 0
+        IT[IT_T, b] = 0
+        IT[IT_NCLIP, b] = 0
+        IT[IT_I, b] = 0
+        IT[IT_K_OUTER, b] = 0
         ST[b, ST_U_PREV] = 0.0
         y = 0.0
         for a in range(XS.shape[0]):
             y += Cp[a] * XS[a, b]
         ym = y + noise_std * NB[0, b]
-        IT[b, IT_NOISE] = 1
+        IT[IT_NOISE, b] = 1
         ST[b, ST_Y_MEAS] = ym
         ST[b, ST_Y_FB] = ym
         for a in range(XR.shape[1]):
             XR[b, a] = 0.0
-        v0 = V[0, b] if IT[b, IT_K] > 0 else 0.0
+        v0 = V[0, b] if IT[IT_K, b] > 0 else 0.0
         preview(Ad, Bd, Cr, XR[b], YR[b], v0)
 
 
@@ -333,32 +333,32 @@ def step_lure_kernel(exps2=None, user_rk4=None, parallel=False):
                     continue
                 u = UE[b]
                 if INFO[I_CLIP, b] > 0.0:
-                    IT[b, IT_NCLIP] += 1
+                    IT[IT_NCLIP, b] += 1
                 finite = FIN[b]
                 y = Dp * u
                 for a in range(n):
                     y += Cp[a] * XS[a, b]
-                t = IT[b, IT_T]
-                i = IT[b, IT_I]
-                k = IT[b, IT_K_OUTER]
-                v = V[k, b] if k < IT[b, IT_K] else 0.0
+                t = IT[IT_T, b]
+                i = IT[IT_I, b]
+                k = IT[IT_K_OUTER, b]
+                v = V[k, b] if k < IT[IT_K, b] else 0.0
                 y_ref = YR[b, i]
                 e = (y - y_ref) * inv_scale
                 t += 1
-                IT[b, IT_T] = t
+                IT[IT_T, b] = t
                 i = tick(IT, b, i, k, np_max)
                 if i == 0:
                     k_new = k + 1
-                    v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+                    v_new = V[k_new, b] if k_new < IT[IT_K, b] else 0.0
                     preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
-                ym = y + noise_std * NB[IT[b, IT_NOISE], b]
-                IT[b, IT_NOISE] += 1
+                ym = y + noise_std * NB[IT[IT_NOISE, b], b]
+                IT[IT_NOISE, b] += 1
                 ST[b, ST_U_PREV] = u
                 ST[b, ST_Y_MEAS] = ym
                 ST[b, ST_Y_FB] = ym
                 unsafe = (not finite) or abs(y) > y_max
                 TERM[b] = unsafe
-                TRUNC[b] = t >= IT[b, IT_K] * np_max
+                TRUNC[b] = t >= IT[IT_K, b] * np_max
                 # An unsafe sample is charged as an error of 2·y_max: finite and worse than
                 # any in-range sample.
                 REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
@@ -382,7 +382,7 @@ def block_status(IT, NB, noise_per_step, TERM, TRUNC, lo, hi):
     code = 0
     last = NB.shape[0] - noise_per_step
     for b in range(lo, hi):
-        if IT[b, IT_NOISE] > last:
+        if IT[IT_NOISE, b] > last:
             code |= CODE_REFILL
         if TERM[b] or TRUNC[b]:
             code |= CODE_DONE
@@ -542,21 +542,21 @@ def reset_rows_per_row(rows, state, consts, PC):
     RA, RB, RC, noise_std = consts.Ad, consts.Bd, consts.Cr, consts.noise_std
     for r in range(rows.shape[0]):
         b = rows[r]
-        IT[b, IT_T] = 0
-        IT[b, IT_NCLIP] = 0
-        IT[b, IT_I] = 0
-        IT[b, IT_K_OUTER] = 0
+        IT[IT_T, b] = 0
+        IT[IT_NCLIP, b] = 0
+        IT[IT_I, b] = 0
+        IT[IT_K_OUTER, b] = 0
         ST[b, ST_U_PREV] = 0.0
         y = 0.0
         for a in range(XS.shape[0]):
             y += PC[b, a] * XS[a, b]
         ym = y + noise_std * NB[0, b]
-        IT[b, IT_NOISE] = 1
+        IT[IT_NOISE, b] = 1
         ST[b, ST_Y_MEAS] = ym
         ST[b, ST_Y_FB] = ym
         for a in range(XR.shape[1]):
             XR[b, a] = 0.0
-        v0 = V[0, b] if IT[b, IT_K] > 0 else 0.0
+        v0 = V[0, b] if IT[IT_K, b] > 0 else 0.0
         _preview_row(RA, RB, RC, b, XR[b], YR[b], v0)
 
 
@@ -582,28 +582,28 @@ def bookkeep_rows(Y, YM, YFB, noise_inc, consts, state, io):
             continue
         u = UE[b]
         if INFO[I_CLIP, b] > 0.0:
-            IT[b, IT_NCLIP] += 1
+            IT[IT_NCLIP, b] += 1
         y = Y[b]
-        t = IT[b, IT_T]
-        i = IT[b, IT_I]
-        k = IT[b, IT_K_OUTER]
-        v = V[k, b] if k < IT[b, IT_K] else 0.0
+        t = IT[IT_T, b]
+        i = IT[IT_I, b]
+        k = IT[IT_K_OUTER, b]
+        v = V[k, b] if k < IT[IT_K, b] else 0.0
         y_ref = YR[b, i]
         e = (y - y_ref) * inv_scale
         t += 1
-        IT[b, IT_T] = t
+        IT[IT_T, b] = t
         i = tick(IT, b, i, k, np_max)
         if i == 0:
             k_new = k + 1
-            v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+            v_new = V[k_new, b] if k_new < IT[IT_K, b] else 0.0
             _preview_row(RA, RB, RC, b, XR[b], YR[b], v_new)
-        IT[b, IT_NOISE] += noise_inc
+        IT[IT_NOISE, b] += noise_inc
         ST[b, ST_U_PREV] = u
         ST[b, ST_Y_MEAS] = YM[b]
         ST[b, ST_Y_FB] = YFB[b]
         unsafe = (not FIN[b]) or abs(y) > y_max
         TERM[b] = unsafe
-        TRUNC[b] = t >= IT[b, IT_K] * np_max
+        TRUNC[b] = t >= IT[IT_K, b] * np_max
         REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
         INFO[I_YTRUE, b] = y
         INFO[I_YMEAS, b] = YM[b]
@@ -664,7 +664,7 @@ def step_lure_rows(plant, consts, state, io):
         for a in range(n):
             y += PC[b, a] * XS[a, b]
         Y[b] = y
-        YM[b] = y + noise_std * NB[IT[b, IT_NOISE], b]
+        YM[b] = y + noise_std * NB[IT[IT_NOISE, b], b]
     return bookkeep_rows(Y, YM, YM, 1, consts, state, io)
 
 

@@ -120,7 +120,7 @@ def step_beam_kernel(parallel: bool = False):  # noqa: C901 (the compiled loop n
         with a :class:`~fblin_gym.systems.beam.BeamFastPlant` plant.  ``ST[b, ST_Y_FB]`` is
         ``y_meas(t·n_fast − 1)``, the sensor sample the delayed feedback uses next.  With
         ``noise_std > 0`` each active row consumes ``n_fast`` noise draws (row
-        ``IT[b, IT_NOISE] + s`` of ``NB`` is the noise of sensor sample
+        ``IT[IT_NOISE, b] + s`` of ``NB`` is the noise of sensor sample
         ``t·n_fast + s + 1``); a noiseless environment consumes none.
 
         Returns
@@ -165,7 +165,7 @@ def step_beam_kernel(parallel: bool = False):  # noqa: C901 (the compiled loop n
                 for s in range(n_fast):
                     for b in range(lo, hi):
                         if active[b]:
-                            W[s, b] = NB[IT[b, IT_NOISE] + s, b]
+                            W[s, b] = NB[IT[IT_NOISE, b] + s, b]
             beam_fast_soa(plant, noise_std, XS, (YFB, YM), UE, W, lo, hi)
             # Same per-row bookkeeping as envs/_kernels.py::step_lure_kernel, deliberately
             # repeated (a shared njit function was measured 3x slower); change both
@@ -177,7 +177,7 @@ def step_beam_kernel(parallel: bool = False):  # noqa: C901 (the compiled loop n
                     continue
                 u = UE[b]
                 if INFO[I_CLIP, b] > 0.0:
-                    IT[b, IT_NCLIP] += 1
+                    IT[IT_NCLIP, b] += 1
                 finite = np.isfinite(YM[b]) and np.isfinite(YFB[b])
                 for a in range(n):
                     if not np.isfinite(XS[a, b]):
@@ -190,27 +190,27 @@ def step_beam_kernel(parallel: bool = False):  # noqa: C901 (the compiled loop n
                     y += Cp[a] * XS[a, b]
                 ym = YM[b] if finite else y
                 yfb = YFB[b] if finite else y
-                t = IT[b, IT_T]
-                i = IT[b, IT_I]
-                k = IT[b, IT_K_OUTER]
-                v = V[k, b] if k < IT[b, IT_K] else 0.0
+                t = IT[IT_T, b]
+                i = IT[IT_I, b]
+                k = IT[IT_K_OUTER, b]
+                v = V[k, b] if k < IT[IT_K, b] else 0.0
                 y_ref = YR[b, i]
                 e = (y - y_ref) / y_scale
                 t += 1
-                IT[b, IT_T] = t
+                IT[IT_T, b] = t
                 i = tick(IT, b, i, k, np_max)
                 if i == 0:
                     k_new = k + 1
-                    v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+                    v_new = V[k_new, b] if k_new < IT[IT_K, b] else 0.0
                     preview(Ad, Bd, Cr, XR[b], YR[b], v_new)
                 if noisy:
-                    IT[b, IT_NOISE] += n_fast
+                    IT[IT_NOISE, b] += n_fast
                 ST[b, ST_U_PREV] = u
                 ST[b, ST_Y_MEAS] = ym
                 ST[b, ST_Y_FB] = yfb
                 unsafe = (not finite) or abs(y) > y_max
                 TERM[b] = unsafe
-                TRUNC[b] = t >= IT[b, IT_K] * np_max
+                TRUNC[b] = t >= IT[IT_K, b] * np_max
                 # An unsafe sample is charged as an error of 2·y_max, as for the Duffing
                 # plants.
                 REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
@@ -278,7 +278,7 @@ def step_beam_rows(plant, consts, state, io):
             XSAVE[a, b] = XS[a, b]
         if noisy and active[b]:
             for s_ in range(n_fast):
-                W[s_, b] = NB[IT[b, IT_NOISE] + s_, b]
+                W[s_, b] = NB[IT[IT_NOISE, b] + s_, b]
     beam_fast_soa_rows(plant, noise_std, XS, (YFB, YM), UE, W)
     for b in range(nb):
         if not active[b]:  # every column was advanced: inactive rows keep their state

@@ -107,7 +107,7 @@ class BatchSim:
         self.XS = np.zeros((p.order, n))  # structure-of-arrays plant states
         self.XR = np.zeros((n, p.order))
         self.ST = np.zeros((n, N_ST))
-        self.IT = np.zeros((n, N_IT), dtype=np.int64)
+        self.IT = np.zeros((N_IT, n), dtype=np.int64)  # rows IT_*: one counter per row contiguous
         self.V = np.zeros((1, n))  # time-major (K_max, n)
         self.YR = np.zeros((n, spec.np_max))
         self.NB = np.zeros((_NOISE_CHUNK, n))  # time-major
@@ -275,7 +275,7 @@ class BatchSim:
         for r, v in zip(rows, tasks, strict=True):
             self.V[: len(v), r] = v
             self.V[len(v):, r] = 0.0
-            self.IT[r, IT_K] = len(v)
+            self.IT[IT_K, r] = len(v)
             self.XS[:, r] = 0.0 if x0 is None else self.check_x0(x0)
             self.NB[:, r] = self.rngs[r].standard_normal(_NOISE_CHUNK)
         if self.rows is not None:
@@ -333,7 +333,7 @@ class BatchSim:
 
     def after_steps(self, code_done: bool) -> None:
         """Bookkeeping after a compiled loop ran some steps (``code_done``: an episode ended)."""
-        self._refill = bool(np.any(self.IT[:, IT_NOISE] > _NOISE_CHUNK - self._noise_per_step))
+        self._refill = bool(np.any(self.IT[IT_NOISE] > _NOISE_CHUNK - self._noise_per_step))
         self.any_done = code_done
 
     @property
@@ -342,10 +342,10 @@ class BatchSim:
         return self._U
 
     def _refill_noise(self):
-        need = np.flatnonzero(self.IT[:, IT_NOISE] > _NOISE_CHUNK - self._noise_per_step)
+        need = np.flatnonzero(self.IT[IT_NOISE] > _NOISE_CHUNK - self._noise_per_step)
         for r in need:
             self.NB[:, r] = self.rngs[r].standard_normal(_NOISE_CHUNK)
-            self.IT[r, IT_NOISE] = 0
+            self.IT[IT_NOISE, r] = 0
         self._refill = False
 
     def step(self, U: np.ndarray) -> None:
@@ -367,9 +367,19 @@ class BatchSim:
             self._refill = False
         # One compiled call for the whole batch (split over threads for large batches:
         # ``self.parallel``; at 1000 rows the thread hand-off cost more than the work).
-        np.copyto(self._U, U)
         handed = self._own_outputs(fresh=bool(self.active.all())) if self._handed_out else None
-        code = self._auto_step() if self.auto_threads else self._step(*self._args)
+        if (handed is not None and type(U) is np.ndarray and U.dtype == np.float64
+                and U.shape == self._U.shape and U.flags.c_contiguous):
+            # The bundles were rebuilt for this step's new outputs anyway: the kernel reads
+            # the caller's inputs in place (it never writes them, and they cannot be one of
+            # the new outputs) instead of a copy into the input buffer (≈ 3 µs at 10⁴ rows).
+            # ``kernel_args`` keeps the input buffer for the compiled loops.
+            args = K.EnvArgs(self._plant_args, self.consts, self.state,
+                             K.StepIO(U, *self.io[1:]))
+        else:
+            np.copyto(self._U, U)
+            args = self._args
+        code = self._auto_step(args) if self.auto_threads else self._step(*args)
         if code < 0:
             if handed is not None:  # nothing changed: the handed-out arrays are current
                 self._set_outputs(*handed)
@@ -380,15 +390,15 @@ class BatchSim:
         self._refill = bool(code & K.CODE_REFILL)
         self.any_done = bool(code & K.CODE_DONE)
 
-    def _auto_step(self) -> int:
+    def _auto_step(self, args) -> int:
         """One step under the automatic thread choice (see the class): timed in a probe."""
         if self._until_probe > 0:
             self._until_probe -= 1
-            return self._step(*self._args)
+            return self._step(*args)
         k = self._probe_k
         par = k % 2  # alternately serial, parallel: both see the same machine load
         t0 = time.perf_counter()
-        code = self._steps[par](*self._args)
+        code = self._steps[par](*args)
         self._probe_t[par].append(time.perf_counter() - t0)
         self._probe_k = k + 1
         if self._probe_k == 2 * AUTO_PROBE_STEPS:
@@ -405,8 +415,8 @@ class BatchSim:
         """Per-step info of row ``r`` as a dict of Python scalars."""
         row = self.INFO[:, r].tolist()
         return {"y_true": row[0], "y_meas": row[1], "y_ref": row[2], "v": row[3],
-                "u": row[4], "clipped": bool(row[5]), "n_clipped": int(self.IT[r, IT_NCLIP]),
-                "unsafe": bool(self.TERM[r]), "t": int(self.IT[r, IT_T])}
+                "u": row[4], "clipped": bool(row[5]), "n_clipped": int(self.IT[IT_NCLIP, r]),
+                "unsafe": bool(self.TERM[r]), "t": int(self.IT[IT_T, r])}
 
 
 def _validate_action(action, shape: tuple[int, ...], u_max: float) -> np.ndarray:
@@ -536,7 +546,7 @@ class LureEnv(gym.Env):
     @property
     def task_signal(self) -> np.ndarray:
         """Outer-rate samples of the current task."""
-        return self._sim.V[: self._sim.IT[0, IT_K], 0].copy()
+        return self._sim.V[: self._sim.IT[IT_K, 0], 0].copy()
 
     @property
     def state(self) -> np.ndarray:
@@ -797,7 +807,7 @@ class LureVectorEnv(gym.vector.VectorEnv):
         # one dict literal (rows of INFO in INFO_KEYS order): cheaper than zip + updates
         infos = {"y_true": info[K.I_YTRUE], "y_meas": info[K.I_YMEAS], "y_ref": info[K.I_YREF],
                  "v": info[K.I_V], "u": info[K.I_U], "clipped": info[K.I_CLIP] > 0,
-                 "n_clipped": sim.IT[:, IT_NCLIP].copy(), "unsafe": term.copy(), **self._masks}
+                 "n_clipped": sim.IT[IT_NCLIP].copy(), "unsafe": term.copy(), **self._masks}
         return obs, rew, term, trunc, infos
 
     def _render_step(self, reset_rows) -> None:

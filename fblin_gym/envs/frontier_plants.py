@@ -98,29 +98,29 @@ def step_bouc_wen(plant, consts, state, io):
             continue
         u = UE[b]
         if INFO[I_CLIP, b] > 0.0:
-            IT[b, IT_NCLIP] += 1
+            IT[IT_NCLIP, b] += 1
         y = XS[0, b]
-        t = IT[b, IT_T]
-        i = IT[b, IT_I]
-        k = IT[b, IT_K_OUTER]
-        v = V[k, b] if k < IT[b, IT_K] else 0.0
+        t = IT[IT_T, b]
+        i = IT[IT_I, b]
+        k = IT[IT_K_OUTER, b]
+        v = V[k, b] if k < IT[IT_K, b] else 0.0
         y_ref = YR[b, i]
         e = (y - y_ref) * inv_scale
         t += 1
-        IT[b, IT_T] = t
+        IT[IT_T, b] = t
         i = tick(IT, b, i, k, np_max)
         if i == 0:
             k_new = k + 1
-            v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+            v_new = V[k_new, b] if k_new < IT[IT_K, b] else 0.0
             preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
-        ym = y + noise_std * NB[IT[b, IT_NOISE], b]
-        IT[b, IT_NOISE] += 1
+        ym = y + noise_std * NB[IT[IT_NOISE, b], b]
+        IT[IT_NOISE, b] += 1
         ST[b, ST_U_PREV] = u
         ST[b, ST_Y_MEAS] = ym
         ST[b, ST_Y_FB] = ym
         unsafe = (not FIN[b]) or abs(y) > y_max
         TERM[b] = unsafe
-        TRUNC[b] = t >= IT[b, IT_K] * np_max
+        TRUNC[b] = t >= IT[IT_K, b] * np_max
         REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
         INFO[I_YTRUE, b] = y
         INFO[I_YMEAS, b] = ym
@@ -169,31 +169,31 @@ def step_dead_zone(plant, consts, state, io):
             continue
         u = UE[b]
         if INFO[I_CLIP, b] > 0.0:
-            IT[b, IT_NCLIP] += 1
+            IT[IT_NCLIP, b] += 1
         y = Dp * UA[b]
         for a in range(n):
             y += Cp[a] * XS[a, b]
-        t = IT[b, IT_T]
-        i = IT[b, IT_I]
-        k = IT[b, IT_K_OUTER]
-        v = V[k, b] if k < IT[b, IT_K] else 0.0
+        t = IT[IT_T, b]
+        i = IT[IT_I, b]
+        k = IT[IT_K_OUTER, b]
+        v = V[k, b] if k < IT[IT_K, b] else 0.0
         y_ref = YR[b, i]
         e = (y - y_ref) * inv_scale
         t += 1
-        IT[b, IT_T] = t
+        IT[IT_T, b] = t
         i = tick(IT, b, i, k, np_max)
         if i == 0:
             k_new = k + 1
-            v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+            v_new = V[k_new, b] if k_new < IT[IT_K, b] else 0.0
             preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
-        ym = y + noise_std * NB[IT[b, IT_NOISE], b]
-        IT[b, IT_NOISE] += 1
+        ym = y + noise_std * NB[IT[IT_NOISE, b], b]
+        IT[IT_NOISE, b] += 1
         ST[b, ST_U_PREV] = u
         ST[b, ST_Y_MEAS] = ym
         ST[b, ST_Y_FB] = ym
         unsafe = (not FIN[b]) or abs(y) > y_max
         TERM[b] = unsafe
-        TRUNC[b] = t >= IT[b, IT_K] * np_max
+        TRUNC[b] = t >= IT[IT_K, b] * np_max
         REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
         INFO[I_YTRUE, b] = y
         INFO[I_YMEAS, b] = ym
@@ -249,31 +249,31 @@ def step_backlash(plant, consts, state, io):
             XS[n, b] = UA[b]
         u = UE[b]
         if INFO[I_CLIP, b] > 0.0:
-            IT[b, IT_NCLIP] += 1
+            IT[IT_NCLIP, b] += 1
         y = Dp * XS[n, b]
         for a in range(n):
             y += Cp[a] * XS[a, b]
-        t = IT[b, IT_T]
-        i = IT[b, IT_I]
-        k = IT[b, IT_K_OUTER]
-        v = V[k, b] if k < IT[b, IT_K] else 0.0
+        t = IT[IT_T, b]
+        i = IT[IT_I, b]
+        k = IT[IT_K_OUTER, b]
+        v = V[k, b] if k < IT[IT_K, b] else 0.0
         y_ref = YR[b, i]
         e = (y - y_ref) * inv_scale
         t += 1
-        IT[b, IT_T] = t
+        IT[IT_T, b] = t
         i = tick(IT, b, i, k, np_max)
         if i == 0:
             k_new = k + 1
-            v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+            v_new = V[k_new, b] if k_new < IT[IT_K, b] else 0.0
             preview(Ad, Bd, Cr, XR[b], YR[b], v_new, tmp)
-        ym = y + noise_std * NB[IT[b, IT_NOISE], b]
-        IT[b, IT_NOISE] += 1
+        ym = y + noise_std * NB[IT[IT_NOISE, b], b]
+        IT[IT_NOISE, b] += 1
         ST[b, ST_U_PREV] = u
         ST[b, ST_Y_MEAS] = ym
         ST[b, ST_Y_FB] = ym
         unsafe = (not FIN[b]) or abs(y) > y_max
         TERM[b] = unsafe
-        TRUNC[b] = t >= IT[b, IT_K] * np_max
+        TRUNC[b] = t >= IT[IT_K, b] * np_max
         REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
         INFO[I_YTRUE, b] = y
         INFO[I_YMEAS, b] = ym
@@ -337,7 +337,7 @@ def step_beam_delay(plant, consts, state, io):  # noqa: C901
         for s in range(n_fast):
             for b in range(nb):
                 if active[b]:
-                    W[s, b] = NB[IT[b, IT_NOISE] + s, b]
+                    W[s, b] = NB[IT[IT_NOISE, b] + s, b]
     beam_fast_soa(fast, noise_std, XS[:nbeam], (YFB, YM), UA, W, 0, nb)
     # the bookkeeping of envs/beam.py::step_beam, kept in step with it: a shared njit
     # function (inline or not) made step_lure 3x slower at 1000 envs (measured)
@@ -348,7 +348,7 @@ def step_beam_delay(plant, consts, state, io):  # noqa: C901
             continue
         u = UE[b]
         if INFO[I_CLIP, b] > 0.0:
-            IT[b, IT_NCLIP] += 1
+            IT[IT_NCLIP, b] += 1
         finite = np.isfinite(YM[b]) and np.isfinite(YFB[b])
         for a in range(n):
             if not np.isfinite(XS[a, b]):
@@ -361,27 +361,27 @@ def step_beam_delay(plant, consts, state, io):  # noqa: C901
             y += Cp[a] * XS[a, b]
         ym = YM[b] if finite else y
         yfb = YFB[b] if finite else y
-        t = IT[b, IT_T]
-        i = IT[b, IT_I]
-        k = IT[b, IT_K_OUTER]
-        v = V[k, b] if k < IT[b, IT_K] else 0.0
+        t = IT[IT_T, b]
+        i = IT[IT_I, b]
+        k = IT[IT_K_OUTER, b]
+        v = V[k, b] if k < IT[IT_K, b] else 0.0
         y_ref = YR[b, i]
         e = (y - y_ref) / y_scale
         t += 1
-        IT[b, IT_T] = t
+        IT[IT_T, b] = t
         i = tick(IT, b, i, k, np_max)
         if i == 0:
             k_new = k + 1
-            v_new = V[k_new, b] if k_new < IT[b, IT_K] else 0.0
+            v_new = V[k_new, b] if k_new < IT[IT_K, b] else 0.0
             preview(Ad, Bd, Cr, XR[b], YR[b], v_new)
         if noisy:
-            IT[b, IT_NOISE] += n_fast
+            IT[IT_NOISE, b] += n_fast
         ST[b, ST_U_PREV] = u
         ST[b, ST_Y_MEAS] = ym
         ST[b, ST_Y_FB] = yfb
         unsafe = (not finite) or abs(y) > y_max
         TERM[b] = unsafe
-        TRUNC[b] = t >= IT[b, IT_K] * np_max
+        TRUNC[b] = t >= IT[IT_K, b] * np_max
         REW[b] = -e * e if not unsafe else -(2.0 * y_max / y_scale) ** 2
         INFO[I_YTRUE, b] = y
         INFO[I_YMEAS, b] = ym

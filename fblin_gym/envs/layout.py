@@ -5,13 +5,15 @@ The one place that numbers them: the compiled kernels (:mod:`fblin_gym.envs._ker
 (:mod:`fblin_gym.envs.core`), the task spec (:attr:`TaskSpec.observation_layout
 <fblin_gym.envs.spec.TaskSpec.observation_layout>`) and the rollout all index with these
 names.  numba reads module-level integers as compile-time constants, so a kernel indexing
-``IT[b, IT_T]`` compiles to the same code as ``IT[b, 0]``.
+``IT[IT_T, b]`` compiles to the same code as ``IT[0, b]``.
 
-Counters ``IT`` (int64, one row per sub-environment)
-----------------------------------------------------
+Counters ``IT`` (int64, shape (N_IT, n): one row per counter, one column per sub-environment)
+-------------------------------------------------------------------------------------------
 ``IT_T``: agent-sample index t; ``IT_K``: number of outer samples K of the episode;
 ``IT_NOISE``: next row of the pre-drawn noise buffer; ``IT_NCLIP``: clipped inputs so far;
 ``IT_I``, ``IT_K_OUTER``: sub-sample index i and outer index k, ``t = k·np_max + i``.
+A counter of every sub-environment is one contiguous row (``IT[IT_NCLIP]``): the vector
+env copies it into each step's info without a strided gather.
 
 Sensor values ``ST`` (float64, one row per sub-environment)
 -----------------------------------------------------------
