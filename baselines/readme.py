@@ -30,7 +30,7 @@ from .cli import ArgumentParser
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 BLOCKS = ("results", "frontier", "versions")  # <!-- NAME:start --> … <!-- NAME:end -->
-FILE_BLOCKS = {"README.md": BLOCKS, "docs/rl.md": ("rl-results", "rl-runs"),
+FILE_BLOCKS = {"README.md": BLOCKS, "docs/rl.md": ("rl-results", "rl-runs", "rl-curves"),
                "docs/benchmarks.md": ("nmpc",),
                "docs/protocol.md": ("frontier-results",)}
 """Which generated blocks each file holds (paths relative to the repository root)."""
@@ -256,6 +256,49 @@ def render_rl_runs(root: Path = ROOT) -> str:
     return "\n".join(rows) + "\n"
 
 
+def render_rl_curves(root: Path = ROOT) -> str:
+    """Per training configuration (its runs but the seed): whether its curves still rose.
+
+    For each seed, from ``evaluations`` in its ``config.json`` (the rankable ones, those
+    the selection may keep): whether its best validation D_tot is its last one, and the
+    gain of the budget's last quarter (the best D_tot over every validation against the
+    best over the validations up to three quarters of the budget, in dB; positive: the
+    last quarter improved on what came before).  A configuration whose seeds are mostly
+    still improving is one whose budget was too short.
+    """
+    import re
+
+    groups: dict[str, list[dict]] = {}
+    for cfg_path in sorted((Path(root) / _TRAINED).glob("*/config.json")):
+        cfg = read_json(cfg_path)
+        if cfg.get("status") != "done" or not cfg.get("evaluations"):
+            continue
+        groups.setdefault(re.sub(r"_s\d+$", "", cfg_path.parent.name), []).append(cfg)
+    d = _k("d_tot")
+    rows = ["| configuration | env | algorithm | steps | seeds | best validation is the last "
+            "| gain of the last quarter per seed [dB] |",
+            "|---|---|---|---:|---:|---:|---|"]
+    for name, cfgs in groups.items():
+        last_best, gains, steps = 0, [], []
+        for cfg in cfgs:
+            # the validations the selection may keep (keep_best skips unrankable ones)
+            last = max(e["step"] for e in cfg["evaluations"])
+            ev = [e for e in cfg["evaluations"]
+                  if e.get(d) is not None and e.get("rankable", True)]
+            steps.append(last)
+            best = min(ev, key=lambda e: e[d])
+            last_best += best["step"] == last
+            early = [e[d] for e in ev if e["step"] <= 0.75 * last]
+            gains.append(min(early) - best[d] if early else None)
+        budget = f"{max(steps):,}" if len(set(steps)) == 1 else \
+            " / ".join(f"{s:,}" for s in steps)
+        rows.append(f"| `{name}` | {cfgs[0]['env_id'].split('/')[-1]} | "
+                    f"{cfgs[0].get('algo', 'n/a')} | {budget} | {len(cfgs)} | "
+                    f"{last_best} of {len(cfgs)} | "
+                    + " / ".join(_f(g, ".2f") for g in gains) + " |")
+    return "\n".join(rows) + "\n"
+
+
 def _base_agent(root: Path, rec: dict) -> dict | None:
     """The base law of a learned record's policy, from its run's ``config.json``.
 
@@ -446,7 +489,7 @@ def render_frontier_results(root: Path = ROOT) -> str:
 
 
 RENDER = {"results": render_results, "versions": render_versions,
-          "rl-runs": render_rl_runs, "rl-results": render_rl_results,
+          "rl-runs": render_rl_runs, "rl-results": render_rl_results, "rl-curves": render_rl_curves,
           "nmpc": render_nmpc, "frontier": render_frontier,
           "frontier-results": render_frontier_results}
 
