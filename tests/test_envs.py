@@ -344,6 +344,46 @@ def test_vector_step_results_stay_the_callers(parallel):
             assert np.array_equal(info[k], info0[k]), k
 
 
+@pytest.mark.parametrize("parallel", [False, True])
+def test_vector_step_reads_any_kind_of_action_array_the_same(parallel):
+    """The step reads a plain float64 action array in place and copies any other kind; the
+    results are bitwise the same for read-only, strided, float32-exact and reused arrays
+    (the previous step's ``info["u"]``) as for a fresh copy, and the actions are never
+    written."""
+    n = 7
+    kinds = ("fresh", "readonly", "strided", "float32", "reused")
+    envs = {k: gym.make_vec("fblin_gym/Duffing-v0", num_envs=n, parallel=parallel,
+                            vectorization_mode="vector_entry_point") for k in kinds}
+    outs = {k: e.reset(seed=3)[0] for k, e in envs.items()}
+    rng = np.random.default_rng(5)
+    prev_u = {k: None for k in kinds}
+    for t in range(60):
+        a = np.float32(rng.normal(0, 0.1, (n, 1))).astype(np.float64)
+        if t % 3 == 2:  # a step driven by the previous step's applied input
+            a = prev_u["fresh"].reshape(n, 1).copy()
+        for k, env in envs.items():
+            if k == "fresh":
+                act = a.copy()
+            elif k == "readonly":
+                act = a.copy()
+                act.flags.writeable = False
+            elif k == "strided":
+                act = np.repeat(a, 2, axis=1)[:, :1]
+            elif k == "float32":
+                act = a.astype(np.float32)
+            else:
+                act = prev_u[k].reshape(n, 1) if t % 3 == 2 else a.copy()
+            before = np.array(act, copy=True)
+            obs, rew, _term, _trunc, info = env.step(act)
+            assert np.array_equal(np.asarray(act), before), k  # never written
+            prev_u[k] = info["u"]
+            outs[k] = (obs, rew, info["u"])
+        ref = outs["fresh"]
+        for k in kinds[1:]:
+            for x, y in zip(outs[k], ref, strict=True):
+                assert np.array_equal(x, y), (k, t)
+
+
 def test_pickle_roundtrip_continues_identically():
     env = gym.make("fblin_gym/Duffing-v0", n_points=100)
     env.reset(seed=3)

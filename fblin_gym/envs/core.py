@@ -368,8 +368,10 @@ class BatchSim:
         # One compiled call for the whole batch (split over threads for large batches:
         # ``self.parallel``; at 1000 rows the thread hand-off cost more than the work).
         handed = self._own_outputs(fresh=bool(self.active.all())) if self._handed_out else None
-        if (handed is not None and type(U) is np.ndarray and U.dtype == np.float64
-                and U.shape == self._U.shape and U.flags.c_contiguous):
+        flags = U.flags if type(U) is np.ndarray else None
+        if (handed is not None and flags is not None and U.dtype == np.float64
+                and U.shape == self._U.shape and flags.c_contiguous and flags.aligned
+                and flags.writeable):  # the numba type of the input buffer
             # The bundles were rebuilt for this step's new outputs anyway: the kernel reads
             # the caller's inputs in place (it never writes them, and they cannot be one of
             # the new outputs) instead of a copy into the input buffer (≈ 3 µs at 10⁴ rows).
