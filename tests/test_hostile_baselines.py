@@ -38,9 +38,22 @@ class _WorkStarted(Exception):
     """Raised by every patched entry point of real work."""
 
 
+_IMPORTERS = ("fblin_gym.benchmark.sweep", "baselines.run_all", "baselines.rl.train_many",
+              "baselines.rl.tune", "baselines.rl.train_ppo", "baselines.rl.train_sac",
+              "baselines.rl.train_td3", "baselines.rl.train_rppo")
+"""Modules that bind a patched entry point by name at import (``from … import run_tasks``)."""
+
+
 @pytest.fixture
 def no_work(monkeypatch):
-    """Training, the tuning study, the executor, the entries and compilation raise."""
+    """Training, the tuning study, the executor, the entries and compilation raise.
+
+    Each entry point is patched where it is defined and in every module that imported it by
+    name.  Those modules are imported first: one imported while only the definition was
+    patched would bind the raising stub for the rest of the session.
+    """
+    import importlib
+
     import fblin_gym.benchmark.entries as entries_mod
     import fblin_gym.benchmark.executor as executor_mod
     import fblin_gym.benchmark.warmup as warmup_mod
@@ -48,13 +61,23 @@ def no_work(monkeypatch):
     def started(*args, **kwargs):
         raise _WorkStarted("work started before the inputs were validated")
 
-    for mod, name in ((entries_mod, "run_entries"), (executor_mod, "run_tasks"),
-                      (warmup_mod, "compile_all")):
-        monkeypatch.setattr(mod, name, started)
+    for name in _IMPORTERS:
+        try:
+            importlib.import_module(name)
+        except ImportError:  # an optional extra (sb3, sb3-contrib, optuna) is missing
+            pass
+    targets = [(entries_mod, "run_entries"), (executor_mod, "run_tasks"),
+               (warmup_mod, "compile_all")]
     if HAS_SB3:
         import baselines.rl.training as training_mod
 
-        monkeypatch.setattr(training_mod, "train", started)
+        targets.append((training_mod, "train"))
+    for mod, name in targets:
+        real = getattr(mod, name)
+        for m in list(sys.modules.values()):
+            if (getattr(m, "__name__", "").startswith(("fblin_gym", "baselines"))
+                    and getattr(m, name, None) is real):
+                monkeypatch.setattr(m, name, started)
     if HAS_OPTUNA:
         import optuna
 
