@@ -8,7 +8,7 @@ names.  numba reads module-level integers as compile-time constants, so a kernel
 ``IT[IT_T, b]`` compiles to the same code as ``IT[0, b]``.
 
 Counters ``IT`` (int64, shape (N_IT, n): one row per counter, one column per sub-environment)
--------------------------------------------------------------------------------------------
+---------------------------------------------------------------------------------------------
 ``IT_T``: agent-sample index t; ``IT_K``: number of outer samples K of the episode;
 ``IT_NOISE``: next row of the pre-drawn noise buffer; ``IT_NCLIP``: clipped inputs so far;
 ``IT_I``, ``IT_K_OUTER``: sub-sample index i and outer index k, ``t = k·np_max + i``.
