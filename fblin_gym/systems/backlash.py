@@ -37,7 +37,6 @@ state ``[x; u_act]`` its matrices are the inner plant's padded with a zero row a
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
@@ -45,6 +44,7 @@ import numpy as np
 from numba import njit
 
 from .._validate import as_float
+from .actuator import ActuatorPlant
 from .lure import LureSystem, duffing
 from .simulate import RK4Plant, rk4_plant, simulate
 
@@ -114,7 +114,7 @@ def _pad(inner: LureSystem):
 
 
 @dataclass(frozen=True, eq=False)
-class BacklashPlant:
+class BacklashPlant(ActuatorPlant):
     """A :class:`~fblin_gym.systems.LureSystem` behind a play of half-width ``width``.
 
     Implements the plant protocol.  The state is ``[x; u_act]``: the inner plant's state and
@@ -132,52 +132,24 @@ class BacklashPlant:
         Half-width ``b`` of the play [input unit], >= 0.
     """
 
-    lure: LureSystem
-    width: float
-
-    integrated: ClassVar[bool] = True
-    exact_lure: ClassVar[bool] = False
+    suffix: ClassVar[str] = "-backlash"
 
     def __post_init__(self):
-        if not isinstance(self.lure, LureSystem):
-            raise TypeError(f"lure must be a LureSystem, got {type(self.lure).__name__}")
-        object.__setattr__(self, "width", as_float("width", self.width, ge=0))
+        super().__post_init__()
         A, B, C = _pad(self.lure)
         object.__setattr__(self, "A", A)
         object.__setattr__(self, "B", B)
         object.__setattr__(self, "C", C)
-
-    D = property(lambda self: self.lure.D)
-    name = property(lambda self: self.lure.name + "-backlash")
-    input_unit = property(lambda self: self.lure.input_unit)
-    output_unit = property(lambda self: self.lure.output_unit)
 
     @property
     def order(self) -> int:
         """State size: the inner plant's states and the transmitted force."""
         return self.lure.order + 1
 
-    def substeps(self, dt: float, max_substeps: int | None = None) -> int:
-        """The inner plant's RK4 substeps (the held transmitted force does not change them)."""
-        return self.lure.substeps(dt, max_substeps)
-
     def linear_part(self) -> LureSystem:
         """``(A, B, C, D)`` (the padded inner plant, without the backlash) as a Lur'e system."""
         return LureSystem(self.A, self.B, self.C, self.D, np.zeros((self.order, 0)), (),
                           self.name + "-linear", self.input_unit, self.output_unit)
-
-    def continuous_lure(self) -> LureSystem:
-        """The inner plant, without the backlash (an approximation of this plant)."""
-        return self.lure
-
-    def describe(self) -> dict:
-        """JSON-ready description: the play's half-width and the inner plant's description."""
-        return {"type": "BacklashPlant", "name": self.name, "order": self.order,
-                "width": self.width, "plant": self.lure.describe()}
-
-    def replace(self, **changes):
-        """A copy with ``lure`` or ``width`` replaced (validated)."""
-        return dataclasses.replace(self, **changes)
 
 
 def backlash_duffing(m: float = 1.0, c: float = 1.0, k: float = 500.0, kq: float = 5e4,

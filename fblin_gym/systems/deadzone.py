@@ -16,14 +16,13 @@ The *linear part* (the target) is the plant's own linear part, without the dead 
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
 import numpy as np
 from numba import njit
 
-from .._validate import as_float
+from .actuator import ActuatorPlant
 from .lure import LureSystem, duffing
 from .simulate import RK4Plant, rk4_plant, simulate
 
@@ -42,7 +41,7 @@ def dead_zone(u, w):
 
 
 @dataclass(frozen=True, eq=False)
-class DeadZonePlant:
+class DeadZonePlant(ActuatorPlant):
     """A :class:`~fblin_gym.systems.LureSystem` behind a dead zone of half-width ``width``.
 
     Implements the plant protocol: the linear part, units and RK4 substeps are the inner
@@ -50,46 +49,16 @@ class DeadZonePlant:
     ``exact_lure`` is False).
     """
 
-    lure: LureSystem
-    width: float
-
-    integrated: ClassVar[bool] = True
-    exact_lure: ClassVar[bool] = False
-
-    def __post_init__(self):
-        if not isinstance(self.lure, LureSystem):
-            raise TypeError(f"lure must be a LureSystem, got {type(self.lure).__name__}")
-        object.__setattr__(self, "width", as_float("width", self.width, ge=0))
+    suffix: ClassVar[str] = "-deadzone"
 
     A = property(lambda self: self.lure.A)
     B = property(lambda self: self.lure.B)
     C = property(lambda self: self.lure.C)
-    D = property(lambda self: self.lure.D)
-    name = property(lambda self: self.lure.name + "-deadzone")
-    input_unit = property(lambda self: self.lure.input_unit)
-    output_unit = property(lambda self: self.lure.output_unit)
     order = property(lambda self: self.lure.order)
-
-    def substeps(self, dt: float, max_substeps: int | None = None) -> int:
-        """The inner plant's RK4 substeps (the held, dead-zoned input does not change them)."""
-        return self.lure.substeps(dt, max_substeps)
 
     def linear_part(self) -> LureSystem:
         """The inner plant's linear part (the target)."""
         return self.lure.linear_part()
-
-    def continuous_lure(self) -> LureSystem:
-        """The inner plant, without the dead zone (an approximation of this plant)."""
-        return self.lure
-
-    def describe(self) -> dict:
-        """JSON-ready description: the dead-zone width and the inner plant's description."""
-        return {"type": "DeadZonePlant", "name": self.name, "order": self.order,
-                "width": self.width, "plant": self.lure.describe()}
-
-    def replace(self, **changes):
-        """A copy with ``lure`` or ``width`` replaced (validated)."""
-        return dataclasses.replace(self, **changes)
 
 
 def dead_zone_duffing(m: float = 1.0, c: float = 1.0, k: float = 500.0, kq: float = 5e4,
