@@ -84,7 +84,7 @@ def arg_field(text: str, default, *, gt=None, ge=None, lt=None, le=None, **kw):
 class CommonArgs:
     """Configuration shared by the PPO, SAC and TD3 scripts (see ``docs/rl.md``)."""
 
-    env_id: str = arg_field("environment id (fblin_gym/Duffing-v0 or fblin_gym/DuffingIdeal-v0)",
+    env_id: str = arg_field("registered environment id (any fblin_gym id, or your own)",
                             "fblin_gym/Duffing-v0")
     seed: int = arg_field("seed of torch, numpy and the training episodes", 0, ge=0,
                           le=MAX_SEED)
@@ -389,8 +389,9 @@ def parse_args(cls, argv: list[str] | None = None, prog: str | None = None):
         a value that is not a number) exit with status 2 after one line on stderr.
     """
     hints = typing.get_type_hints(cls)
-    parser = ArgumentParser(prog=prog, description=(cls.__doc__ or "").strip(),
-                            formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    # The defaults are written into each help text (argparse's own default is None, so that
+    # a value given on the command line can be told from one left to --config).
+    parser = ArgumentParser(prog=prog, description=(cls.__doc__ or "").strip())
     parser.add_argument("--config", help="JSON file of field values (CLI options override)")
     options = {}
     for f in dataclasses.fields(cls):
