@@ -249,3 +249,26 @@ def test_malformed_fields_give_words_not_errors(records):
     text = cond.conditions_text({"a.json": rec}, [rec])
     assert "base law: none" in text and "training budget not recorded" in text
     assert cond.privileged_observer(rec) is None  # nothing recorded that it uses
+
+
+def test_what_a_policy_was_trained_with_is_stated_in_words():
+    """Reward option, penalties and a recurrent policy reach the conditions; plain runs say nothing."""
+    from fblin_gym.benchmark.entries import training_objective
+
+    plain = training_objective({"reward": "tracking", "smooth_penalty": 0.0, "gain_penalty": 0},
+                               {"class": "MlpPolicy", "policy_kwargs": {"net_arch": [64]}})
+    assert plain == {}
+    obj = training_objective({"reward": "relative-to-base", "smooth_penalty": 0.002,
+                              "gain_penalty": 0.0},
+                             {"class": "MlpLstmPolicy",
+                              "policy_kwargs": {"lstm_hidden_size": 64}})
+    assert obj == {"reward": "relative-to-base", "smooth_penalty": 0.002,
+                   "policy": "MlpLstmPolicy", "lstm_hidden_size": 64}
+    assert cond.objective_text({"training": {"objective": plain}}) == ""
+    assert cond.objective_text({"training": {}}) == ""
+    text = cond.objective_text({"training": {"objective": obj}})
+    assert text == ("trained with: reward relative to the base law, action-smoothness penalty "
+                    "0.002, recurrent policy (LSTM of 64 units)")
+    # malformed values give no words rather than errors
+    assert cond.objective_text({"training": {"objective": {"smooth_penalty": "x",
+                                                           "gain_penalty": float("nan")}}}) == ""

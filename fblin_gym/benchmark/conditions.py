@@ -74,6 +74,7 @@ __all__ = [
     "is_learned",
     "kept_base",
     "model_file_label",
+    "objective_text",
     "observer_model",
     "observer_text",
     "privileged_observer",
@@ -438,6 +439,31 @@ def _budget(members: Sequence[Mapping]) -> str:
     return f"{len(members)} seed{'s' if len(members) != 1 else ''} × {text} steps"
 
 
+def objective_text(record: Mapping) -> str:
+    """What a learned record's policy was trained on beyond the plain setting, in words.
+
+    From ``training.objective`` (:func:`fblin_gym.benchmark.entries.training_objective`):
+    the reward relative to the base law, action penalties, a recurrent policy.  '' for the
+    environment's reward with a feed-forward policy (and for records without the field).
+    """
+    obj = _map(_get(record, "training.objective"))
+    parts = []
+    if obj.get("reward") == "relative-to-base":
+        parts.append("reward relative to the base law")
+    for key, words in (("smooth_penalty", "action-smoothness penalty"),
+                       ("gain_penalty", "low-gain penalty")):
+        v = obj.get(key)
+        if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0:
+            parts.append(f"{words} {v:g}")
+    cls = obj.get("policy")
+    if isinstance(cls, str) and cls:
+        hidden = obj.get("lstm_hidden_size")
+        parts.append("recurrent policy (LSTM" + (f" of {hidden} units" if isinstance(
+            hidden, int) and not isinstance(hidden, bool) else "") + ")"
+                     if "Lstm" in cls else f"policy {cls}")
+    return f"trained with: {', '.join(parts)}" if parts else ""
+
+
 def conditions_text(records: Mapping[str, Mapping], members: Sequence[Mapping]) -> str:
     """The conditions of one leaderboard row in words (plain text, to be escaped).
 
@@ -456,6 +482,9 @@ def conditions_text(records: Mapping[str, Mapping], members: Sequence[Mapping]) 
     if kept is not None:
         out.append(f"{kept[0]} of {kept[1]} seeds kept their base law")
     out.append(_budget(members))
+    trained_on = objective_text(first)
+    if trained_on:
+        out.append(trained_on)
     priv = sorted({p for m in members for p in training_privileges(m)})
     if priv:
         out.append(f"{TRAINING_ONLY}: {', '.join(priv)}")

@@ -58,7 +58,7 @@ from .outputs import file_sha256
 from .results import read_json, to_jsonable, write_json_atomic
 
 __all__ = ["Entry", "entry_settings", "load_entries", "record_path", "run_entries",
-           "run_entry", "training_info"]
+           "run_entry", "training_info", "training_objective"]
 
 ENTRIES_FORMAT = "fblin_gym.entries"
 _LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")
@@ -142,6 +142,32 @@ def _rel(path: Path, root: Path) -> str:
         return str(path)
 
 
+def training_objective(args: Mapping, policy) -> dict:
+    """What a run was trained on, where it differs from the plain setting.
+
+    ``reward`` (``"relative-to-base"``; the environment's tracking reward is left out),
+    ``smooth_penalty`` and ``gain_penalty`` (when > 0) and ``policy`` (a recurrent policy
+    class; the feed-forward ``MlpPolicy`` is left out): a record without them was trained
+    on the environment's reward with a feed-forward policy.
+    """
+    out: dict = {}
+    reward = args.get("reward")
+    if isinstance(reward, str) and reward not in ("", "tracking"):
+        out["reward"] = reward
+    for k in ("smooth_penalty", "gain_penalty"):
+        v = args.get(k)
+        if isinstance(v, int | float) and not isinstance(v, bool) and v > 0:
+            out[k] = float(v)
+    cls = policy.get("class") if isinstance(policy, Mapping) else None
+    if isinstance(cls, str) and cls not in ("", "MlpPolicy"):
+        out["policy"] = cls
+        hidden = (policy.get("policy_kwargs") or {}).get("lstm_hidden_size") \
+            if isinstance(policy.get("policy_kwargs"), Mapping) else None
+        if isinstance(hidden, int) and not isinstance(hidden, bool):
+            out["lstm_hidden_size"] = hidden
+    return out
+
+
 def training_info(agent, model_path: Path | None, root: Path) -> dict | None:
     """Training metadata of a learned agent (``None`` for agents that are not trained)."""
     cfg = getattr(agent, "config", None)
@@ -163,6 +189,9 @@ def training_info(agent, model_path: Path | None, root: Path) -> dict | None:
                         info[k] = data[k]
                 if isinstance(data.get("privileged_training"), list):
                     info["privileged"] = [str(x) for x in data["privileged_training"]]
+                objective = training_objective(args, data.get("policy"))
+                if objective:
+                    info["objective"] = objective
                 info["run_config"] = _rel(run_cfg, root)
     return info or None
 
