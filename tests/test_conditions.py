@@ -252,7 +252,7 @@ def test_malformed_fields_give_words_not_errors(records):
 
 
 def test_what_a_policy_was_trained_with_is_stated_in_words():
-    """Reward option, penalties and a recurrent policy reach the conditions; plain runs say nothing."""
+    """Reward option, penalties and a recurrent policy reach the conditions; plain runs: none."""
     from fblin_gym.benchmark.entries import training_objective
 
     plain = training_objective({"reward": "tracking", "smooth_penalty": 0.0, "gain_penalty": 0},

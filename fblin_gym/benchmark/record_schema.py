@@ -335,6 +335,11 @@ class Training(_Open):
     privileged: list[str] | None = Field(
         None, description="information used in training only (e.g. the reward from the "
         "noise-free output); older records: the environment's reward")
+    objective: dict[str, Any] | None = Field(
+        None, description="what the policy was trained with beyond the environment's reward "
+        "and a feed-forward policy: `reward` (\"relative-to-base\"), `smooth_penalty`, "
+        "`gain_penalty`, `policy` and `lstm_hidden_size` of a recurrent policy; absent: "
+        "nothing beyond")
 
 
 class Reproduce(_Open):
@@ -430,7 +435,9 @@ class Record(BaseModel):
     training: Training | None = Field(
         None, description="leaderboard records of learned agents: `algo`, `seed`, "
         "`total_timesteps`, `status`, `run_config`, `train_seconds`, `wall_seconds`, "
-        "`privileged` (information used in training only) (`null` for other agents)")
+        "`privileged` (information used in training only), `objective` (what the policy "
+        "was trained with beyond the environment's reward and a feed-forward policy) "
+        "(`null` for other agents)")
     reproduce: Reproduce | None = Field(
         None, description="leaderboard records: the `fblin-gym evaluate` `command` that "
         "reproduces the record")
