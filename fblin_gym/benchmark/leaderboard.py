@@ -866,7 +866,9 @@ _CONDITIONS_NOTE = (
     "handicap, the observer that feeds the policy and the plant model its filter runs on, "
     "the seeds that kept their base law (their evaluation equals the base-law record's "
     f"within a relative {conditions.KEPT_BASE_RTOL:g}: no validation beat step 0), the "
-    "training budget, and the information used in training only (" + conditions.TRAINING_ONLY
+    "training budget, what the policy was trained with beyond the environment's reward and a "
+    "feed-forward policy (trained with: a reward relative to the base law, action penalties, "
+    "a recurrent policy), and the information used in training only (" + conditions.TRAINING_ONLY
     + "); for any other entry the agent and its handicap. " + _FLAG + " "
     + conditions.PRIVILEGED_OBSERVER + ": the observer uses a plant model the base law lacks; "
     "the entry is listed, not ranked.")
