@@ -9,6 +9,7 @@
 """
 
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -509,3 +510,27 @@ def test_learning_curve_groups_keep_configurations_apart():
         "td3 res-fl-physics-ukf-kc0.8-kq0.8 obs-ukf-err"
     assert run_group(cfg(tag="tuned")) == "td3-tuned res-fl-physics-ukf obs-ukf-err"
     assert run_group({"algo": "ppo", "action": {"mode": "absolute"}}) == "ppo abs"
+
+
+def test_committed_learning_curves_are_those_of_the_committed_runs(tmp_path):
+    """leaderboards/curves/*.csv equal what the committed run folders give (not stale).
+
+    Only the CSV files are compared (the PNG files are drawn from the same rows); after
+    training, `python -m fblin_gym.viz.curves baselines/trained/*/ --out leaderboards/curves`.
+    """
+    from fblin_gym.viz.curves import curve_rows, load_run, write_curves_csv
+
+    repo = Path(__file__).resolve().parents[1]
+    runs = [r for r in (load_run(f) for f in sorted((repo / "baselines" / "trained").iterdir()))
+            if r is not None]
+    by_env: dict = {}
+    for row in curve_rows(runs):
+        by_env.setdefault(row["env_id"], []).append(row)
+    committed = sorted(p.name for p in (repo / "leaderboards" / "curves").glob("*.csv"))
+    assert committed == sorted(f"{e.split('/')[-1]}.csv" for e in by_env)
+    for env_id, rows in by_env.items():
+        name = f"{env_id.split('/')[-1]}.csv"
+        fresh = write_curves_csv(rows, tmp_path / name).read_text()
+        assert fresh == (repo / "leaderboards" / "curves" / name).read_text(), \
+            f"leaderboards/curves/{name} is stale: run python -m fblin_gym.viz.curves " \
+            "baselines/trained/*/ --out leaderboards/curves"
