@@ -81,7 +81,9 @@ def test_the_rule_matches_the_filters_the_agents_build(records):
             spec = env_spec(rec["env_id"])
             o = build_observer(obs, spec, 1)
             b = make_agent(base["agent"], spec, 1, **(base.get("config") or {}))
-            mo, mb = o.ukf.model, _ukf_model(b)
+            # a stacked observer (ukf-err+history): the filter of its UKF part
+            ukf = next(x.ukf for x in getattr(o, "observers", [o]) if hasattr(x, "ukf"))
+            mo, mb = ukf.model, _ukf_model(b)
             assert mo is not None and mb is not None, key
             same = (mo.A.shape == mb.A.shape and np.allclose(mo.A, mb.A, rtol=1e-12, atol=0)
                     and np.allclose(mo.E, mb.E, rtol=1e-12, atol=0))

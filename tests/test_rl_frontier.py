@@ -27,6 +27,7 @@ MIN_GAIN_DB = 3.0
 CLAIMS = {
     ("fblin_gym/BeamWide-v0", "ppo-res-fl-physics-ukf"): "fl-physics-ukf",
     ("fblin_gym/BeamDelay-v0", "ppo-taskobs-res-mpc-ukf"): "mpc-ukf",
+    ("fblin_gym/BeamDelay-v0", "ppo-taskobs-smooth-res-mpc-ukf"): "mpc-ukf",
 }
 """(frontier task, learned entry) → its base law's entry: the claims docs/rl.md makes."""
 
