@@ -518,18 +518,14 @@ def test_committed_learning_curves_are_those_of_the_committed_runs(tmp_path):
     Only the CSV files are compared (the PNG files are drawn from the same rows); after
     training, `python -m fblin_gym.viz.curves baselines/trained/*/ --out leaderboards/curves`.
     """
-    from fblin_gym.viz.curves import curve_rows, load_run, write_curves_csv
+    from fblin_gym.viz.curves import curves_by_env, curves_stem, write_curves_csv
 
     repo = Path(__file__).resolve().parents[1]
-    runs = [r for r in (load_run(f) for f in sorted((repo / "baselines" / "trained").iterdir()))
-            if r is not None]
-    by_env: dict = {}
-    for row in curve_rows(runs):
-        by_env.setdefault(row["env_id"], []).append(row)
+    by_env = curves_by_env(sorted((repo / "baselines" / "trained").iterdir()))
     committed = sorted(p.name for p in (repo / "leaderboards" / "curves").glob("*.csv"))
-    assert committed == sorted(f"{e.split('/')[-1]}.csv" for e in by_env)
+    assert committed == sorted(f"{curves_stem(e)}.csv" for e in by_env)
     for env_id, rows in by_env.items():
-        name = f"{env_id.split('/')[-1]}.csv"
+        name = f"{curves_stem(env_id)}.csv"
         fresh = write_curves_csv(rows, tmp_path / name).read_text()
         assert fresh == (repo / "leaderboards" / "curves" / name).read_text(), \
             f"leaderboards/curves/{name} is stale: run python -m fblin_gym.viz.curves " \

@@ -455,12 +455,12 @@ def objective_text(record: Mapping) -> str:
         v = obj.get(key)
         if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0:
             parts.append(f"{words} {v:g}")
-    cls = obj.get("policy")
-    if isinstance(cls, str) and cls:
-        hidden = obj.get("lstm_hidden_size")
-        parts.append("recurrent policy (LSTM" + (f" of {hidden} units" if isinstance(
-            hidden, int) and not isinstance(hidden, bool) else "") + ")"
-                     if "Lstm" in cls else f"policy {cls}")
+    cls, hidden = obj.get("policy"), obj.get("lstm_hidden_size")
+    if isinstance(cls, str) and "Lstm" in cls:
+        units = f" of {hidden} units" if type(hidden) is int else ""
+        parts.append(f"recurrent policy (LSTM{units})")
+    elif isinstance(cls, str) and cls:
+        parts.append(f"policy {cls}")
     return f"trained with: {', '.join(parts)}" if parts else ""
 
 

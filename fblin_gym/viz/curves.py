@@ -35,8 +35,18 @@ from ..benchmark.runs import find_run_config
 from .distortion import save_figure
 from .style import new_figure, style_context
 
-__all__ = ["CSV_FIELDS", "curve_rows", "load_run", "main", "plot_curves", "run_group",
-           "save_curves", "write_curves_csv"]
+__all__ = [
+    "CSV_FIELDS",
+    "curve_rows",
+    "curves_by_env",
+    "curves_stem",
+    "load_run",
+    "main",
+    "plot_curves",
+    "run_group",
+    "save_curves",
+    "write_curves_csv",
+]
 
 def _csv_fields() -> tuple:
     return ("env_id", "group", "run", "algo", "seed", "step",
@@ -187,17 +197,26 @@ def plot_curves(rows: list[dict], title: str | None = None):
     return fig
 
 
+def curves_by_env(run_folders) -> dict[str, list[dict]]:
+    """The curve rows of the runs in ``run_folders``, per environment id (sorted)."""
+    runs = [r for r in (load_run(f) for f in run_folders) if r is not None]
+    by_env: dict[str, list[dict]] = defaultdict(list)
+    for r in curve_rows(runs):
+        by_env[r["env_id"]].append(r)
+    return dict(sorted(by_env.items()))
+
+
+def curves_stem(env_id: str) -> str:
+    """File stem of an environment's curves: its leaderboard page's (``Duffing-v0``)."""
+    return page_name(env_id)[: -len(".md")]
+
+
 def save_curves(run_folders, out_dir) -> list[Path]:
     """CSV and PNG of every environment's runs under ``out_dir``; returns the paths."""
-    runs = [r for r in (load_run(f) for f in run_folders) if r is not None]
-    rows = curve_rows(runs)
-    by_env: dict[str, list[dict]] = defaultdict(list)
-    for r in rows:
-        by_env[r["env_id"]].append(r)
     out = []
     out_dir = Path(out_dir)
-    for env_id, env_rows in sorted(by_env.items()):
-        stem = page_name(env_id)[: -len(".md")]
+    for env_id, env_rows in curves_by_env(run_folders).items():
+        stem = curves_stem(env_id)
         out.append(write_curves_csv(env_rows, out_dir / f"{stem}.csv"))
         fig = plot_curves(env_rows, title=f"{env_id}: learning curves (validation during "
                                           "training; step 0 = the untrained policy)")
